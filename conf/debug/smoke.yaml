@@ -1,0 +1,9 @@
+# @package _global_
+# A tiny run for tests and a quick look: a few updates of a few trials.
+train:
+  updates: 3
+  trials_per_update: 4
+  population: 2
+log:
+  figure_every: 2
+  progress: false

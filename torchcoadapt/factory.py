@@ -1,0 +1,52 @@
+"""Build the task, the human, the policy and the optimiser from a validated :class:`Config`.
+
+The one place that maps config options to objects, shared by training and every other entry point.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+
+import torch
+
+from torchcoadapt.config import Config, ConfigError, EnvConfig, HumanConfig, OptimConfig, PolicyConfig
+from torchcoadapt.humans import Human, IdealHuman
+from torchcoadapt.policy import RotationPolicy
+from torchcoadapt.task import ReachTask, TaskParams
+
+HUMANS: dict[str, Callable[[HumanConfig, int, float], Human]] = {
+    "ideal": lambda cfg, population, v_max: IdealHuman(population, v_max),
+}
+
+
+def make_task(cfg: EnvConfig) -> ReachTask:
+    return ReachTask(
+        TaskParams(
+            screen=cfg.screen,
+            object_radius=cfg.object_radius,
+            target_radius=cfg.target_radius,
+            v_max=cfg.v_max,
+            dt=cfg.dt,
+            max_steps=cfg.max_steps,
+            bias_deg=cfg.bias_deg,
+        )
+    )
+
+
+def make_human(cfg: HumanConfig, population: int, v_max: float) -> Human:
+    if cfg.name not in HUMANS:
+        raise ConfigError(f"human={cfg.name!r} is not allowed: human must be one of {', '.join(HUMANS)}")
+    return HUMANS[cfg.name](cfg, population, v_max)
+
+
+def make_policy(cfg: PolicyConfig, population: int) -> RotationPolicy:
+    return RotationPolicy(theta0_deg=cfg.theta0_deg, sigma=tuple(cfg.sigma), population=population)
+
+
+def make_optimizer(cfg: OptimConfig, policy: torch.nn.Module) -> torch.optim.Optimizer:
+    """Gradient **ascent** on the expected return: ``theta <- theta + lr g``."""
+    return torch.optim.SGD(policy.parameters(), lr=cfg.lr, maximize=True)
+
+
+def make_generator(cfg: Config) -> torch.Generator:
+    return torch.Generator(device=cfg.torch_device).manual_seed(cfg.seed)

@@ -1,0 +1,107 @@
+"""What a run writes: TensorBoard scalars and figures, the HParams entry, ``summary.json``.
+
+Tags are grouped by who they describe: ``machine/...`` (the policy and its estimator),
+``human/...``, ``task/...`` (what the trials did). With a population, a tag is the mean over
+learners and ``<tag>_std`` the spread across them.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import tempfile
+from pathlib import Path
+from typing import Any
+
+from torch import Tensor
+
+
+def write_json_atomic(path: Path, data: dict[str, Any]) -> None:
+    """Write ``data`` to ``path`` through a temporary file and ``os.replace``: never half a file."""
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
+    try:
+        with os.fdopen(fd, "w") as f:
+            json.dump(data, f, indent=2, allow_nan=False)
+            f.write("\n")
+            f.flush()
+            os.fsync(f.fileno())
+        os.chmod(tmp, 0o644)  # mkstemp makes it private; a summary is for everyone to read
+        os.replace(tmp, path)
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise
+
+
+def trajectory_figure(paths: Tensor, targets: Tensor, screen: float, title: str) -> Any:
+    """A matplotlib figure of a few trials: ``paths`` (T + 1, K, 2), ``targets`` (K, 2)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    from matplotlib import pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(4, 4))
+    paths, targets = paths.detach().cpu().double(), targets.detach().cpu().double()
+    for k in range(paths.shape[1]):
+        line = ax.plot(paths[:, k, 0], paths[:, k, 1], lw=1)[0]
+        ax.plot(*paths[0, k], "o", color=line.get_color(), ms=3)
+        ax.add_patch(plt.Circle(tuple(targets[k].tolist()), 1.0, fill=False, color=line.get_color()))
+    ax.set(xlim=(0, screen), ylim=(0, screen), aspect="equal", title=title)
+    fig.tight_layout()
+    return fig
+
+
+class RunLogger:
+    """TensorBoard in the run directory (or nothing, when disabled)."""
+
+    def __init__(self, run_dir: Path, enabled: bool = True) -> None:
+        self.run_dir = run_dir
+        self.writer = None
+        if enabled:
+            from torch.utils.tensorboard import SummaryWriter
+
+            self.writer = SummaryWriter(str(run_dir))
+
+    def scalars(self, values: dict[str, float], step: int) -> None:
+        if self.writer is None:
+            return
+        for tag, value in values.items():
+            if math.isfinite(value):  # a non-finite value is reported by the guards, never logged
+                self.writer.add_scalar(tag, value, step)
+
+    def figure(self, tag: str, fig: Any, step: int) -> None:
+        from matplotlib import pyplot as plt
+
+        if self.writer is not None:
+            self.writer.add_figure(tag, fig, step)
+        plt.close(fig)
+
+    def hparams(self, hparams: dict[str, Any], metrics: dict[str, float]) -> None:
+        if self.writer is None:
+            return
+        clean = {k: (v if isinstance(v, int | float | str | bool) else str(v)) for k, v in hparams.items()}
+        self.writer.add_hparams(clean, {f"hparam/{k}": v for k, v in metrics.items()}, run_name=".")
+
+    def close(self) -> None:
+        if self.writer is not None:
+            self.writer.flush()
+            self.writer.close()
+
+
+def flatten(d: dict[str, Any], prefix: str = "") -> dict[str, Any]:
+    """``{"a": {"b": 1}}`` -> ``{"a.b": 1}``."""
+    out: dict[str, Any] = {}
+    for k, v in d.items():
+        key = f"{prefix}{k}"
+        if isinstance(v, dict):
+            out.update(flatten(v, key + "."))
+        else:
+            out[key] = v
+    return out
+
+
+def mean_std(x: Tensor) -> tuple[float, float]:
+    """Mean and standard deviation (0 for one value) of a tensor, as floats."""
+    x = x.detach().double()
+    return float(x.mean()), float(x.std()) if x.numel() > 1 else 0.0

@@ -1,0 +1,106 @@
+"""Run ``N`` trials for each of ``P`` learners at once and gather what the estimators need.
+
+One step for all ``P x N`` trials::
+
+    u_t = human(pos_t, target_t)             intended command          (P, N, 2)
+    x_t = R(gamma_bias) u_t                  the twisted joystick      (P, N, 2)
+    a_t ~ N(R(theta) x_t, Sigma)             the machine's action      (P, N, 2)
+    psi += grad_theta log pi(a_t | x_t)      autograd, one backward    (P, N, D)
+    R   += gamma^t r_t                       discounted return         (P, N)
+
+Nothing of size ``T`` is kept, so memory grows with ``P x N``, not with the trial length.
+Termination is checked on the host only every ``check_every`` steps; steps of ended trials are
+masked out of every sum.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import torch
+from torch import Tensor
+
+from torchcoadapt.humans import Human, Observation, Outcome
+from torchcoadapt.policy import RotationPolicy
+from torchcoadapt.scores import parameter_size, per_trial_scores
+from torchcoadapt.task import ReachTask
+
+
+@dataclass
+class Rollout:
+    """The trials of one update."""
+
+    psi: Tensor  # (P, N, D) score sums
+    ret: Tensor  # (P, N) discounted returns sum_t gamma^t r_t
+    reward: Tensor  # (P, N) mean per-step reward r_t of each trial (0 for a trial of no step)
+    steps: Tensor  # (P, N) steps taken
+    success: Tensor  # (P, N) bool: ended inside the target
+    first_error_rad: Tensor  # (P, N) first screen motion minus target direction
+    paths: Tensor | None = None  # (T + 1, K, 2) positions of learner 0's first K trials
+    path_targets: Tensor | None = None  # (K, 2) their targets
+
+    @property
+    def trial_steps(self) -> int:
+        """Live trial-steps simulated (steps of ended trials not counted)."""
+        return int(self.steps.sum())
+
+    def outcome(self) -> Outcome:
+        return Outcome(ret=self.ret, steps=self.steps, first_error_rad=self.first_error_rad)
+
+
+def signed_angle(v: Tensor, w: Tensor) -> Tensor:
+    """The angle from ``w`` to ``v`` (..., 2), in (-pi, pi]."""
+    cross = w[..., 0] * v[..., 1] - w[..., 1] * v[..., 0]
+    dot = (w * v).sum(-1)
+    return torch.atan2(cross, dot)
+
+
+def rollout(
+    task: ReachTask,
+    human: Human,
+    policy: RotationPolicy,
+    N: int,
+    gamma: float,
+    generator: torch.Generator,
+    *,
+    check_every: int = 8,
+    record: int = 0,
+) -> Rollout:
+    """Simulate ``N`` trials for each of the policy's ``P`` learners until all have ended."""
+    P = policy.population
+    state = task.reset(P, N, generator)
+    human.begin(N, generator)
+    dtype, device = state.pos.dtype, state.pos.device
+    psi = torch.zeros(P, N, parameter_size(policy), dtype=dtype, device=device)  # (P, N, D)
+    ret = torch.zeros(P, N, dtype=dtype, device=device)  # (P, N)
+    reward_sum = torch.zeros(P, N, dtype=dtype, device=device)  # (P, N)
+    first_error = torch.zeros(P, N, dtype=dtype, device=device)  # (P, N)
+    paths = [state.pos[0, :record].clone()] if record else []
+    discount = 1.0
+    for t in range(task.params.max_steps):
+        if t % check_every == 0 and bool(state.done.all()):
+            break
+        live = ~state.done  # (P, N)
+        u = human(Observation(pos=state.pos, target=state.target), generator)  # (P, N, 2)
+        x = task.joystick(u)  # (P, N, 2)
+        a = policy.sample(x, generator)  # (P, N, 2)
+        psi += per_trial_scores(policy, x, a) * live[..., None]
+        if t == 0:
+            first_error = torch.where(live, signed_angle(a, state.target - state.pos), 0.0)
+        state, r = task.step(state, a)
+        ret += discount * r
+        reward_sum += r
+        discount *= gamma
+        if record:
+            paths.append(state.pos[0, :record].clone())
+    steps = state.steps
+    return Rollout(
+        psi=psi,
+        ret=ret,
+        reward=reward_sum / steps.clamp_min(1),  # a trial of no step has reward_sum 0
+        steps=steps,
+        success=task.reached(state.pos, state.target),
+        first_error_rad=first_error,
+        paths=torch.stack(paths) if record else None,
+        path_targets=state.target[0, :record].clone() if record else None,
+    )

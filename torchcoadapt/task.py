@@ -1,0 +1,138 @@
+"""The reaching task of the paper (section V), batched over learners and trials.
+
+Screen
+    A square of ``screen`` x ``screen`` units (70). The object (radius 0.5) starts uniformly in
+    ``[object_radius, screen - object_radius]^2``; the target (radius 1) "pops up" uniformly in
+    ``[target_radius, screen - target_radius]^2``.
+Device (the joystick)
+    Its axes are twisted by ``gamma_bias = bias_deg``: a command aimed at angle ``gamma`` is
+    reported at ``gamma - gamma_bias``:
+    ``x = v_max [cos(gamma_target - gamma_bias), sin(gamma_target - gamma_bias)]``.
+    The twist is the task's (it is the device), not the human's.
+Action
+    The machine's screen velocity ``a = [v_xs, v_ys]`` (units/s); the object moves
+    ``p_t = clamp(p_{t-1} + a dt)``, its centre kept in ``[object_radius, screen - object_radius]^2``.
+Reward (with its bounds)
+    ``r_t = (|d_{t-1}| - |d_t|) / |p_t - p_{t-1}|``, ``d`` the object-to-target vector: the
+    cosine between the motion and the direction to the target, in ``[-1, 1]``; ``r_t = 0`` for a
+    step with no motion.
+Episode end
+    A trial is one reach: it ends when the object's centre is within the target radius
+    (``|d| <= target_radius``), or after ``max_steps`` steps. A trial that starts inside the
+    target is over before its first step (no step, no reward, no score).
+
+Every state tensor has the leading dims ``(P, N)``; randomness comes only from the
+``torch.Generator`` passed in.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, replace
+
+import torch
+from torch import Tensor, nn
+
+
+@dataclass(frozen=True)
+class TaskParams:
+    """Constants of the task (``../shared/notes/paper.md``); the state lives in :class:`TaskState`."""
+
+    screen: float = 70.0
+    object_radius: float = 0.5
+    target_radius: float = 1.0
+    v_max: float = 1.0
+    dt: float = 1.0
+    max_steps: int = 200
+    bias_deg: float = 10.0
+
+
+@dataclass
+class TaskState:
+    """State of ``P x N`` trials."""
+
+    pos: Tensor  # (P, N, 2) object centre
+    target: Tensor  # (P, N, 2) target centre
+    done: Tensor  # (P, N) bool: the trial has ended
+    steps: Tensor  # (P, N) int64: steps taken so far
+
+    def replace(self, **changes: Tensor) -> TaskState:
+        return replace(self, **changes)
+
+
+def rotation_matrix(angle: Tensor) -> Tensor:
+    """The paper's matrix ``R(angle) = [[cos, sin], [-sin, cos]]``: it rotates a vector by ``-angle``.
+
+    ``angle`` of any shape ``S`` gives ``(*S, 2, 2)``.
+    """
+    c, s = torch.cos(angle), torch.sin(angle)
+    return torch.stack([torch.stack([c, s], -1), torch.stack([-s, c], -1)], -2)
+
+
+def unit(v: Tensor) -> Tensor:
+    """``v / |v|`` over the last dim; a zero vector stays zero (its norm is floored, not divided by 0)."""
+    return v / torch.linalg.vector_norm(v, dim=-1, keepdim=True).clamp_min(torch.finfo(v.dtype).tiny)
+
+
+class ReachTask(nn.Module):
+    """The batched, device-agnostic task. Move it with ``.to(device, dtype)`` like any module."""
+
+    twist: Tensor
+
+    def __init__(self, params: TaskParams | None = None) -> None:
+        super().__init__()
+        self.params = params or TaskParams()
+        p = self.params
+        if p.max_steps < 1:
+            raise ValueError(f"max_steps must be >= 1, got {p.max_steps}")
+        if not (p.screen > 2 * p.target_radius and p.screen > 2 * p.object_radius):
+            raise ValueError("screen must be wider than the object and the target")
+        # The joystick reports angle gamma - gamma_bias: that is the paper's R(gamma_bias).
+        bias = torch.tensor(math.radians(p.bias_deg), dtype=torch.float64)
+        self.register_buffer("twist", rotation_matrix(bias), persistent=False)  # (2, 2)
+
+    @property
+    def bias_rad(self) -> float:
+        return math.radians(self.params.bias_deg)
+
+    def reset(self, P: int, N: int, generator: torch.Generator) -> TaskState:
+        """New trials: start and target uniform on the screen, drawn from ``generator``."""
+        p = self.params
+        device, dtype = self.twist.device, self.twist.dtype
+        u = torch.rand(2, P, N, 2, generator=generator, device=device, dtype=dtype)  # (2, P, N, 2)
+        pos = p.object_radius + u[0] * (p.screen - 2 * p.object_radius)  # (P, N, 2)
+        target = p.target_radius + u[1] * (p.screen - 2 * p.target_radius)  # (P, N, 2)
+        done = self.reached(pos, target)  # (P, N)
+        steps = torch.zeros(P, N, dtype=torch.int64, device=device)
+        return TaskState(pos=pos, target=target, done=done, steps=steps)
+
+    def reached(self, pos: Tensor, target: Tensor) -> Tensor:
+        """``|d| <= target_radius``: the object's centre is within the target, ``(P, N)`` bool."""
+        return torch.linalg.vector_norm(target - pos, dim=-1) <= self.params.target_radius
+
+    def joystick(self, u: Tensor) -> Tensor:
+        """What the twisted joystick reports for the intended command ``u`` (..., 2): ``R(gamma_bias) u``."""
+        return u @ self.twist.mT
+
+    def step(self, state: TaskState, a: Tensor) -> tuple[TaskState, Tensor]:
+        """Move every live trial by the screen velocity ``a`` (P, N, 2) for ``dt``.
+
+        Returns the new state and the reward ``r_t`` (P, N), 0 for trials that had ended.
+        """
+        p = self.params
+        live = ~state.done  # (P, N)
+        lo, hi = p.object_radius, p.screen - p.object_radius
+        moved = (state.pos + a * p.dt).clamp(lo, hi)  # (P, N, 2)
+        pos = torch.where(live[..., None], moved, state.pos)  # (P, N, 2)
+        d_prev = torch.linalg.vector_norm(state.target - state.pos, dim=-1)  # (P, N) |d_{t-1}|
+        d_now = torch.linalg.vector_norm(state.target - pos, dim=-1)  # (P, N) |d_t|
+        travel = torch.linalg.vector_norm(pos - state.pos, dim=-1)  # (P, N) |p_t - p_{t-1}|
+        # r = (|d_{t-1}| - |d_t|) / |p_t - p_{t-1}|; no motion (pinned at an edge, ended) -> r = 0,
+        # so the denominator is floored where it is formed and the 0/0 case never arises.
+        moving = travel > 0
+        r = torch.where(moving, (d_prev - d_now) / travel.clamp_min(torch.finfo(a.dtype).tiny), 0.0)
+        # The triangle inequality bounds r by 1; rounding may overshoot by an ulp.
+        r = r.clamp(-1.0, 1.0)
+        steps = state.steps + live.to(torch.int64)
+        done = state.done | (d_now <= p.target_radius) | (steps >= p.max_steps)
+        return TaskState(pos=pos, target=state.target, done=done, steps=steps), r
