@@ -240,7 +240,7 @@ def check_device(device: str) -> None:
 def _check_known_keys(node: DictConfig, schema: type, prefix: str = "") -> None:
     """Refuse keys the schema does not declare (``+key=...`` adds them past Hydra's struct mode)."""
     allowed = {f.name for f in dataclasses.fields(schema)}
-    for key in node.keys():
+    for key in node:
         if key == "hydra" and not prefix:
             continue
         if key not in allowed:
@@ -272,7 +272,7 @@ SCHEMAS: list[tuple[str, str, type]] = [
     ("estimator", "estimator", EstimatorConfig),
     ("optim", "optim", OptimConfig),
 ]
-"""(group, schema name, dataclass): a YAML option starts with ``defaults: [/schema/<group>/<name>@_here_]``."""
+"""(group, schema name, dataclass); an option starts ``defaults: [/schema/<group>/<name>@_here_]``."""
 
 
 def register() -> None:

@@ -9,9 +9,19 @@ from collections.abc import Callable
 
 import torch
 
-from torchcoadapt.config import Config, ConfigError, EnvConfig, HumanConfig, OptimConfig, PolicyConfig
+from torchcoadapt.config import (
+    Config,
+    ConfigError,
+    EnvConfig,
+    EstimatorConfig,
+    HumanConfig,
+    OptimConfig,
+    PolicyConfig,
+)
+from torchcoadapt.estimators import Estimate, reinforce
 from torchcoadapt.humans import Human, IdealHuman
 from torchcoadapt.policy import RotationPolicy
+from torchcoadapt.rollout import Rollout
 from torchcoadapt.task import ReachTask, TaskParams
 
 HUMANS: dict[str, Callable[[HumanConfig, int, float], Human]] = {
@@ -50,3 +60,8 @@ def make_optimizer(cfg: OptimConfig, policy: torch.nn.Module) -> torch.optim.Opt
 
 def make_generator(cfg: Config) -> torch.Generator:
     return torch.Generator(device=cfg.torch_device).manual_seed(cfg.seed)
+
+
+def make_estimator(cfg: EstimatorConfig) -> Callable[[Rollout], Estimate]:
+    """The configured gradient estimate of one update's trials."""
+    return lambda batch: reinforce(batch.psi, batch.ret, cfg.baseline)

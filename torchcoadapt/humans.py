@@ -26,6 +26,7 @@ class Observation:
 
     pos: Tensor  # (P, N, 2) object centre
     target: Tensor  # (P, N, 2) target centre
+    live: Tensor  # (P, N) bool: the trial has not ended (commands of ended trials are ignored)
 
 
 @dataclass

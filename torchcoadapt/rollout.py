@@ -15,7 +15,9 @@ masked out of every sum.
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import dataclass
+from typing import Protocol
 
 import torch
 from torch import Tensor
@@ -24,6 +26,10 @@ from torchcoadapt.humans import Human, Observation, Outcome
 from torchcoadapt.policy import RotationPolicy
 from torchcoadapt.scores import parameter_size, per_trial_scores
 from torchcoadapt.task import ReachTask
+
+
+class StepHook(Protocol):
+    def __call__(self, t: int, score: Tensor, r: Tensor, live: Tensor) -> None: ...
 
 
 @dataclass
@@ -36,6 +42,7 @@ class Rollout:
     steps: Tensor  # (P, N) steps taken
     success: Tensor  # (P, N) bool: ended inside the target
     first_error_rad: Tensor  # (P, N) first screen motion minus target direction
+    path_efficiency: Tensor  # (P, N) shortest path to the target's rim / path travelled, in [0, 1]
     paths: Tensor | None = None  # (T + 1, K, 2) positions of learner 0's first K trials
     path_targets: Tensor | None = None  # (K, 2) their targets
 
@@ -65,8 +72,14 @@ def rollout(
     *,
     check_every: int = 8,
     record: int = 0,
+    step_hooks: Sequence[StepHook] = (),
 ) -> Rollout:
-    """Simulate ``N`` trials for each of the policy's ``P`` learners until all have ended."""
+    """Simulate ``N`` trials for each of the policy's ``P`` learners until all have ended.
+
+    ``record=K`` keeps the paths of learner 0's first ``K`` trials; each of ``step_hooks`` is
+    called after every step with ``(t, score_t (P, N, D), r_t (P, N), live_t (P, N))``, for
+    estimators that need more than the sums (e.g. per-time-step baselines).
+    """
     P = policy.population
     state = task.reset(P, N, generator)
     human.begin(N, generator)
@@ -75,21 +88,31 @@ def rollout(
     ret = torch.zeros(P, N, dtype=dtype, device=device)  # (P, N)
     reward_sum = torch.zeros(P, N, dtype=dtype, device=device)  # (P, N)
     first_error = torch.zeros(P, N, dtype=dtype, device=device)  # (P, N)
+    path_length = torch.zeros(P, N, dtype=dtype, device=device)  # (P, N)
+    # The shortest path ends on the target's rim: max(|d_0| - target_radius, 0).
+    shortest = (
+        torch.linalg.vector_norm(state.target - state.pos, dim=-1) - task.params.target_radius
+    ).clamp_min(0)
     paths = [state.pos[0, :record].clone()] if record else []
     discount = 1.0
     for t in range(task.params.max_steps):
         if t % check_every == 0 and bool(state.done.all()):
             break
         live = ~state.done  # (P, N)
-        u = human(Observation(pos=state.pos, target=state.target), generator)  # (P, N, 2)
+        u = human(Observation(pos=state.pos, target=state.target, live=live), generator)  # (P, N, 2)
         x = task.joystick(u)  # (P, N, 2)
         a = policy.sample(x, generator)  # (P, N, 2)
-        psi += per_trial_scores(policy, x, a) * live[..., None]
+        score = per_trial_scores(policy, x, a) * live[..., None]  # (P, N, D)
+        psi += score
         if t == 0:
             first_error = torch.where(live, signed_angle(a, state.target - state.pos), 0.0)
+        prev = state.pos
         state, r = task.step(state, a)
         ret += discount * r
         reward_sum += r
+        path_length += torch.linalg.vector_norm(state.pos - prev, dim=-1)
+        for hook in step_hooks:
+            hook(t, score, r, live)
         discount *= gamma
         if record:
             paths.append(state.pos[0, :record].clone())
@@ -101,6 +124,10 @@ def rollout(
         steps=steps,
         success=task.reached(state.pos, state.target),
         first_error_rad=first_error,
+        # 1 for a straight path to the rim; a trial with no distance to go counts as efficient.
+        path_efficiency=torch.where(path_length > 0, shortest / path_length.clamp_min(1e-12), 1.0).clamp(
+            0, 1
+        ),
         paths=torch.stack(paths) if record else None,
         path_targets=state.target[0, :record].clone() if record else None,
     )

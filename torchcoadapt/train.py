@@ -20,14 +20,22 @@ import hydra
 import torch
 from hydra.core.hydra_config import HydraConfig
 from omegaconf import DictConfig
+from torch import Tensor
 from tqdm import tqdm
 
 from torchcoadapt import conf_dir
 from torchcoadapt.config import Config, ConfigError, register, to_config
-from torchcoadapt.estimators import reinforce
-from torchcoadapt.factory import make_generator, make_human, make_optimizer, make_policy, make_task
+from torchcoadapt.estimators import Estimate
+from torchcoadapt.factory import (
+    make_estimator,
+    make_generator,
+    make_human,
+    make_optimizer,
+    make_policy,
+    make_task,
+)
 from torchcoadapt.logs import RunLogger, flatten, mean_std, trajectory_figure, write_json_atomic
-from torchcoadapt.rollout import rollout
+from torchcoadapt.rollout import Rollout, rollout
 from torchcoadapt.scores import set_grads
 
 log = logging.getLogger("torchcoadapt.train")
@@ -48,6 +56,7 @@ def train(cfg: Config | DictConfig, run_dir: Path | str) -> dict[str, Any]:
     policy = make_policy(cfg.policy, P).to(device, dtype)
     optimizer = make_optimizer(cfg.optim, policy)
     generator = make_generator(cfg)
+    estimate = make_estimator(cfg.estimator)
     logger = RunLogger(run_dir, enabled=cfg.log.tensorboard)
     bias = cfg.env.bias_deg
 
@@ -67,7 +76,7 @@ def train(cfg: Config | DictConfig, run_dir: Path | str) -> dict[str, Any]:
             check_every=cfg.train.check_every,
             record=FIGURE_TRIALS if fig_now else 0,
         )
-        est = reinforce(batch.psi, batch.ret, cfg.estimator.baseline)  # (P, D)
+        est = estimate(batch)  # (P, D)
         optimizer.zero_grad(set_to_none=True)
         set_grads(policy, est.grad)
         optimizer.step()
@@ -77,21 +86,7 @@ def train(cfg: Config | DictConfig, run_dir: Path | str) -> dict[str, Any]:
         theta_deg = torch.rad2deg(policy.theta.detach())  # (P,)
         theta_hist.append(theta_deg.cpu())
         grad_hist.append(est.grad[:, 0].detach().cpu())
-        human_deg = human.compensation_deg.to(theta_deg)  # (P,)
-        values = {}
-        for tag, x in {
-            "machine/theta_deg": theta_deg,
-            "machine/compensation_deg": -theta_deg,
-            "machine/grad": est.grad[:, 0],
-            "machine/baseline": est.baseline[:, 0],
-            "human/compensation_deg": human_deg,
-            "task/residual_deg": bias - human_deg + theta_deg,
-            "task/return": batch.ret.mean(1),
-            "task/reward": batch.reward.mean(1),
-            "task/steps": batch.steps.double().mean(1),
-            "task/success": batch.success.double().mean(1),
-        }.items():
-            values[tag], values[f"{tag}_std"] = mean_std(x)
+        values = update_scalars(theta_deg, human.compensation_deg.to(theta_deg), est, batch, bias)
         logger.scalars(values, update)
         if fig_now and batch.paths is not None:
             title = f"update {update}: theta = {float(theta_deg[0]):.2f} deg"
@@ -132,6 +127,29 @@ def train(cfg: Config | DictConfig, run_dir: Path | str) -> dict[str, Any]:
     return summary
 
 
+def update_scalars(
+    theta_deg: Tensor, human_deg: Tensor, est: Estimate, batch: Rollout, bias_deg: float
+) -> dict[str, float]:
+    """The TensorBoard scalars of one update: each tag's mean over learners, and ``<tag>_std``."""
+    per_learner = {  # tag -> (P,)
+        "machine/theta_deg": theta_deg,
+        "machine/compensation_deg": -theta_deg,
+        "machine/grad": est.grad[:, 0],
+        "machine/baseline": est.baseline[:, 0],
+        "human/compensation_deg": human_deg,
+        "task/residual_deg": bias_deg - human_deg + theta_deg,
+        "task/return": batch.ret.mean(1),
+        "task/reward": batch.reward.mean(1),
+        "task/steps": batch.steps.double().mean(1),
+        "task/success": batch.success.double().mean(1),
+        "task/path_efficiency": batch.path_efficiency.mean(1),
+    }
+    values: dict[str, float] = {}
+    for tag, x in per_learner.items():
+        values[tag], values[f"{tag}_std"] = mean_std(x)
+    return values
+
+
 def _remove_fresh_run_dir(run_dir: Path) -> None:
     """Remove a run directory that holds nothing but Hydra's own records of a refused run."""
     if run_dir.is_dir() and {p.name for p in run_dir.iterdir()} <= {".hydra", "train.log"}:
@@ -153,7 +171,8 @@ def main(cfg: DictConfig) -> None:
     log.info("run directory: %s", run_dir)
     summary = train(config, run_dir)
     log.info(
-        "final theta = %.3f deg (tail mean %.3f, optimum %.1f) after %d updates of %d trials x %d learners, %.1f s",
+        "final theta = %.3f deg (tail mean %.3f, optimum %.1f) after %d updates"
+        " of %d trials x %d learners, %.1f s",
         summary["theta_deg"],
         summary["theta_deg_tail"],
         summary["optimum_deg"],
