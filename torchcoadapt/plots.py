@@ -1,0 +1,57 @@
+"""Draw theta over updates from a run's ``summary.json``.
+
+``python -m torchcoadapt.plots <run dir> [--out theta.png]``: the mean over learners and a band of
+one standard deviation across them, with the optimum ``-bias`` as a dashed line.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+from typing import Any
+
+
+def plot_theta(summary: dict[str, Any], out: Path) -> Path:
+    """Write the theta-over-updates figure of ``summary`` to ``out`` (PNG)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import numpy as np
+    from matplotlib import pyplot as plt
+
+    mean = np.asarray(summary["curves"]["theta_deg_mean"])
+    std = np.asarray(summary["curves"]["theta_deg_std"])
+    u = np.arange(1, len(mean) + 1)
+    fig, ax = plt.subplots(figsize=(5, 3.2), dpi=100)
+    ax.fill_between(u, mean - std, mean + std, alpha=0.3, label="± 1 s.d. across learners")
+    ax.plot(u, mean, label=f"mean of {summary['population']} learners")
+    ax.axhline(summary["optimum_deg"], ls="--", color="k", lw=1, label="optimum -bias")
+    ax.set(xlabel="update", ylabel="theta (deg)", title="theta converges to undo the twist")
+    ax.legend(loc="upper right", fontsize=8)
+    fig.tight_layout()
+    out.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(out)
+    plt.close(fig)
+    return out
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(prog="python -m torchcoadapt.plots", description=__doc__)
+    parser.add_argument("run_dir", type=Path, help="a run directory holding summary.json")
+    parser.add_argument("--out", type=Path, default=None, help="PNG to write (default: <run dir>/theta.png)")
+    args = parser.parse_args(argv)
+    path = args.run_dir / "summary.json"
+    try:
+        summary = json.loads(path.read_text())
+        out = plot_theta(summary, args.out or args.run_dir / "theta.png")
+    except (OSError, json.JSONDecodeError, KeyError, TypeError) as err:
+        print(f"error: cannot plot {path}: {type(err).__name__}: {err}", file=sys.stderr)
+        return 2
+    print(out)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
