@@ -15,7 +15,11 @@ Shape vocabulary, used in every comment and assertion of the package:
 Angles are radians inside the code and degrees in configs, logs and ``summary.json``.
 """
 
+import time
 from pathlib import Path
+
+STARTED = time.perf_counter()
+"""When the package was first imported: ``wall_s`` in ``summary.json`` counts from here."""
 
 __version__ = "0.1.0"
 

@@ -23,7 +23,7 @@ from omegaconf import DictConfig
 from torch import Tensor
 from tqdm import tqdm
 
-from torchcoadapt import conf_dir
+from torchcoadapt import STARTED, conf_dir
 from torchcoadapt.config import Config, ConfigError, register, to_config
 from torchcoadapt.estimators import Estimate
 from torchcoadapt.factory import (
@@ -39,7 +39,6 @@ from torchcoadapt.rollout import Rollout, rollout
 from torchcoadapt.scores import set_grads
 
 log = logging.getLogger("torchcoadapt.train")
-_STARTED = time.perf_counter()
 FIGURE_TRIALS = 6
 
 
@@ -122,7 +121,7 @@ def train(cfg: Config | DictConfig, run_dir: Path | str) -> dict[str, Any]:
         {"theta_deg": summary["theta_deg"], "theta_deg_tail": summary["theta_deg_tail"]},
     )
     logger.close()
-    summary["wall_s"] = time.perf_counter() - _STARTED
+    summary["wall_s"] = time.perf_counter() - STARTED
     write_json_atomic(run_dir / "summary.json", summary)
     return summary
 
