@@ -9,6 +9,7 @@ Each YAML option in ``conf/<group>/`` starts from the schema of its group
 from __future__ import annotations
 
 import dataclasses
+import math
 from dataclasses import dataclass, field
 from enum import Enum
 from typing import Any
@@ -48,6 +49,17 @@ def _require(ok: bool, key: str, allowed: str, value: Any) -> None:
         raise ConfigError(f"{key}={value!r} is not allowed: {key} must be {allowed}")
 
 
+MAX_MAGNITUDE = 1e6
+"""Largest screen size, speed, time step or sigma accepted: beyond it float32 sums can overflow."""
+MIN_SIGMA = 1e-6
+"""Smallest policy standard deviation accepted (see :class:`PolicyConfig`)."""
+
+
+def _in(lo: float, value: float, hi: float) -> bool:
+    """``lo <= value <= hi`` for a finite ``value`` (NaN and +-inf are never allowed)."""
+    return math.isfinite(value) and lo <= value <= hi
+
+
 @dataclass
 class EnvConfig:
     """The task and its twisted joystick (paper, section V)."""
@@ -70,16 +82,34 @@ class EnvConfig:
     def __post_init__(self) -> None:
         _require(-180 <= self.bias_deg <= 180, "env.bias_deg", "in [-180, 180]", self.bias_deg)
         _require(self.max_steps >= 1, "env.max_steps", "an integer >= 1", self.max_steps)
-        _require(self.object_radius > 0, "env.object_radius", "> 0", self.object_radius)
-        _require(self.target_radius > 0, "env.target_radius", "> 0", self.target_radius)
         _require(
-            self.screen > 2 * max(self.object_radius, self.target_radius),
+            _in(0, self.object_radius, MAX_MAGNITUDE) and self.object_radius > 0,
+            "env.object_radius",
+            "finite and > 0",
+            self.object_radius,
+        )
+        _require(
+            _in(0, self.target_radius, MAX_MAGNITUDE) and self.target_radius > 0,
+            "env.target_radius",
+            "finite and > 0",
+            self.target_radius,
+        )
+        _require(
+            _in(0, self.screen, MAX_MAGNITUDE)
+            and self.screen > 2 * max(self.object_radius, self.target_radius),
             "env.screen",
-            "wider than the object and the target (> 2 x either radius)",
+            f"wider than the object and the target (> 2 x either radius) and <= {MAX_MAGNITUDE:g}",
             self.screen,
         )
-        _require(self.v_max > 0, "env.v_max", "> 0", self.v_max)
-        _require(self.dt > 0, "env.dt", "> 0", self.dt)
+        _require(
+            _in(0, self.v_max, MAX_MAGNITUDE) and self.v_max > 0,
+            "env.v_max",
+            f"in (0, {MAX_MAGNITUDE:g}]",
+            self.v_max,
+        )
+        _require(
+            _in(0, self.dt, MAX_MAGNITUDE) and self.dt > 0, "env.dt", f"in (0, {MAX_MAGNITUDE:g}]", self.dt
+        )
 
 
 @dataclass
@@ -107,10 +137,12 @@ class PolicyConfig:
     """Standard deviations (sigma1, sigma2) of the screen velocity, per axis."""
 
     def __post_init__(self) -> None:
+        _require(_in(-360, self.theta0_deg, 360), "policy.theta0_deg", "in [-360, 360]", self.theta0_deg)
+        # sigma^2 divides every score: below MIN_SIGMA the scores and psi^2 overflow float32.
         _require(
-            len(self.sigma) == 2 and all(s > 0 for s in self.sigma),
+            len(self.sigma) == 2 and all(_in(MIN_SIGMA, s, MAX_MAGNITUDE) for s in self.sigma),
             "policy.sigma",
-            "two numbers > 0, e.g. [0.1, 0.1]",
+            f"two numbers in [{MIN_SIGMA:g}, {MAX_MAGNITUDE:g}], e.g. [0.1, 0.1]",
             list(self.sigma),
         )
 
@@ -127,7 +159,7 @@ class EstimatorConfig:
     """optimal (Table 1, per element), mean (the mean return) or none."""
 
     def __post_init__(self) -> None:
-        _require(0 <= self.gamma <= 1, "estimator.gamma", "in [0, 1]", self.gamma)
+        _require(_in(0, self.gamma, 1), "estimator.gamma", "in [0, 1]", self.gamma)
 
 
 @dataclass
@@ -140,7 +172,7 @@ class OptimConfig:
     """The learning rate alpha."""
 
     def __post_init__(self) -> None:
-        _require(self.lr >= 0, "optim.lr", ">= 0", self.lr)
+        _require(_in(0, self.lr, math.inf), "optim.lr", "finite and >= 0", self.lr)
 
 
 @dataclass
@@ -155,6 +187,8 @@ class TrainConfig:
     """Independent learners P trained at once; summaries average over them."""
     check_every: int = 8
     """Steps between host checks for 'all trials ended'."""
+    checkpoint_every: int = 10
+    """Updates between checkpoints in the run directory (0: only at the end); see docs/checkpoints.md."""
 
     def __post_init__(self) -> None:
         _require(self.updates >= 1, "train.updates", "an integer >= 1", self.updates)
@@ -163,6 +197,9 @@ class TrainConfig:
         )
         _require(self.population >= 1, "train.population", "an integer >= 1", self.population)
         _require(self.check_every >= 1, "train.check_every", "an integer >= 1", self.check_every)
+        _require(
+            self.checkpoint_every >= 0, "train.checkpoint_every", "an integer >= 0", self.checkpoint_every
+        )
 
 
 @dataclass
@@ -198,8 +235,18 @@ class Config:
     """cpu, cuda, cuda:N, or auto (cuda when present)."""
     dtype: Dtype = Dtype.float64
     """Floating-point precision of the simulation and the parameters."""
+    resume: str | None = None
+    """A run directory to continue from its checkpoint (docs/checkpoints.md); null: a new run."""
 
     def __post_init__(self) -> None:
+        _require(0 <= self.seed < 2**63, "seed", "an integer in [0, 2**63)", self.seed)
+        _require(
+            self.resume is None or self.resume.strip() != "", "resume", "null or a run directory", self.resume
+        )
+        from torchcoadapt.factory import HUMANS  # here, not at the top: factory imports this module
+
+        name = getattr(self.human, "name", None)
+        _require(name in HUMANS, "human.name", f"one of {', '.join(HUMANS)}", name)
         if self.estimator.baseline == "optimal":
             _require(
                 self.train.trials_per_update >= 2,
@@ -279,5 +326,13 @@ def register() -> None:
     """Register the schemas: ``base_config`` and, under ``schema/<group>/``, one per option kind."""
     cs = ConfigStore.instance()
     cs.store(name="base_config", node=Config)
+    # conf/config.yaml: a resumed run writes into the resumed directory, Hydra's records of each
+    # resumption into .hydra/resume-<time>/ beside the original ones (docs/checkpoints.md).
+    OmegaConf.register_new_resolver("tca.run_dir", lambda resume, new: resume or new, replace=True)
+    OmegaConf.register_new_resolver(
+        "tca.hydra_subdir",
+        lambda resume, stamp: f".hydra/resume-{stamp}" if resume else ".hydra",
+        replace=True,
+    )
     for group, name, node in SCHEMAS:
         cs.store(group=f"schema/{group}", name=name, node=node)

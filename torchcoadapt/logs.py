@@ -55,13 +55,14 @@ def trajectory_figure(paths: Tensor, targets: Tensor, screen: float, title: str)
 class RunLogger:
     """TensorBoard in the run directory (or nothing, when disabled)."""
 
-    def __init__(self, run_dir: Path, enabled: bool = True) -> None:
+    def __init__(self, run_dir: Path, enabled: bool = True, purge_step: int | None = None) -> None:
+        """``purge_step``: on resume, TensorBoard hides the older events at steps >= it."""
         self.run_dir = run_dir
         self.writer = None
         if enabled:
             from torch.utils.tensorboard import SummaryWriter
 
-            self.writer = SummaryWriter(str(run_dir))
+            self.writer = SummaryWriter(str(run_dir), purge_step=purge_step)
 
     def scalars(self, values: dict[str, float], step: int) -> None:
         if self.writer is None:

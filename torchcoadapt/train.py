@@ -18,12 +18,15 @@ from typing import Any
 
 import hydra
 import torch
+from hydra import compose
 from hydra.core.hydra_config import HydraConfig
-from omegaconf import DictConfig
+from hydra.errors import HydraException
+from omegaconf import DictConfig, OmegaConf
 from torch import Tensor
 from tqdm import tqdm
 
 from torchcoadapt import conf_dir
+from torchcoadapt.checkpoint import Checkpointer, CheckpointError, RunState
 from torchcoadapt.config import Config, ConfigError, register, to_config
 from torchcoadapt.estimators import Estimate
 from torchcoadapt.factory import (
@@ -34,6 +37,7 @@ from torchcoadapt.factory import (
     make_policy,
     make_task,
 )
+from torchcoadapt.guards import NonFiniteError, SignalStop, check_update, exit_code
 from torchcoadapt.logs import RunLogger, flatten, mean_std, trajectory_figure, write_json_atomic
 from torchcoadapt.rollout import Rollout, rollout
 from torchcoadapt.scores import set_grads
@@ -44,7 +48,12 @@ FIGURE_TRIALS = 6
 
 
 def train(cfg: Config | DictConfig, run_dir: Path | str) -> dict[str, Any]:
-    """Run the configured training in ``run_dir``; write and return the summary."""
+    """Run the configured training in ``run_dir``; write and return the summary.
+
+    With ``cfg.resume`` (which must be ``run_dir``) the run continues from its checkpoint. A
+    SIGINT/SIGTERM ends it after the current update with ``summary["interrupted"] = True``;
+    :class:`CheckpointError` and :class:`NonFiniteError` stop it with a message.
+    """
     cfg = to_config(cfg)
     run_dir = Path(run_dir)
     run_dir.mkdir(parents=True, exist_ok=True)
@@ -57,12 +66,34 @@ def train(cfg: Config | DictConfig, run_dir: Path | str) -> dict[str, Any]:
     optimizer = make_optimizer(cfg.optim, policy)
     generator = make_generator(cfg)
     estimate = make_estimator(cfg.estimator)
-    logger = RunLogger(run_dir, enabled=cfg.log.tensorboard)
+    ckpt, state = Checkpointer(run_dir, cfg), RunState()
+    if cfg.resume is not None:  # refused, if it is, before anything in run_dir changes
+        state = ckpt.restore(Path(cfg.resume), policy, human, optimizer, generator)
+        log.info("resuming %s after update %d of %d", run_dir, state.update, U)
+    else:
+        ckpt.refuse_existing()
+    logger = RunLogger(run_dir, enabled=cfg.log.tensorboard, purge_step=state.update or None)
     bias = cfg.env.bias_deg
 
-    theta_hist, grad_hist = [], []  # per update: (P,) degrees, (P,) the first element of g
-    trial_steps = 0
-    bar = tqdm(range(U), desc="train", disable=not (cfg.log.progress and sys.stderr.isatty()), leave=False)
+    # per update: (P,) degrees, (P,) the first element of g
+    theta_hist, grad_hist = state.history["theta_deg"], state.history["grad"]
+    stop = SignalStop().install()
+
+    def save() -> None:
+        ckpt.save(state, policy, human, optimizer, generator)
+
+    def cleanup() -> None:
+        logger.close()
+        stop.restore()
+
+    bar = tqdm(
+        range(state.update, U),
+        desc="train",
+        disable=not (cfg.log.progress and sys.stderr.isatty()),
+        leave=False,
+        initial=state.update,
+        total=U,
+    )
     t0 = time.perf_counter()
     for update in bar:
         fig_now = cfg.log.figure_every > 0 and (update % cfg.log.figure_every == 0 or update == U - 1)
@@ -81,7 +112,11 @@ def train(cfg: Config | DictConfig, run_dir: Path | str) -> dict[str, Any]:
         set_grads(policy, est.grad)
         optimizer.step()
         human.learn(batch.outcome())
-        trial_steps += batch.trial_steps
+        rewards = {"reward": batch.reward, "return": batch.ret}
+        check_update(
+            update, rewards, est.grad, {"policy": policy, "human": human}, ckpt.describe_last(), cleanup
+        )
+        state.trial_steps += batch.trial_steps
 
         theta_deg = torch.rad2deg(policy.theta.detach())  # (P,)
         theta_hist.append(theta_deg.cpu())
@@ -93,8 +128,20 @@ def train(cfg: Config | DictConfig, run_dir: Path | str) -> dict[str, Any]:
             fig = trajectory_figure(batch.paths, batch.path_targets, cfg.env.screen, title)
             logger.figure("task/trajectories", fig, update)
         bar.set_postfix(theta_deg=f"{values['machine/theta_deg']:.2f}")
-    train_s = time.perf_counter() - t0
+        state.update = update + 1
+        if ckpt.due(state.update) or stop.requested:
+            state.train_s += time.perf_counter() - t0
+            t0 = time.perf_counter()
+            save()
+        if stop.requested:
+            break
+    stop.restore()
+    state.train_s += time.perf_counter() - t0
+    if ckpt.last_update != state.update:
+        save()
+    train_s = state.train_s
 
+    U = state.update  # updates done: fewer than train.updates after a signal
     thetas = torch.stack(theta_hist)  # (U, P)
     grads = torch.stack(grad_hist)  # (U, P)
     tail = thetas[-max(1, U // 10) :]  # the last 10 % of updates
@@ -107,20 +154,23 @@ def train(cfg: Config | DictConfig, run_dir: Path | str) -> dict[str, Any]:
         "population": P,
         "trials_per_update": N,
         "trials": U * N * P,
-        "trial_steps": trial_steps,
+        "trial_steps": state.trial_steps,
         "train_s": train_s,
         "seed": cfg.seed,
-        "interrupted": False,
+        "interrupted": stop.requested,
         "curves": {
             "theta_deg_mean": thetas.mean(1).tolist(),
             "theta_deg_std": (thetas.std(1) if P > 1 else torch.zeros(U)).tolist(),
             "grad_mean": grads.mean(1).tolist(),
         },
     }
-    logger.hparams(
-        flatten(dataclasses.asdict(cfg)),
-        {"theta_deg": summary["theta_deg"], "theta_deg_tail": summary["theta_deg_tail"]},
-    )
+    if stop.requested:
+        summary["signal"] = stop.name
+    else:  # once per run: a resumed run's earlier sessions wrote none
+        logger.hparams(
+            flatten(dataclasses.asdict(cfg)),
+            {"theta_deg": summary["theta_deg"], "theta_deg_tail": summary["theta_deg_tail"]},
+        )
     logger.close()
     summary["wall_s"] = time.perf_counter() - _STARTED
     write_json_atomic(run_dir / "summary.json", summary)
@@ -156,6 +206,32 @@ def _remove_fresh_run_dir(run_dir: Path) -> None:
         shutil.rmtree(run_dir, ignore_errors=True)
 
 
+def _remove_refused_resume(run_dir: Path) -> None:
+    """Undo what Hydra wrote for a refused ``resume=``: this session's records (and a dir it made)."""
+    shutil.rmtree(run_dir / HydraConfig.get().output_subdir, ignore_errors=True)
+    records = run_dir / ".hydra"
+    if records.is_dir() and not any(records.iterdir()):
+        records.rmdir()
+    if run_dir.is_dir() and {p.name for p in run_dir.iterdir()} <= {"train.log"}:
+        shutil.rmtree(run_dir, ignore_errors=True)  # the directory did not exist before this attempt
+
+
+def _override_key(override: str) -> str:
+    return override.split("=", 1)[0].lstrip("+~")
+
+
+def resume_config(resume: str) -> DictConfig:
+    """The config of ``resume=<dir>``: that run's own overrides, then this command's on top.
+
+    So ``resume=<dir>`` alone continues the run as it was started; a changed key other than
+    :data:`~torchcoadapt.checkpoint.RESUMABLE_KEYS` is then refused against the checkpoint.
+    """
+    saved = Path(resume) / ".hydra" / "overrides.yaml"
+    merged = {_override_key(o): o for o in (OmegaConf.load(saved) if saved.is_file() else [])}
+    merged |= {_override_key(o): o for o in HydraConfig.get().overrides.task}
+    return compose(config_name="config", overrides=list(merged.values()))
+
+
 register()
 
 
@@ -163,13 +239,16 @@ register()
 def main(cfg: DictConfig) -> None:
     run_dir = Path(HydraConfig.get().runtime.output_dir)
     try:
-        config = to_config(cfg)
-    except ConfigError as err:
+        config = to_config(resume_config(cfg.resume) if cfg.resume else cfg)
+        log.info("run directory: %s", run_dir)
+        summary = train(config, run_dir)
+    except (ConfigError, CheckpointError, HydraException) as err:
         log.error("%s", err)
-        _remove_fresh_run_dir(run_dir)
+        (_remove_refused_resume if cfg.resume else _remove_fresh_run_dir)(run_dir)
         sys.exit(2)
-    log.info("run directory: %s", run_dir)
-    summary = train(config, run_dir)
+    except NonFiniteError as err:
+        log.error("%s", err)
+        sys.exit(3)
     log.info(
         "final theta = %.3f deg (tail mean %.3f, optimum %.1f) after %d updates"
         " of %d trials x %d learners, %.1f s",
@@ -181,6 +260,9 @@ def main(cfg: DictConfig) -> None:
         summary["population"],
         summary["train_s"],
     )
+    if summary["interrupted"]:
+        log.warning("stopped by %s; continue with: resume=%s", summary["signal"], run_dir)
+        sys.exit(exit_code(summary["signal"]))
 
 
 if __name__ == "__main__":

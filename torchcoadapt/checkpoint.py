@@ -1,0 +1,297 @@
+"""Checkpoints: everything a run needs to continue, written atomically, read back safely.
+
+A run directory holds one checkpoint, ``checkpoint.pt``, rewritten every
+``train.checkpoint_every`` updates, at the end, and when a signal stops the run. The file is a
+one-line text header followed by a ``torch.save`` archive::
+
+    torchcoadapt-checkpoint 1 update=20 size=4711 sha256=<64 hex digits>\\n
+    <size bytes: torch.save(payload)>
+
+The header says what the file is (``head -1 checkpoint.pt``) and lets a reader refuse a foreign,
+truncated or corrupt file before it touches the archive; the archive is read with
+``torch.load(weights_only=True)``, which restores tensors, numbers, strings and containers only:
+a checkpoint can never run code.
+
+Writing goes to a temporary file in the same directory, flushed and fsynced, then
+``os.replace``d over the old checkpoint, so a crash mid-write leaves the previous one intact.
+
+What the payload holds (all that the next update depends on): the update index (updates
+completed, also the next TensorBoard step), the policy's and the human's ``state_dict`` (a learning
+human keeps its state in buffers), the optimiser's ``state_dict``, the run's ``torch.Generator``
+state and the global torch CPU RNG state, the per-update histories ``summary.json`` is built from,
+the live trial-steps and training seconds so far, and the validated config as JSON.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import hashlib
+import io
+import json
+import os
+import pickle
+import tempfile
+import zipfile
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import torch
+from torch import Tensor, nn
+
+from torchcoadapt.config import Config
+
+FORMAT = "torchcoadapt-checkpoint"
+VERSION = 1
+FILENAME = "checkpoint.pt"
+MAX_HEADER = 512
+"""Bytes read when looking for the header line; a longer first line is not a checkpoint."""
+RESUMABLE_KEYS = ("resume", "train.updates", "train.checkpoint_every", "log.progress")
+"""Config keys that may differ between a checkpoint and the run resuming it; any other is refused."""
+HISTORIES = ("theta_deg", "grad")
+"""Per-update histories every run keeps, each a list of (P,) tensors on the CPU."""
+
+
+class CheckpointError(ValueError):
+    """A checkpoint that cannot be written or resumed from; the message says which file and why."""
+
+
+@dataclass
+class RunState:
+    """Where a run stands between updates: what :class:`Checkpointer` saves besides the modules."""
+
+    update: int = 0
+    """Updates completed: the index of the next update and the next TensorBoard step."""
+    history: dict[str, list[Tensor]] = field(default_factory=lambda: {k: [] for k in HISTORIES})
+    """Per-update values, tag -> one (P,) CPU tensor per completed update."""
+    trial_steps: int = 0
+    """Live trial-steps simulated so far."""
+    train_s: float = 0.0
+    """Seconds spent in the update loop so far, over every session of the run."""
+
+
+def config_dict(cfg: Config) -> dict[str, Any]:
+    """The config as plain JSON data (enums by value), the form stored in and compared with a checkpoint."""
+    return json.loads(json.dumps(dataclasses.asdict(cfg), default=str))
+
+
+def config_diff(saved: dict[str, Any], now: dict[str, Any], prefix: str = "") -> list[tuple[str, Any, Any]]:
+    """``(key, saved value, current value)`` for every dotted key whose value differs."""
+    out: list[tuple[str, Any, Any]] = []
+    for key in sorted(set(saved) | set(now)):
+        a, b = saved.get(key, "<absent>"), now.get(key, "<absent>")
+        if isinstance(a, dict) and isinstance(b, dict):
+            out += config_diff(a, b, f"{prefix}{key}.")
+        elif a != b:
+            out.append((f"{prefix}{key}", a, b))
+    return out
+
+
+def _fsync_dir(path: Path) -> None:
+    """Make a rename in ``path`` durable (a no-op where directories cannot be opened)."""
+    try:
+        fd = os.open(path, os.O_RDONLY)
+    except OSError:
+        return
+    try:
+        os.fsync(fd)
+    except OSError:
+        pass
+    finally:
+        os.close(fd)
+
+
+def write_checkpoint(path: Path, payload: dict[str, Any]) -> None:
+    """Write ``payload`` to ``path`` atomically: temporary file, flush, fsync, ``os.replace``."""
+    buf = io.BytesIO()
+    torch.save(payload, buf)
+    body = buf.getvalue()
+    header = (
+        f"{FORMAT} {VERSION} update={int(payload['update'])} size={len(body)} "
+        f"sha256={hashlib.sha256(body).hexdigest()}\n"
+    ).encode()
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
+    try:
+        with os.fdopen(fd, "wb") as f:
+            f.write(header)
+            f.write(body)
+            f.flush()
+            os.fsync(f.fileno())
+        os.chmod(tmp, 0o644)
+        os.replace(tmp, path)
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise
+    _fsync_dir(path.parent)
+
+
+def _parse_header(path: Path, line: bytes) -> dict[str, str]:
+    foreign = CheckpointError(
+        f"{path} is not a torchcoadapt checkpoint (its first line is not "
+        f"'{FORMAT} <version> update=.. size=.. sha256=..')"
+    )
+    if not line.endswith(b"\n") or not line.startswith(FORMAT.encode() + b" "):
+        raise foreign
+    try:
+        words = line.decode("ascii").split()
+        fields = dict(w.split("=", 1) for w in words[2:])
+        version = int(words[1])
+    except (UnicodeDecodeError, ValueError, IndexError):
+        raise foreign from None
+    if version != VERSION:
+        raise CheckpointError(
+            f"{path} is a checkpoint of format version {version}; this torchcoadapt reads version {VERSION}"
+        )
+    if not {"update", "size", "sha256"} <= set(fields) or not fields["size"].isdigit():
+        raise foreign
+    return fields
+
+
+def read_checkpoint(path: Path | str) -> dict[str, Any]:
+    """The payload of a checkpoint file, after checking its header, length and sha256.
+
+    Raises :class:`CheckpointError` for a missing, foreign, truncated or corrupt file and for one
+    holding anything but tensors, numbers, strings and containers (``weights_only=True``).
+    """
+    path = Path(path)
+    if not path.is_file():
+        raise CheckpointError(f"no checkpoint at {path}")
+    data = path.read_bytes()
+    end = data.find(b"\n", 0, MAX_HEADER)
+    fields = _parse_header(path, data[: end + 1] if end >= 0 else data[:MAX_HEADER])
+    body = data[end + 1 :]
+    size = int(fields["size"])
+    if len(body) < size:
+        raise CheckpointError(f"{path} is truncated: {len(body)} of {size} bytes after the header")
+    if len(body) > size or hashlib.sha256(body).hexdigest() != fields["sha256"]:
+        raise CheckpointError(f"{path} is corrupt: its contents do not match the sha256 in its header")
+    try:
+        payload = torch.load(io.BytesIO(body), map_location="cpu", weights_only=True)
+    except pickle.UnpicklingError as err:
+        lines = [ln.strip() for ln in str(err).splitlines() if "Unsupported global" in ln]
+        why = lines[0] if lines else type(err).__name__
+        raise CheckpointError(f"{path} holds objects that a safe load refuses ({why})") from None
+    except (RuntimeError, zipfile.BadZipFile, EOFError) as err:
+        raise CheckpointError(f"{path} is corrupt: torch.load failed ({err})") from None
+    required = {"format", "version", "config", "update", "policy", "human", "optimizer", "generator"}
+    if not isinstance(payload, dict) or payload.get("format") != FORMAT or not required <= set(payload):
+        missing = sorted(required - set(payload)) if isinstance(payload, dict) else sorted(required)
+        raise CheckpointError(f"{path} is not a torchcoadapt checkpoint (missing: {', '.join(missing)})")
+    if payload["update"] != int(fields["update"]):
+        raise CheckpointError(f"{path} is corrupt: its header and its contents name different updates")
+    return payload
+
+
+class Checkpointer:
+    """Saves and restores a run's :class:`RunState` and modules in ``<run_dir>/checkpoint.pt``."""
+
+    def __init__(self, run_dir: Path, cfg: Config) -> None:
+        self.run_dir = run_dir
+        self.path = run_dir / FILENAME
+        self.cfg = cfg
+        self.every = cfg.train.checkpoint_every
+        self.last_update: int | None = None
+        """The update index of the last checkpoint written or read in this process."""
+
+    def due(self, update: int) -> bool:
+        """Whether a checkpoint is due after ``update`` completed updates."""
+        return self.every > 0 and update % self.every == 0 and update != self.last_update
+
+    def describe_last(self) -> str:
+        """The last good checkpoint in words, for messages."""
+        if self.last_update is None:
+            when = f"after update {self.every}" if self.every else "at the end"
+            return f"none yet (the first is written {when})"
+        return f"{self.path} (after {self.last_update} updates)"
+
+    def refuse_existing(self) -> None:
+        """A new run must not overwrite another run's checkpoint."""
+        if self.path.exists():
+            raise CheckpointError(
+                f"{self.run_dir} already holds a checkpoint ({self.path.name}); pass "
+                f"resume={self.run_dir} to continue that run, or choose another hydra.run.dir"
+            )
+
+    def save(
+        self,
+        state: RunState,
+        policy: nn.Module,
+        human: nn.Module,
+        optimizer: torch.optim.Optimizer,
+        generator: torch.Generator,
+    ) -> None:
+        payload = {
+            "format": FORMAT,
+            "version": VERSION,
+            "torch_version": str(torch.__version__),
+            "config": json.dumps(config_dict(self.cfg)),
+            "update": state.update,
+            "policy": policy.state_dict(),
+            "human": human.state_dict(),
+            "optimizer": optimizer.state_dict(),
+            "generator": generator.get_state(),
+            "torch_rng": torch.get_rng_state(),
+            "history": {k: torch.stack(v) if v else torch.empty(0) for k, v in state.history.items()},
+            "trial_steps": state.trial_steps,
+            "train_s": state.train_s,
+        }
+        write_checkpoint(self.path, payload)
+        self.last_update = state.update
+
+    def restore(
+        self,
+        resume: Path,
+        policy: nn.Module,
+        human: nn.Module,
+        optimizer: torch.optim.Optimizer,
+        generator: torch.Generator,
+    ) -> RunState:
+        """Load ``<resume>/checkpoint.pt`` into the modules; refuse it before changing anything."""
+        if resume.resolve() != self.run_dir.resolve():
+            raise CheckpointError(f"a resumed run writes into its own directory {resume}, not {self.run_dir}")
+        if not resume.is_dir():
+            raise CheckpointError(f"resume={resume}: no such run directory")
+        path = resume / FILENAME
+        if not path.exists():
+            raise CheckpointError(
+                f"resume={resume}: the directory holds no {FILENAME} (the run stopped before its first "
+                f"checkpoint, train.checkpoint_every={self.every}); start it afresh"
+            )
+        payload = read_checkpoint(path)
+        try:
+            saved = json.loads(payload["config"])
+        except (TypeError, ValueError):
+            raise CheckpointError(f"{path} is corrupt: its config is not JSON") from None
+        diff = [d for d in config_diff(saved, config_dict(self.cfg)) if d[0] not in RESUMABLE_KEYS]
+        if diff:
+            lines = "; ".join(f"{k}: {a!r} in the checkpoint, {b!r} now" for k, a, b in diff)
+            raise CheckpointError(
+                f"{path} was written with another config ({lines}). Only "
+                f"{', '.join(RESUMABLE_KEYS)} may change on resume."
+            )
+        update = int(payload["update"])
+        if update > self.cfg.train.updates:
+            raise CheckpointError(
+                f"{path} is after {update} updates, past train.updates={self.cfg.train.updates}; "
+                f"pass train.updates={update} or more"
+            )
+        history = payload.get("history", {})
+        if set(history) != set(HISTORIES) or any(h.shape[:1] != (update,) for h in history.values()):
+            raise CheckpointError(f"{path} is corrupt: its histories do not hold {update} updates")
+        try:  # every shape was fixed by the config checked above; a failure here is a damaged file
+            policy.load_state_dict(payload["policy"])
+            human.load_state_dict(payload["human"])
+            optimizer.load_state_dict(payload["optimizer"])
+            generator.set_state(payload["generator"])
+            if "torch_rng" in payload:
+                torch.set_rng_state(payload["torch_rng"])
+        except (RuntimeError, KeyError, ValueError, TypeError) as err:
+            raise CheckpointError(f"{path} does not fit this run: {err}") from None
+        self.last_update = update
+        return RunState(
+            update=update,
+            history={k: list(h.unbind(0)) for k, h in history.items()},
+            trial_steps=int(payload.get("trial_steps", 0)),
+            train_s=float(payload.get("train_s", 0.0)),
+        )
