@@ -56,7 +56,8 @@ def train(cfg: Config | DictConfig, run_dir: Path | str) -> dict[str, Any]:
     """
     cfg = to_config(cfg)
     run_dir = Path(run_dir)
-    run_dir.mkdir(parents=True, exist_ok=True)
+    if cfg.resume is None:  # a resumed run's directory must exist already
+        run_dir.mkdir(parents=True, exist_ok=True)
     device, dtype = cfg.torch_device, cfg.torch_dtype
     P, N, U = cfg.train.population, cfg.train.trials_per_update, cfg.train.updates
 
