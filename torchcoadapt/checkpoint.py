@@ -247,7 +247,12 @@ class Checkpointer:
         optimizer: torch.optim.Optimizer,
         generator: torch.Generator,
     ) -> RunState:
-        """Load ``<resume>/checkpoint.pt`` into the modules; refuse it before changing anything."""
+        """Load ``<resume>/checkpoint.pt`` into the modules, after checking file and config.
+
+        Raises :class:`CheckpointError` (the run's files untouched) for a missing, damaged or
+        foreign file, a config that differs outside :data:`RESUMABLE_KEYS`, or a checkpoint past
+        ``train.updates``.
+        """
         if resume.resolve() != self.run_dir.resolve():
             raise CheckpointError(f"a resumed run writes into its own directory {resume}, not {self.run_dir}")
         if not resume.is_dir():
@@ -268,7 +273,8 @@ class Checkpointer:
             lines = "; ".join(f"{k}: {a!r} in the checkpoint, {b!r} now" for k, a, b in diff)
             raise CheckpointError(
                 f"{path} was written with another config ({lines}). Only "
-                f"{', '.join(RESUMABLE_KEYS)} may change on resume."
+                f"{', '.join(RESUMABLE_KEYS)} may change on resume; the command line adds to the "
+                f"run's own overrides (from .hydra/overrides.yaml where the run has one)."
             )
         update = int(payload["update"])
         if update > self.cfg.train.updates:
