@@ -9,7 +9,9 @@ from pathlib import Path
 import pytest
 import torch
 from cli_runs import scalars
+from conftest import compose_config
 from hydra.errors import ConfigCompositionException
+from omegaconf import DictConfig, OmegaConf
 from omegaconf.errors import ValidationError
 
 import torchcoadapt.train as train_module
@@ -138,9 +140,24 @@ OUT_OF_RANGE = [
 ]
 
 
+@pytest.fixture(scope="module")
+def composed() -> DictConfig:
+    """The default config, composed once: each range test merges one value into a copy."""
+    return compose_config()
+
+
 @pytest.mark.parametrize(("override", "key"), OUT_OF_RANGE, ids=[o for o, _ in OUT_OF_RANGE])
-def test_an_out_of_range_value_is_refused_naming_the_key(make_cfg, override: str, key: str) -> None:
+def test_an_out_of_range_value_is_refused_naming_the_key(
+    composed: DictConfig, override: str, key: str
+) -> None:
+    cfg = OmegaConf.merge(composed, OmegaConf.from_dotlist([override]))  # typed merge, as an override
     with pytest.raises(ConfigError, match=rf"^{key}=.* is not allowed: {key} must be "):
+        to_config(cfg)
+
+
+@pytest.mark.parametrize("override", ["env.v_max=0", "policy.sigma=[0,0.1]", "device=cuda:99", "seed=-1"])
+def test_out_of_range_overrides_are_refused_through_hydra_too(make_cfg, override: str) -> None:
+    with pytest.raises(ConfigError, match=r" is not allowed: "):
         to_config(make_cfg(override))
 
 
