@@ -95,7 +95,7 @@ def train(cfg: Config | DictConfig, run_dir: Path | str) -> dict[str, Any]:
         initial=state.update,
         total=U,
     )
-    t0 = time.perf_counter()
+    start, t0 = state.update, time.perf_counter()
     for update in bar:
         fig_now = cfg.log.figure_every > 0 and (update % cfg.log.figure_every == 0 or update == U - 1)
         batch = rollout(
@@ -167,7 +167,7 @@ def train(cfg: Config | DictConfig, run_dir: Path | str) -> dict[str, Any]:
     }
     if stop.requested:
         summary["signal"] = stop.name
-    else:  # once per run: a resumed run's earlier sessions wrote none
+    elif state.update > start:  # once per run: its interrupted sessions wrote none
         logger.hparams(
             flatten(dataclasses.asdict(cfg)),
             {"theta_deg": summary["theta_deg"], "theta_deg_tail": summary["theta_deg_tail"]},
