@@ -85,13 +85,13 @@ class EnvConfig:
         _require(
             _in(0, self.object_radius, MAX_MAGNITUDE) and self.object_radius > 0,
             "env.object_radius",
-            "finite and > 0",
+            f"in (0, {MAX_MAGNITUDE:g}]",
             self.object_radius,
         )
         _require(
             _in(0, self.target_radius, MAX_MAGNITUDE) and self.target_radius > 0,
             "env.target_radius",
-            "finite and > 0",
+            f"in (0, {MAX_MAGNITUDE:g}]",
             self.target_radius,
         )
         _require(
