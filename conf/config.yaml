@@ -11,8 +11,8 @@ defaults:
 
 hydra:
   run:
-    dir: ${tca.run_dir:${resume},outputs/${now:%Y-%m-%d}/${now:%H-%M-%S}}
-  output_subdir: ${tca.hydra_subdir:${resume},${now:%Y-%m-%d_%H-%M-%S}}
+    dir: ${tca.run_dir:${oc.select:resume,null},outputs/${now:%Y-%m-%d}/${now:%H-%M-%S}}
+  output_subdir: ${tca.hydra_subdir:${oc.select:resume,null},${now:%Y-%m-%d_%H-%M-%S}}
   sweep:
     dir: outputs/multirun/${now:%Y-%m-%d}/${now:%H-%M-%S}
     subdir: ${hydra.job.num}_${hydra.job.override_dirname}

@@ -227,6 +227,7 @@ class Checkpointer:
             "torch_version": str(torch.__version__),
             "config": json.dumps(config_dict(self.cfg)),
             "update": state.update,
+            "tensorboard_step": state.update,  # the next step logged; purge_step on resume
             "policy": policy.state_dict(),
             "human": human.state_dict(),
             "optimizer": optimizer.state_dict(),
