@@ -32,7 +32,11 @@ class NonFiniteError(RuntimeError):
 
 
 class SignalStop:
-    """Catch SIGINT and SIGTERM while installed; :attr:`signum` is the first one caught."""
+    """Catch SIGINT and SIGTERM while installed; :attr:`signum` is the first one caught.
+
+    ``train()`` puts the previous handlers back when it returns or a guard stops it. After any
+    other exception they stay installed in that process; a second signal then still stops at once.
+    """
 
     def __init__(self) -> None:
         self.signum: int | None = None
