@@ -281,3 +281,128 @@ def register() -> None:
     cs.store(name="base_config", node=Config)
     for group, name, node in SCHEMAS:
         cs.store(group=f"schema/{group}", name=name, node=node)
+    cs.store(name="play_config", node=PlaySessionConfig)
+
+
+# --- A recorded person as a human, and the interactive session (python -m torchcoadapt.play) ---
+
+
+class ReplayMode(str, Enum):
+    """How a recorded command is replayed against a new trial's target."""
+
+    relative = "relative"
+    absolute = "absolute"
+
+
+@dataclass
+class ReplayHumanConfig(HumanConfig):
+    """A recorded person's intended commands, replayed open-loop (``torchcoadapt.replay``)."""
+
+    name: str = "replay"
+    path: str = ""
+    """The session.jsonl written by ``python -m torchcoadapt.play``."""
+    mode: ReplayMode = ReplayMode.relative
+    """relative: the recorded aim error and speed, applied to the new target direction;
+    absolute: the recorded command vector as it was."""
+
+    def __post_init__(self) -> None:
+        _require(self.path != "", "human.path", "the path of a recorded session.jsonl", self.path)
+        from torchcoadapt.session import SessionError, read_session
+
+        try:
+            session = read_session(self.path)
+        except SessionError as err:
+            raise ConfigError(f"human.path={self.path!r} is not allowed: {err}") from None
+        _require(
+            len(session.trials) > 0, "human.path", "a session with at least one completed trial", self.path
+        )
+
+
+class InputName(str, Enum):
+    """Where the person's command comes from in ``python -m torchcoadapt.play``."""
+
+    keyboard = "keyboard"
+    mouse = "mouse"
+    gamepad = "gamepad"
+    auto = "auto"
+
+
+@dataclass
+class PlayConfig:
+    """The interactive session: a person steers, the machine adapts online."""
+
+    input: InputName = InputName.keyboard
+    """keyboard (arrows/WASD), mouse (a virtual joystick: drag from where the button went down),
+    gamepad (an analog stick), or auto (the configured human model steers: demos and checks)."""
+    adapt: bool = True
+    """false: the machine is frozen at policy.theta0_deg (the control condition)."""
+    trials: int = 150
+    """The session ends after this many completed trials (or on Escape / window close)."""
+    step_hz: float = 20.0
+    """Task steps per wall-clock second; 0 runs unpaced, as fast as possible (auto input, checks)."""
+    window_px: int = 700
+    """Side of the square window, pixels; the screen of env.screen units is scaled to it."""
+    overlay: bool = False
+    """Show the experimenter's overlay (theta, trial, reach time) from the start."""
+    overlay_key: str = "f1"
+    """The key (a pygame key name) that toggles the overlay."""
+    full_speed: bool = True
+    """Any deflection past the dead zone gives full speed v_max (the paper's human);
+    false: speed proportional to the deflection."""
+    deadzone: float = 0.15
+    """Deflections shorter than this fraction of full deflection give no command."""
+    mouse_radius_px: int = 80
+    """Pointer offset, pixels, that counts as a full deflection of the mouse's virtual joystick."""
+    gamepad_axes: list[int] = field(default_factory=lambda: [0, 1])
+    """The gamepad's (x, y) axis numbers; y is flipped so that pushing up moves up."""
+    instructions: bool = True
+    """Show the instruction screen and wait for a key or button before the first trial."""
+    inter_trial_s: float = 0.5
+    """Pause between trials, seconds (not with step_hz=0)."""
+    summary_s: float = 30.0
+    """The summary screen stays until a key or button, or this many seconds."""
+    screenshot: str = ""
+    """Save the window as a PNG to this path at step screenshot_step of the last trial."""
+    screenshot_step: int = 12
+
+    def __post_init__(self) -> None:
+        _require(self.trials >= 1, "play.trials", "an integer >= 1", self.trials)
+        _require(self.step_hz >= 0, "play.step_hz", ">= 0 (0: unpaced)", self.step_hz)
+        _require(self.window_px >= 100, "play.window_px", "an integer >= 100", self.window_px)
+        _require(0 <= self.deadzone < 1, "play.deadzone", "in [0, 1)", self.deadzone)
+        _require(self.mouse_radius_px >= 1, "play.mouse_radius_px", "an integer >= 1", self.mouse_radius_px)
+        _require(
+            len(self.gamepad_axes) == 2 and min(self.gamepad_axes) >= 0,
+            "play.gamepad_axes",
+            "two axis numbers >= 0, e.g. [0, 1]",
+            list(self.gamepad_axes),
+        )
+        _require(self.inter_trial_s >= 0, "play.inter_trial_s", ">= 0", self.inter_trial_s)
+        _require(self.summary_s >= 0, "play.summary_s", ">= 0", self.summary_s)
+        _require(self.screenshot_step >= 0, "play.screenshot_step", "an integer >= 0", self.screenshot_step)
+
+
+@dataclass
+class PlaySessionConfig(Config):
+    """Everything ``python -m torchcoadapt.play`` needs: the training config plus ``play``.
+
+    Of ``train`` only ``trials_per_update`` is used; ``human`` steers only with ``play.input=auto``.
+    """
+
+    play: PlayConfig = field(default_factory=PlayConfig)
+
+
+def to_play_config(cfg: DictConfig | PlaySessionConfig) -> PlaySessionConfig:
+    """The validated :class:`PlaySessionConfig` of a composed ``play`` config (raises ConfigError)."""
+    if isinstance(cfg, PlaySessionConfig):
+        return cfg
+    _check_known_keys(cfg, PlaySessionConfig)
+    obj = OmegaConf.to_object(cfg)
+    if not isinstance(obj, PlaySessionConfig):
+        raise ConfigError(
+            f"the config does not follow the schema PlaySessionConfig (got {type(obj).__name__})"
+        )
+    return obj
+
+
+SCHEMAS.append(("human", "replay", ReplayHumanConfig))

@@ -21,11 +21,13 @@ from torchcoadapt.config import (
 from torchcoadapt.estimators import Estimate, reinforce
 from torchcoadapt.humans import Human, IdealHuman
 from torchcoadapt.policy import RotationPolicy
+from torchcoadapt.replay import ReplayHuman
 from torchcoadapt.rollout import Rollout
 from torchcoadapt.task import ReachTask, TaskParams
 
 HUMANS: dict[str, Callable[[HumanConfig, int, float], Human]] = {
     "ideal": lambda cfg, population, v_max: IdealHuman(population, v_max),
+    "replay": lambda cfg, population, v_max: ReplayHuman(cfg.path, population, v_max, cfg.mode),
 }
 
 

@@ -1,0 +1,33 @@
+# python -m torchcoadapt.play: a person steers, the machine adapts online.
+# The groups mean what they mean in training (env.bias_deg, policy.*, estimator.*, optim.lr);
+# of train only trials_per_update is used; human steers only with play.input=auto.
+# Every key of play is documented in torchcoadapt/config.py (PlayConfig) and docs/play.md.
+defaults:
+  - play_config
+  - env: paper
+  - human: ideal
+  - policy: rotation
+  - estimator: reinforce
+  - optim: sgd
+  - _self_
+
+train:
+  trials_per_update: 10
+
+play:
+  input: keyboard
+  adapt: true
+  trials: 150
+  step_hz: 20.0
+  window_px: 700
+  overlay: false
+  overlay_key: f1
+
+hydra:
+  run:
+    dir: outputs/play/${now:%Y-%m-%d}/${now:%H-%M-%S}
+  sweep:
+    dir: outputs/play/multirun/${now:%Y-%m-%d}/${now:%H-%M-%S}
+    subdir: ${hydra.job.num}_${hydra.job.override_dirname}
+  job:
+    chdir: false

@@ -1,0 +1,344 @@
+"""The ``session.jsonl`` format: what a person did, step by step, in ``python -m torchcoadapt.play``.
+
+One JSON object per line (UTF-8, ``\\n``-terminated):
+
+``header`` (line 1)
+    ``{"format": "torchcoadapt.session", "version": 1, "created": ISO time, "torchcoadapt": version,
+    "config": {the full resolved config}, "meta": {...}}``.
+``step`` (one per task step)
+    ``{"type": "step", "trial": k, "t": t, "time": s, "raw": [2], "u": [2], "x": [2], "a": [2],
+    "pos": [2], "next_pos": [2], "target": [2], "reward": r_t}``: seconds since the session began,
+    the raw input (device frame, y up, full deflection 1), the intended command ``u`` (scaled to
+    ``v_max``), the twisted joystick ``x = R(gamma_bias) u`` the machine saw, its action ``a``, the
+    object before and after the step, the target and the reward.
+``trial`` (after the steps of trial k)
+    ``{"type": "trial", "trial": k, "steps": T, "reached": bool, "return": R_k, "reach_s": s,
+    "theta_deg": theta during the trial, "start": [2], "target": [2]}``.
+``update`` (after the trial that completed a batch)
+    ``{"type": "update", "update": j, "after_trial": k, "applied": bool, "grad": [D],
+    "baseline": [D], "theta_deg_before": deg, "theta_deg": deg}`` (``applied`` false with
+    ``play.adapt=false``: the estimate is logged, the machine stays frozen).
+``end`` (last line of a session that ended normally)
+    ``{"type": "end", "reason": "completed" | "escape" | "closed" | "error", "trials": n}``.
+
+The writer keeps a trial's lines in memory and appends them, with the trial line, in one write
+that is flushed and synced when the trial ends: a crash loses at most the trial in progress. The
+reader skips a truncated last line and the steps of an unfinished trial with a warning, and
+refuses a foreign or corrupt file with a :class:`SessionError` that says where and why.
+"""
+
+from __future__ import annotations
+
+import datetime
+import json
+import os
+import warnings
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import torch
+from torch import Tensor
+
+from torchcoadapt import __version__
+
+FORMAT = "torchcoadapt.session"
+VERSION = 1
+
+
+class SessionError(ValueError):
+    """A file that is not a readable session; the message names the file, the line and the reason."""
+
+
+class SessionWarning(UserWarning):
+    """Something skipped while reading a session (a truncated last line, an unfinished trial)."""
+
+
+def _vec(v: Any) -> list[float]:
+    return [float(c) for c in (v.tolist() if isinstance(v, Tensor) else v)]
+
+
+class SessionWriter:
+    """Append-only writer of ``session.jsonl``; it refuses to overwrite an existing file."""
+
+    def __init__(self, path: Path | str, config: dict[str, Any], meta: dict[str, Any] | None = None) -> None:
+        self.path = Path(path)
+        self.path.parent.mkdir(parents=True, exist_ok=True)
+        self._file = open(self.path, "x", encoding="utf-8")  # noqa: SIM115 (held open for the session)
+        self._pending: list[str] = []
+        self.trials = 0
+        header = {
+            "format": FORMAT,
+            "version": VERSION,
+            "created": datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds"),
+            "torchcoadapt": __version__,
+            "config": config,
+            "meta": meta or {},
+        }
+        self._write([header])
+
+    def _write(self, records: list[dict[str, Any]]) -> None:
+        text = "".join(json.dumps(r, allow_nan=False) + "\n" for r in records)
+        self._file.write(text)
+        self._file.flush()
+        os.fsync(self._file.fileno())
+
+    def step(
+        self,
+        trial: int,
+        t: int,
+        time: float,
+        raw: Any,
+        u: Any,
+        x: Any,
+        a: Any,
+        pos: Any,
+        next_pos: Any,
+        target: Any,
+        reward: float,
+    ) -> None:
+        """Keep one step of the trial in progress (written when the trial ends)."""
+        record = {
+            "type": "step",
+            "trial": trial,
+            "t": t,
+            "time": round(float(time), 6),
+            "raw": _vec(raw),
+            "u": _vec(u),
+            "x": _vec(x),
+            "a": _vec(a),
+            "pos": _vec(pos),
+            "next_pos": _vec(next_pos),
+            "target": _vec(target),
+            "reward": float(reward),
+        }
+        self._pending.append(json.dumps(record, allow_nan=False) + "\n")
+
+    def end_trial(self, trial: int, **fields: Any) -> None:
+        """Append the trial's steps and its ``trial`` line, then flush and sync."""
+        record = {"type": "trial", "trial": trial, **fields}
+        self._file.write("".join(self._pending) + json.dumps(record, allow_nan=False) + "\n")
+        self._file.flush()
+        os.fsync(self._file.fileno())
+        self._pending = []
+        self.trials += 1
+
+    def discard_trial(self) -> None:
+        """Forget the steps of an unfinished trial (the session ended in the middle of it)."""
+        self._pending = []
+
+    def update(self, **fields: Any) -> None:
+        self._write([{"type": "update", **fields}])
+
+    def close(self, reason: str) -> None:
+        """Write the ``end`` line and close; the steps of an unfinished trial are not written."""
+        if self._file.closed:
+            return
+        self._pending = []
+        self._write([{"type": "end", "reason": reason, "trials": self.trials}])
+        self._file.close()
+
+
+@dataclass
+class Trial:
+    """One completed reach, as recorded."""
+
+    index: int
+    steps: int
+    reached: bool
+    ret: float
+    reach_s: float
+    theta_deg: float
+    start: Tensor  # (2,)
+    target: Tensor  # (2,)
+    time: Tensor  # (T,) seconds since the session began
+    raw: Tensor  # (T, 2) raw input, device frame
+    u: Tensor  # (T, 2) intended command
+    x: Tensor  # (T, 2) twisted joystick, the machine's state
+    a: Tensor  # (T, 2) machine action
+    pos: Tensor  # (T + 1, 2) object centre before each step, and after the last
+    reward: Tensor  # (T,)
+
+
+@dataclass
+class Session:
+    """A session read back: its header, completed trials and updates."""
+
+    path: Path
+    header: dict[str, Any]
+    trials: list[Trial]
+    updates: list[dict[str, Any]]
+    end: dict[str, Any] | None  # None: the session did not end normally (crash, kill)
+    warnings: list[str] = field(default_factory=list)
+
+    @property
+    def config(self) -> dict[str, Any]:
+        return self.header["config"]
+
+    @property
+    def env(self) -> dict[str, Any]:
+        return self.header["config"]["env"]
+
+
+_STEP_KEYS = {
+    "trial": int,
+    "t": int,
+    "time": float,
+    "raw": list,
+    "u": list,
+    "x": list,
+    "a": list,
+    "pos": list,
+    "next_pos": list,
+    "target": list,
+    "reward": float,
+}
+_TRIAL_KEYS = {
+    "trial": int,
+    "steps": int,
+    "reached": bool,
+    "return": float,
+    "reach_s": float,
+    "theta_deg": float,
+    "start": list,
+    "target": list,
+}
+_UPDATE_KEYS = {"update": int, "after_trial": int, "applied": bool, "grad": list, "theta_deg": float}
+_END_KEYS = {"reason": str, "trials": int}
+_ENV_KEYS = ("bias_deg", "screen", "target_radius", "object_radius", "v_max", "dt", "max_steps")
+
+
+def _check_keys(record: dict[str, Any], keys: dict[str, type], where: str) -> None:
+    for key, kind in keys.items():
+        if key not in record:
+            raise SessionError(f"{where}: a {record['type']} record without {key!r}")
+        value = record[key]
+        ok = (
+            isinstance(value, int | float) and not isinstance(value, bool)
+            if kind is float
+            else isinstance(value, kind) and (kind is bool or not isinstance(value, bool))
+        )
+        if not ok:
+            raise SessionError(f"{where}: {record['type']}.{key} should be {kind.__name__}, got {value!r}")
+        if kind is list and (
+            (key not in ("grad", "baseline") and len(value) != 2)
+            or not all(isinstance(c, int | float) and not isinstance(c, bool) for c in value)
+        ):
+            raise SessionError(f"{where}: {record['type']}.{key} should hold 2 numbers, got {value!r}")
+
+
+def _check_header(header: Any, where: str) -> dict[str, Any]:
+    if not isinstance(header, dict) or header.get("format") != FORMAT:
+        raise SessionError(
+            f"{where}: not a torchcoadapt session file (its first line is not a header with "
+            f'"format": "{FORMAT}")'
+        )
+    version = header.get("version")
+    if not isinstance(version, int) or isinstance(version, bool):
+        raise SessionError(f"{where}: the header has no integer format version")
+    if version > VERSION:
+        raise SessionError(f"{where}: format version {version} is newer than this reader's ({VERSION})")
+    env = header.get("config", {}).get("env") if isinstance(header.get("config"), dict) else None
+    if not isinstance(env, dict) or any(k not in env for k in _ENV_KEYS):
+        raise SessionError(f"{where}: the header's config lacks env ({', '.join(_ENV_KEYS)})")
+    return header
+
+
+def _trial(record: dict[str, Any], steps: list[dict[str, Any]], where: str) -> Trial:
+    k = record["trial"]
+    if len(steps) != record["steps"] or any(s["trial"] != k or s["t"] != t for t, s in enumerate(steps)):
+        raise SessionError(
+            f"{where}: trial {k} says {record['steps']} steps, but the step lines before it are "
+            f"{[(s['trial'], s['t']) for s in steps][:5]}..."
+        )
+
+    def col(key: str) -> Tensor:
+        return torch.tensor([s[key] for s in steps], dtype=torch.float64).reshape(len(steps), -1)
+
+    start = torch.tensor(record["start"], dtype=torch.float64)
+    pos = torch.cat([start[None], col("next_pos")]) if steps else start[None]  # (T + 1, 2)
+    return Trial(
+        index=k,
+        steps=record["steps"],
+        reached=record["reached"],
+        ret=float(record["return"]),
+        reach_s=float(record["reach_s"]),
+        theta_deg=float(record["theta_deg"]),
+        start=start,
+        target=torch.tensor(record["target"], dtype=torch.float64),
+        time=col("time")[:, 0] if steps else torch.zeros(0, dtype=torch.float64),
+        raw=col("raw"),
+        u=col("u"),
+        x=col("x"),
+        a=col("a"),
+        pos=pos,
+        reward=col("reward")[:, 0] if steps else torch.zeros(0, dtype=torch.float64),
+    )
+
+
+def read_session(path: Path | str) -> Session:
+    """Read and check a ``session.jsonl``.
+
+    A truncated last line (no newline, not JSON: the writer was killed mid-write) and the steps of
+    an unfinished trial are skipped with a :class:`SessionWarning`; anything else that does not
+    follow the format raises :class:`SessionError`.
+    """
+    path = Path(path)
+    if not path.is_file():
+        raise SessionError(f"{path}: no such file")
+    data = path.read_bytes()
+    if not data.strip():
+        raise SessionError(f"{path}: empty file, not a torchcoadapt session")
+    lines = data.split(b"\n")
+    truncated_tail = lines[-1] != b""  # the file does not end with a newline
+    if not truncated_tail:
+        lines = lines[:-1]
+    notes: list[str] = []
+    records: list[tuple[int, dict[str, Any]]] = []
+    for i, raw in enumerate(lines, start=1):
+        where = f"{path}, line {i}"
+        try:
+            record = json.loads(raw.decode("utf-8"))
+        except (UnicodeDecodeError, json.JSONDecodeError) as err:
+            if i == 1:
+                raise SessionError(f"{where}: not a torchcoadapt session file (not JSON: {err})") from None
+            if i == len(lines) and truncated_tail:
+                notes.append(f"{path}: skipped a truncated last line (line {i})")
+                continue
+            raise SessionError(f"{where}: corrupt session file, not JSON ({err})") from None
+        if i == 1:
+            header = _check_header(record, where)
+            continue
+        if not isinstance(record, dict) or "type" not in record:
+            raise SessionError(f"{where}: corrupt session file, a record without a type")
+        records.append((i, record))
+
+    trials: list[Trial] = []
+    updates: list[dict[str, Any]] = []
+    end: dict[str, Any] | None = None
+    pending: list[dict[str, Any]] = []
+    for i, record in records:
+        where = f"{path}, line {i}"
+        if end is not None:
+            raise SessionError(f"{where}: corrupt session file, a record after the end line")
+        kind = record["type"]
+        if kind == "step":
+            _check_keys(record, _STEP_KEYS, where)
+            pending.append(record)
+        elif kind == "trial":
+            _check_keys(record, _TRIAL_KEYS, where)
+            trials.append(_trial(record, pending, where))
+            pending = []
+        elif kind == "update":
+            _check_keys(record, _UPDATE_KEYS, where)
+            updates.append(record)
+        elif kind == "end":
+            _check_keys(record, _END_KEYS, where)
+            end = record
+        else:
+            raise SessionError(f"{where}: corrupt session file, unknown record type {kind!r}")
+    if pending:
+        notes.append(f"{path}: skipped {len(pending)} steps of unfinished trial {pending[0]['trial']}")
+    for note in notes:
+        warnings.warn(note, SessionWarning, stacklevel=2)
+    return Session(path=path, header=header, trials=trials, updates=updates, end=end, warnings=notes)
