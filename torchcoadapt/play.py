@@ -27,6 +27,7 @@ with TensorBoard scalars and ``summary.json`` as in training. Keys: Escape ends 
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import logging
 import math
@@ -336,7 +337,7 @@ def _new_trial(task: ReachTask, generator: torch.Generator) -> TaskState:
             return state
 
 
-class _Stop(Exception):
+class _SessionEnd(Exception):  # noqa: N818 (control flow, not an error)
     """Escape or window close: the session ends now."""
 
     def __init__(self, reason: str) -> None:
@@ -431,9 +432,9 @@ class _Session:
         events = pg.event.get()
         for event in events:
             if event.type == pg.QUIT:
-                raise _Stop("closed")
+                raise _SessionEnd("closed")
             if event.type == pg.KEYDOWN and event.key == pg.K_ESCAPE:
-                raise _Stop("escape")
+                raise _SessionEnd("escape")
             if event.type == pg.KEYDOWN and event.key == self.overlay_code:
                 self.overlay = not self.overlay
             if event.type == pg.KEYDOWN and event.key == pg.K_F12:
@@ -512,19 +513,17 @@ class _Session:
                 if self.trial < p.trials:
                     self.pause()
             reason = "completed"
-        except _Stop as stop:
+        except _SessionEnd as stop:
             reason = stop.reason
             self.writer.discard_trial()
         finally:
             self.writer.close(reason)
         summary = self.finish(reason)
         if reason != "closed" and p.summary_s > 0 and p.input != "auto":
-            try:
+            with contextlib.suppress(_SessionEnd):
                 self.wait_for_press(
                     "summary", "Thank you: the session is over", self.summary_lines(), p.summary_s
                 )
-            except _Stop:
-                pass
         return summary
 
     def pause(self) -> None:
