@@ -1,0 +1,263 @@
+"""Draw a recorded session: ``python -m torchcoadapt.analyze session=<session.jsonl>``.
+
+Writes into ``out`` (default: ``analysis/`` beside the session file):
+
+- ``theta.png``: the machine's ``theta`` over trials (with the optimum ``-bias_deg``) and the
+  **heading error** of each trial: the signed angle from the start-to-target direction to the
+  object's displacement over its first ``heading_steps`` steps (0 when the twist is undone);
+- ``reach_times.png``: wall-clock reach time and steps per trial, with a moving mean over ``block``;
+- ``paths.png``: the paths of the first and the last ``block`` trials, on the screen and
+  normalised (start at 0, target at (1, 0));
+- ``analysis.json``: the numbers behind the figures.
+
+Options (``key=value``): ``session`` (required), ``out``, ``block`` (trials per early / late block,
+default 10), ``heading_steps`` (default 5). Only valid session files are read: a truncated last
+line is skipped with a warning; a foreign or corrupt file is refused with a message and exit 2.
+"""
+
+from __future__ import annotations
+
+import math
+import os
+import sys
+import tempfile
+import warnings
+from collections.abc import Sequence
+from pathlib import Path
+from typing import Any
+
+import torch
+from torch import Tensor
+
+from torchcoadapt.logs import write_json_atomic
+from torchcoadapt.rollout import signed_angle
+from torchcoadapt.session import Session, SessionError, SessionWarning, Trial, read_session
+
+USAGE = (
+    "usage: python -m torchcoadapt.analyze session=<session.jsonl> [out=<dir>] [block=10] [heading_steps=5]"
+)
+
+
+def heading_error_deg(trial: Trial, steps: int = 5) -> float:
+    """Signed angle (degrees) from the start-to-target direction to the displacement after
+    ``min(steps, T)`` steps; nan for a trial without motion."""
+    n = min(steps, trial.steps)
+    moved = trial.pos[n] - trial.pos[0]  # (2,)
+    if n == 0 or float(torch.linalg.vector_norm(moved)) == 0:
+        return math.nan
+    return math.degrees(float(signed_angle(moved, trial.target - trial.start)))
+
+
+def normalised_path(trial: Trial) -> Tensor:
+    """The path (T + 1, 2) moved to start at 0, turned and scaled so that the target is at (1, 0)."""
+    d = trial.target - trial.start  # (2,)
+    length = float(torch.linalg.vector_norm(d))
+    c, s = float(d[0]) / length, float(d[1]) / length
+    q = trial.pos - trial.start  # (T + 1, 2)
+    return torch.stack([c * q[:, 0] + s * q[:, 1], -s * q[:, 0] + c * q[:, 1]], -1) / length
+
+
+def _blocks(trials: list[Trial], block: int) -> tuple[list[Trial], list[Trial]]:
+    """The first and the last ``block`` trials (each half of them when there are fewer than 2 blocks)."""
+    k = min(block, max(1, len(trials) // 2))
+    return trials[:k], trials[-k:]
+
+
+def _mean(values: Sequence[float]) -> float | None:
+    finite = [v for v in values if math.isfinite(v)]
+    return sum(finite) / len(finite) if finite else None
+
+
+def _moving_mean(values: Sequence[float], window: int) -> list[float]:
+    out = []
+    for i in range(len(values)):
+        part = [v for v in values[max(0, i - window + 1) : i + 1] if math.isfinite(v)]
+        out.append(sum(part) / len(part) if part else math.nan)
+    return out
+
+
+def _save(fig: Any, path: Path) -> None:
+    """Save a figure through a temporary file: a PNG is either whole or absent."""
+    from matplotlib import pyplot as plt
+
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".png")
+    os.close(fd)
+    try:
+        fig.savefig(tmp, dpi=110)
+        os.chmod(tmp, 0o644)
+        os.replace(tmp, path)
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise
+    finally:
+        plt.close(fig)
+
+
+def analyze(
+    session: Session | Path | str, out: Path | str | None = None, *, block: int = 10, heading_steps: int = 5
+) -> dict[str, Any]:
+    """Write the figures and ``analysis.json`` of a session into ``out``; return the numbers."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    from matplotlib import pyplot as plt
+
+    if not isinstance(session, Session):
+        session = read_session(session)
+    trials = session.trials
+    if not trials:
+        raise SessionError(f"{session.path}: the session holds no completed trial")
+    out = Path(out) if out is not None else session.path.parent / "analysis"
+    out.mkdir(parents=True, exist_ok=True)
+    env = session.env
+    bias, screen = float(env["bias_deg"]), float(env["screen"])
+    index = [tr.index + 1 for tr in trials]  # 1-based trial numbers
+    theta = [tr.theta_deg for tr in trials]
+    heading = [heading_error_deg(tr, heading_steps) for tr in trials]
+    reach = [tr.reach_s for tr in trials]
+    steps = [float(tr.steps) for tr in trials]
+    adapt = bool(session.config.get("play", {}).get("adapt", True))
+    early, late = _blocks(trials, block)
+
+    # theta and heading error over trials
+    fig, (ax1, ax2) = plt.subplots(2, 1, figsize=(7, 5.5), sharex=True)
+    ax1.step(index, theta, where="post", label="theta (machine)")
+    ax1.axhline(-bias, color="k", ls="--", lw=1, label=f"optimum {-bias:+.1f} deg")
+    for u in session.updates:
+        ax1.axvline(u["after_trial"] + 1.5, color="0.85", lw=0.8, zorder=0)
+    ax1.set(ylabel="theta (deg)", title=f"machine {'adapting' if adapt else 'frozen'}: theta over trials")
+    ax1.legend(loc="best", fontsize=8)
+    ax2.plot(index, heading, ".", ms=4, color="0.5", label=f"first {heading_steps} steps")
+    ax2.plot(index, _moving_mean(heading, block), lw=1.5, label=f"moving mean of {block}")
+    ax2.axhline(0, color="k", ls="--", lw=1)
+    ax2.set(xlabel="trial", ylabel="heading error (deg)", title="screen motion minus target direction")
+    ax2.legend(loc="best", fontsize=8)
+    fig.tight_layout()
+    _save(fig, out / "theta.png")
+
+    # reach times
+    fig, (ax1, ax2) = plt.subplots(2, 1, figsize=(7, 5.5), sharex=True)
+    missed = [i for i, tr in zip(index, trials, strict=True) if not tr.reached]
+    for ax, values, label in ((ax1, reach, "reach time (s)"), (ax2, steps, "steps")):
+        ax.plot(index, values, ".", ms=4, color="0.5")
+        ax.plot(index, _moving_mean(values, block), lw=1.5, label=f"moving mean of {block}")
+        if missed:
+            ax.plot(missed, [values[index.index(i)] for i in missed], "x", color="r", label="target missed")
+        ax.set(ylabel=label)
+        ax.legend(loc="best", fontsize=8)
+    ax1.set(title="reach time per trial")
+    ax2.set(xlabel="trial")
+    fig.tight_layout()
+    _save(fig, out / "reach_times.png")
+
+    # paths early vs late
+    fig, axes = plt.subplots(2, 2, figsize=(8, 8))
+    for col, (name, group) in enumerate((("first", early), ("last", late))):
+        ax = axes[0, col]
+        for tr in group:
+            line = ax.plot(tr.pos[:, 0], tr.pos[:, 1], lw=1)[0]
+            ax.plot(*tr.start.tolist(), "o", ms=3, color=line.get_color())
+            ax.add_patch(
+                plt.Circle(
+                    tuple(tr.target.tolist()), float(env["target_radius"]), fill=False, color=line.get_color()
+                )
+            )
+        ax.set(
+            xlim=(0, screen),
+            ylim=(0, screen),
+            aspect="equal",
+            title=f"{name} {len(group)} trials ({group[0].index + 1}-{group[-1].index + 1})",
+        )
+        ax = axes[1, col]
+        for tr in group:
+            q = normalised_path(tr)
+            ax.plot(q[:, 0], q[:, 1], lw=1)
+        ax.plot([0, 1], [0, 0], "k--", lw=0.8)
+        ax.plot([1], [0], "o", mfc="none", mec="r", ms=10)
+        ax.set(
+            xlim=(-0.1, 1.2),
+            ylim=(-0.45, 0.45),
+            aspect="equal",
+            xlabel="along start -> target",
+            title=f"{name}: normalised (target at (1, 0))",
+        )
+    fig.tight_layout()
+    _save(fig, out / "paths.png")
+
+    numbers: dict[str, Any] = {
+        "session": str(session.path),
+        "trials": len(trials),
+        "updates": len(session.updates),
+        "adapt": adapt,
+        "ended": session.end["reason"] if session.end else None,
+        "optimum_deg": -bias,
+        "theta_deg_first": theta[0],
+        "theta_deg_last": theta[-1],
+        "block": len(early),
+        "reach_s_first": _mean([tr.reach_s for tr in early]),
+        "reach_s_last": _mean([tr.reach_s for tr in late]),
+        "steps_first": _mean([float(tr.steps) for tr in early]),
+        "steps_last": _mean([float(tr.steps) for tr in late]),
+        "heading_error_deg_first": _mean([heading_error_deg(tr, heading_steps) for tr in early]),
+        "heading_error_deg_last": _mean([heading_error_deg(tr, heading_steps) for tr in late]),
+        "success_rate": sum(tr.reached for tr in trials) / len(trials),
+        "warnings": session.warnings,
+        "figures": ["theta.png", "reach_times.png", "paths.png"],
+    }
+    write_json_atomic(out / "analysis.json", numbers)
+    return numbers
+
+
+def parse_args(argv: Sequence[str]) -> dict[str, Any]:
+    """``key=value`` arguments; raises ValueError with the usage on anything else."""
+    allowed = {"session": str, "out": str, "block": int, "heading_steps": int}
+    args: dict[str, Any] = {}
+    for arg in argv:
+        key, sep, value = arg.partition("=")
+        if not sep or key not in allowed:
+            raise ValueError(f"unknown argument {arg!r}; allowed keys: {', '.join(allowed)}\n{USAGE}")
+        try:
+            args[key] = allowed[key](value)
+        except ValueError:
+            raise ValueError(f"{key}={value!r} is not allowed: {key} must be an integer >= 1") from None
+        if allowed[key] is int and args[key] < 1:
+            raise ValueError(f"{key}={value!r} is not allowed: {key} must be an integer >= 1")
+    if "session" not in args:
+        raise ValueError(f"session=<path> is required\n{USAGE}")
+    return args
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    argv = sys.argv[1:] if argv is None else argv
+    try:
+        args = parse_args(argv)
+    except ValueError as err:
+        print(f"error: {err}", file=sys.stderr)
+        return 2
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always", SessionWarning)
+        try:
+            session = read_session(args["session"])
+        except SessionError as err:
+            print(f"error: {err}", file=sys.stderr)
+            return 2
+    for w in caught:
+        print(f"warning: {w.message}", file=sys.stderr)
+    try:
+        numbers = analyze(
+            session, args.get("out"), block=args.get("block", 10), heading_steps=args.get("heading_steps", 5)
+        )
+    except SessionError as err:
+        print(f"error: {err}", file=sys.stderr)
+        return 2
+    out = Path(args.get("out") or session.path.parent / "analysis")
+    print(
+        f"{numbers['trials']} trials, {numbers['updates']} updates; "
+        f"theta {numbers['theta_deg_first']:+.2f} -> {numbers['theta_deg_last']:+.2f} deg "
+        f"(optimum {numbers['optimum_deg']:+.1f}); figures in {out}"
+    )
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
