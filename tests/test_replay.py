@@ -60,10 +60,9 @@ def test_replay_cycles_through_the_recorded_trials_and_absolute_mode_keeps_vecto
 def test_replaying_the_ideal_human_trains_like_the_ideal_human(make_cfg, tmp_path):
     """A recording of the ideal human (aim error 0, full speed) replays as the ideal human itself."""
     path = write_session(tmp_path / "ideal.jsonl", [[0.0] * 3] * 4)
-    ideal = train(make_cfg("log.tensorboard=false"), tmp_path / "ideal")
-    replay = train(
-        make_cfg("human=replay", f"human.path={path}", "log.tensorboard=false"), tmp_path / "replay"
-    )
+    small = ("log.tensorboard=false", "log.figure_every=0", "train.population=2", "env.screen=20")
+    ideal = train(make_cfg(*small), tmp_path / "ideal")
+    replay = train(make_cfg("human=replay", f"human.path={path}", *small), tmp_path / "replay")
     assert replay["theta_deg_per_learner"] == pytest.approx(ideal["theta_deg_per_learner"], abs=1e-9)
     assert ideal["theta_deg"] != 0.0
 

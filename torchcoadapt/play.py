@@ -70,6 +70,7 @@ OBJECT = (235, 235, 235)
 TARGET = (225, 70, 60)
 TEXT = (150, 150, 165)
 STICK = (90, 90, 110)
+OVERLAY = (200, 200, 120)
 BLOCK = 10  # trials in the "first" and "last" blocks of the summary
 
 
@@ -361,16 +362,19 @@ def play(
     cfg = to_play_config(cfg)
     p = cfg.play
     pygame = _import_pygame()
-    try:
-        overlay_code = pygame.key.key_code(p.overlay_key)
-    except ValueError:
-        raise ConfigError(
-            f"play.overlay_key={p.overlay_key!r} is not allowed: play.overlay_key must be a pygame key name, "
-            "e.g. f1, o, tab"
-        ) from None
     run_dir = Path(run_dir)
-    pygame.init()
+    # Only what a session needs: no audio device is opened.
+    pygame.display.init()
+    pygame.font.init()
+    pygame.joystick.init()
     try:
+        try:
+            overlay_code = pygame.key.key_code(p.overlay_key)
+        except ValueError:
+            raise ConfigError(
+                f"play.overlay_key={p.overlay_key!r} is not allowed: play.overlay_key must be a pygame key "
+                "name, e.g. f1, o, tab"
+            ) from None
         source = source or make_source(cfg, pygame)
         run_dir.mkdir(parents=True, exist_ok=True)
         return _Session(cfg, run_dir, pygame, source, overlay_code, on_frame).run()
@@ -462,7 +466,7 @@ class _Session:
                 f"trial {self.trial + 1}, update {self.updates}, adapt {'on' if self.p.adapt else 'off'}",
                 f"last reach {self.last_reach or '-'}",
             ]
-            _text(s, self.font, lines, (self.p.window_px // 2, 6), (200, 200, 120))
+            _text(s, self.font, lines, (self.p.window_px // 2, 6), OVERLAY)
         pg.display.flip()
 
     def screen_of_text(self, title: str, lines: list[str]) -> None:

@@ -1,0 +1,304 @@
+"""The interactive session, headless: synthetic keyboard, mouse and gamepad events drive real trials."""
+
+from __future__ import annotations
+
+import math
+import os
+import signal
+import subprocess
+import sys
+import time
+
+import pytest
+import torch
+from conftest import ROOT
+from hydra import compose, initialize_config_dir
+
+from torchcoadapt import conf_dir
+from torchcoadapt.config import ConfigError, to_play_config
+from torchcoadapt.estimators import reinforce
+from torchcoadapt.policy import paper_score
+from torchcoadapt.session import read_session
+
+SMALL = [
+    "env.screen=20",
+    "play.window_px=140",
+    "play.step_hz=0",
+    "play.instructions=false",
+    "play.summary_s=0",
+    "log.tensorboard=false",
+    "play.trials=4",
+    "train.trials_per_update=2",
+]
+
+
+def play_cfg(*overrides: str):
+    """The config ``python -m torchcoadapt.play <overrides>`` would see, shrunk by SMALL."""
+    with initialize_config_dir(config_dir=str(conf_dir()), version_base="1.3"):
+        return compose(config_name="play", overrides=[*SMALL, *overrides])
+
+
+@pytest.fixture
+def pg(monkeypatch):
+    monkeypatch.setenv("SDL_VIDEODRIVER", "dummy")
+    monkeypatch.setenv("PYGAME_HIDE_SUPPORT_PROMPT", "1")
+    return pytest.importorskip("pygame")
+
+
+def _direction(frame) -> tuple[float, float]:
+    d = frame.target - frame.pos
+    n = float(torch.linalg.vector_norm(d))
+    return float(d[0]) / n, float(d[1]) / n
+
+
+def _check_motion(session, sigma: float = 0.1) -> None:
+    """Every step: x is the twisted command, a is the policy's sample around R(theta) x, the object
+    moved by a; every trial ended on reaching its target."""
+    b = math.radians(session.env["bias_deg"])
+    for tr in session.trials:
+        th = math.radians(tr.theta_deg)
+        for t in range(tr.steps):
+            (ux, uy), (xx, xy) = tr.u[t].tolist(), tr.x[t].tolist()
+            assert (xx, xy) == pytest.approx(
+                (math.cos(b) * ux + math.sin(b) * uy, -math.sin(b) * ux + math.cos(b) * uy)
+            )
+            mu = (math.cos(th) * xx + math.sin(th) * xy, -math.sin(th) * xx + math.cos(th) * xy)
+            assert max(abs(tr.a[t, 0] - mu[0]), abs(tr.a[t, 1] - mu[1])) < 6 * sigma  # 6 standard deviations
+            assert tr.pos[t + 1].tolist() == pytest.approx((tr.pos[t] + tr.a[t]).clamp(0.5, 19.5).tolist())
+        dist = torch.linalg.vector_norm(tr.pos - tr.target, dim=-1)  # (T + 1,)
+        assert tr.reached and dist[-1] <= 1.0 and bool((dist[:-1] > 1.0).all())
+
+
+def _check_updates(session, n: int, gamma: float = 0.5, applied: bool = True) -> None:
+    """An update after every n trials, its g recomputed from the recorded steps as Table 1 says."""
+    trials, updates = session.trials, session.updates
+    assert [u["after_trial"] for u in updates] == list(range(n - 1, len(trials), n))
+    for j, up in enumerate(updates):
+        batch = trials[j * n : (j + 1) * n]
+        assert {tr.theta_deg for tr in batch} == {up["theta_deg_before"]}  # theta is fixed within a batch
+        f64 = torch.float64
+        psi = torch.stack(
+            [
+                paper_score(tr.a, tr.x, torch.tensor(math.radians(tr.theta_deg), dtype=f64), (0.1, 0.1)).sum()
+                for tr in batch
+            ]
+        )  # (N,)
+        ret = torch.stack(
+            [(tr.reward * gamma ** torch.arange(tr.steps, dtype=f64)).sum() for tr in batch]
+        )  # (N,)
+        g = reinforce(psi.reshape(1, n, 1), ret.reshape(1, n)).grad  # (1, 1)
+        assert up["grad"] == pytest.approx(g[0].tolist(), rel=1e-9)
+        assert up["applied"] is applied
+        after = up["theta_deg"] - up["theta_deg_before"]
+        assert after == (pytest.approx(math.degrees(0.1 * g[0, 0].item())) if applied else 0.0)
+        if (j + 1) * n < len(trials):
+            assert trials[(j + 1) * n].theta_deg == up["theta_deg"]
+
+
+def test_keyboard_session_moves_reaches_updates_and_records(pg, tmp_path):
+    from torchcoadapt.play import play
+
+    keys8 = [{pg.K_RIGHT}, {pg.K_RIGHT, pg.K_UP}, {pg.K_UP}, {pg.K_LEFT, pg.K_UP}, {pg.K_LEFT},
+             {pg.K_LEFT, pg.K_DOWN}, {pg.K_DOWN}, {pg.K_RIGHT, pg.K_DOWN}]  # fmt: skip
+    held: set[int] = set()
+    started = []
+
+    def steer(frame):
+        nonlocal held
+        if frame.phase == "instructions" and not started:
+            pg.event.post(pg.event.Event(pg.KEYDOWN, key=pg.K_SPACE))
+            started.append(True)
+        if frame.phase != "trial":
+            return
+        dx, dy = _direction(frame)
+        want = keys8[round(math.atan2(dy, dx) / (math.pi / 4)) % 8]
+        for key in held - want:
+            pg.event.post(pg.event.Event(pg.KEYUP, key=key))
+        for key in want - held:
+            pg.event.post(pg.event.Event(pg.KEYDOWN, key=key))
+        held = set(want)
+
+    summary = play(play_cfg("play.input=keyboard", "play.instructions=true"), tmp_path, on_frame=steer)
+    s = read_session(tmp_path / "session.jsonl")
+    assert (
+        started
+        and summary["trials"] == 4
+        and summary["reason"] == "completed"
+        and s.end["reason"] == "completed"
+    )
+    for tr in s.trials:  # the held keys: one of 8 directions, at full speed
+        d = tr.target[None] - tr.pos[:-1]  # (T, 2)
+        k = torch.round(torch.atan2(d[:, 1], d[:, 0]) / (math.pi / 4)) * (math.pi / 4)
+        expected = torch.stack([torch.cos(k), torch.sin(k)], -1)
+        assert torch.allclose(tr.raw, expected, atol=1e-12) and torch.allclose(tr.u, expected, atol=1e-12)
+    _check_motion(s)
+    _check_updates(s, 2)
+    assert summary["updates"] == 2 and summary["theta_deg"] == s.updates[-1]["theta_deg"] != 0.0
+    assert (tmp_path / "summary.json").is_file()
+
+
+def test_mouse_is_a_virtual_joystick_from_where_the_button_went_down(pg, tmp_path):
+    from torchcoadapt.play import play
+
+    pressed = []
+
+    def drag(frame):
+        if frame.phase != "trial" or (frame.trial == 0 and frame.t == 0):
+            return  # nothing pressed on the very first step
+        if not pressed:
+            pg.event.post(pg.event.Event(pg.MOUSEBUTTONDOWN, pos=(70, 70), button=1))
+            pressed.append(True)
+        dx, dy = _direction(frame)  # 1.5 full deflections: clipped to 1
+        pg.event.post(pg.event.Event(pg.MOUSEMOTION, pos=(70 + round(120 * dx), 70 - round(120 * dy))))
+
+    play(play_cfg("play.input=mouse", "play.mouse_radius_px=80", "play.trials=2"), tmp_path, on_frame=drag)
+    s = read_session(tmp_path / "session.jsonl")
+    assert s.trials[0].u[0].tolist() == [0.0, 0.0] and s.trials[0].raw[0].tolist() == [0.0, 0.0]
+    for k, tr in enumerate(s.trials):
+        first = 1 if k == 0 else 0
+        d = tr.target[None] - tr.pos[first:-1]
+        err = torch.rad2deg(torch.atan2(tr.raw[first:, 1], tr.raw[first:, 0]) - torch.atan2(d[:, 1], d[:, 0]))
+        err = (err + 180) % 360 - 180
+        assert err.abs().max() < 1.0  # pixel rounding of a 120 px offset
+        assert torch.allclose(
+            torch.linalg.vector_norm(tr.raw[first:], dim=-1), torch.ones(1, dtype=torch.float64)
+        )
+    _check_motion(s)
+
+
+def test_gamepad_axes_give_a_proportional_command_past_the_dead_zone(pg, tmp_path):
+    from torchcoadapt.play import GamepadInput, play
+
+    def stick(frame):
+        if frame.phase != "trial":
+            return
+        dx, dy = _direction(frame)
+        deflection = 0.1 if (frame.trial == 0 and frame.t == 0) else 0.6  # 0.1: inside the dead zone
+        pg.event.post(pg.event.Event(pg.JOYAXISMOTION, joy=0, instance_id=0, axis=0, value=deflection * dx))
+        pg.event.post(pg.event.Event(pg.JOYAXISMOTION, joy=0, instance_id=0, axis=1, value=-deflection * dy))
+
+    cfg = play_cfg("play.input=gamepad", "play.full_speed=false", "play.deadzone=0.15", "env.v_max=2.0")
+    play(cfg, tmp_path, source=GamepadInput(pg, (0, 1)), on_frame=stick)
+    s = read_session(tmp_path / "session.jsonl")
+    first = s.trials[0]
+    assert first.raw[0].norm().item() == pytest.approx(0.1) and first.u[0].tolist() == [0.0, 0.0]
+    for k, tr in enumerate(s.trials):
+        skip = 1 if k == 0 else 0
+        d = tr.target[None] - tr.pos[skip:-1]
+        expected = 2.0 * 0.6 * d / torch.linalg.vector_norm(d, dim=-1, keepdim=True)  # v_max 0.6 (dx, dy)
+        assert torch.allclose(tr.u[skip:], expected, atol=1e-9)
+    _check_motion(s)
+    _check_updates(s, 2)
+
+
+def test_frozen_machine_logs_estimates_but_keeps_theta(pg, tmp_path):
+    from torchcoadapt.play import play
+
+    summary = play(play_cfg("play.input=auto", "play.adapt=false", "policy.theta0_deg=3"), tmp_path)
+    s = read_session(tmp_path / "session.jsonl")
+    assert [tr.theta_deg for tr in s.trials] == pytest.approx([3.0] * 4)
+    assert summary["theta_deg"] == pytest.approx(3.0)
+    _check_updates(s, 2, applied=False)
+    assert all(u["grad"][0] != 0.0 for u in s.updates)
+
+
+def test_escape_ends_the_session_and_keeps_the_completed_trials(pg, tmp_path):
+    from torchcoadapt.play import play
+
+    def escape(frame):
+        if frame.phase == "trial" and frame.trial == 1 and frame.t == 2:
+            pg.event.post(pg.event.Event(pg.KEYDOWN, key=pg.K_ESCAPE))
+
+    summary = play(play_cfg("play.input=auto"), tmp_path, on_frame=escape)
+    s = read_session(tmp_path / "session.jsonl")
+    assert summary["reason"] == "escape" and summary["interrupted"] and summary["trials"] == 1
+    assert len(s.trials) == 1 and s.end == {"type": "end", "reason": "escape", "trials": 1}
+
+
+def test_screenshot_shows_the_target_and_the_overlay_key_toggles_it_on(pg, tmp_path):
+    from torchcoadapt.play import OVERLAY, TARGET, View, play
+
+    shot = tmp_path / "docs" / "play.png"
+
+    def toggle(frame):
+        if frame.phase == "trial" and frame.trial == 0 and frame.t == 0:
+            pg.event.post(pg.event.Event(pg.KEYDOWN, key=pg.K_o))
+
+    cfg = play_cfg(
+        "play.input=auto",
+        "play.trials=2",
+        f"play.screenshot={shot}",
+        "play.screenshot_step=1",
+        "play.overlay_key=o",
+    )
+    play(cfg, tmp_path, on_frame=toggle)
+    image = pg.image.load(str(shot))
+    s = read_session(tmp_path / "session.jsonl")
+    target = View(20.0, 140).to_px(s.trials[-1].target)
+    assert image.get_size() == (140, 140) and tuple(image.get_at(target))[:3] == TARGET
+    overlay = {tuple(image.get_at((x, y)))[:3] for x in range(70, 140) for y in range(4, 24)}
+    assert OVERLAY in overlay  # off by default, on after the key
+
+
+def test_play_config_composes_and_refuses_bad_values(pg, tmp_path):
+    for name in ("keyboard", "mouse", "gamepad", "auto"):
+        assert to_play_config(play_cfg(f"play.input={name}")).play.input == name
+    cfg = to_play_config(play_cfg())
+    assert cfg.train.trials_per_update == 2 and cfg.env.bias_deg == 10.0 and cfg.play.adapt
+    with pytest.raises(
+        ConfigError, match=r"play.trials=0 is not allowed: play.trials must be an integer >= 1"
+    ):
+        to_play_config(play_cfg("play.trials=0"))
+    with pytest.raises(ConfigError, match=r"unknown key play\.colour"):
+        to_play_config(play_cfg("+play.colour=red"))
+    from torchcoadapt.play import PlayError, play
+
+    with pytest.raises(ConfigError, match=r"play\.overlay_key='nokey' is not allowed"):
+        play(play_cfg("play.overlay_key=nokey"), tmp_path / "a")
+    with pytest.raises(PlayError, match="no gamepad"):
+        play(play_cfg("play.input=gamepad"), tmp_path / "b")
+    assert not (tmp_path / "a").exists() and not (tmp_path / "b").exists()
+
+
+def test_a_session_killed_mid_trial_leaves_every_completed_trial(pg, tmp_path):
+    """The real CLI, paced, killed with SIGKILL (no handler runs) after a few trials."""
+    run_dir = tmp_path / "run"
+    args = [
+        "play.input=auto",
+        "play.step_hz=400",
+        "play.trials=1000",
+        "env.screen=30",
+        "log.tensorboard=false",
+    ]
+    cmd = [sys.executable, "-m", "torchcoadapt.play", *args, "play.window_px=120", f"hydra.run.dir={run_dir}"]
+    env = {**os.environ, "SDL_VIDEODRIVER": "dummy", "PYGAME_HIDE_SUPPORT_PROMPT": "1"}
+    proc = subprocess.Popen(cmd, cwd=ROOT, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
+    path = run_dir / "session.jsonl"
+    try:
+        deadline = time.monotonic() + 120
+        while time.monotonic() < deadline and proc.poll() is None:
+            if path.is_file() and path.read_text().count('"type": "trial"') >= 3:
+                break
+            time.sleep(0.05)
+        assert proc.poll() is None, proc.stderr.read().decode() if proc.stderr else ""
+        os.kill(proc.pid, signal.SIGKILL)
+        proc.wait(timeout=30)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
+    s = read_session(path)
+    lines = path.read_text().count('"type": "trial"')
+    assert len(s.trials) == lines >= 3 and s.end is None
+    assert [tr.index for tr in s.trials] == list(range(lines))
+    assert all(tr.steps == len(tr.u) > 0 for tr in s.trials)
+
+
+def test_cli_refuses_a_missing_gamepad_and_leaves_no_run_dir(pg, tmp_path):
+    from conftest import run_cli
+
+    run_dir = tmp_path / "run"
+    done = run_cli("torchcoadapt.play", "play.input=gamepad", f"hydra.run.dir={run_dir}", timeout=120)
+    assert done.returncode == 2
+    assert "no gamepad" in done.stdout + done.stderr
+    assert not run_dir.exists()
