@@ -1,4 +1,4 @@
-"""Small session files written without pygame, for the reader's and the replay human's tests."""
+"""Helpers of the session tests: small session files written without pygame, the shrunk play config."""
 
 from __future__ import annotations
 
@@ -6,6 +6,10 @@ import math
 from collections.abc import Sequence
 from pathlib import Path
 
+from hydra import compose, initialize_config_dir
+from omegaconf import DictConfig
+
+from torchcoadapt import conf_dir
 from torchcoadapt.session import SessionWriter
 
 ENV = {
@@ -57,3 +61,21 @@ def write_session(
     if end:
         w.close("completed")
     return path
+
+
+SMALL = [
+    "env.screen=20",
+    "play.window_px=140",
+    "play.step_hz=0",
+    "play.instructions=false",
+    "play.summary_s=0",
+    "log.tensorboard=false",
+    "play.trials=4",
+    "train.trials_per_update=2",
+]
+
+
+def play_cfg(*overrides: str) -> DictConfig:
+    """The config ``python -m torchcoadapt.play <overrides>`` would see, shrunk by SMALL."""
+    with initialize_config_dir(config_dir=str(conf_dir()), version_base="1.3"):
+        return compose(config_name="play", overrides=[*SMALL, *overrides])

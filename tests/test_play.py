@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import logging
 import math
 import os
 import signal
@@ -12,30 +13,12 @@ import time
 import pytest
 import torch
 from conftest import ROOT
-from hydra import compose, initialize_config_dir
+from session_files import play_cfg
 
-from torchcoadapt import conf_dir
 from torchcoadapt.config import ConfigError, to_play_config
 from torchcoadapt.estimators import reinforce
 from torchcoadapt.policy import paper_score
 from torchcoadapt.session import read_session
-
-SMALL = [
-    "env.screen=20",
-    "play.window_px=140",
-    "play.step_hz=0",
-    "play.instructions=false",
-    "play.summary_s=0",
-    "log.tensorboard=false",
-    "play.trials=4",
-    "train.trials_per_update=2",
-]
-
-
-def play_cfg(*overrides: str):
-    """The config ``python -m torchcoadapt.play <overrides>`` would see, shrunk by SMALL."""
-    with initialize_config_dir(config_dir=str(conf_dir()), version_base="1.3"):
-        return compose(config_name="play", overrides=[*SMALL, *overrides])
 
 
 @pytest.fixture
@@ -294,11 +277,23 @@ def test_a_session_killed_mid_trial_leaves_every_completed_trial(pg, tmp_path):
     assert all(tr.steps == len(tr.u) > 0 for tr in s.trials)
 
 
-def test_cli_refuses_a_missing_gamepad_and_leaves_no_run_dir(pg, tmp_path):
-    from conftest import run_cli
+def test_cli_refuses_a_missing_gamepad_and_leaves_no_run_dir(pg, tmp_path, monkeypatch, capsys):
+    """The Hydra entry point itself (in-process: no second interpreter to start)."""
+    from torchcoadapt.play import main
 
     run_dir = tmp_path / "run"
-    done = run_cli("torchcoadapt.play", "play.input=gamepad", f"hydra.run.dir={run_dir}", timeout=120)
-    assert done.returncode == 2
-    assert "no gamepad" in done.stdout + done.stderr
+    monkeypatch.setattr(sys, "argv", ["torchcoadapt.play", "play.input=gamepad", f"hydra.run.dir={run_dir}"])
+    root = logging.getLogger()
+    saved = (root.handlers[:], root.level)
+    try:
+        with pytest.raises(SystemExit) as exit_info:
+            main()
+    finally:  # Hydra configured logging for its run: put it back
+        for handler in root.handlers:
+            if handler not in saved[0]:
+                handler.close()
+        root.handlers[:] = saved[0]
+        root.setLevel(saved[1])
+    assert exit_info.value.code == 2
+    assert "no gamepad" in capsys.readouterr().out
     assert not run_dir.exists()

@@ -1,0 +1,89 @@
+"""The analysis command on recorded sessions: PNGs and numbers, truncated and foreign files."""
+
+from __future__ import annotations
+
+import json
+import math
+
+import pytest
+import torch
+from session_files import play_cfg, write_session
+
+from torchcoadapt.analyze import heading_error_deg, main, normalised_path
+from torchcoadapt.session import read_session
+
+FIGURES = ("theta.png", "reach_times.png", "paths.png")
+PNG = b"\x89PNG\r\n\x1a\n"
+
+
+@pytest.fixture(scope="module")
+def recorded(tmp_path_factory):
+    """A session played by the ideal human through the real program (headless), 12 trials."""
+    pg = pytest.importorskip("pygame")
+    del pg
+    mp = pytest.MonkeyPatch()
+    mp.setenv("SDL_VIDEODRIVER", "dummy")
+    mp.setenv("PYGAME_HIDE_SUPPORT_PROMPT", "1")
+    from torchcoadapt.play import play
+
+    run_dir = tmp_path_factory.mktemp("session")
+    play(play_cfg("play.input=auto", "play.trials=12", "train.trials_per_update=3"), run_dir)
+    mp.undo()
+    return run_dir / "session.jsonl"
+
+
+def test_analyze_writes_its_pngs_and_numbers(recorded, tmp_path, capsys):
+    out = tmp_path / "figs"
+    assert main([f"session={recorded}", f"out={out}", "block=4"]) == 0
+    for name in FIGURES:
+        data = (out / name).read_bytes()
+        assert data.startswith(PNG) and len(data) > 5000
+    numbers = json.loads((out / "analysis.json").read_text())
+    session = read_session(recorded)
+    assert numbers["trials"] == 12 and numbers["updates"] == 4 and numbers["block"] == 4
+    assert numbers["theta_deg_first"] == 0.0 and numbers["theta_deg_last"] == session.trials[-1].theta_deg
+    assert numbers["steps_first"] == pytest.approx(sum(tr.steps for tr in session.trials[:4]) / 4)
+    assert numbers["ended"] == "completed" and numbers["success_rate"] == 1.0
+    assert "12 trials, 4 updates" in capsys.readouterr().out
+
+
+def test_analyze_reads_a_truncated_session_with_a_warning(recorded, tmp_path, capsys):
+    cut = tmp_path / "session.jsonl"
+    data = recorded.read_bytes()
+    cut.write_bytes(data[: data.rindex(b'{"type": "trial"') + 25])  # killed while writing a trial
+    assert main([f"session={cut}"]) == 0  # default out: analysis/ beside the session
+    err = capsys.readouterr().err
+    assert "truncated last line" in err and "unfinished trial 11" in err
+    assert json.loads((tmp_path / "analysis" / "analysis.json").read_text())["trials"] == 11
+    assert all((tmp_path / "analysis" / name).is_file() for name in FIGURES)
+
+
+@pytest.mark.parametrize(
+    ("args", "message"),
+    [
+        (["session=FOREIGN"], "not a torchcoadapt session file"),
+        (["session=MISSING"], "no such file"),
+        ([], "session=<path> is required"),
+        (["session=X", "bins=3"], "unknown argument 'bins=3'"),
+        (["session=X", "block=0"], "block must be an integer >= 1"),
+    ],
+)
+def test_analyze_refuses_bad_input_and_writes_nothing(tmp_path, capsys, args, message):
+    foreign = tmp_path / "notes.jsonl"
+    foreign.write_text('{"run": 1, "loss": 0.5}\n')
+    args = [a.replace("FOREIGN", str(foreign)).replace("MISSING", str(tmp_path / "none.jsonl")) for a in args]
+    assert main([*args, f"out={tmp_path / 'out'}"]) == 2
+    assert message in capsys.readouterr().err
+    assert not (tmp_path / "out").exists() and not (tmp_path / "analysis").exists()
+
+
+def test_heading_error_and_normalised_path(tmp_path):
+    s = read_session(write_session(tmp_path / "s.jsonl", [[0.0] * 3, [-10.0] * 3, [25.0, 0.0]]))
+    assert heading_error_deg(s.trials[0]) == pytest.approx(0.0, abs=1e-9)
+    # aiming -10 deg off at every step curves the path; its first 1-step heading is exactly -10
+    assert heading_error_deg(s.trials[1], steps=1) == pytest.approx(-10.0)
+    assert heading_error_deg(s.trials[2], steps=1) == pytest.approx(25.0)
+    q = normalised_path(s.trials[0])  # (T + 1, 2): straight along +x towards (1, 0)
+    assert q[0].tolist() == [0.0, 0.0] and torch.allclose(q[:, 1], torch.zeros(4, dtype=torch.float64))
+    assert q[-1, 0].item() == pytest.approx(3 / 10)
+    assert math.isnan(heading_error_deg(s.trials[0], steps=0))
