@@ -80,8 +80,9 @@ def test_analyze_refuses_bad_input_and_writes_nothing(tmp_path, capsys, args, me
 def test_heading_error_and_normalised_path(tmp_path):
     s = read_session(write_session(tmp_path / "s.jsonl", [[0.0] * 3, [-10.0] * 3, [25.0, 0.0]]))
     assert heading_error_deg(s.trials[0]) == pytest.approx(0.0, abs=1e-9)
-    # aiming -10 deg off at every step curves the path; its first 1-step heading is exactly -10
-    assert heading_error_deg(s.trials[1], steps=1) == pytest.approx(-10.0)
+    # aiming -10 deg off the target at every step curves the path, each step is still -10 off
+    assert heading_error_deg(s.trials[1]) == pytest.approx(-10.0)
+    assert heading_error_deg(s.trials[2]) == pytest.approx(25.0 / 2)  # 25 then 0
     assert heading_error_deg(s.trials[2], steps=1) == pytest.approx(25.0)
     q = normalised_path(s.trials[0])  # (T + 1, 2): straight along +x towards (1, 0)
     assert q[0].tolist() == [0.0, 0.0] and torch.allclose(q[:, 1], torch.zeros(4, dtype=torch.float64))

@@ -3,8 +3,8 @@
 Writes into ``out`` (default: ``analysis/`` beside the session file):
 
 - ``theta.png``: the machine's ``theta`` over trials (with the optimum ``-bias_deg``) and the
-  **heading error** of each trial: the signed angle from the start-to-target direction to the
-  object's displacement over its first ``heading_steps`` steps (0 when the twist is undone);
+  **heading error** of each trial: the mean signed angle from the direction to the target to the
+  object's motion over its first ``heading_steps`` steps (0 when the twist is undone);
 - ``reach_times.png``: wall-clock reach time and steps per trial, with a moving mean over ``block``;
 - ``paths.png``: the paths of the first and the last ``block`` trials, on the screen and
   normalised (start at 0, target at (1, 0));
@@ -39,13 +39,19 @@ USAGE = (
 
 
 def heading_error_deg(trial: Trial, steps: int = 5) -> float:
-    """Signed angle (degrees) from the start-to-target direction to the displacement after
-    ``min(steps, T)`` steps; nan for a trial without motion."""
+    """The mean, over the first ``min(steps, T)`` steps that moved, of the signed angle (degrees)
+    from the direction to the target, as seen before the step, to the object's motion in that step.
+
+    0 when the screen motion goes straight at the target; about ``-(bias_deg + theta)`` for a person
+    who aims straight at it. nan for a trial without motion.
+    """
     n = min(steps, trial.steps)
-    moved = trial.pos[n] - trial.pos[0]  # (2,)
-    if n == 0 or float(torch.linalg.vector_norm(moved)) == 0:
+    moved = trial.pos[1 : n + 1] - trial.pos[:n]  # (n, 2)
+    seen = trial.target[None] - trial.pos[:n]  # (n, 2)
+    moving = torch.linalg.vector_norm(moved, dim=-1) > 0  # (n,)
+    if not bool(moving.any()):
         return math.nan
-    return math.degrees(float(signed_angle(moved, trial.target - trial.start)))
+    return math.degrees(float(signed_angle(moved[moving], seen[moving]).mean()))
 
 
 def normalised_path(trial: Trial) -> Tensor:
@@ -130,7 +136,11 @@ def analyze(
     ax2.plot(index, heading, ".", ms=4, color="0.5", label=f"first {heading_steps} steps")
     ax2.plot(index, _moving_mean(heading, block), lw=1.5, label=f"moving mean of {block}")
     ax2.axhline(0, color="k", ls="--", lw=1)
-    ax2.set(xlabel="trial", ylabel="heading error (deg)", title="screen motion minus target direction")
+    ax2.set(
+        xlabel="trial",
+        ylabel="heading error (deg)",
+        title="screen motion minus target direction (first steps)",
+    )
     ax2.legend(loc="best", fontsize=8)
     fig.tight_layout()
     _save(fig, out / "theta.png")
