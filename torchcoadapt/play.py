@@ -31,6 +31,7 @@ import contextlib
 import dataclasses
 import logging
 import math
+import os
 import shutil
 import sys
 import time
@@ -62,6 +63,7 @@ from torchcoadapt.rollout import Rollout, signed_angle
 from torchcoadapt.scores import parameter_size, per_trial_scores, set_grads
 from torchcoadapt.session import SessionWriter
 from torchcoadapt.task import ReachTask, TaskState
+from torchcoadapt.train import update_scalars
 
 log = logging.getLogger("torchcoadapt.play")
 
@@ -277,12 +279,26 @@ class Frame:
     theta_deg: float
 
 
+def _wrap(font: Any, line: str, width: int) -> list[str]:
+    """Split ``line`` at spaces into pieces no wider than ``width`` pixels (a long word stays whole)."""
+    out, current = [], ""
+    for word in line.split(" "):
+        trial = f"{current} {word}" if current else word
+        if current and font.size(trial)[0] > width:
+            out.append(current)
+            current = word
+        else:
+            current = trial
+    return [*out, current]
+
+
 def _text(surface: Any, font: Any, lines: list[str], topleft: tuple[int, int], colour: Any = TEXT) -> None:
     x, y = topleft
+    width = surface.get_width() - x - 8
     for line in lines:
-        image = font.render(line, True, colour)
-        surface.blit(image, (x, y))
-        y += font.get_linesize()
+        for piece in _wrap(font, line, width):
+            surface.blit(font.render(piece, True, colour), (x, y))
+            y += font.get_linesize()
 
 
 INSTRUCTIONS = {
@@ -310,6 +326,7 @@ def _plain(obj: Any) -> Any:
 
 
 def _import_pygame() -> Any:
+    os.environ.setdefault("PYGAME_HIDE_SUPPORT_PROMPT", "1")
     try:
         import pygame
     except ImportError:
@@ -376,8 +393,15 @@ def play(
                 "name, e.g. f1, o, tab"
             ) from None
         source = source or make_source(cfg, pygame)
+        try:
+            session = _Session(cfg, run_dir, pygame, source, overlay_code, on_frame)
+        except pygame.error as err:
+            raise PlayError(
+                f"cannot open a window ({err}): run on a machine with a display, or set "
+                "SDL_VIDEODRIVER=dummy for a headless check"
+            ) from None
         run_dir.mkdir(parents=True, exist_ok=True)
-        return _Session(cfg, run_dir, pygame, source, overlay_code, on_frame).run()
+        return session.run()
     finally:
         pygame.quit()
 
@@ -645,8 +669,6 @@ class _Session:
 
     def update(self) -> None:
         """Estimate ``g`` from the batch of ``N`` trials and step ``theta``, as training does."""
-        from torchcoadapt.train import update_scalars
-
         batch = Rollout(**{key: torch.cat([b[key] for b in self.batch], dim=1) for key in self.batch[0]})
         # psi (1, N, D), ret (1, N), ...
         est = self.estimate(batch)  # grad, baseline (1, D)
@@ -672,7 +694,7 @@ class _Session:
 
     def summary_lines(self) -> list[str]:
         reach = [r["reach_s"] for r in self.records]
-        lines = [f"{len(reach)} targets reached or timed out."]
+        lines = [f"{len(reach)} trials, {sum(r['reached'] for r in self.records)} targets reached."]
         if reach:
             first = reach[:BLOCK]
             lines.append(f"Mean time, first {len(first)}: {sum(first) / len(first):.2f} s")
