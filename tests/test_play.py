@@ -8,7 +8,6 @@ import os
 import signal
 import subprocess
 import sys
-import time
 
 import pytest
 import torch
@@ -243,38 +242,38 @@ def test_play_config_composes_and_refuses_bad_values(pg, tmp_path):
     assert not (tmp_path / "a").exists() and not (tmp_path / "b").exists()
 
 
+KILL_MID_TRIAL = """
+import os, signal, sys
+sys.path.insert(0, "tests")
+from session_files import play_cfg
+from torchcoadapt.config import register
+from torchcoadapt.play import play
+
+register()
+
+def kill(frame):
+    if frame.phase == "trial" and frame.trial == 2 and frame.t == 3:
+        os.kill(os.getpid(), signal.SIGKILL)  # no handler, no flush, no end line
+
+play(play_cfg("play.input=auto", "play.trials=10"), sys.argv[1], on_frame=kill)
+"""
+
+
 def test_a_session_killed_mid_trial_leaves_every_completed_trial(pg, tmp_path):
-    """The real CLI, paced, killed with SIGKILL (no handler runs) after a few trials."""
-    run_dir = tmp_path / "run"
-    args = [
-        "play.input=auto",
-        "play.step_hz=400",
-        "play.trials=1000",
-        "env.screen=30",
-        "log.tensorboard=false",
-    ]
-    cmd = [sys.executable, "-m", "torchcoadapt.play", *args, "play.window_px=120", f"hydra.run.dir={run_dir}"]
+    """SIGKILL in the middle of the third trial: the two completed trials read back whole."""
     env = {**os.environ, "SDL_VIDEODRIVER": "dummy", "PYGAME_HIDE_SUPPORT_PROMPT": "1"}
-    proc = subprocess.Popen(cmd, cwd=ROOT, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
-    path = run_dir / "session.jsonl"
-    try:
-        deadline = time.monotonic() + 120
-        while time.monotonic() < deadline and proc.poll() is None:
-            if path.is_file() and path.read_text().count('"type": "trial"') >= 3:
-                break
-            time.sleep(0.05)
-        assert proc.poll() is None, proc.stderr.read().decode() if proc.stderr else ""
-        os.kill(proc.pid, signal.SIGKILL)
-        proc.wait(timeout=30)
-    finally:
-        if proc.poll() is None:
-            proc.kill()
-            proc.wait()
-    s = read_session(path)
-    lines = path.read_text().count('"type": "trial"')
-    assert len(s.trials) == lines >= 3 and s.end is None
-    assert [tr.index for tr in s.trials] == list(range(lines))
-    assert all(tr.steps == len(tr.u) > 0 for tr in s.trials)
+    done = subprocess.run(
+        [sys.executable, "-c", KILL_MID_TRIAL, str(tmp_path)],
+        cwd=ROOT,
+        env=env,
+        capture_output=True,
+        timeout=120,
+    )
+    assert done.returncode == -signal.SIGKILL, done.stderr.decode()
+    s = read_session(tmp_path / "session.jsonl")
+    assert [tr.index for tr in s.trials] == [0, 1] and s.end is None and s.warnings == []
+    assert all(tr.steps == len(tr.u) > 0 and tr.reached for tr in s.trials)
+    assert len(s.updates) == 1  # trials_per_update=2: the update after trial 1 was written too
 
 
 def test_cli_refuses_a_missing_gamepad_and_leaves_no_run_dir(pg, tmp_path, monkeypatch, capsys):
