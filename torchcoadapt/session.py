@@ -224,7 +224,8 @@ def _check_keys(record: dict[str, Any], keys: dict[str, type], where: str) -> No
             (key not in ("grad", "baseline") and len(value) != 2)
             or not all(isinstance(c, int | float) and not isinstance(c, bool) for c in value)
         ):
-            raise SessionError(f"{where}: {record['type']}.{key} should hold 2 numbers, got {value!r}")
+            size = "numbers" if key in ("grad", "baseline") else "2 numbers"
+            raise SessionError(f"{where}: {record['type']}.{key} should hold {size}, got {value!r}")
 
 
 def _check_header(header: Any, where: str) -> dict[str, Any]:
