@@ -11,6 +11,8 @@ import json
 import math
 import os
 import tempfile
+import time
+from enum import Enum
 from pathlib import Path
 from typing import Any
 
@@ -57,6 +59,7 @@ class RunLogger:
 
     def __init__(self, run_dir: Path, enabled: bool = True) -> None:
         self.run_dir = run_dir
+        self.started = time.time()
         self.writer = None
         if enabled:
             from torch.utils.tensorboard import SummaryWriter
@@ -77,11 +80,41 @@ class RunLogger:
             self.writer.add_figure(tag, fig, step)
         plt.close(fig)
 
-    def hparams(self, hparams: dict[str, Any], metrics: dict[str, float]) -> None:
+    def hparams(self, hparams: dict[str, Any], metrics: dict[str, float], step: int = 0) -> None:
+        """The run's HParams entry: its hyperparameters and its final metrics as ``hparam/<name>``.
+
+        Written into the run's own event file as one session (start info, the metrics as scalars
+        at ``step``, end info) and without an experiment summary: TensorBoard then builds the
+        HParams table from all runs under ``--logdir``, with the union of their keys (a sweep over
+        ``human=`` options has different keys per run), where ``SummaryWriter.add_hparams`` writes
+        one summary per run and TensorBoard shows an arbitrary run's list. Booleans stay booleans
+        (``add_hparams`` turns them into numbers), enums are written by their value, anything
+        else that is not a number or a string by ``str``.
+        """
         if self.writer is None:
             return
-        clean = {k: (v if isinstance(v, int | float | str | bool) else str(v)) for k, v in hparams.items()}
-        self.writer.add_hparams(clean, {f"hparam/{k}": v for k, v in metrics.items()}, run_name=".")
+        from tensorboard.plugins.hparams import api_pb2, metadata, plugin_data_pb2
+
+        start = plugin_data_pb2.SessionStartInfo(start_time_secs=self.started)
+        for key, value in hparams.items():
+            if isinstance(value, Enum):
+                value = value.value
+            if isinstance(value, bool):
+                start.hparams[key].bool_value = value
+            elif isinstance(value, int | float):
+                start.hparams[key].number_value = value
+            elif value is not None:
+                start.hparams[key].string_value = value if isinstance(value, str) else str(value)
+        end = plugin_data_pb2.SessionEndInfo(status=api_pb2.STATUS_SUCCESS, end_time_secs=time.time())
+        for tag, data in [
+            (metadata.SESSION_START_INFO_TAG, plugin_data_pb2.HParamsPluginData(session_start_info=start)),
+            (metadata.SESSION_END_INFO_TAG, plugin_data_pb2.HParamsPluginData(session_end_info=end)),
+        ]:
+            value = metadata.summary_pb2.Summary.Value(
+                tag=tag, metadata=metadata.create_summary_metadata(data), tensor=metadata.NULL_TENSOR
+            )
+            self.writer.file_writer.add_summary(metadata.summary_pb2.Summary(value=[value]), step)
+        self.scalars({f"hparam/{k}": v for k, v in metrics.items()}, step)
 
     def close(self) -> None:
         if self.writer is not None:

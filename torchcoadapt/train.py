@@ -119,7 +119,16 @@ def train(cfg: Config | DictConfig, run_dir: Path | str) -> dict[str, Any]:
     }
     logger.hparams(
         flatten(dataclasses.asdict(cfg)),
-        {"theta_deg": summary["theta_deg"], "theta_deg_tail": summary["theta_deg_tail"]},
+        {
+            "theta_deg": summary["theta_deg"],
+            "theta_deg_tail": summary["theta_deg_tail"],
+            # final metrics for comparing a sweep's runs side by side in TensorBoard's HParams tab
+            "error_deg": abs(summary["theta_deg_tail"] - summary["optimum_deg"]),
+            "success": values["task/success"],
+            "return": values["task/return"],
+            "train_s": train_s,
+        },
+        step=U,
     )
     logger.close()
     summary["wall_s"] = time.perf_counter() - _STARTED
