@@ -31,6 +31,8 @@ class EstimatorName(str, Enum):
     """The policy-gradient estimators."""
 
     reinforce = "reinforce"
+    gpomdp = "gpomdp"
+    enac = "enac"
 
 
 class OptimName(str, Enum):
@@ -120,14 +122,23 @@ class EstimatorConfig:
     """The policy-gradient estimator."""
 
     name: EstimatorName = EstimatorName.reinforce
-    """Episodic REINFORCE (Table 1)."""
+    """reinforce (Table 1), gpomdp (per-step G(PO)MDP) or enac (episodic natural actor-critic)."""
     gamma: float = 0.5
     """The reward factor: returns are sum_l gamma^l r_l."""
     baseline: Baseline = Baseline.optimal
     """optimal (Table 1, per element), mean (the mean return) or none."""
+    until_converged: bool = False
+    """Table 1's "repeat trials until the gradient estimate converged": draw chunks of
+    train.trials_per_update trials until the estimate's standard error is <= tol, or max_trials."""
+    tol: float = 0.02
+    """With until_converged: the largest standard error of every element of g (gradient units)."""
+    max_trials: int = 2000
+    """With until_converged: the cap on trials per learner and update."""
 
     def __post_init__(self) -> None:
         _require(0 <= self.gamma <= 1, "estimator.gamma", "in [0, 1]", self.gamma)
+        _require(self.tol >= 0, "estimator.tol", ">= 0", self.tol)
+        _require(self.max_trials >= 2, "estimator.max_trials", "an integer >= 2", self.max_trials)
 
 
 @dataclass
@@ -206,6 +217,14 @@ class Config:
                 "train.trials_per_update",
                 ">= 2 with estimator.baseline=optimal (one trial makes the estimate exactly 0)",
                 self.train.trials_per_update,
+            )
+        if self.estimator.until_converged:
+            _require(
+                self.estimator.max_trials >= 2 * self.train.trials_per_update,
+                "estimator.max_trials",
+                ">= 2 x train.trials_per_update with estimator.until_converged=true"
+                f" (the standard error needs two chunks of {self.train.trials_per_update} trials)",
+                self.estimator.max_trials,
             )
         check_device(self.device)
 

@@ -18,11 +18,10 @@ from torchcoadapt.config import (
     OptimConfig,
     PolicyConfig,
 )
-from torchcoadapt.estimators import Estimate, reinforce
 from torchcoadapt.humans import Human, IdealHuman
 from torchcoadapt.policy import RotationPolicy
-from torchcoadapt.rollout import Rollout
 from torchcoadapt.task import ReachTask, TaskParams
+from torchcoadapt.update import GradientEstimator
 
 HUMANS: dict[str, Callable[[HumanConfig, int, float], Human]] = {
     "ideal": lambda cfg, population, v_max: IdealHuman(population, v_max),
@@ -62,6 +61,7 @@ def make_generator(cfg: Config) -> torch.Generator:
     return torch.Generator(device=cfg.torch_device).manual_seed(cfg.seed)
 
 
-def make_estimator(cfg: EstimatorConfig) -> Callable[[Rollout], Estimate]:
-    """The configured gradient estimate of one update's trials."""
-    return lambda batch: reinforce(batch.psi, batch.ret, cfg.baseline)
+def make_estimator(cfg: EstimatorConfig) -> GradientEstimator:
+    """The configured gradient estimate of one update's trials, dispatched on ``cfg.name``
+    (reinforce, gpomdp, enac): ``estimator(batch)``, after ``rollout(step_hooks=estimator.step_hooks())``."""
+    return GradientEstimator(cfg)

@@ -35,8 +35,9 @@ from torchcoadapt.factory import (
     make_task,
 )
 from torchcoadapt.logs import RunLogger, flatten, mean_std, trajectory_figure, write_json_atomic
-from torchcoadapt.rollout import Rollout, rollout
+from torchcoadapt.rollout import Rollout
 from torchcoadapt.scores import set_grads
+from torchcoadapt.update import estimate_update
 
 log = logging.getLogger("torchcoadapt.train")
 _STARTED = time.perf_counter()
@@ -62,31 +63,35 @@ def train(cfg: Config | DictConfig, run_dir: Path | str) -> dict[str, Any]:
 
     theta_hist, grad_hist = [], []  # per update: (P,) degrees, (P,) the first element of g
     trial_steps = 0
+    trials_used = 0  # summed over learners
     bar = tqdm(range(U), desc="train", disable=not (cfg.log.progress and sys.stderr.isatty()), leave=False)
     t0 = time.perf_counter()
     for update in bar:
         fig_now = cfg.log.figure_every > 0 and (update % cfg.log.figure_every == 0 or update == U - 1)
-        batch = rollout(
+        # N trials, or with estimator.until_converged chunks of N until g converged (Table 1).
+        upd = estimate_update(
             task,
             human,
             policy,
+            estimate,
             N,
-            cfg.estimator.gamma,
             generator,
             check_every=cfg.train.check_every,
             record=FIGURE_TRIALS if fig_now else 0,
         )
-        est = estimate(batch)  # (P, D)
+        batch, est = upd.batch, upd.est  # est: (P, D)
+        trials_used += int(upd.trials.sum())
         optimizer.zero_grad(set_to_none=True)
         set_grads(policy, est.grad)
         optimizer.step()
         human.learn(batch.outcome())
-        trial_steps += batch.trial_steps
+        trial_steps += upd.trial_steps
 
         theta_deg = torch.rad2deg(policy.theta.detach())  # (P,)
         theta_hist.append(theta_deg.cpu())
         grad_hist.append(est.grad[:, 0].detach().cpu())
         values = update_scalars(theta_deg, human.compensation_deg.to(theta_deg), est, batch, bias)
+        values["machine/trials"], values["machine/trials_std"] = mean_std(upd.trials.double())
         logger.scalars(values, update)
         if fig_now and batch.paths is not None:
             title = f"update {update}: theta = {float(theta_deg[0]):.2f} deg"
@@ -106,7 +111,7 @@ def train(cfg: Config | DictConfig, run_dir: Path | str) -> dict[str, Any]:
         "updates": U,
         "population": P,
         "trials_per_update": N,
-        "trials": U * N * P,
+        "trials": trials_used,
         "trial_steps": trial_steps,
         "train_s": train_s,
         "seed": cfg.seed,

@@ -1,0 +1,86 @@
+"""Learning curves of a whole population, per learner, for the figures and the estimator study.
+
+The training loop of :mod:`torchcoadapt.train` without its logs: every update's ``theta``,
+gradient estimate, residual twist and trials used, kept for each of the ``P`` learners so that
+means and bands over learners can be drawn.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import torch
+from torch import Tensor
+
+from torchcoadapt.config import Config
+from torchcoadapt.factory import (
+    make_estimator,
+    make_generator,
+    make_human,
+    make_optimizer,
+    make_policy,
+    make_task,
+)
+from torchcoadapt.scores import set_grads
+from torchcoadapt.update import estimate_update
+
+
+@dataclass
+class Curves:
+    """Per update ``u`` (row 0: before the first update, where it applies) and learner ``p``."""
+
+    theta_deg: Tensor  # (U + 1, P) theta after u updates, degrees
+    residual_deg: Tensor  # (U + 1, P) twist left: bias - human compensation + theta, degrees
+    grad: Tensor  # (U, P) first element of the estimate used by update u
+    trials: Tensor  # (U, P) trials update u used
+
+    def stays_within(self, optimum_deg: float, tol_deg: float) -> Tensor:
+        """Trials used until ``theta`` enters ``optimum +- tol`` for good (to the run's end), (P,).
+
+        ``inf`` for a learner that is outside at the end of the run.
+        """
+        outside = (self.theta_deg - optimum_deg).abs() > tol_deg  # (U + 1, P)
+        U1 = outside.shape[0]
+        idx = torch.arange(U1)[:, None].expand_as(outside)  # (U + 1, P)
+        last_out = torch.where(outside, idx, -1).max(0).values  # (P,) last update outside
+        cum = torch.cat([torch.zeros_like(self.trials[:1]), self.trials.cumsum(0)])  # (U + 1, P)
+        entered = (last_out + 1).clamp_max(U1 - 1)  # (P,)
+        used = cum.gather(0, entered[None])[0].double()  # (P,)
+        return torch.where(last_out < U1 - 1, used, torch.inf)
+
+
+def learning_curves(cfg: Config) -> Curves:
+    """Train ``cfg.train.population`` learners for ``cfg.train.updates`` updates; keep every curve."""
+    device, dtype = cfg.torch_device, cfg.torch_dtype
+    P, N, U = cfg.train.population, cfg.train.trials_per_update, cfg.train.updates
+    task = make_task(cfg.env).to(device, dtype)
+    human = make_human(cfg.human, P, cfg.env.v_max).to(device, dtype)
+    policy = make_policy(cfg.policy, P).to(device, dtype)
+    optimizer = make_optimizer(cfg.optim, policy)
+    generator = make_generator(cfg)
+    estimator = make_estimator(cfg.estimator)
+    bias = cfg.env.bias_deg
+
+    def residual() -> Tensor:
+        theta = torch.rad2deg(policy.theta.detach())  # (P,)
+        return theta, bias - human.compensation_deg.to(theta) + theta
+
+    theta0, res0 = residual()
+    thetas, residuals, grads, trials = [theta0.cpu()], [res0.cpu()], [], []
+    for _ in range(U):
+        upd = estimate_update(task, human, policy, estimator, N, generator, check_every=cfg.train.check_every)
+        optimizer.zero_grad(set_to_none=True)
+        set_grads(policy, upd.est.grad)
+        optimizer.step()
+        human.learn(upd.batch.outcome())
+        theta, res = residual()
+        thetas.append(theta.cpu())
+        residuals.append(res.cpu())
+        grads.append(upd.est.grad[:, 0].detach().cpu())
+        trials.append(upd.trials.cpu())
+    return Curves(
+        theta_deg=torch.stack(thetas),
+        residual_deg=torch.stack(residuals),
+        grad=torch.stack(grads),
+        trials=torch.stack(trials),
+    )
