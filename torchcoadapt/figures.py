@@ -1,0 +1,307 @@
+"""Reproduce the paper's Figs. 4-7 with bands over many learners: ``python -m torchcoadapt.figures fig=all``.
+
+- Fig. 4: the reward factor ``gamma`` swept over :data:`GAMMAS`: theta and the residual twist.
+- Fig. 5: the policy's ``sigma1 = sigma2`` swept over :data:`SIGMAS`: the same.
+- Fig. 6: theta over updates at the composed config (the paper's gamma 0.5, lr 0.1, sigma 0.1).
+- Fig. 7: the gradient estimate ``g`` over updates at the same config.
+
+Arguments are ``key=value``: ``fig=4|5|6|7|all``, ``out=DIR`` (default
+``outputs/figures/<date>/<time>``), ``gammas=0,0.5,0.9`` and ``sigmas=0.05,0.1`` to change a
+sweep, ``threads=N`` (torch threads, default 1); every other argument is a config override as for
+``torchcoadapt.train`` (``train.population=40``, ``estimator=gpomdp``, ``debug=smoke``, ...).
+Each value of a sweep is one population of ``train.population`` learners trained together. Writes
+``fig<k>.png`` and ``figures.json`` (the plotted curves) in the output directory; a bad argument is
+refused with one message and exit status 2 before anything is run or written.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import sys
+import tempfile
+import time
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, replace
+from pathlib import Path
+from typing import Any
+
+import torch
+from hydra import compose, initialize_config_dir
+from hydra.errors import HydraException
+from omegaconf.errors import OmegaConfBaseException
+from torch import Tensor
+
+from torchcoadapt import conf_dir
+from torchcoadapt.config import Config, ConfigError, register, to_config
+from torchcoadapt.curves import Curves, learning_curves
+from torchcoadapt.logs import write_json_atomic
+
+GAMMAS: tuple[float, ...] = (0.0, 0.25, 0.5, 0.75, 0.9, 0.99)
+"""Fig. 4's reward factors."""
+SIGMAS: tuple[float, ...] = (0.02, 0.05, 0.1, 0.2, 0.5)
+"""Fig. 5's policy standard deviations (sigma1 = sigma2)."""
+FIGS = ("4", "5", "6", "7")
+
+
+class UsageError(ValueError):
+    """A command-line argument that is not allowed; the message says what is."""
+
+
+@dataclass
+class Args:
+    figs: tuple[str, ...]
+    out: Path | None
+    gammas: tuple[float, ...]
+    sigmas: tuple[float, ...]
+    threads: int
+    overrides: list[str]
+
+
+def _floats(key: str, value: str, ok: Callable[[float], bool], allowed: str) -> tuple[float, ...]:
+    try:
+        values = tuple(float(v) for v in value.strip("[]").split(",") if v.strip())
+    except ValueError:
+        values = ()
+    if not values or not all(ok(v) for v in values):
+        raise UsageError(f"{key}={value!r} is not allowed: {key} must be a comma list of numbers {allowed}")
+    return values
+
+
+def parse_args(argv: Sequence[str], own: Sequence[str] = ()) -> Args:
+    """Split ``key=value`` arguments into this command's own and config overrides."""
+    figs: tuple[str, ...] = FIGS
+    out, gammas, sigmas, threads, overrides = None, GAMMAS, SIGMAS, 1, []
+    for arg in argv:
+        key, _, value = arg.partition("=")
+        if key == "fig":
+            if value not in (*FIGS, "all"):
+                raise UsageError(f"fig={value!r} is not allowed: fig must be one of 4, 5, 6, 7, all")
+            figs = FIGS if value == "all" else (value,)
+        elif key == "out":
+            out = Path(value)
+        elif key == "gammas":
+            gammas = _floats(key, value, lambda v: 0 <= v <= 1, "in [0, 1]")
+        elif key == "sigmas":
+            sigmas = _floats(key, value, lambda v: v > 0, "> 0")
+        elif key == "threads":
+            if not value.isdigit() or int(value) < 1:
+                raise UsageError(f"threads={value!r} is not allowed: threads must be an integer >= 1")
+            threads = int(value)
+        elif key in own or "=" not in arg:
+            raise UsageError(f"{arg!r} is not allowed here: arguments are key=value")
+        else:
+            overrides.append(arg)
+    return Args(figs, out, gammas, sigmas, threads, overrides)
+
+
+def compose_checked(overrides: Sequence[str]) -> Config:
+    """The validated config ``torchcoadapt.train <overrides>`` would run (raises ConfigError)."""
+    register()
+    try:
+        with initialize_config_dir(config_dir=str(conf_dir()), version_base="1.3"):
+            return to_config(compose(config_name="config", overrides=list(overrides)))
+    except (HydraException, OmegaConfBaseException) as err:
+        raise ConfigError(" ".join(str(err).split())) from None
+
+
+def default_out(kind: str) -> Path:
+    return Path("outputs") / kind / time.strftime("%Y-%m-%d") / time.strftime("%H-%M-%S")
+
+
+# ---------------------------------------------------------------- statistics of a population
+
+
+def band(x: Tensor) -> dict[str, list[float]]:
+    """Per row of ``x`` (U, P): the mean, the 95 % interval of the mean (+- 1.96 standard errors)
+    and the central 95 % of the learners (2.5 and 97.5 percentiles)."""
+    x = x.double()
+    P = x.shape[1]
+    mean = x.mean(1)  # (U,)
+    se = x.std(1) / P**0.5 if P > 1 else torch.zeros_like(mean)  # (U,)
+    q = torch.quantile(x, torch.tensor([0.025, 0.975], dtype=x.dtype), dim=1)  # (2, U)
+    return {
+        "mean": mean.tolist(),
+        "mean_lo": (mean - 1.96 * se).tolist(),
+        "mean_hi": (mean + 1.96 * se).tolist(),
+        "p025": q[0].tolist(),
+        "p975": q[1].tolist(),
+    }
+
+
+def curve_record(c: Curves, optimum_deg: float) -> dict[str, Any]:
+    """What a figure draws of one population, and the numbers docs/reproduction.md quotes."""
+    U = c.grad.shape[0]
+    tail = c.theta_deg[-max(1, U // 5) :]  # the last 20 % of updates
+    rms = c.residual_deg.double().square().mean(1).sqrt()  # (U + 1,)
+    return {
+        "theta_deg": band(c.theta_deg),
+        "residual_rms_deg": rms.tolist(),
+        "grad": band(c.grad),
+        "final_theta_deg_mean": float(c.theta_deg[-1].double().mean()),
+        "tail_theta_deg_mean": float(tail.double().mean()),
+        "tail_theta_deg_spread": float(tail.double().std(1).mean()) if tail.shape[1] > 1 else 0.0,
+        "tail_residual_rms_deg": float(rms[-max(1, U // 5) :].mean()),
+        "updates_to_within_1deg": _updates_to(c.theta_deg.double().mean(1), optimum_deg, 1.0),
+    }
+
+
+def _updates_to(mean: Tensor, optimum: float, tol: float) -> int | None:
+    """The first update from which the population mean stays within ``tol`` of the optimum."""
+    outside = ((mean - optimum).abs() > tol).nonzero()
+    last = int(outside.max()) if outside.numel() else -1
+    return last + 1 if last + 1 < mean.shape[0] else None
+
+
+# ---------------------------------------------------------------- drawing
+
+
+def _plt() -> Any:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    from matplotlib import pyplot as plt
+
+    return plt
+
+
+def sweep_figure(records: dict[str, dict[str, Any]], label: str, title: str, optimum: float) -> Any:
+    """theta with the learners' 95 % band per value (left), the residual's RMS (right, log)."""
+    plt = _plt()
+    fig, (ax, ax2) = plt.subplots(1, 2, figsize=(9, 3.6))
+    colors = plt.cm.viridis(torch.linspace(0, 0.9, len(records)).tolist())
+    for color, (value, rec) in zip(colors, records.items(), strict=True):
+        b = rec["theta_deg"]
+        u = range(len(b["mean"]))
+        ax.plot(u, b["mean"], color=color, lw=1.5, label=f"{label} = {value}")
+        ax.fill_between(u, b["p025"], b["p975"], color=color, alpha=0.15, lw=0)
+        ax2.plot(u, [max(v, 1e-3) for v in rec["residual_rms_deg"]], color=color, lw=1.5)
+    ax.axhline(optimum, color="k", ls=":", lw=1)
+    ax.set(xlabel="update", ylabel="theta (deg)", title="theta: mean, 95 % of learners")
+    ax2.set(xlabel="update", ylabel="RMS residual twist (deg)", yscale="log", title="residual over learners")
+    ax.legend(fontsize=7, loc="upper right")
+    fig.suptitle(title, fontsize=10)
+    fig.tight_layout()
+    return fig
+
+
+def single_figure(rec: dict[str, Any], key: str, ylabel: str, title: str, ref: float, samples: Tensor) -> Any:
+    """One population: the mean, its 95 % interval, the learners' 95 % band, a few learners."""
+    plt = _plt()
+    fig, ax = plt.subplots(figsize=(5.5, 3.6))
+    b = rec[key]
+    u = list(range(len(b["mean"])))
+    ax.fill_between(u, b["p025"], b["p975"], color="C0", alpha=0.15, lw=0, label="95 % of learners")
+    ax.fill_between(
+        u, b["mean_lo"], b["mean_hi"], color="C0", alpha=0.45, lw=0, label="95 % interval of the mean"
+    )
+    for k in range(samples.shape[1]):
+        ax.plot(
+            u,
+            samples[:, k].tolist(),
+            color="0.5",
+            lw=0.5,
+            alpha=0.7,
+            label="a few learners" if k == 0 else None,
+        )
+    ax.plot(u, b["mean"], color="C0", lw=1.5, label="mean")
+    ax.axhline(ref, color="k", ls=":", lw=1)
+    ax.set(xlabel="update", ylabel=ylabel, title=title)
+    ax.title.set_fontsize(10)
+    ax.legend(fontsize=7)
+    fig.tight_layout()
+    return fig
+
+
+def save_png(fig: Any, path: Path) -> None:
+    """Save ``fig`` to ``path`` through a temporary file: never half a PNG."""
+    plt = _plt()
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".png")
+    os.close(fd)
+    try:
+        fig.savefig(tmp, dpi=90)
+        os.chmod(tmp, 0o644)
+        os.replace(tmp, path)
+    finally:
+        Path(tmp).unlink(missing_ok=True)
+        plt.close(fig)
+
+
+# ---------------------------------------------------------------- the figures
+
+
+def _describe(cfg: Config) -> str:
+    return (
+        f"{cfg.estimator.name.value}/{cfg.estimator.baseline.value}, P = {cfg.train.population} learners,"
+        f" N = {cfg.train.trials_per_update} trials/update, lr = {cfg.optim.lr}"
+    )
+
+
+def make_figures(cfg: Config, args: Args, out: Path, log: Callable[[str], None] = print) -> dict[str, Any]:
+    """Run what ``args.figs`` need, write the PNGs and ``figures.json`` in ``out``; return the data."""
+    optimum = -cfg.env.bias_deg
+    data: dict[str, Any] = {"config": _describe(cfg), "optimum_deg": optimum}
+    t0 = time.perf_counter()
+
+    def run(c: Config, what: str) -> Curves:
+        t = time.perf_counter()
+        curves = learning_curves(c)
+        log(f"{what}: {time.perf_counter() - t:.1f} s")
+        return curves
+
+    sweeps = {
+        "4": ("gamma", args.gammas, lambda v: replace(cfg, estimator=replace(cfg.estimator, gamma=v))),
+        "5": ("sigma", args.sigmas, lambda v: replace(cfg, policy=replace(cfg.policy, sigma=[v, v]))),
+    }
+    for fig in ("4", "5"):
+        if fig not in args.figs:
+            continue
+        label, values, vary = sweeps[fig]
+        records = {}
+        for v in values:
+            records[f"{v:g}"] = curve_record(run(vary(v), f"fig {fig}, {label} = {v:g}"), optimum)
+        title = f"Fig. {fig}: effect of {label} ({_describe(cfg)})"
+        save_png(sweep_figure(records, label, title, optimum), out / f"fig{fig}.png")
+        data[f"fig{fig}"] = records
+    if "6" in args.figs or "7" in args.figs:
+        c = run(cfg, "figs 6-7, the paper's parameters")
+        rec = curve_record(c, optimum)
+        k = min(5, c.theta_deg.shape[1])
+        params = f"gamma {cfg.estimator.gamma}, lr {cfg.optim.lr}, sigma {cfg.policy.sigma[0]}"
+        if "6" in args.figs:
+            title = f"Fig. 6: theta converges to {optimum:g} deg ({params})"
+            save_png(
+                single_figure(rec, "theta_deg", "theta (deg)", title, optimum, c.theta_deg[:, :k]),
+                out / "fig6.png",
+            )
+        if "7" in args.figs:
+            title = f"Fig. 7: the gradient estimate g ({params})"
+            save_png(single_figure(rec, "grad", "g (1/rad)", title, 0.0, c.grad[:, :k]), out / "fig7.png")
+        data["fig6_7"] = rec
+    data["wall_s"] = time.perf_counter() - t0
+    write_json_atomic(out / "figures.json", data)
+    return data
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    argv = sys.argv[1:] if argv is None else list(argv)
+    try:
+        args = parse_args(argv)
+        cfg = compose_checked(args.overrides)
+    except (UsageError, ConfigError) as err:
+        print(f"error: {err}", file=sys.stderr)
+        return 2
+    torch.set_num_threads(args.threads)
+    out = args.out or default_out("figures")
+    print(f"figures {', '.join(args.figs)} -> {out} ({_describe(cfg)})")
+    data = make_figures(cfg, args, out)
+    for name in sorted(p.name for p in out.glob("fig*.png")):
+        print(out / name)
+    print(f"done in {data['wall_s']:.1f} s")
+    print(json.dumps({k: v for k, v in data.get("fig6_7", {}).items() if not isinstance(v, dict | list)}))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
