@@ -242,14 +242,11 @@ def study_figure(data: dict[str, Any]) -> Any:
         ax.legend(fontsize=7)
     if "converge" in data:
         ax = axes[0][-1]
+        styles = {"optimal": "-", "mean": "--", "none": ":"}
+        colors = {name: f"C{i}" for i, name in enumerate(ESTIMATORS)}
         for label, rms in data["converge"]["rms_curves"].items():
-            ax.plot(
-                range(len(rms)),
-                rms,
-                lw=1.2,
-                label=label,
-                ls="-" if "optimal" in label else "--" if "mean" in label else ":",
-            )
+            name, kind = label.split("/")
+            ax.plot(range(len(rms)), rms, lw=1.2, label=label, color=colors[name], ls=styles[kind])
         ax.axhline(data["converge"]["within_deg"], color="k", lw=0.8, ls=":")
         ax.set(
             yscale="log", xlabel="update", ylabel="RMS |theta - optimum| (deg)", title="learning from theta0"
