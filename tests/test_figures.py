@@ -93,5 +93,6 @@ def test_stays_within_counts_trials_until_theta_settles_for_good() -> None:
     # learner 0 enters for good after update 2 (10 + 20); learner 1 leaves again at update 3;
     # learner 2 is inside from update 2 on.
     assert used.tolist() == [30.0, 100.0, 30.0]
+    assert c.stays_within(-10.0, 0.5, min_stay=2).tolist() == [30.0, torch.inf, 30.0]
     theta[-1, 1] = -11.0  # now outside at the end
     assert torch.isinf(Curves(theta, theta + 10, torch.zeros(4, 3), trials).stays_within(-10.0, 0.5)[1])

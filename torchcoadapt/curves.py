@@ -34,10 +34,10 @@ class Curves:
     grad: Tensor  # (U, P) first element of the estimate used by update u
     trials: Tensor  # (U, P) trials update u used
 
-    def stays_within(self, optimum_deg: float, tol_deg: float) -> Tensor:
+    def stays_within(self, optimum_deg: float, tol_deg: float, min_stay: int = 1) -> Tensor:
         """Trials used until ``theta`` enters ``optimum +- tol`` for good (to the run's end), (P,).
 
-        ``inf`` for a learner that is outside at the end of the run.
+        ``inf`` for a learner that is not inside for at least the last ``min_stay`` rows.
         """
         outside = (self.theta_deg - optimum_deg).abs() > tol_deg  # (U + 1, P)
         U1 = outside.shape[0]
@@ -46,7 +46,7 @@ class Curves:
         cum = torch.cat([torch.zeros_like(self.trials[:1]), self.trials.cumsum(0)])  # (U + 1, P)
         entered = (last_out + 1).clamp_max(U1 - 1)  # (P,)
         used = cum.gather(0, entered[None])[0].double()  # (P,)
-        return torch.where(last_out < U1 - 1, used, torch.inf)
+        return torch.where(last_out < U1 - min_stay, used, torch.inf)
 
 
 def learning_curves(cfg: Config) -> Curves:

@@ -10,8 +10,9 @@ Two parts, for every estimator x baseline (``reinforce | gpomdp | enac`` x ``opt
 ``converge``
     ``train.population`` learners trained from ``theta0`` for ``train.updates`` updates with each
     estimator; reported per learner: the trials used until ``theta`` enters
-    ``optimum +- within`` deg and stays there to the end of the run (median over the learners
-    that do, and their fraction), and the RMS distance to the optimum over the last 20 % of updates.
+    ``optimum +- within`` deg and stays there to the end of the run, at least for the last 20 %
+    of the updates (median over the learners that do, and their fraction), and the RMS distance
+    to the optimum over the last 20 % of updates.
     eNAC's natural gradient is ``F`` times smaller than the vanilla one, so its learning rate is
     ``optim.lr x F_bar``, ``F_bar = <psi^2>`` measured at the optimum (one trial's Fisher information).
 
@@ -147,9 +148,9 @@ def converge(
         )
         t = time.perf_counter()
         c = learning_curves(c_cfg)
-        used = c.stays_within(optimum, within)  # (P,)
-        reached = used[torch.isfinite(used)]
         U = c.grad.shape[0]
+        used = c.stays_within(optimum, within, min_stay=max(1, U // 5))  # (P,)
+        reached = used[torch.isfinite(used)]
         err = c.theta_deg.double() - optimum  # (U + 1, P)
         tail_rms = float(err[-max(1, U // 5) :].square().mean().sqrt())
         rms = err.square().mean(1).sqrt()  # (U + 1,)
@@ -205,7 +206,8 @@ def tables(data: dict[str, Any]) -> str:
         )
         lines += [
             f"From theta0, {cv['population']} learners, {cv['updates']} updates, {rule}:"
-            f" trials until theta stays within {cv['within_deg']:g} deg of the optimum to the end.",
+            f" trials until theta stays within {cv['within_deg']:g} deg of the optimum to the end"
+            " (and for at least the last 20 % of the updates).",
             "",
             "| estimator | baseline | lr | learners that stay | median trials (those)"
             " | trials per learner | tail RMS error (deg) |",
