@@ -129,20 +129,30 @@ def band(x: Tensor) -> dict[str, list[float]]:
     }
 
 
+def wrap_deg(x: Tensor) -> Tensor:
+    """An angle in degrees wrapped into [-180, 180): a rotation by 360 deg is the same rotation."""
+    return torch.remainder(x + 180.0, 360.0) - 180.0
+
+
 def curve_record(c: Curves, optimum_deg: float) -> dict[str, Any]:
-    """What a figure draws of one population, and the numbers docs/reproduction.md quotes."""
+    """What a figure draws of one population, and the numbers docs/reproduction.md quotes.
+
+    theta and the residual are wrapped into [-180, 180) deg (a learner that diverged has turned
+    many times round); the tail figures are over the last 20 % of the updates.
+    """
     U = c.grad.shape[0]
-    tail = c.theta_deg[-max(1, U // 5) :]  # the last 20 % of updates
-    rms = c.residual_deg.double().square().mean(1).sqrt()  # (U + 1,)
+    theta = wrap_deg(c.theta_deg.double())  # (U + 1, P)
+    tail = theta[-max(1, U // 5) :]  # the last 20 % of updates
+    rms = wrap_deg(c.residual_deg.double()).square().mean(1).sqrt()  # (U + 1,)
     return {
-        "theta_deg": band(c.theta_deg),
+        "theta_deg": band(theta),
         "residual_rms_deg": rms.tolist(),
         "grad": band(c.grad),
         "final_theta_deg_mean": float(c.theta_deg[-1].double().mean()),
         "tail_theta_deg_mean": float(tail.double().mean()),
         "tail_theta_deg_spread": float(tail.double().std(1).mean()) if tail.shape[1] > 1 else 0.0,
         "tail_residual_rms_deg": float(rms[-max(1, U // 5) :].mean()),
-        "updates_to_within_1deg": _updates_to(c.theta_deg.double().mean(1), optimum_deg, 1.0),
+        "updates_to_within_1deg": _updates_to(theta.mean(1), optimum_deg, 1.0),
     }
 
 
@@ -177,6 +187,8 @@ def sweep_figure(records: dict[str, dict[str, Any]], label: str, title: str, opt
         ax.fill_between(u, b["p025"], b["p975"], color=color, alpha=0.15, lw=0)
         ax2.plot(u, [max(v, 1e-3) for v in rec["residual_rms_deg"]], color=color, lw=1.5)
     ax.axhline(optimum, color="k", ls=":", lw=1)
+    # the axes show the neighbourhood of the optimum; a diverging value leaves it (see the right)
+    ax.set_ylim(min(optimum, 0) - 20, max(optimum, 0) + 20)
     ax.set(xlabel="update", ylabel="theta (deg)", title="theta: mean, 95 % of learners")
     ax2.set(xlabel="update", ylabel="RMS residual twist (deg)", yscale="log", title="residual over learners")
     ax.legend(fontsize=7, loc="upper right")
