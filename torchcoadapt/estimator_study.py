@@ -14,7 +14,8 @@ Two parts, for every estimator x baseline (``reinforce | gpomdp | enac`` x ``opt
     of the updates (median over the learners that do, and their fraction), and the RMS distance
     to the optimum over the last 20 % of updates.
     eNAC's natural gradient is ``F`` times smaller than the vanilla one, so its learning rate is
-    ``optim.lr x F_bar``, ``F_bar = <psi^2>`` measured at the optimum (one trial's Fisher information).
+    ``optim.lr x F_bar`` and its ``estimator.tol`` is ``tol / F_bar``, ``F_bar = <psi^2>`` measured
+    at the optimum (one trial's Fisher information per element).
 
 Arguments are ``key=value``: ``part=all|fixed|converge``, ``repeats=64``, ``within=0.5``,
 ``estimators=reinforce,gpomdp,enac``, ``baselines=optimal,mean,none``, ``out=DIR`` (default
@@ -140,12 +141,12 @@ def converge(
     optimum = -cfg.env.bias_deg
     rows, curves = [], {}
     for name, kind in combos:
-        lr = cfg.optim.lr * (F_bar if name == "enac" else 1.0)
-        c_cfg = replace(
-            cfg,
-            estimator=replace(cfg.estimator, name=EstimatorName(name), baseline=Baseline(kind)),
-            optim=replace(cfg.optim, lr=lr),
+        scale = F_bar if name == "enac" else 1.0  # eNAC's w is F_bar times smaller than g
+        lr = cfg.optim.lr * scale
+        est_cfg = replace(
+            cfg.estimator, name=EstimatorName(name), baseline=Baseline(kind), tol=cfg.estimator.tol / scale
         )
+        c_cfg = replace(cfg, estimator=est_cfg, optim=replace(cfg.optim, lr=lr))
         t = time.perf_counter()
         c = learning_curves(c_cfg)
         U = c.grad.shape[0]
@@ -273,7 +274,7 @@ def run_study(cfg: Config, a: StudyArgs, out: Path, log: Callable[[str], None] =
         at_opt = data["fixed"][-1]["F_bar"]
     if "converge" in a.parts:
         if at_opt is None:
-            at_opt = fixed_theta(cfg, optimum, 2, combos[:1])["F_bar"]
+            at_opt = fixed_theta(cfg, optimum, 8, combos[:1])["F_bar"]
         data["converge"] = converge(cfg, combos, a.within, at_opt, log)
     data["wall_s"] = time.perf_counter() - t0
     out.mkdir(parents=True, exist_ok=True)
