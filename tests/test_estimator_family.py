@@ -280,3 +280,34 @@ def test_new_estimators_train_end_to_end(make_cfg, tmp_path, name: str) -> None:
 def test_bad_until_converged_values_are_refused(make_cfg, override: str, key: str) -> None:
     with pytest.raises(ConfigError, match=key):
         to_config(make_cfg("estimator.until_converged=true", override))
+
+
+def test_gpomdp_hook_in_a_real_rollout_matches_the_reference_on_its_recorded_steps() -> None:
+    """The accumulator inside ``rollout`` against ``gpomdp_reference`` on the same steps, recorded
+    by a second hook: checks the masking of ended trials as the rollout really does it."""
+    from torchcoadapt.humans import IdealHuman
+    from torchcoadapt.policy import RotationPolicy
+    from torchcoadapt.rollout import rollout
+    from torchcoadapt.task import ReachTask, TaskParams
+
+    steps: list[tuple[torch.Tensor, torch.Tensor, torch.Tensor]] = []
+
+    def record(t: int, score: torch.Tensor, r: torch.Tensor, live: torch.Tensor) -> None:
+        steps.append((score.clone(), r.clone(), live.clone()))
+
+    P, N = 3, 16
+    task = ReachTask(TaskParams(screen=20.0, max_steps=40))  # short trials, some end early
+    policy = RotationPolicy(theta0_deg=5.0, population=P)
+    for kind in BASELINES:
+        steps.clear()
+        acc = GpomdpAccumulator(0.6, kind)
+        batch = rollout(
+            task, IdealHuman(P), policy, N, 0.6, torch.Generator().manual_seed(4), step_hooks=[acc, record]
+        )
+        score = torch.stack([s for s, _, _ in steps], 2)  # (P, N, T, D)
+        r = torch.stack([x for _, x, _ in steps], 2)  # (P, N, T)
+        live = torch.stack([m for _, _, m in steps], 2)  # (P, N, T)
+        assert batch.steps.unique().numel() > 1  # trials of different lengths
+        ref = gpomdp_reference(score, r, 0.6, kind, live=live)
+        torch.testing.assert_close(acc.estimate().grad, ref.grad)
+        torch.testing.assert_close(score.sum(2), batch.psi)  # the same steps as the rollout's sums
