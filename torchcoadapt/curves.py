@@ -61,7 +61,8 @@ def learning_curves(cfg: Config) -> Curves:
     estimator = make_estimator(cfg.estimator)
     bias = cfg.env.bias_deg
 
-    def residual() -> Tensor:
+    def residual() -> tuple[Tensor, Tensor]:
+        """theta and the twist left, degrees, (P,) each."""
         theta = torch.rad2deg(policy.theta.detach())  # (P,)
         return theta, bias - human.compensation_deg.to(theta) + theta
 

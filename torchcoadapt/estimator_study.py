@@ -40,7 +40,7 @@ from torchcoadapt.config import Config, ConfigError, EstimatorName
 from torchcoadapt.curves import learning_curves
 from torchcoadapt.estimators import BASELINES, Baseline, Estimate, GpomdpAccumulator, enac, reinforce
 from torchcoadapt.factory import make_generator, make_human, make_policy, make_task
-from torchcoadapt.figures import UsageError, _floats, _plt, compose_checked, default_out, save_png
+from torchcoadapt.figures import UsageError, compose_checked, default_out, parse_floats, pyplot, save_png
 from torchcoadapt.logs import write_json_atomic
 from torchcoadapt.rollout import rollout
 
@@ -84,7 +84,7 @@ def parse_study_args(argv: Sequence[str]) -> StudyArgs:
                 raise UsageError(f"{key}={value!r} is not allowed: {key} must be an integer >= {least}")
             setattr(a, key, int(value))
         elif key == "within":
-            a.within = _floats(key, value, lambda v: v > 0, "> 0")[0]
+            a.within = parse_floats(key, value, lambda v: v > 0, "> 0")[0]
         elif key == "estimators":
             a.estimators = _names(key, value, ESTIMATORS)
         elif key == "baselines":
@@ -225,7 +225,7 @@ def tables(data: dict[str, Any]) -> str:
 
 
 def study_figure(data: dict[str, Any]) -> Any:
-    plt = _plt()
+    plt = pyplot()
     parts = [p for p in ("fixed", "converge") if p in data]
     fig, axes = plt.subplots(1, len(parts), figsize=(5 * len(parts), 3.8), squeeze=False)
     if "fixed" in data:

@@ -58,7 +58,7 @@ class Args:
     overrides: list[str]
 
 
-def _floats(key: str, value: str, ok: Callable[[float], bool], allowed: str) -> tuple[float, ...]:
+def parse_floats(key: str, value: str, ok: Callable[[float], bool], allowed: str) -> tuple[float, ...]:
     try:
         values = tuple(float(v) for v in value.strip("[]").split(",") if v.strip())
     except ValueError:
@@ -68,7 +68,7 @@ def _floats(key: str, value: str, ok: Callable[[float], bool], allowed: str) -> 
     return values
 
 
-def parse_args(argv: Sequence[str], own: Sequence[str] = ()) -> Args:
+def parse_args(argv: Sequence[str]) -> Args:
     """Split ``key=value`` arguments into this command's own and config overrides."""
     figs: tuple[str, ...] = FIGS
     out, gammas, sigmas, threads, overrides = None, GAMMAS, SIGMAS, 1, []
@@ -81,14 +81,14 @@ def parse_args(argv: Sequence[str], own: Sequence[str] = ()) -> Args:
         elif key == "out":
             out = Path(value)
         elif key == "gammas":
-            gammas = _floats(key, value, lambda v: 0 <= v <= 1, "in [0, 1]")
+            gammas = parse_floats(key, value, lambda v: 0 <= v <= 1, "in [0, 1]")
         elif key == "sigmas":
-            sigmas = _floats(key, value, lambda v: v > 0, "> 0")
+            sigmas = parse_floats(key, value, lambda v: v > 0, "> 0")
         elif key == "threads":
             if not value.isdigit() or int(value) < 1:
                 raise UsageError(f"threads={value!r} is not allowed: threads must be an integer >= 1")
             threads = int(value)
-        elif key in own or "=" not in arg:
+        elif "=" not in arg:
             raise UsageError(f"{arg!r} is not allowed here: arguments are key=value")
         else:
             overrides.append(arg)
@@ -166,7 +166,7 @@ def _updates_to(mean: Tensor, optimum: float, tol: float) -> int | None:
 # ---------------------------------------------------------------- drawing
 
 
-def _plt() -> Any:
+def pyplot() -> Any:
     import matplotlib
 
     matplotlib.use("Agg")
@@ -177,7 +177,7 @@ def _plt() -> Any:
 
 def sweep_figure(records: dict[str, dict[str, Any]], label: str, title: str, optimum: float) -> Any:
     """theta with the learners' 95 % band per value (left), the residual's RMS (right, log)."""
-    plt = _plt()
+    plt = pyplot()
     fig, (ax, ax2) = plt.subplots(1, 2, figsize=(9, 3.6))
     colors = plt.cm.viridis(torch.linspace(0, 0.9, len(records)).tolist())
     for color, (value, rec) in zip(colors, records.items(), strict=True):
@@ -199,7 +199,7 @@ def sweep_figure(records: dict[str, dict[str, Any]], label: str, title: str, opt
 
 def single_figure(rec: dict[str, Any], key: str, ylabel: str, title: str, ref: float, samples: Tensor) -> Any:
     """One population: the mean, its 95 % interval, the learners' 95 % band, a few learners."""
-    plt = _plt()
+    plt = pyplot()
     fig, ax = plt.subplots(figsize=(5.5, 3.6))
     b = rec[key]
     u = list(range(len(b["mean"])))
@@ -227,7 +227,7 @@ def single_figure(rec: dict[str, Any], key: str, ylabel: str, title: str, ref: f
 
 def save_png(fig: Any, path: Path) -> None:
     """Save ``fig`` to ``path`` through a temporary file: never half a PNG."""
-    plt = _plt()
+    plt = pyplot()
     path.parent.mkdir(parents=True, exist_ok=True)
     fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".png")
     os.close(fd)
@@ -311,7 +311,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     for name in sorted(p.name for p in out.glob("fig*.png")):
         print(out / name)
     print(f"done in {data['wall_s']:.1f} s")
-    print(json.dumps({k: v for k, v in data.get("fig6_7", {}).items() if not isinstance(v, dict | list)}))
+    if "fig6_7" in data:
+        print(json.dumps({k: v for k, v in data["fig6_7"].items() if not isinstance(v, dict | list)}))
     return 0
 
 
