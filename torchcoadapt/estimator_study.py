@@ -90,6 +90,8 @@ def parse_study_args(argv: Sequence[str]) -> StudyArgs:
         elif key == "baselines":
             a.baselines = _names(key, value, BASELINES)
         elif key == "out":
+            if not value:
+                raise UsageError("out='' is not allowed: out must name a directory")
             a.out = Path(value)
         else:
             a.overrides.append(arg)

@@ -79,6 +79,8 @@ def parse_args(argv: Sequence[str]) -> Args:
                 raise UsageError(f"fig={value!r} is not allowed: fig must be one of 4, 5, 6, 7, all")
             figs = FIGS if value == "all" else (value,)
         elif key == "out":
+            if not value:
+                raise UsageError("out='' is not allowed: out must name a directory")
             out = Path(value)
         elif key == "gammas":
             gammas = parse_floats(key, value, lambda v: 0 <= v <= 1, "in [0, 1]")
@@ -102,7 +104,8 @@ def compose_checked(overrides: Sequence[str]) -> Config:
         with initialize_config_dir(config_dir=str(conf_dir()), version_base="1.3"):
             return to_config(compose(config_name="config", overrides=list(overrides)))
     except (HydraException, OmegaConfBaseException) as err:
-        raise ConfigError(" ".join(str(err).split())) from None
+        # one line, without Hydra's search-path listing
+        raise ConfigError(" ".join(str(err).split()).split(" Config search path")[0]) from None
 
 
 def default_out(kind: str) -> Path:
