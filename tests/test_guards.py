@@ -15,6 +15,7 @@ from omegaconf import DictConfig, OmegaConf
 from omegaconf.errors import ValidationError
 
 import torchcoadapt.train as train_module
+import torchcoadapt.update as update_module
 from torchcoadapt.checkpoint import read_checkpoint
 from torchcoadapt.config import ConfigError, to_config
 from torchcoadapt.estimators import Estimate
@@ -26,7 +27,7 @@ BAD_UPDATE = 3  # the first update (0-based) that goes wrong; a checkpoint was w
 
 
 def poison_rollout(monkeypatch, field: str) -> None:
-    real = train_module.rollout
+    real = update_module.rollout
 
     def rollout(*args, **kwargs):
         batch = real(*args, **kwargs)
@@ -36,24 +37,24 @@ def poison_rollout(monkeypatch, field: str) -> None:
         return batch
 
     rollout.calls = 0
-    monkeypatch.setattr(train_module, "rollout", rollout)
+    monkeypatch.setattr(update_module, "rollout", rollout)
 
 
 def poison_estimator(monkeypatch, value: float) -> None:
     real = train_module.make_estimator
 
     def make_estimator(cfg):
-        estimate = real(cfg)
         calls = [0]
 
-        def poisoned(batch):
-            est = estimate(batch)
-            calls[0] += 1
-            if calls[0] > BAD_UPDATE:
-                est = Estimate(grad=torch.full_like(est.grad, value), baseline=est.baseline)
-            return est
+        class Poisoned(type(real(cfg))):
+            def __call__(self, batch):
+                est = super().__call__(batch)
+                calls[0] += 1
+                if calls[0] > BAD_UPDATE:
+                    est = Estimate(grad=torch.full_like(est.grad, value), baseline=est.baseline)
+                return est
 
-        return poisoned
+        return Poisoned(cfg)
 
     monkeypatch.setattr(train_module, "make_estimator", make_estimator)
 

@@ -9,6 +9,7 @@ import pytest
 from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
 
 from tests.conftest import ROOT, compose_config, run_cli
+from tests.session_files import write_session
 from torchcoadapt.config import to_config
 from torchcoadapt.train import train
 
@@ -108,8 +109,11 @@ def _options() -> list[str]:
 
 
 @pytest.mark.parametrize("override", _options())
-def test_every_config_option_composes_and_validates(override: str) -> None:
-    cfg = to_config(compose_config([override]))
+def test_every_config_option_composes_and_validates(override: str, tmp_path: Path) -> None:
+    extra = []
+    if override == "human=replay":  # the one option that needs a value of its own: a recorded session
+        extra = [f"human.path={write_session(tmp_path / 'session.jsonl', [[0.0] * 12])}"]
+    cfg = to_config(compose_config([override, *extra]))
     assert cfg.train.updates >= 1
 
 

@@ -66,6 +66,8 @@ class RunState:
     """Per-update values, tag -> one (P,) CPU tensor per completed update."""
     trial_steps: int = 0
     """Live trial-steps simulated so far."""
+    trials: int = 0
+    """Trials simulated so far, summed over learners (more than updates x N when until-converged)."""
     train_s: float = 0.0
     """Seconds spent in the update loop so far, over every session of the run."""
 
@@ -235,6 +237,7 @@ class Checkpointer:
             "torch_rng": torch.get_rng_state(),
             "history": {k: torch.stack(v) if v else torch.empty(0) for k, v in state.history.items()},
             "trial_steps": state.trial_steps,
+            "trials": state.trials,
             "train_s": state.train_s,
         }
         write_checkpoint(self.path, payload)
@@ -300,5 +303,6 @@ class Checkpointer:
             update=update,
             history={k: list(h.unbind(0)) for k, h in history.items()},
             trial_steps=int(payload.get("trial_steps", 0)),
+            trials=int(payload.get("trials", 0)),
             train_s=float(payload.get("train_s", 0.0)),
         )

@@ -39,8 +39,9 @@ from torchcoadapt.factory import (
 )
 from torchcoadapt.guards import NonFiniteError, SignalStop, check_update, exit_code
 from torchcoadapt.logs import RunLogger, flatten, mean_std, trajectory_figure, write_json_atomic
-from torchcoadapt.rollout import Rollout, rollout
+from torchcoadapt.rollout import Rollout
 from torchcoadapt.scores import set_grads
+from torchcoadapt.update import estimate_update
 
 log = logging.getLogger("torchcoadapt.train")
 FIGURE_TRIALS = 6
@@ -97,17 +98,19 @@ def train(cfg: Config | DictConfig, run_dir: Path | str) -> dict[str, Any]:
     start, t0 = state.update, time.perf_counter()
     for update in bar:
         fig_now = cfg.log.figure_every > 0 and (update % cfg.log.figure_every == 0 or update == U - 1)
-        batch = rollout(
+        # N trials, or with estimator.until_converged chunks of N until g converged (Table 1).
+        upd = estimate_update(
             task,
             human,
             policy,
+            estimate,
             N,
-            cfg.estimator.gamma,
             generator,
             check_every=cfg.train.check_every,
             record=FIGURE_TRIALS if fig_now else 0,
         )
-        est = estimate(batch)  # (P, D)
+        batch, est = upd.batch, upd.est  # est: (P, D)
+        state.trials += int(upd.trials.sum())  # summed over learners
         optimizer.zero_grad(set_to_none=True)
         set_grads(policy, est.grad)
         optimizer.step()
@@ -116,12 +119,13 @@ def train(cfg: Config | DictConfig, run_dir: Path | str) -> dict[str, Any]:
         check_update(
             update, rewards, est.grad, {"policy": policy, "human": human}, ckpt.describe_last(), cleanup
         )
-        state.trial_steps += batch.trial_steps
+        state.trial_steps += upd.trial_steps
 
         theta_deg = torch.rad2deg(policy.theta.detach())  # (P,)
         theta_hist.append(theta_deg.cpu())
         grad_hist.append(est.grad[:, 0].detach().cpu())
         values = update_scalars(theta_deg, human.compensation_deg.to(theta_deg), est, batch, bias)
+        values["machine/trials"], values["machine/trials_std"] = mean_std(upd.trials.double())
         logger.scalars(values, update)
         if fig_now and batch.paths is not None:
             title = f"update {update}: theta = {float(theta_deg[0]):.2f} deg"
@@ -153,7 +157,7 @@ def train(cfg: Config | DictConfig, run_dir: Path | str) -> dict[str, Any]:
         "updates": U,
         "population": P,
         "trials_per_update": N,
-        "trials": U * N * P,
+        "trials": state.trials,
         "trial_steps": state.trial_steps,
         "train_s": train_s,
         "seed": cfg.seed,
