@@ -97,6 +97,113 @@ class IdealHumanConfig(HumanConfig):
     name: str = "ideal"
 
 
+class TrialMapping(str, Enum):
+    """How the ``N`` parallel trials of an update drive a trial-by-trial human model."""
+
+    mean = "mean"
+    """One model trial per update, driven by the mean error of the ``N`` trials."""
+    sequential = "sequential"
+    """``N`` model trials per update in sequence, each driven by one trial's error (all ``N``
+    errors were made with the state at the start of the update)."""
+
+
+class Rates(str, Enum):
+    """The states of the state-space human."""
+
+    two = "two"
+    """Fast and slow states (Smith et al. 2006)."""
+    one = "one"
+    """The slow state alone (the fast one switched off): the single-rate model."""
+
+
+@dataclass
+class NoisyHumanConfig(HumanConfig):
+    """The ideal user with motor noise (van Beers 2009; Harris & Wolpert 1998)."""
+
+    name: str = "noisy"
+    planning_deg: float = 1.0
+    """SD of the planning noise on the aim, drawn once per trial, degrees."""
+    execution_deg: float = 3.0
+    """SD of the execution noise on the command's direction, drawn every step, degrees."""
+    signal_dependent: float = 0.0
+    """k of the signal-dependent noise: the speed is ``v_max (1 + k eps)``, eps ~ N(0, 1) per step."""
+
+    def __post_init__(self) -> None:
+        _require(self.planning_deg >= 0, "human.planning_deg", ">= 0", self.planning_deg)
+        _require(self.execution_deg >= 0, "human.execution_deg", ">= 0", self.execution_deg)
+        _require(self.signal_dependent >= 0, "human.signal_dependent", ">= 0", self.signal_dependent)
+
+
+@dataclass
+class AdaptiveHumanConfig(NoisyHumanConfig):
+    """The state-space user: ``x_f' = A_f x_f + B_f e``, ``x_s' = A_s x_s + B_s e`` (Smith et al. 2006).
+
+    ``e`` is the error it saw on the screen: the target direction minus the direction of the
+    object's first motion, degrees (positive while the twist is under-compensated).
+    """
+
+    name: str = "adaptive"
+    rates: Rates = Rates.two
+    """two (fast + slow states) or one (the slow state alone, the single-rate model)."""
+    a_fast: float = 0.92
+    """Retention A_f of the fast state, per model trial."""
+    b_fast: float = 0.10
+    """Error sensitivity B_f of the fast state."""
+    a_slow: float = 0.99
+    """Retention A_s of the slow state (the single rate's A)."""
+    b_slow: float = 0.035
+    """Error sensitivity B_s of the slow state (the single rate's B)."""
+    error_clip_deg: float | None = None
+    """Clip the error at +-this many degrees (implicit learning saturates near 6); null: no clip."""
+    trial_mapping: TrialMapping = TrialMapping.mean
+    """mean (one model trial per update) or sequential (N model trials per update)."""
+    x0_deg: float = 0.0
+    """Initial compensation, degrees, put in the slow state."""
+
+    def __post_init__(self) -> None:
+        super().__post_init__()
+        for key in ("a_fast", "a_slow"):
+            value = getattr(self, key)
+            _require(0 <= value <= 1, f"human.{key}", "in [0, 1]", value)
+        for key in ("b_fast", "b_slow"):
+            value = getattr(self, key)
+            _require(value >= 0, f"human.{key}", ">= 0", value)
+        _require(
+            self.error_clip_deg is None or self.error_clip_deg > 0,
+            "human.error_clip_deg",
+            "null or > 0",
+            self.error_clip_deg,
+        )
+
+
+@dataclass
+class PGHumanConfig(NoisyHumanConfig):
+    """The reward-learning user: its aim offset phi learned by episodic REINFORCE from the paper's reward.
+
+    Each trial it aims at ``gamma_target + phi + eps``, ``eps ~ N(0, sigma^2)``; after an update
+    ``phi <- (1 - decay) phi + lr g`` with Table 1's estimate ``g`` (score ``eps / sigma^2``)
+    from the same discounted returns the machine learns from.
+    """
+
+    name: str = "pg"
+    planning_deg: float = 0.0
+    execution_deg: float = 0.0
+    sigma_deg: float = 2.0
+    """SD of its exploration, the Gaussian aim perturbation drawn once per trial, degrees."""
+    lr: float = 0.05
+    """Its learning rate."""
+    decay: float = 0.0
+    """Its forgetting: phi is pulled toward 0 by this fraction each update."""
+    phi0_deg: float = 0.0
+    """Initial aim offset, degrees."""
+
+    def __post_init__(self) -> None:
+        super().__post_init__()
+        _require(self.sigma_deg > 0, "human.sigma_deg", "> 0", self.sigma_deg)
+        _require(self.lr >= 0, "human.lr", ">= 0", self.lr)
+        _require(0 <= self.decay <= 1, "human.decay", "in [0, 1]", self.decay)
+
+
 @dataclass
 class PolicyConfig:
     """The machine's Gaussian rotation policy."""
@@ -138,9 +245,12 @@ class OptimConfig:
     """Plain gradient ascent."""
     lr: float = 0.1
     """The learning rate alpha."""
+    decay: float = 0.0
+    """The machine's forgetting: after each step theta <- (1 - decay) theta (0: none)."""
 
     def __post_init__(self) -> None:
         _require(self.lr >= 0, "optim.lr", ">= 0", self.lr)
+        _require(0 <= self.decay <= 1, "optim.decay", "in [0, 1]", self.decay)
 
 
 @dataclass
@@ -220,6 +330,60 @@ class Config:
         return {Dtype.float64: torch.float64, Dtype.float32: torch.float32}[self.dtype]
 
 
+@dataclass
+class MapConfig:
+    """The co-adaptation map (``python -m torchcoadapt.coadapt``): machine lr x human rate, batched.
+
+    Every (machine lr, human rate) cell holds ``learners`` independent pairs; all cells run in one
+    population of ``P = len(machine_lr) x len(human_rate) x learners`` for ``train.updates``
+    updates of ``train.trials_per_update`` trials (``train.population`` is not used).
+    """
+
+    machine_lr: list[float] = field(default_factory=lambda: [0.01, 0.03, 0.1, 0.3, 0.6, 0.9, 1.2])
+    """The machine's learning rates alpha (rows)."""
+    human_rate: list[float] = field(default_factory=lambda: [0.01, 0.03, 0.1, 0.3, 0.6, 1.2, 1.8])
+    """The human's rates (columns): B of the single-rate adaptive human, lr of the pg human."""
+    learners: int = 8
+    """Independent pairs per cell."""
+    divergence_deg: float = 45.0
+    """A pair has diverged once |residual| exceeds this (degrees); it is frozen there and flagged."""
+    compensated: float = 0.9
+    """'Time to compensation' is the first update where human + machine >= this fraction of the twist."""
+    figures_dir: str = "docs/figures"
+    """Where the figures go (coadapt_*.png); empty: no figures."""
+    runs_dir: str = "outputs/coadapt"
+    """Where the experiment runs (conf/experiment/) wrote their summary.json, for the figures."""
+
+    def __post_init__(self) -> None:
+        for key in ("machine_lr", "human_rate"):
+            values = list(getattr(self, key))
+            _require(
+                len(values) >= 1 and all(v >= 0 for v in values),
+                f"map.{key}",
+                "a list of numbers >= 0",
+                values,
+            )
+        _require(self.learners >= 1, "map.learners", "an integer >= 1", self.learners)
+        _require(self.divergence_deg > 0, "map.divergence_deg", "> 0", self.divergence_deg)
+        _require(0 < self.compensated <= 1, "map.compensated", "in (0, 1]", self.compensated)
+
+
+@dataclass
+class CoadaptConfig(Config):
+    """A :class:`Config` with the map's settings (``conf/coadapt.yaml``)."""
+
+    map: MapConfig = field(default_factory=MapConfig)
+
+    def __post_init__(self) -> None:
+        super().__post_init__()
+        _require(
+            self.human.name in ("adaptive", "pg") and getattr(self.human, "rates", "one") == "one",
+            "human",
+            "adaptive_single (the single-rate adaptive human) or pg for the map",
+            self.human.name + ("" if getattr(self.human, "rates", "one") == "one" else " (two rates)"),
+        )
+
+
 def check_device(device: str) -> None:
     """Refuse a device string that does not name a device of this machine."""
     allowed = (
@@ -254,11 +418,11 @@ def _check_known_keys(node: DictConfig, schema: type, prefix: str = "") -> None:
             _check_known_keys(child, sub, f"{prefix}{key}.")
 
 
-def to_config(cfg: DictConfig | Config) -> Config:
+def to_config(cfg: DictConfig | Config, schema: type = Config) -> Config:
     """The validated :class:`Config` of a composed config (raises :class:`ConfigError`)."""
     if isinstance(cfg, Config):
         return cfg
-    _check_known_keys(cfg, Config)
+    _check_known_keys(cfg, schema)
     obj = OmegaConf.to_object(cfg)
     if not isinstance(obj, Config):
         raise ConfigError(f"the config does not follow the schema Config (got {type(obj).__name__})")
@@ -268,6 +432,9 @@ def to_config(cfg: DictConfig | Config) -> Config:
 SCHEMAS: list[tuple[str, str, type]] = [
     ("env", "env", EnvConfig),
     ("human", "ideal", IdealHumanConfig),
+    ("human", "noisy", NoisyHumanConfig),
+    ("human", "adaptive", AdaptiveHumanConfig),
+    ("human", "pg", PGHumanConfig),
     ("policy", "policy", PolicyConfig),
     ("estimator", "estimator", EstimatorConfig),
     ("optim", "optim", OptimConfig),
@@ -279,5 +446,6 @@ def register() -> None:
     """Register the schemas: ``base_config`` and, under ``schema/<group>/``, one per option kind."""
     cs = ConfigStore.instance()
     cs.store(name="base_config", node=Config)
+    cs.store(name="coadapt_config", node=CoadaptConfig)
     for group, name, node in SCHEMAS:
         cs.store(group=f"schema/{group}", name=name, node=node)

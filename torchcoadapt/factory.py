@@ -19,6 +19,7 @@ from torchcoadapt.config import (
     PolicyConfig,
 )
 from torchcoadapt.estimators import Estimate, reinforce
+from torchcoadapt.human_models import AdaptiveHuman, NoisyHuman, PGHuman
 from torchcoadapt.humans import Human, IdealHuman
 from torchcoadapt.policy import RotationPolicy
 from torchcoadapt.rollout import Rollout
@@ -26,6 +27,35 @@ from torchcoadapt.task import ReachTask, TaskParams
 
 HUMANS: dict[str, Callable[[HumanConfig, int, float], Human]] = {
     "ideal": lambda cfg, population, v_max: IdealHuman(population, v_max),
+    "noisy": lambda cfg, population, v_max: NoisyHuman(
+        population, v_max, cfg.planning_deg, cfg.execution_deg, cfg.signal_dependent
+    ),
+    "adaptive": lambda cfg, population, v_max: AdaptiveHuman(
+        population,
+        v_max,
+        a_fast=cfg.a_fast,
+        b_fast=cfg.b_fast,
+        a_slow=cfg.a_slow,
+        b_slow=cfg.b_slow,
+        single_rate=cfg.rates == "one",
+        error_clip_deg=cfg.error_clip_deg,
+        trial_mapping=cfg.trial_mapping,
+        x0_deg=cfg.x0_deg,
+        planning_deg=cfg.planning_deg,
+        execution_deg=cfg.execution_deg,
+        signal_dependent=cfg.signal_dependent,
+    ),
+    "pg": lambda cfg, population, v_max: PGHuman(
+        population,
+        v_max,
+        sigma_deg=cfg.sigma_deg,
+        lr=cfg.lr,
+        decay=cfg.decay,
+        phi0_deg=cfg.phi0_deg,
+        planning_deg=cfg.planning_deg,
+        execution_deg=cfg.execution_deg,
+        signal_dependent=cfg.signal_dependent,
+    ),
 }
 
 
@@ -54,7 +84,10 @@ def make_policy(cfg: PolicyConfig, population: int) -> RotationPolicy:
 
 
 def make_optimizer(cfg: OptimConfig, policy: torch.nn.Module) -> torch.optim.Optimizer:
-    """Gradient **ascent** on the expected return: ``theta <- theta + lr g``."""
+    """Gradient **ascent** on the expected return: ``theta <- theta + lr g``.
+
+    ``cfg.decay`` (the machine's forgetting) is applied by the training loop after each step.
+    """
     return torch.optim.SGD(policy.parameters(), lr=cfg.lr, maximize=True)
 
 

@@ -1,0 +1,277 @@
+"""Learning humans: motor noise, trial-by-trial state-space adaptation, and reward learning.
+
+All of them aim like the paper's ideal user, at the target direction as seen on the screen, but
+re-aimed by their own **compensation** ``c`` (P,) and perturbed by noise::
+
+    aim_t  = gamma_target,t + c + eta + eps_t          eta: planning noise, one per trial (P, N)
+                                                       eps_t: execution noise, every step (P, N)
+    u_t    = v_max (1 + k zeta_t) [cos aim_t, sin aim_t]   zeta_t ~ N(0, 1): signal-dependent noise
+
+The twisted joystick then reports ``aim - gamma_bias`` and the machine rotates by ``-theta``,
+so the screen moves at ``gamma_target + c - theta - gamma_bias`` (plus noise): ``c`` is in the
+machine's sign convention and the twist is undone when ``c + (-theta) = gamma_bias``.
+
+The error a learning human sees (:func:`screen_error`) is the one reaching studies measure: the
+target direction minus the direction of the object's **first motion** on the screen (the
+machine's first action of the trial), ``e = -Outcome.first_error_rad``. It is positive while the
+twist is under-compensated, so ``e = gamma_bias - c - (-theta)`` plus noise: the residual.
+
+Every parameter may be a float (all learners alike) or a tensor (P,) (one value per learner, as
+the co-adaptation map needs); every state is (P,). Learners never share state.
+"""
+
+from __future__ import annotations
+
+import math
+
+import torch
+from torch import Tensor
+
+from torchcoadapt.estimators import reinforce
+from torchcoadapt.humans import Human, Observation, Outcome
+from torchcoadapt.task import unit
+
+Rate = float | Tensor
+"""A parameter given for all learners at once (float) or per learner (tensor (P,))."""
+
+
+def _per_learner(value: Rate, P: int, *, degrees: bool = False) -> Tensor:
+    """``value`` as a float64 tensor (P,), converted from degrees to radians when asked."""
+    t = torch.as_tensor(value, dtype=torch.float64).clone()
+    if t.dim() == 0:
+        t = t.expand(P).clone()
+    if t.shape != (P,):
+        raise ValueError(
+            f"a per-learner parameter must be a float or have shape ({P},), got {tuple(t.shape)}"
+        )
+    return torch.deg2rad(t) if degrees else t
+
+
+def screen_error(outcome: Outcome) -> tuple[Tensor, Tensor]:
+    """The error each trial showed, ``e = target direction - first screen motion`` (P, N), radians,
+    and which trials showed one (P, N) bool: a trial that began inside its target never moved."""
+    return -outcome.first_error_rad, outcome.steps > 0
+
+
+class NoisyHuman(Human):
+    """The ideal user with planning noise (per trial), execution noise (per step) and, optionally,
+    signal-dependent noise on the speed (van Beers 2009; Harris & Wolpert 1998).
+
+    With every SD 0 it is the ideal human, draw for draw (no noise is drawn at all).
+    """
+
+    planning_sd: Tensor
+    execution_sd: Tensor
+    signal_k: Tensor
+
+    def __init__(
+        self,
+        population: int = 1,
+        v_max: float = 1.0,
+        planning_deg: Rate = 1.0,
+        execution_deg: Rate = 3.0,
+        signal_dependent: Rate = 0.0,
+    ) -> None:
+        super().__init__(population, v_max)
+        P = population
+        self.register_buffer("planning_sd", _per_learner(planning_deg, P, degrees=True))  # (P,) rad
+        self.register_buffer("execution_sd", _per_learner(execution_deg, P, degrees=True))  # (P,) rad
+        self.register_buffer("signal_k", _per_learner(signal_dependent, P))  # (P,)
+        self._noisy_plan = bool((self.planning_sd > 0).any())
+        self._noisy_exec = bool((self.execution_sd > 0).any())
+        self._noisy_speed = bool((self.signal_k > 0).any())
+        self._plan: Tensor | None = None  # (P, N) this update's per-trial aim offsets, radians
+
+    def offset(self) -> Tensor:
+        """The compensation ``c`` (P,), radians: how far the human re-aims against the twist."""
+        return torch.zeros_like(self.planning_sd)
+
+    def plan(self, N: int, generator: torch.Generator) -> Tensor:
+        """The per-trial part of the aim, ``c + eta`` (P, N), radians."""
+        c = self.offset()[:, None].expand(-1, N)  # (P, N)
+        if not self._noisy_plan:
+            return c.clone()
+        eta = torch.randn(c.shape, generator=generator, device=c.device, dtype=c.dtype)  # (P, N)
+        return c + self.planning_sd[:, None] * eta
+
+    def begin(self, N: int, generator: torch.Generator) -> None:
+        self._plan = self.plan(N, generator)  # (P, N)
+
+    def forward(self, obs: Observation, generator: torch.Generator) -> Tensor:
+        if self._plan is None or self._plan.shape != obs.live.shape:
+            raise RuntimeError("begin(N, generator) must be called before the trials of an update")
+        direction = unit(obs.target - obs.pos)  # (P, N, 2)
+        aim = self._plan  # (P, N)
+        dtype, device = direction.dtype, direction.device
+        if self._noisy_exec:
+            eps = torch.randn(aim.shape, generator=generator, device=device, dtype=dtype)  # (P, N)
+            aim = aim + self.execution_sd[:, None] * eps
+        speed = torch.full_like(aim, self.v_max)  # (P, N)
+        if self._noisy_speed:
+            zeta = torch.randn(aim.shape, generator=generator, device=device, dtype=dtype)  # (P, N)
+            speed = speed * (1 + self.signal_k[:, None] * zeta)
+        c, s = torch.cos(aim), torch.sin(aim)  # rotate the target direction by +aim
+        dx, dy = direction[..., 0], direction[..., 1]
+        return speed[..., None] * torch.stack([c * dx - s * dy, s * dx + c * dy], -1)  # (P, N, 2)
+
+    @property
+    def compensation_deg(self) -> Tensor:
+        return torch.rad2deg(self.offset())
+
+
+class AdaptiveHuman(NoisyHuman):
+    """The two-rate state-space user (Smith, Ghazizadeh & Shadmehr 2006), with motor noise::
+
+        x_f[n+1] = A_f x_f[n] + B_f e[n]
+        x_s[n+1] = A_s x_s[n] + B_s e[n]
+        c = x_f + x_s
+
+    ``e`` is :func:`screen_error`, clipped at ``+-error_clip`` when set (Kim et al. 2018). The
+    single-rate model ``x[n+1] = A x[n] + B e[n]`` is this module with ``A_f = B_f = 0`` (its
+    state is the slow one).
+
+    How the ``N`` trials of an update (run in parallel with one state) drive the model:
+
+    - ``mean``: one model trial per update, ``e[n]`` = the mean error of the update's trials;
+    - ``sequential``: ``N`` model trials per update, one per trial in order, each with its own
+      error: ``x <- A^N x + B sum_k A^(N-1-k) e_k`` (the errors are those of the stale state).
+
+    Under a constant twist ``r`` with no help, the fixed point of the ``mean`` model is
+    ``c_ss = r S / (1 + S)``, ``S = B_f / (1 - A_f) + B_s / (1 - A_s)`` (:meth:`steady_state_deg`).
+    """
+
+    a_fast: Tensor
+    b_fast: Tensor
+    a_slow: Tensor
+    b_slow: Tensor
+    error_clip: Tensor
+    x_fast: Tensor
+    x_slow: Tensor
+
+    def __init__(
+        self,
+        population: int = 1,
+        v_max: float = 1.0,
+        *,
+        a_fast: Rate = 0.92,
+        b_fast: Rate = 0.10,
+        a_slow: Rate = 0.99,
+        b_slow: Rate = 0.035,
+        single_rate: bool = False,
+        error_clip_deg: float | None = None,
+        trial_mapping: str = "mean",  # or a TrialMapping
+        x0_deg: Rate = 0.0,
+        planning_deg: Rate = 1.0,
+        execution_deg: Rate = 3.0,
+        signal_dependent: Rate = 0.0,
+    ) -> None:
+        super().__init__(population, v_max, planning_deg, execution_deg, signal_dependent)
+        trial_mapping = str(getattr(trial_mapping, "value", trial_mapping))
+        if trial_mapping not in ("mean", "sequential"):
+            raise ValueError(f"trial_mapping must be mean or sequential, got {trial_mapping!r}")
+        P = population
+        off = 0.0 if single_rate else 1.0
+        self.register_buffer("a_fast", off * _per_learner(a_fast, P))  # (P,)
+        self.register_buffer("b_fast", off * _per_learner(b_fast, P))  # (P,)
+        self.register_buffer("a_slow", _per_learner(a_slow, P))  # (P,)
+        self.register_buffer("b_slow", _per_learner(b_slow, P))  # (P,)
+        clip = math.inf if error_clip_deg is None else math.radians(error_clip_deg)
+        self.register_buffer("error_clip", torch.full((P,), clip, dtype=torch.float64))  # (P,) rad
+        self.register_buffer("x_fast", torch.zeros(P, dtype=torch.float64))  # (P,) rad
+        self.register_buffer("x_slow", _per_learner(x0_deg, P, degrees=True))  # (P,) rad
+        self.trial_mapping = trial_mapping
+
+    def offset(self) -> Tensor:
+        return self.x_fast + self.x_slow
+
+    def steady_state_deg(self, bias_deg: float) -> Tensor:
+        """``c_ss = r S / (1 + S)``, ``S = B_f / (1 - A_f) + B_s / (1 - A_s)`` (P,), degrees.
+
+        The fixed point of the ``mean`` model under the twist ``r = bias_deg`` with the machine
+        at 0; ``inf`` where a state never forgets (A = 1, B > 0): then ``c_ss = r``.
+        """
+        S = torch.zeros_like(self.a_slow)
+        for a, b in ((self.a_fast, self.b_fast), (self.a_slow, self.b_slow)):
+            S = S + torch.where(b > 0, b / (1 - a).clamp_min(1e-300), 0.0)
+        return torch.where(torch.isinf(S), torch.full_like(S, bias_deg), bias_deg * S / (1 + S))
+
+    def learn(self, outcome: Outcome) -> None:
+        e, valid = screen_error(outcome)  # (P, N) rad, (P, N) bool
+        clip = self.error_clip[:, None]
+        e = torch.maximum(torch.minimum(e, clip), -clip) * valid  # (P, N)
+        with torch.no_grad():
+            if self.trial_mapping == "mean":
+                e_bar = e.sum(1) / valid.sum(1).clamp_min(1)  # (P,)  no valid trial: no error seen
+                self.x_fast = self.a_fast * self.x_fast + self.b_fast * e_bar
+                self.x_slow = self.a_slow * self.x_slow + self.b_slow * e_bar
+            else:
+                v = valid.to(e.dtype)  # (P, N)
+                n = v.sum(1)  # (P,) model trials this update
+                after = v.flip(1).cumsum(1).flip(1) - v  # (P, N) valid trials after trial k
+                for name, a, b in (
+                    ("x_fast", self.a_fast, self.b_fast),
+                    ("x_slow", self.a_slow, self.b_slow),
+                ):
+                    x = getattr(self, name)
+                    w = a[:, None] ** after  # (P, N) A^(trials after k)
+                    setattr(self, name, a**n * x + b * (w * e).sum(1))
+
+
+class PGHuman(NoisyHuman):
+    """A user that learns its aim offset ``phi`` (P,) by reward, as the machine learns ``theta``.
+
+    Its policy: each trial it aims at ``gamma_target + phi + eps``, ``eps ~ N(0, sigma^2)``
+    drawn once per trial (exploration; Therrien et al. 2016). Its score per trial is
+    ``psi = d log N(phi + eps; phi, sigma^2) / d phi = eps / sigma^2``; after an update it takes
+    Table 1's estimate from the returns ``R_k`` the machine sees::
+
+        b = <psi^2 R> / <psi^2>,  g = <psi (R - b)>,  phi <- (1 - decay) phi + lr g
+
+    Planning and execution noise (not learned from) may be added on top; both default to 0.
+    """
+
+    phi: Tensor
+    sigma: Tensor
+    lr: Tensor
+    decay: Tensor
+
+    def __init__(
+        self,
+        population: int = 1,
+        v_max: float = 1.0,
+        *,
+        sigma_deg: Rate = 2.0,
+        lr: Rate = 0.05,
+        decay: Rate = 0.0,
+        phi0_deg: Rate = 0.0,
+        planning_deg: Rate = 0.0,
+        execution_deg: Rate = 0.0,
+        signal_dependent: Rate = 0.0,
+    ) -> None:
+        super().__init__(population, v_max, planning_deg, execution_deg, signal_dependent)
+        P = population
+        self.register_buffer("phi", _per_learner(phi0_deg, P, degrees=True))  # (P,) rad
+        self.register_buffer("sigma", _per_learner(sigma_deg, P, degrees=True))  # (P,) rad
+        self.register_buffer("lr", _per_learner(lr, P))  # (P,)
+        self.register_buffer("decay", _per_learner(decay, P))  # (P,)
+        if not bool((self.sigma > 0).all()):
+            raise ValueError("sigma_deg must be > 0 for every learner")
+        self._explore: Tensor | None = None  # (P, N) this update's exploration eps, radians
+
+    def offset(self) -> Tensor:
+        return self.phi
+
+    def plan(self, N: int, generator: torch.Generator) -> Tensor:
+        c = super().plan(N, generator)  # (P, N) phi (+ planning noise)
+        eps = torch.randn(c.shape, generator=generator, device=c.device, dtype=c.dtype)  # (P, N)
+        self._explore = self.sigma[:, None] * eps
+        return c + self._explore
+
+    def learn(self, outcome: Outcome) -> None:
+        if self._explore is None:
+            raise RuntimeError("learn() before any trial: begin(N, generator) was never called")
+        # A trial that began inside its target took no step and earned nothing: no score either.
+        psi = (self._explore / self.sigma[:, None] ** 2) * (outcome.steps > 0)  # (P, N)
+        g = reinforce(psi[..., None], outcome.ret, "optimal").grad[:, 0]  # (P,)
+        with torch.no_grad():
+            self.phi = (1 - self.decay) * self.phi + self.lr * g
