@@ -41,6 +41,14 @@ from torchcoadapt.scores import set_grads
 log = logging.getLogger("torchcoadapt.train")
 _STARTED = time.perf_counter()
 FIGURE_TRIALS = 6
+SPLIT_TAGS = (
+    "human/compensation_deg",
+    "machine/compensation_deg",
+    "task/residual_deg",
+    "task/steps",
+    "task/path_efficiency",
+)
+"""Scalars kept per update in ``summary.json`` (``curves``; ``final``: last update; ``tail``: last 10 %)."""
 
 
 def train(cfg: Config | DictConfig, run_dir: Path | str) -> dict[str, Any]:
@@ -61,6 +69,7 @@ def train(cfg: Config | DictConfig, run_dir: Path | str) -> dict[str, Any]:
     bias = cfg.env.bias_deg
 
     theta_hist, grad_hist = [], []  # per update: (P,) degrees, (P,) the first element of g
+    split_hist: dict[str, list[float]] = {tag: [] for tag in SPLIT_TAGS}  # per update: population mean
     trial_steps = 0
     bar = tqdm(range(U), desc="train", disable=not (cfg.log.progress and sys.stderr.isatty()), leave=False)
     t0 = time.perf_counter()
@@ -80,6 +89,10 @@ def train(cfg: Config | DictConfig, run_dir: Path | str) -> dict[str, Any]:
         optimizer.zero_grad(set_to_none=True)
         set_grads(policy, est.grad)
         optimizer.step()
+        if cfg.optim.decay > 0:  # the machine forgets: theta <- (1 - decay) theta
+            with torch.no_grad():
+                for param in policy.parameters():
+                    param.mul_(1 - cfg.optim.decay)
         human.learn(batch.outcome())
         trial_steps += batch.trial_steps
 
@@ -88,6 +101,8 @@ def train(cfg: Config | DictConfig, run_dir: Path | str) -> dict[str, Any]:
         grad_hist.append(est.grad[:, 0].detach().cpu())
         values = update_scalars(theta_deg, human.compensation_deg.to(theta_deg), est, batch, bias)
         logger.scalars(values, update)
+        for tag in SPLIT_TAGS:
+            split_hist[tag].append(values[tag])
         if fig_now and batch.paths is not None:
             title = f"update {update}: theta = {float(theta_deg[0]):.2f} deg"
             fig = trajectory_figure(batch.paths, batch.path_targets, cfg.env.screen, title)
@@ -115,7 +130,10 @@ def train(cfg: Config | DictConfig, run_dir: Path | str) -> dict[str, Any]:
             "theta_deg_mean": thetas.mean(1).tolist(),
             "theta_deg_std": (thetas.std(1) if P > 1 else torch.zeros(U)).tolist(),
             "grad_mean": grads.mean(1).tolist(),
+            **split_hist,
         },
+        "final": {tag: curve[-1] for tag, curve in split_hist.items()},
+        "tail": {tag: sum(curve[-len(tail) :]) / len(tail) for tag, curve in split_hist.items()},
     }
     logger.hparams(
         flatten(dataclasses.asdict(cfg)),
