@@ -8,6 +8,7 @@ defaults:
   - optim: sgd
   - debug: null
   - _self_
+  - experiment: null
 
 hydra:
   run:

@@ -1,0 +1,17 @@
+# @package _global_
+# Both learn: the adaptive (two-rate, forgetting) user and the machine (lr 0.1, no forgetting).
+# python -m torchcoadapt.train experiment=both_adaptive
+defaults:
+  - override /human: adaptive
+
+optim:
+  lr: 0.1
+train:
+  updates: 400
+  trials_per_update: 20
+  population: 32
+log:
+  figure_every: 0
+hydra:
+  run:
+    dir: outputs/coadapt/both_adaptive

@@ -1,0 +1,18 @@
+# @package _global_
+# The human learns alone: the adaptive (two-rate) user, the machine frozen at theta = 0 (lr 0).
+# Its compensation should settle at the model's fixed point r S / (1 + S) = 8.26 deg.
+# python -m torchcoadapt.train experiment=human_alone
+defaults:
+  - override /human: adaptive
+
+optim:
+  lr: 0.0
+train:
+  updates: 300
+  trials_per_update: 20
+  population: 32
+log:
+  figure_every: 0
+hydra:
+  run:
+    dir: outputs/coadapt/human_alone
