@@ -1,0 +1,185 @@
+"""The co-adaptation figures: ``python -m torchcoadapt.coadapt_figures [RUNS_DIR] [FIGURES_DIR]``.
+
+Reads the experiment runs (``RUNS_DIR/<experiment>/summary.json``, default ``outputs/coadapt``,
+written by ``python -m torchcoadapt.train experiment=<name>``) and the maps
+(``RUNS_DIR/map_*/map.json``, written by ``python -m torchcoadapt.coadapt``) and writes
+``FIGURES_DIR/coadapt_*.png`` (default ``docs/figures``). A missing run is skipped with a note.
+"""
+
+from __future__ import annotations
+
+import itertools
+import json
+import math
+import sys
+from collections.abc import Sequence
+from pathlib import Path
+from typing import Any
+
+EXPERIMENTS = ("human_alone", "machine_alone", "both_adaptive", "both_pg", "forgetting_machine")
+"""The experiment configs of conf/experiment/, in the order the split figure shows them."""
+
+
+def _plt() -> Any:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    from matplotlib import pyplot as plt
+
+    return plt
+
+
+def steady_state_deg(run_dir: Path) -> float | None:
+    """The adaptive human's analytic fixed point ``r S / (1 + S)`` for a run, from its Hydra config."""
+    cfg_path = run_dir / ".hydra" / "config.yaml"
+    if not cfg_path.is_file():
+        return None
+    from omegaconf import OmegaConf
+
+    cfg = OmegaConf.load(cfg_path)
+    h = cfg.human
+    if h.get("name") != "adaptive" or float(cfg.optim.lr) != 0.0:
+        return None
+    S = 0.0
+    pairs = [(h.a_slow, h.b_slow)] + ([] if h.rates == "one" else [(h.a_fast, h.b_fast)])
+    for a, b in pairs:
+        if b > 0:
+            S += math.inf if a >= 1 else b / (1 - a)
+    r = float(cfg.env.bias_deg)
+    return r if math.isinf(S) else r * S / (1 + S)
+
+
+def split_figure(runs: dict[str, tuple[dict[str, Any], Path]], path: Path) -> Path:
+    """Human, machine and residual compensation per update, one panel per experiment."""
+    plt = _plt()
+    fig, axes = plt.subplots(1, len(runs), figsize=(3.6 * len(runs), 3.2), sharey=True, squeeze=False)
+    for ax, (name, (s, run_dir)) in zip(axes[0], runs.items(), strict=True):
+        c = s["curves"]
+        x = range(1, len(c["task/residual_deg"]) + 1)
+        ax.plot(x, c["human/compensation_deg"], label="human", color="tab:orange")
+        ax.plot(x, c["machine/compensation_deg"], label="machine (-theta)", color="tab:blue")
+        ax.plot(x, c["task/residual_deg"], label="residual", color="tab:gray", lw=0.8)
+        ax.axhline(s.get("optimum_deg", -10.0) * -1, color="k", lw=0.5, ls=":")
+        ss = steady_state_deg(run_dir)
+        if ss is not None:
+            ax.axhline(ss, color="tab:orange", lw=0.8, ls="--", label=f"fixed point {ss:.2f}")
+        t = s["tail"]
+        ax.set_title(
+            f"{name}\ntail: human {t['human/compensation_deg']:.2f}, machine "
+            f"{t['machine/compensation_deg']:.2f}, res. {t['task/residual_deg']:.2f}",
+            fontsize=8,
+        )
+        ax.set_xlabel("update")
+        ax.legend(fontsize=7, loc="center right")
+    axes[0][0].set_ylabel("degrees (mean over learners)")
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path
+
+
+def _edges(values: Sequence[float]) -> list[float]:
+    """Cell edges on a log axis: geometric midpoints, extended by half a step at both ends."""
+    v = [max(x, 1e-6) for x in values]
+    if len(v) == 1:
+        return [v[0] / 1.5, v[0] * 1.5]
+    mids = [math.sqrt(a * b) for a, b in itertools.pairwise(v)]
+    return [v[0] ** 2 / mids[0], *mids, v[-1] ** 2 / mids[-1]]
+
+
+def map_figure(m: dict[str, Any], path: Path) -> Path:
+    """Three heatmaps over (human rate, machine lr) with the derived stability boundary drawn over them."""
+    import numpy as np
+
+    plt = _plt()
+    lrs, rates = m["machine_lr"], m["human_rate"]
+    cells = m["cells"]
+
+    def grid(key: str) -> Any:
+        return np.array([[np.nan if c[key] is None else c[key] for c in row] for row in cells], dtype=float)
+
+    panels = [
+        ("abs_residual_deg", "tail |residual|, deg", "viridis", None),
+        ("time_to_compensated", f"updates to {m['compensated']:.0%} compensation", "magma", None),
+        ("human_share", "human's final share of the twist", "coolwarm", (0.0, 1.0)),
+    ]
+    fig, axes = plt.subplots(1, 3, figsize=(14, 4.2))
+    xe, ye = _edges(rates), _edges(lrs)
+    div = np.array([[c["diverged"] for c in row] for row in cells])
+    bx = np.geomspace(xe[0], xe[-1], 200)
+    for ax, (key, title, cmap, lim) in zip(axes, panels, strict=True):
+        z = grid(key)
+        kw = {"vmin": lim[0], "vmax": lim[1]} if lim else {}
+        mesh = ax.pcolormesh(xe, ye, z, cmap=cmap, shading="flat", **kw)
+        fig.colorbar(mesh, ax=ax)
+        for i, lr in enumerate(lrs):
+            for j, rate in enumerate(rates):
+                if div[i, j]:
+                    ax.text(rate, lr, "x", ha="center", va="center", color="red", fontsize=12, weight="bold")
+                elif not math.isnan(z[i, j]):
+                    fmt = "{:.0f}" if key == "time_to_compensated" else "{:.2f}"
+                    ax.text(rate, lr, fmt.format(z[i, j]), ha="center", va="center", fontsize=6, color="w")
+        G = m["loop_gain_G"]
+        if m["human"] == "pg":
+            h = bx * G / (2 - (1 - m["human_retention_A"]))
+        else:
+            h = bx / (1 + m["human_retention_A"])
+        d = m["machine_decay"]
+        alpha = (1 - h) * (2 - d) / (G * (1 - d))
+        ok = alpha > 0
+        ax.plot(bx[ok], alpha[ok], color="red", lw=1.5, label="derived boundary")
+        ax.set(xscale="log", yscale="log", xlim=(xe[0], xe[-1]), ylim=(ye[0], ye[-1]), title=title)
+        ax.set_xlabel(f"human rate ({m['human_rate_means']})")
+        ax.set_ylabel("machine learning rate alpha")
+        ax.legend(fontsize=7, loc="lower left")
+    fig.suptitle(
+        f"human={m['human']}: {m['learners_per_cell']} pairs per cell, {m['updates']} updates of "
+        f"{m['trials_per_update']} trials; x: diverged (|residual| > {m['divergence_deg']:g} deg); "
+        f"G = {G:.2f}",
+        fontsize=9,
+    )
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path
+
+
+def make_figures(runs_dir: Path, figures_dir: Path, maps: Sequence[Path] = ()) -> list[Path]:
+    """Write every figure whose runs exist; the paths written."""
+    figures_dir.mkdir(parents=True, exist_ok=True)
+    written: list[Path] = []
+    runs = {}
+    for name in EXPERIMENTS:
+        summary = runs_dir / name / "summary.json"
+        if summary.is_file():
+            runs[name] = (json.loads(summary.read_text()), summary.parent)
+        else:
+            print(f"skipped {name}: no {summary} (run: python -m torchcoadapt.train experiment={name})")
+    if runs:
+        written.append(split_figure(runs, figures_dir / "coadapt_split.png"))
+    found = sorted(set(maps) | set(runs_dir.glob("map_*/map.json")))
+    for path in found:
+        m = json.loads(Path(path).read_text())
+        written.append(map_figure(m, figures_dir / f"coadapt_map_{m['human']}.png"))
+    if not found:
+        print(f"skipped the map: no {runs_dir}/map_*/map.json (run: python -m torchcoadapt.coadapt)")
+    return written
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    args = list(sys.argv[1:] if argv is None else argv)
+    if len(args) > 2 or any(a.startswith("-") for a in args):
+        print("usage: python -m torchcoadapt.coadapt_figures [RUNS_DIR] [FIGURES_DIR]", file=sys.stderr)
+        return 2
+    runs_dir = Path(args[0]) if args else Path("outputs/coadapt")
+    figures_dir = Path(args[1]) if len(args) > 1 else Path("docs/figures")
+    if not runs_dir.is_dir():
+        print(f"no runs directory {runs_dir}", file=sys.stderr)
+        return 2
+    for path in make_figures(runs_dir, figures_dir):
+        print(f"wrote {path}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
