@@ -173,8 +173,14 @@ def run_map(cfg: CoadaptConfig, *, progress: bool = False) -> dict[str, Any]:
     diverged_at = torch.full((P,), -1, dtype=torch.int64, device=device)  # (P,)
     h_hist = torch.zeros(U, P, dtype=dtype, device=device)  # (U, P) human compensation, degrees
     m_hist = torch.zeros(U, P, dtype=dtype, device=device)  # (U, P) machine compensation, degrees
+    theta = policy.theta.detach().clone()  # (P,) the machine's state; policy.theta is what the trials use
     t0 = time.perf_counter()
     for update in range(U):
+        with torch.no_grad():
+            # A frozen pair's trials are discarded; it reaches with the twist undone so that its
+            # reaches end as fast as a converged pair's instead of wandering for max_steps.
+            parked = -math.radians(bias) + torch.deg2rad(human.compensation_deg.to(dtype))  # (P,)
+            policy.theta.copy_(torch.where(active, theta, parked))
         batch = rollout(
             task, human, policy, N, cfg.estimator.gamma, generator, check_every=cfg.train.check_every
         )
@@ -182,23 +188,27 @@ def run_map(cfg: CoadaptConfig, *, progress: bool = False) -> dict[str, Any]:
         before = {k: v.clone() for k, v in human.state_dict().items()}
         human.learn(batch.outcome())
         with torch.no_grad():
-            stepped = (1 - decay) * (policy.theta + lr * g)  # (P,) theta <- (1 - d)(theta + alpha g)
-            policy.theta.copy_(torch.where(active, stepped, policy.theta))
+            stepped = (1 - decay) * (theta + lr * g)  # (P,) theta <- (1 - d)(theta + alpha g)
+            theta = torch.where(active, stepped, theta)
             for k, v in human.state_dict().items():  # a frozen pair's human does not move either
                 if v.shape == (P,):
                     v.copy_(torch.where(active, v, before[k]))
         h = human.compensation_deg.to(dtype)  # (P,)
-        c_m = -torch.rad2deg(policy.theta.detach())  # (P,)
+        c_m = -torch.rad2deg(theta)  # (P,)
         resid = bias - h - c_m  # (P,)
         bad = active & ~(torch.isfinite(resid) & (resid.abs() <= m.divergence_deg))
         diverged_at = torch.where(bad, update, diverged_at)
         active &= ~bad
         h_hist[update], m_hist[update] = h, c_m
-        if progress and (update % 50 == 0 or update == U - 1):
+        if progress and (update % 25 == 0 or update == U - 1):
             log.info("update %d/%d: %d of %d pairs diverged", update + 1, U, int((~active).sum()), P)
+    with torch.no_grad():
+        policy.theta.copy_(theta)
     elapsed = time.perf_counter() - t0
 
-    G, G_se = loop_gain(bias, cfg.estimator.gamma, tuple(cfg.policy.sigma), seed=cfg.seed)
+    G, G_se = loop_gain(
+        bias, cfg.estimator.gamma, tuple(cfg.policy.sigma), trials=m.gain_trials, seed=cfg.seed
+    )
     cells = _cell_metrics(h_hist, m_hist, diverged_at, n_lr, n_rate, L, bias, m.compensated)
     messages = []
     for i in range(n_lr):

@@ -339,16 +339,18 @@ class MapConfig:
     updates of ``train.trials_per_update`` trials (``train.population`` is not used).
     """
 
-    machine_lr: list[float] = field(default_factory=lambda: [0.01, 0.03, 0.1, 0.3, 0.6, 0.9, 1.2])
+    machine_lr: list[float] = field(default_factory=lambda: [0.01, 0.03, 0.1, 0.3, 0.7, 1.2])
     """The machine's learning rates alpha (rows)."""
-    human_rate: list[float] = field(default_factory=lambda: [0.01, 0.03, 0.1, 0.3, 0.6, 1.2, 1.8])
+    human_rate: list[float] = field(default_factory=lambda: [0.01, 0.03, 0.1, 0.3, 0.9, 1.8])
     """The human's rates (columns): B of the single-rate adaptive human, lr of the pg human."""
-    learners: int = 8
+    learners: int = 4
     """Independent pairs per cell."""
     divergence_deg: float = 45.0
     """A pair has diverged once |residual| exceeds this (degrees); it is frozen there and flagged."""
     compensated: float = 0.9
     """'Time to compensation' is the first update where human + machine >= this fraction of the twist."""
+    gain_trials: int = 16384
+    """Trials for measuring the loop gain G that the derived boundary uses."""
     figures_dir: str = "docs/figures"
     """Where the figures go (coadapt_*.png); empty: no figures."""
     runs_dir: str = "outputs/coadapt"
@@ -364,6 +366,7 @@ class MapConfig:
                 values,
             )
         _require(self.learners >= 1, "map.learners", "an integer >= 1", self.learners)
+        _require(self.gain_trials >= 2, "map.gain_trials", "an integer >= 2", self.gain_trials)
         _require(self.divergence_deg > 0, "map.divergence_deg", "> 0", self.divergence_deg)
         _require(0 < self.compensated <= 1, "map.compensated", "in (0, 1]", self.compensated)
 

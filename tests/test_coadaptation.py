@@ -1,0 +1,179 @@
+"""Two learners at once: the derived stability boundary, the map runner, experiments, forgetting."""
+
+from __future__ import annotations
+
+import json
+import math
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+from hydra import compose, initialize_config_dir
+
+from tests.conftest import run_cli
+from torchcoadapt import conf_dir
+from torchcoadapt.coadapt import boundary_machine_lr, run_map, stability_margin
+from torchcoadapt.config import CoadaptConfig, ConfigError, to_config
+from torchcoadapt.logs import write_json_atomic
+from torchcoadapt.train import train
+
+ROOT = Path(__file__).resolve().parent.parent
+EXPERIMENTS = sorted(p.stem for p in (ROOT / "conf" / "experiment").glob("*.yaml"))
+
+
+def loop_matrix(retention: np.ndarray, gain: np.ndarray) -> np.ndarray:
+    """The linearised loop z' = (diag(D) - v 1^T) z, written out directly."""
+    return np.diag(retention) - np.outer(gain, np.ones_like(gain))
+
+
+def test_stability_margin_matches_the_eigenvalues() -> None:
+    """margin < 1 exactly when every eigenvalue of the loop matrix is inside the unit circle."""
+    rng = np.random.default_rng(0)
+    agree = 0
+    for _ in range(400):
+        n = int(rng.integers(2, 4))
+        D = rng.uniform(0.0, 1.0, n)
+        v = rng.uniform(0.0, 1.5, n)
+        eig = np.linalg.eigvals(loop_matrix(D, v))
+        assert np.abs(eig.imag).max() < 1e-9  # the secular equation has only real roots
+        rho = max(abs(eig))
+        margin = float(stability_margin(torch.tensor(D), torch.tensor(v)))
+        if abs(margin - 1) > 1e-6:
+            assert (margin < 1) == (rho < 1), (D, v, margin, rho)
+            agree += 1
+    assert agree > 300
+
+
+def test_boundary_has_an_eigenvalue_at_minus_one() -> None:
+    G, A = 2.0, 0.99
+    rates = torch.tensor([0.01, 0.1, 0.5, 1.0, 1.5], dtype=torch.float64)
+    alpha = boundary_machine_lr(rates, "adaptive", G, a=A)
+    for B, lr in zip(rates.tolist(), alpha.tolist(), strict=True):
+        M = loop_matrix(np.array([A, 1.0]), np.array([B, lr * G]))
+        assert min(np.linalg.eigvals(M).real) == pytest.approx(-1.0, abs=1e-9)
+    # the notes' rule of thumb: B + alpha G of about 2
+    assert float(rates[2] + alpha[2] * G) == pytest.approx(2.0, abs=0.02)
+    # past the human's own limit B = 1 + A there is no stable machine rate
+    assert math.isnan(float(boundary_machine_lr(torch.tensor([2.5]), "adaptive", G, a=A)[0]))
+
+
+def small_map(make_cfg, *overrides: str) -> CoadaptConfig:
+    """The map config ``python -m torchcoadapt.coadapt <overrides>`` would see, shrunk."""
+    with initialize_config_dir(config_dir=str(conf_dir()), version_base="1.3"):
+        cfg = compose(
+            config_name="coadapt",
+            overrides=[
+                "map.learners=2",
+                "map.gain_trials=256",
+                "train.trials_per_update=8",
+                "map.figures_dir=",
+                *overrides,
+            ],
+        )
+    config = to_config(cfg, CoadaptConfig)
+    assert isinstance(config, CoadaptConfig)
+    return config
+
+
+def test_a_pair_beyond_the_boundary_diverges_and_is_reported(make_cfg, tmp_path) -> None:
+    """Inside the boundary the residual shrinks; beyond it the cell is flagged with a message and
+    null metrics, and map.json holds no NaN (it is written with allow_nan=False)."""
+    cfg = small_map(
+        make_cfg,
+        "map.machine_lr=[0.1,1.6]",
+        "map.human_rate=[0.6]",
+        "train.updates=12",
+        "train.trials_per_update=16",
+    )
+    # margins with G ~ 2: 0.6/1.99 + 0.1 = 0.40 (stable), 0.6/1.99 + 1.6 = 1.90 (unstable, the
+    # machine alone overshoots by a factor |1 - 3.2| a update). The stable cell's noise: ~1.4 deg
+    # a update from the machine's estimate of 16 trials, ~1 deg from the human's error.
+    out = run_map(cfg)
+    stable, unstable = out["cells"][0][0], out["cells"][1][0]
+    assert not stable["diverged"] and stable["abs_residual_deg"] < 5.0
+    assert unstable["diverged"] and unstable["diverged_fraction"] == 1.0
+    assert unstable["residual_deg"] is None and unstable["human_share"] is None
+    assert any("machine lr 1.6" in m and "diverged" in m for m in out["messages"])
+    assert out["boundary_machine_lr"][0] == pytest.approx((1 - 0.6 / 1.99) / out["loop_gain_G"] * 2)
+    for curve in out["curves"].values():
+        assert np.isfinite(np.array(curve)).all()
+    write_json_atomic(tmp_path / "map.json", out)  # raises on NaN
+    json.loads((tmp_path / "map.json").read_text())
+
+
+def test_both_learning_shrinks_the_residual(make_cfg, tmp_path) -> None:
+    cfg = make_cfg(
+        "experiment=both_adaptive",
+        "train.updates=15",
+        "train.trials_per_update=16",
+        "train.population=8",
+        "log.tensorboard=false",
+        f"hydra.run.dir={tmp_path}",
+    )
+    summary = train(cfg, tmp_path)
+    curves = summary["curves"]
+    assert curves["task/residual_deg"][0] < 10.0
+    assert abs(summary["tail"]["task/residual_deg"]) < 2.0  # from 10 deg; SE ~0.3 deg here
+    assert summary["tail"]["human/compensation_deg"] > 0.5  # both took a share
+    assert summary["tail"]["machine/compensation_deg"] > 0.5
+    for tag in ("human/compensation_deg", "machine/compensation_deg", "task/residual_deg", "task/steps"):
+        assert len(curves[tag]) == 15 and tag in summary["final"]
+    s = summary
+    total = s["final"]["human/compensation_deg"] + s["final"]["machine/compensation_deg"]
+    assert total + s["final"]["task/residual_deg"] == pytest.approx(10.0)
+
+
+def test_machine_forgetting_is_geometric(make_cfg, tmp_path) -> None:
+    cfg = make_cfg(
+        "optim.lr=0",
+        "optim.decay=0.1",
+        "policy.theta0_deg=-10",
+        "train.updates=4",
+        "log.tensorboard=false",
+    )
+    summary = train(cfg, tmp_path)
+    expected = [-10 * 0.9**n for n in range(1, 5)]
+    assert summary["curves"]["theta_deg_mean"] == pytest.approx(expected, rel=1e-9)
+
+
+@pytest.mark.parametrize("name", EXPERIMENTS)
+def test_every_experiment_composes(make_cfg, name: str) -> None:
+    cfg = to_config(make_cfg(f"experiment={name}"))
+    assert cfg.train.updates >= 100  # the experiment's own sizes win over debug=smoke
+    if name == "human_alone":
+        assert cfg.optim.lr == 0 and cfg.human.name == "adaptive"
+    if name == "machine_alone":
+        assert cfg.human.name == "ideal" and cfg.optim.lr == 0.1
+
+
+def test_the_map_config_composes_and_refuses_other_humans(make_cfg) -> None:
+    cfg = small_map(make_cfg)
+    assert len(cfg.map.machine_lr) >= 6 and len(cfg.map.human_rate) >= 6
+    assert cfg.human.name == "adaptive" and cfg.human.rates == "one"
+    assert small_map(make_cfg, "human=pg").human.name == "pg"
+    for bad in ("human=ideal", "human=adaptive"):
+        with pytest.raises(ConfigError, match="adaptive_single"):
+            small_map(make_cfg, bad)
+    with pytest.raises(ConfigError, match=r"map\.learners"):
+        small_map(make_cfg, "map.learners=0")
+
+
+def test_map_cli_writes_the_map_and_its_figure(tmp_path) -> None:
+    res = run_cli(
+        "torchcoadapt.coadapt",
+        "map.machine_lr=[0.2,1.6]",
+        "map.human_rate=[0.3]",
+        "map.learners=2",
+        "map.gain_trials=256",
+        "train.updates=6",
+        "train.trials_per_update=8",
+        f"map.figures_dir={tmp_path / 'figs'}",
+        f"map.runs_dir={tmp_path / 'none'}",
+        f"hydra.run.dir={tmp_path / 'run'}",
+    )
+    assert res.returncode == 0, res.stderr
+    assert "diverged: machine lr 1.6" in res.stderr + res.stdout
+    m = json.loads((tmp_path / "run" / "map.json").read_text())
+    assert m["cells"][1][0]["diverged"] and not m["cells"][0][0]["diverged"]
+    assert (tmp_path / "figs" / "coadapt_map_adaptive.png").stat().st_size > 0
