@@ -177,3 +177,25 @@ def test_map_cli_writes_the_map_and_its_figure(tmp_path) -> None:
     m = json.loads((tmp_path / "run" / "map.json").read_text())
     assert m["cells"][1][0]["diverged"] and not m["cells"][0][0]["diverged"]
     assert (tmp_path / "figs" / "coadapt_map_adaptive.png").stat().st_size > 0
+
+
+@pytest.mark.parametrize("name", ["human_alone", "both_adaptive", "forgetting_machine", "both_pg"])
+def test_fixed_point_is_where_the_linear_loop_settles(make_cfg, name: str) -> None:
+    """fixed_point() against iterating z' = M z + v r for each experiment's own rates."""
+    from torchcoadapt.coadapt import fixed_point, loop_states
+
+    cfg = to_config(make_cfg(f"experiment={name}"))
+    states = loop_states(cfg, 2.0)
+    D = np.array([d for _, d, _ in states])
+    v = np.array([g for _, _, g in states])
+    z = np.zeros(len(states))
+    for _ in range(20000):
+        e = 10.0 - z.sum()
+        z = D * z + v * e
+    who = [w for w, _, _ in states]
+    fp = fixed_point(states, 10.0)
+    human = sum(x for w, x in zip(who, z, strict=True) if w == "human")
+    assert fp["human"] == pytest.approx(human, abs=1e-6)
+    assert fp["residual"] == pytest.approx(10.0 - z.sum(), abs=1e-6)
+    if name == "forgetting_machine":  # who compensates: gain over forgetting on each side
+        assert 0 < fp["human"] < fp["machine"] and fp["residual"] > 0

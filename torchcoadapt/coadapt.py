@@ -43,7 +43,7 @@ from omegaconf import DictConfig
 from torch import Tensor
 
 from torchcoadapt import conf_dir
-from torchcoadapt.config import CoadaptConfig, ConfigError, register, to_config
+from torchcoadapt.config import CoadaptConfig, Config, ConfigError, register, to_config
 from torchcoadapt.estimators import reinforce
 from torchcoadapt.factory import make_estimator, make_generator, make_policy, make_task
 from torchcoadapt.human_models import AdaptiveHuman, PGHuman
@@ -107,6 +107,55 @@ def boundary_machine_lr(
     h = human_rate * G / (2 - human_decay) if human == "pg" else human_rate / (1 + a)
     alpha = (1 - h) * (2 - decay) / (G * (1 - decay))
     return torch.where(h < 1, alpha, torch.nan)
+
+
+def loop_states(cfg: Config, G: float) -> list[tuple[str, float, float]]:
+    """``(who, D, v)`` for each state of the linearised loop of a run's config (module docstring).
+
+    The single- or two-rate human (``mean`` mapping: ``D = A``, ``v = B``; ``sequential``:
+    ``D = A^N``, ``v = B (1 - A^N) / (1 - A)``), the pg human (``D = 1 - decay``, ``v = lr G``),
+    the machine (``D = 1 - d``, ``v = (1 - d) alpha G``). The ideal and noisy humans add none.
+    """
+    h, N = cfg.human, cfg.train.trials_per_update
+    states: list[tuple[str, float, float]] = []
+    if h.name == "adaptive":
+        pairs = [(h.a_slow, h.b_slow)] + ([] if h.rates == "one" else [(h.a_fast, h.b_fast)])
+        for a, b in pairs:
+            if h.trial_mapping == "sequential":
+                v = b * N if a == 1 else b * (1 - a**N) / (1 - a)
+                states.append(("human", a**N, v))
+            else:
+                states.append(("human", a, b))
+    elif h.name == "pg":
+        states.append(("human", 1 - h.decay, h.lr * G))
+    d = cfg.optim.decay
+    states.append(("machine", 1 - d, (1 - d) * cfg.optim.lr * G))
+    return states
+
+
+def fixed_point(states: list[tuple[str, float, float]], bias_deg: float) -> dict[str, float]:
+    """Where the noiseless linearised loop settles: human and machine compensation, residual (deg).
+
+    Each state settles at ``x_i = K_i e`` with ``K_i = v_i / (1 - D_i)`` (its gain over its
+    forgetting), so ``e = r / (1 + sum K)`` and the shares are ``K_i / sum K``: **who compensates
+    is set by gain over forgetting**. A state that never forgets (``D = 1``) drives ``e`` to 0 and
+    takes the whole twist from every forgetting one; two such states keep the split their gains
+    made on the way (``x_i`` in proportion to ``v_i`` from a start at 0).
+    """
+    free = [(who, v) for who, D, v in states if D >= 1 and v > 0]
+    out = {"human": 0.0, "machine": 0.0}
+    if free:
+        total = sum(v for _, v in free)
+        for who, v in free:
+            out[who] += bias_deg * v / total
+        out["residual"] = 0.0
+        return out
+    K = [(who, v / (1 - D) if v > 0 else 0.0) for who, D, v in states]
+    e = bias_deg / (1 + sum(k for _, k in K))
+    for who, k in K:
+        out[who] += k * e
+    out["residual"] = e
+    return out
 
 
 def make_map_human(cfg: Any, population: int, v_max: float, rate: Tensor) -> Human:

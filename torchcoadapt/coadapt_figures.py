@@ -144,6 +144,53 @@ def map_figure(m: dict[str, Any], path: Path) -> Path:
     return path
 
 
+def _compose(overrides: list[str]) -> Any:
+    """The config ``python -m torchcoadapt.train <overrides>`` saw (re-composed from its overrides)."""
+    from hydra import compose, initialize_config_dir
+
+    from torchcoadapt import conf_dir
+
+    keep = [o for o in overrides if not o.startswith(("hydra.", "log."))]
+    with initialize_config_dir(config_dir=str(conf_dir()), version_base="1.3"):
+        return compose(config_name="config", overrides=keep)
+
+
+def report(runs_dir: Path, G: float | None = None) -> str:
+    """A markdown table: each experiment's tail (last 10 % of updates, mean over learners) beside
+    the noiseless linearised loop's fixed point (:func:`torchcoadapt.coadapt.fixed_point`)."""
+    from omegaconf import OmegaConf
+
+    from torchcoadapt.coadapt import fixed_point, loop_states
+    from torchcoadapt.config import register, to_config
+
+    register()
+    if G is None:
+        maps = sorted(runs_dir.glob("map_*/map.json"))
+        G = json.loads(maps[0].read_text())["loop_gain_G"] if maps else 2.0
+    lines = [
+        "| experiment | updates | human (deg) | machine (deg) | residual (deg) "
+        f"| fixed point h / m / e (G = {G:.2f}) |",
+        "| --- | --- | --- | --- | --- | --- |",
+    ]
+    for name in EXPERIMENTS:
+        run = runs_dir / name
+        if not (run / "summary.json").is_file():
+            continue
+        s = json.loads((run / "summary.json").read_text())
+        t = s["tail"]
+        fp = ""
+        overrides = run / ".hydra" / "overrides.yaml"
+        if overrides.is_file():
+            cfg = to_config(_compose([str(o) for o in OmegaConf.load(overrides)]))
+            f = fixed_point(loop_states(cfg, G), cfg.env.bias_deg)
+            fp = f"{f['human']:.2f} / {f['machine']:.2f} / {f['residual']:.2f}"
+        lines.append(
+            f"| {name} | {s['updates']} | {t['human/compensation_deg']:.2f} | "
+            f"{t['machine/compensation_deg']:.2f} | {t['task/residual_deg']:.2f} | {fp} |"
+        )
+    return "\n".join(lines)
+
+
 def make_figures(runs_dir: Path, figures_dir: Path, maps: Sequence[Path] = ()) -> list[Path]:
     """Write every figure whose runs exist; the paths written."""
     figures_dir.mkdir(parents=True, exist_ok=True)
@@ -178,6 +225,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         return 2
     for path in make_figures(runs_dir, figures_dir):
         print(f"wrote {path}")
+    print(report(runs_dir))
     return 0
 
 
