@@ -11,12 +11,12 @@ defaults:
   - _self_
 
 train:
-  updates: 150
+  updates: 300
   trials_per_update: 20
 map:
-  machine_lr: [0.01, 0.03, 0.1, 0.3, 0.7, 1.2]
-  human_rate: [0.01, 0.03, 0.1, 0.3, 0.9, 1.8]
-  learners: 4
+  machine_lr: [0.01, 0.03, 0.1, 0.3, 0.6, 0.9, 1.2]
+  human_rate: [0.01, 0.03, 0.1, 0.3, 0.6, 1.2, 1.8]
+  learners: 8
   divergence_deg: 45.0
   compensated: 0.9
   gain_trials: 16384

@@ -357,6 +357,9 @@ def main(cfg: DictConfig) -> None:
         log.error("%s", err)
         sys.exit(2)
     assert isinstance(config, CoadaptConfig)
+    # The map's per-step tensors are small: one thread avoids the oversubscription that slows
+    # them several-fold on a shared machine.
+    torch.set_num_threads(1)
     m = config.map
     log.info(
         "map: %d machine lr x %d human rates x %d pairs, %d updates of %d trials (human=%s)",

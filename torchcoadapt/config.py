@@ -339,11 +339,11 @@ class MapConfig:
     updates of ``train.trials_per_update`` trials (``train.population`` is not used).
     """
 
-    machine_lr: list[float] = field(default_factory=lambda: [0.01, 0.03, 0.1, 0.3, 0.7, 1.2])
+    machine_lr: list[float] = field(default_factory=lambda: [0.01, 0.03, 0.1, 0.3, 0.6, 0.9, 1.2])
     """The machine's learning rates alpha (rows)."""
-    human_rate: list[float] = field(default_factory=lambda: [0.01, 0.03, 0.1, 0.3, 0.9, 1.8])
+    human_rate: list[float] = field(default_factory=lambda: [0.01, 0.03, 0.1, 0.3, 0.6, 1.2, 1.8])
     """The human's rates (columns): B of the single-rate adaptive human, lr of the pg human."""
-    learners: int = 4
+    learners: int = 8
     """Independent pairs per cell."""
     divergence_deg: float = 45.0
     """A pair has diverged once |residual| exceeds this (degrees); it is frozen there and flagged."""
