@@ -185,7 +185,7 @@ def test_map_cli_writes_the_map_and_its_figure(tmp_path) -> None:
     assert "diverged: machine lr 1.6" in res.stderr + res.stdout
     m = json.loads((tmp_path / "run" / "map.json").read_text())
     assert m["cells"][1][0]["diverged"] and not m["cells"][0][0]["diverged"]
-    assert (tmp_path / "figs" / "coadapt_map_adaptive.png").stat().st_size > 0
+    assert (tmp_path / "figs" / "coadapt_run.png").stat().st_size > 0  # named after the run dir
 
 
 @pytest.mark.parametrize("name", ["human_alone", "both_adaptive", "forgetting_machine", "both_pg"])

@@ -52,8 +52,12 @@ def steady_state_deg(run_dir: Path) -> float | None:
 def split_figure(runs: dict[str, tuple[dict[str, Any], Path]], path: Path) -> Path:
     """Human, machine and residual compensation per update, one panel per experiment."""
     plt = _plt()
-    fig, axes = plt.subplots(1, len(runs), figsize=(3.6 * len(runs), 3.2), sharey=True, squeeze=False)
-    for ax, (name, (s, run_dir)) in zip(axes[0], runs.items(), strict=True):
+    cols = min(3, len(runs))
+    rows = math.ceil(len(runs) / cols)
+    fig, axes = plt.subplots(rows, cols, figsize=(4.4 * cols, 3.4 * rows), sharey=True, squeeze=False)
+    for ax in axes.flat[len(runs) :]:
+        ax.axis("off")
+    for ax, (name, (s, run_dir)) in zip(axes.flat, runs.items(), strict=False):
         c = s["curves"]
         x = range(1, len(c["task/residual_deg"]) + 1)
         ax.plot(x, c["human/compensation_deg"], label="human", color="tab:orange")
@@ -71,7 +75,8 @@ def split_figure(runs: dict[str, tuple[dict[str, Any], Path]], path: Path) -> Pa
         )
         ax.set_xlabel("update")
         ax.legend(fontsize=7, loc="center right")
-    axes[0][0].set_ylabel("degrees (mean over learners)")
+    for row in axes:
+        row[0].set_ylabel("degrees (mean over learners)")
     fig.tight_layout()
     fig.savefig(path, dpi=110)
     plt.close(fig)
@@ -207,7 +212,7 @@ def make_figures(runs_dir: Path, figures_dir: Path, maps: Sequence[Path] = ()) -
     found = sorted(set(maps) | set(runs_dir.glob("map_*/map.json")))
     for path in found:
         m = json.loads(Path(path).read_text())
-        written.append(map_figure(m, figures_dir / f"coadapt_map_{m['human']}.png"))
+        written.append(map_figure(m, figures_dir / f"coadapt_{Path(path).parent.name}.png"))
     if not found:
         print(f"skipped the map: no {runs_dir}/map_*/map.json (run: python -m torchcoadapt.coadapt)")
     return written
