@@ -209,7 +209,7 @@ def make_figures(runs_dir: Path, figures_dir: Path, maps: Sequence[Path] = ()) -
             print(f"skipped {name}: no {summary} (run: python -m torchcoadapt.train experiment={name})")
     if runs:
         written.append(split_figure(runs, figures_dir / "coadapt_split.png"))
-    found = sorted(set(maps) | set(runs_dir.glob("map_*/map.json")))
+    found = sorted({Path(p).resolve() for p in [*maps, *runs_dir.glob("map_*/map.json")]})
     for path in found:
         m = json.loads(Path(path).read_text())
         written.append(map_figure(m, figures_dir / f"coadapt_{Path(path).parent.name}.png"))
