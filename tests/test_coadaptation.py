@@ -208,3 +208,10 @@ def test_fixed_point_is_where_the_linear_loop_settles(make_cfg, name: str) -> No
     assert fp["residual"] == pytest.approx(10.0 - z.sum(), abs=1e-6)
     if name == "forgetting_machine":  # who compensates: gain over forgetting on each side
         assert 0 < fp["human"] < fp["machine"] and fp["residual"] > 0
+
+
+def test_map_cli_refuses_a_human_it_cannot_map(tmp_path) -> None:
+    res = run_cli("torchcoadapt.coadapt", "human=ideal", f"hydra.run.dir={tmp_path / 'run'}")
+    assert res.returncode == 2
+    assert "adaptive_single" in res.stderr + res.stdout
+    assert not (tmp_path / "run").exists()  # nothing half-written

@@ -31,6 +31,7 @@ from __future__ import annotations
 
 import logging
 import math
+import shutil
 import sys
 import time
 from pathlib import Path
@@ -355,6 +356,8 @@ def main(cfg: DictConfig) -> None:
         config = to_config(cfg, CoadaptConfig)
     except ConfigError as err:
         log.error("%s", err)
+        if run_dir.is_dir() and {p.name for p in run_dir.iterdir()} <= {".hydra", "coadapt.log"}:
+            shutil.rmtree(run_dir, ignore_errors=True)  # nothing but Hydra's records of a refused run
         sys.exit(2)
     assert isinstance(config, CoadaptConfig)
     # The map's per-step tensors are small: one thread avoids the oversubscription that slows
