@@ -6,8 +6,9 @@ defaults:
   - policy: rotation
   - estimator: reinforce
   - optim: sgd
-  - debug: null
   - _self_
+  - experiment: null
+  - debug: null  # after the experiment, so that debug=smoke shrinks an experiment too
 
 hydra:
   run:

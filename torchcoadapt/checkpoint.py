@@ -48,8 +48,18 @@ MAX_HEADER = 512
 """Bytes read when looking for the header line; a longer first line is not a checkpoint."""
 RESUMABLE_KEYS = ("resume", "train.updates", "train.checkpoint_every", "log.progress")
 """Config keys that may differ between a checkpoint and the run resuming it; any other is refused."""
-HISTORIES = ("theta_deg", "grad")
-"""Per-update histories every run keeps, each a list of (P,) tensors on the CPU."""
+SPLIT_TAGS = (
+    "human/compensation_deg",
+    "machine/compensation_deg",
+    "task/residual_deg",
+    "task/steps",
+    "task/path_efficiency",
+)
+"""Scalars kept per update in ``summary.json`` (``curves``; ``final``: last update; ``tail``: last 10 %)."""
+
+HISTORIES = ("theta_deg", "grad", *SPLIT_TAGS)
+"""Per-update histories every run keeps, each a list of CPU tensors: (P,) for theta and the
+gradient, (1,) population means for the split tags."""
 
 
 class CheckpointError(ValueError):

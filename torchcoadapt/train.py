@@ -26,7 +26,7 @@ from torch import Tensor
 from tqdm import tqdm
 
 from torchcoadapt import STARTED, conf_dir
-from torchcoadapt.checkpoint import Checkpointer, CheckpointError, RunState
+from torchcoadapt.checkpoint import SPLIT_TAGS, Checkpointer, CheckpointError, RunState
 from torchcoadapt.config import Config, ConfigError, register, to_config
 from torchcoadapt.estimators import Estimate
 from torchcoadapt.factory import (
@@ -78,6 +78,8 @@ def train(cfg: Config | DictConfig, run_dir: Path | str) -> dict[str, Any]:
 
     # per update: (P,) degrees, (P,) the first element of g
     theta_hist, grad_hist = state.history["theta_deg"], state.history["grad"]
+    # per update: the population mean of each split tag, as a (1,) tensor
+    split_hist = {tag: state.history[tag] for tag in SPLIT_TAGS}
     stop = SignalStop().install()
 
     def save() -> None:
@@ -114,6 +116,10 @@ def train(cfg: Config | DictConfig, run_dir: Path | str) -> dict[str, Any]:
         optimizer.zero_grad(set_to_none=True)
         set_grads(policy, est.grad)
         optimizer.step()
+        if cfg.optim.decay > 0:  # the machine forgets: theta <- (1 - decay) theta
+            with torch.no_grad():
+                for param in policy.parameters():
+                    param.mul_(1 - cfg.optim.decay)
         human.learn(batch.outcome())
         rewards = {"reward": batch.reward, "return": batch.ret}
         check_update(
@@ -127,6 +133,8 @@ def train(cfg: Config | DictConfig, run_dir: Path | str) -> dict[str, Any]:
         values = update_scalars(theta_deg, human.compensation_deg.to(theta_deg), est, batch, bias)
         values["machine/trials"], values["machine/trials_std"] = mean_std(upd.trials.double())
         logger.scalars(values, update)
+        for tag in SPLIT_TAGS:
+            split_hist[tag].append(torch.tensor([values[tag]], dtype=torch.float64))
         if fig_now and batch.paths is not None:
             title = f"update {update}: theta = {float(theta_deg[0]):.2f} deg"
             fig = trajectory_figure(batch.paths, batch.path_targets, cfg.env.screen, title)
@@ -149,6 +157,7 @@ def train(cfg: Config | DictConfig, run_dir: Path | str) -> dict[str, Any]:
     thetas = torch.stack(theta_hist)  # (U, P)
     grads = torch.stack(grad_hist)  # (U, P)
     tail = thetas[-max(1, U // 10) :]  # the last 10 % of updates
+    split = {tag: [float(v) for v in curve] for tag, curve in split_hist.items()}  # tag -> (U,) floats
     summary: dict[str, Any] = {
         "theta_deg": float(thetas[-1].mean()),
         "theta_deg_tail": float(tail.mean()),
@@ -166,7 +175,10 @@ def train(cfg: Config | DictConfig, run_dir: Path | str) -> dict[str, Any]:
             "theta_deg_mean": thetas.mean(1).tolist(),
             "theta_deg_std": (thetas.std(1) if P > 1 else torch.zeros(U)).tolist(),
             "grad_mean": grads.mean(1).tolist(),
+            **split,
         },
+        "final": {tag: curve[-1] for tag, curve in split.items()},
+        "tail": {tag: sum(curve[-len(tail) :]) / len(tail) for tag, curve in split.items()},
     }
     if stop.requested:
         summary["signal"] = stop.name
