@@ -39,6 +39,14 @@ class OptimName(str, Enum):
     sgd = "sgd"
 
 
+class Engine(str, Enum):
+    """How a rollout is executed (docs/performance.md); every engine gives the same training result."""
+
+    eager = "eager"
+    compiled = "compiled"
+    generic = "generic"
+
+
 class ConfigError(ValueError):
     """A config value outside what is allowed; the message names the key and the allowed values."""
 
@@ -155,6 +163,10 @@ class TrainConfig:
     """Independent learners P trained at once; summaries average over them."""
     check_every: int = 8
     """Steps between host checks for 'all trials ended'."""
+    engine: Engine = Engine.eager
+    """eager: fused steps, scores by one autograd call per update from per-trial sufficient
+    statistics; compiled: the same steps fused by torch.compile (eager fallback when it cannot
+    compile); generic: per-step autograd scores, for any human and policy."""
 
     def __post_init__(self) -> None:
         _require(self.updates >= 1, "train.updates", "an integer >= 1", self.updates)

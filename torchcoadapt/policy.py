@@ -66,7 +66,9 @@ class RotationPolicy(nn.Module):
     def sample(self, x: Tensor, generator: torch.Generator) -> Tensor:
         """``a = mu + sigma * eps``, ``eps ~ N(0, I)`` from ``generator`` (P, N, 2), no gradient."""
         with torch.no_grad():
-            eps = torch.randn(x.shape, generator=generator, device=x.device, dtype=x.dtype)
+            # Drawn in float32 whatever the dtype (its sampler is several times faster than
+            # float64's), so float32 and float64 runs of one seed share their noise.
+            eps = torch.randn(x.shape, generator=generator, device=x.device, dtype=torch.float32).to(x.dtype)
             return self.mean(x) + self.sigma * eps
 
     def log_prob(self, a: Tensor, x: Tensor, theta: Tensor | None = None) -> Tensor:

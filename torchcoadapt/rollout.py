@@ -73,13 +73,25 @@ def rollout(
     check_every: int = 8,
     record: int = 0,
     step_hooks: Sequence[StepHook] = (),
+    engine: str = "eager",
 ) -> Rollout:
     """Simulate ``N`` trials for each of the policy's ``P`` learners until all have ended.
 
     ``record=K`` keeps the paths of learner 0's first ``K`` trials; each of ``step_hooks`` is
     called after every step with ``(t, score_t (P, N, D), r_t (P, N), live_t (P, N))``, for
     estimators that need more than the sums (e.g. per-time-step baselines).
+
+    ``engine`` (``train.engine``): ``eager`` or ``compiled`` run the same trials through
+    :func:`torchcoadapt.fused.fused_rollout` when there are no step hooks and the human and policy
+    allow it; ``generic`` (and every other case) runs the loop below.
     """
+    from torchcoadapt.fused import fusable, fused_rollout
+
+    if engine != "generic" and not step_hooks and fusable(human, policy):
+        return fused_rollout(
+            task, human, policy, N, gamma, generator, check_every=check_every, record=record,
+            compiled=engine == "compiled",
+        )  # fmt: skip
     P = policy.population
     state = task.reset(P, N, generator)
     human.begin(N, generator)

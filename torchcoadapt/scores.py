@@ -8,6 +8,9 @@ copy, **one** backward of the summed log-probability yields every trial's score 
 
 from __future__ import annotations
 
+import math
+from dataclasses import dataclass
+
 import torch
 from torch import Tensor, nn
 from torch.func import functional_call
@@ -45,3 +48,71 @@ def set_grads(module: nn.Module, g: Tensor) -> None:
         offset += size
     if offset != g.shape[1]:
         raise ValueError(f"gradient has {g.shape[1]} elements per learner, the module {offset}")
+
+
+@dataclass
+class GaussianStats:
+    """Per-trial sufficient statistics of a Gaussian policy with a mean linear in the state.
+
+    For ``pi_theta(a | x) = N(M(theta) x, diag(sigma^2))`` the log-likelihood of a whole trial is a
+    function of ``theta`` through these sums alone. ``e_t = a_t - M0 x_t`` is the residual from the
+    mean ``M0 = M(theta0)`` the actions were drawn with; sums run over a trial's live steps::
+
+        n = sum_t 1,   see = sum_t e_t * e_t,   sex = sum_t e_t x_t^T,   sxx = sum_t x_t x_t^T
+
+    Residuals (rather than ``a_t``) keep the score free of cancellation: at ``theta0`` it is a
+    sum of small terms, not a difference of large ones.
+    """
+
+    n: Tensor  # (P, N) live steps
+    see: Tensor  # (P, N, 2)
+    sex: Tensor  # (P, N, 2, 2)
+    sxx: Tensor  # (P, N, 2, 2)
+    M0: Tensor  # (P, 1, 2, 2) the mean's matrix at the parameters the actions were drawn with
+
+
+def mean_matrix(policy: nn.Module, params: dict[str, Tensor], batch: tuple[int, int]) -> Tensor:
+    """``M(theta)`` (*batch, 2, 2) of a policy whose mean is linear in ``x``: ``mu = M(theta) x``.
+
+    Read off the policy's own mean at the basis vectors, ``M e_j`` for ``j = 1, 2``, with the
+    parameters ``params`` (per learner (P, ...) or per trial (P, N, ...)).
+    """
+    ref = next(iter(params.values()))
+    basis = torch.eye(2, dtype=ref.dtype, device=ref.device).expand(*batch, 2, 2)  # (*batch, j, 2)
+    return functional_call(policy, params, (basis,)).mean.mT  # (*batch, 2, 2): column j is M e_j
+
+
+def trial_log_prob(policy: nn.Module, params: dict[str, Tensor], stats: GaussianStats) -> Tensor:
+    """``sum_t log pi_theta(a_t | x_t)`` of every trial (P, N) from its :class:`GaussianStats`::
+
+        a_t - M x_t = e_t - (M - M0) x_t = e_t - Delta x_t
+        sum_t (a_t - M x_t)_i^2 = see_i - 2 sum_j Delta_ij sex_ij + (Delta sxx Delta^T)_ii
+        log L = -n log(2 pi sigma1 sigma2) - 1/2 sum_i [that sum]_i / sigma_i^2
+
+    ``params`` are per-trial (P, N, ...) or per-learner (P, ...) values of the policy's parameters.
+    """
+    P, N = stats.n.shape
+    M = mean_matrix(policy, params, (P, N) if next(iter(params.values())).dim() > 1 else (P, 1))
+    delta = M - stats.M0  # (P, N, 2, 2)
+    sq = stats.see - 2 * (delta * stats.sex).sum(-1) + ((delta @ stats.sxx) * delta).sum(-1)  # (P, N, 2)
+    sigma = policy.get_buffer("sigma").to(sq)  # (2,)
+    log_norm = torch.log(2 * math.pi * sigma.prod())
+    return -stats.n.to(sq) * log_norm - 0.5 * (sq / sigma.square()).sum(-1)  # (P, N)
+
+
+def stats_scores(policy: nn.Module, stats: GaussianStats) -> Tensor:
+    """``psi_k = sum_t grad_theta log pi_theta(a_t | x_t)`` (P, N, D) in **one** autograd call.
+
+    The gradient of :func:`trial_log_prob` with respect to per-trial copies of the parameters (as
+    in :func:`per_trial_scores`) at the parameters the actions were drawn with: exactly the sum of
+    the per-step scores, without a per-step backward.
+    """
+    P, N = stats.n.shape
+    copies = {
+        name: p.detach().unsqueeze(1).expand(P, N, *p.shape[1:]).clone().requires_grad_(True)
+        for name, p in policy.named_parameters()
+    }  # name -> (P, N, ...)
+    with torch.enable_grad():
+        logp = trial_log_prob(policy, copies, stats)  # (P, N)
+        grads = torch.autograd.grad(logp.sum(), list(copies.values()))
+    return torch.cat([g.reshape(P, N, -1) for g in grads], dim=-1)  # (P, N, D)

@@ -75,6 +75,7 @@ def train(cfg: Config | DictConfig, run_dir: Path | str) -> dict[str, Any]:
             generator,
             check_every=cfg.train.check_every,
             record=FIGURE_TRIALS if fig_now else 0,
+            engine=cfg.train.engine,
         )
         est = estimate(batch)  # (P, D)
         optimizer.zero_grad(set_to_none=True)

@@ -1,0 +1,492 @@
+"""Benchmark one full update: ``python -m torchcoadapt.bench`` prints a table and writes JSON.
+
+A **full update** is what one iteration of ``python -m torchcoadapt.train`` does: the trials of
+the task with the ideal human, the autograd scores, the optimal-baseline estimate (Table 1) and
+the parameter step ``theta <- theta + lr g``. It is timed for every execution path the project
+offers (``train.engine``: eager, compiled, generic), and for two references that live here:
+
+- :func:`numpy_update`: a plain, vectorised numpy implementation of the same update (the whole
+  batch per array operation, closed-form score, since numpy has no autograd);
+- :func:`naive_update`: one trial and one step at a time in Python floats, as a direct port of
+  the paper's MATLAB procedure would run.
+
+Throughput is **trial-steps per second**: one simulated step of one live trial (steps of trials
+that already ended do not count). Each repeat times enough updates to last ``--min-time``
+seconds; figures are medians over ``--repeats`` repeats, taken in turn for every method so that
+the ratios compare work measured in the same stretch of time. Peak memory is the process's peak
+resident set (VmHWM, reset before each method's first update where Linux allows it).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import os
+import platform
+import random
+import resource
+import statistics
+import subprocess
+import sys
+import tempfile
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+
+from torchcoadapt.config import Config, Dtype, Engine, IdealHumanConfig, TrainConfig
+from torchcoadapt.factory import make_estimator, make_generator, make_human, make_optimizer, make_policy
+from torchcoadapt.factory import make_task as _make_task
+from torchcoadapt.logs import write_json_atomic
+from torchcoadapt.rollout import rollout
+from torchcoadapt.scores import set_grads
+
+SIZES = (16, 1024, 65536)
+CUDA_SIZE = 2**20
+TRIALS = 64
+"""Trials per learner ``N``; a batch of ``B`` trials is ``P = B / N`` learners (one learner below N)."""
+
+
+# ---------------------------------------------------------------------------------------------
+# The two references
+# ---------------------------------------------------------------------------------------------
+
+
+@dataclass
+class Paper:
+    """The constants of the update (the defaults of ``conf/``)."""
+
+    screen: float = 70.0
+    object_radius: float = 0.5
+    target_radius: float = 1.0
+    v_max: float = 1.0
+    dt: float = 1.0
+    max_steps: int = 200
+    bias_deg: float = 10.0
+    sigma: tuple[float, float] = (0.1, 0.1)
+    gamma: float = 0.5
+    lr: float = 0.1
+
+
+def numpy_update(
+    theta: np.ndarray, N: int, rng: np.random.Generator, c: Paper, check_every: int = 1
+) -> tuple[np.ndarray, int]:
+    """One full update of ``P = len(theta)`` learners with ``N`` trials each, in vectorised numpy.
+
+    Same task, human, policy and estimator as the package; the score is the paper's closed form
+    ``d log pi / d theta = (e / sigma^2) . dmu/dtheta`` with ``dmu/dtheta = (mu_y, -mu_x)``.
+    Returns the new ``theta`` (P,) and the live trial-steps simulated.
+    """
+    dtype = theta.dtype
+    P = theta.shape[0]
+    lo, hi = c.object_radius, c.screen - c.object_radius
+    start = lo + rng.random((2, P, N), dtype=dtype) * (c.screen - 2 * c.object_radius)  # (2, P, N)
+    goal = c.target_radius + rng.random((2, P, N), dtype=dtype) * (c.screen - 2 * c.target_radius)
+    px, py = start[0], start[1]
+    tx, ty = goal[0], goal[1]
+    dist = np.hypot(tx - px, ty - py)  # (P, N)
+    done = dist <= c.target_radius
+    steps = np.zeros((P, N), dtype=np.int64)
+    cs, sn = np.cos(theta)[:, None].astype(dtype), np.sin(theta)[:, None].astype(dtype)  # (P, 1)
+    b = math.radians(c.bias_deg)
+    cb, sb = dtype.type(math.cos(b)), dtype.type(math.sin(b))
+    s1, s2 = (dtype.type(s) for s in c.sigma)
+    psi = np.zeros((P, N), dtype=dtype)
+    ret = np.zeros((P, N), dtype=dtype)
+    eps = np.empty((2, P, N), dtype=dtype)
+    tiny = np.finfo(dtype).tiny
+    discount = dtype.type(1.0)
+    for t in range(c.max_steps):
+        if t % check_every == 0 and done.all():
+            break
+        live = ~done
+        scale = c.v_max / np.maximum(dist, tiny)  # the human aims at the target, full speed
+        ux, uy = (tx - px) * scale, (ty - py) * scale
+        xx, xy = cb * ux + sb * uy, -sb * ux + cb * uy  # the twisted joystick R(bias) u
+        mx, my = cs * xx + sn * xy, -sn * xx + cs * xy  # mu = R(theta) x
+        rng.standard_normal(out=eps, dtype=dtype)
+        ex, ey = s1 * eps[0], s2 * eps[1]  # a - mu
+        psi += np.where(live, ex / (s1 * s1) * my - ey / (s2 * s2) * mx, 0)
+        nx = np.where(live, np.clip(px + (mx + ex) * c.dt, lo, hi), px)
+        ny = np.where(live, np.clip(py + (my + ey) * c.dt, lo, hi), py)
+        ndist = np.hypot(tx - nx, ty - ny)
+        travel = np.hypot(nx - px, ny - py)
+        r = np.where(travel > 0, (dist - ndist) / np.maximum(travel, tiny), 0).clip(-1, 1)
+        ret += discount * r
+        steps += live
+        done = done | (ndist <= c.target_radius) | (steps >= c.max_steps)
+        px, py, dist = nx, ny, ndist
+        discount *= dtype.type(c.gamma)
+    w = psi * psi
+    den = w.mean(1)  # (P,)
+    base = np.where(den > 0, (w * ret).mean(1) / np.maximum(den, tiny), 0)  # optimal baseline
+    g = (psi * (ret - base[:, None])).mean(1)
+    return theta + dtype.type(c.lr) * g, int(steps.sum())
+
+
+def naive_update(theta: list[float], N: int, rnd: random.Random, c: Paper) -> tuple[list[float], int]:
+    """One full update, one trial and one step at a time in Python floats (the MATLAB procedure)."""
+    b = math.radians(c.bias_deg)
+    lo, hi = c.object_radius, c.screen - c.object_radius
+    s1, s2 = c.sigma
+    new, trial_steps = [], 0
+    for th in theta:
+        psis, rets = [], []
+        for _ in range(N):
+            px = lo + rnd.random() * (c.screen - 2 * c.object_radius)
+            py = lo + rnd.random() * (c.screen - 2 * c.object_radius)
+            tx = c.target_radius + rnd.random() * (c.screen - 2 * c.target_radius)
+            ty = c.target_radius + rnd.random() * (c.screen - 2 * c.target_radius)
+            psi = ret = 0.0
+            discount = 1.0
+            dist = math.hypot(tx - px, ty - py)
+            for _t in range(c.max_steps):
+                if dist <= c.target_radius:
+                    break
+                gamma_target = math.atan2(ty - py, tx - px)
+                xx = c.v_max * math.cos(gamma_target - b)
+                xy = c.v_max * math.sin(gamma_target - b)
+                mx = math.cos(th) * xx + math.sin(th) * xy
+                my = -math.sin(th) * xx + math.cos(th) * xy
+                ax, ay = rnd.gauss(mx, s1), rnd.gauss(my, s2)
+                psi += (ax - mx) * my / s1**2 - (ay - my) * mx / s2**2
+                nx = min(max(px + ax * c.dt, lo), hi)
+                ny = min(max(py + ay * c.dt, lo), hi)
+                ndist = math.hypot(tx - nx, ty - ny)
+                travel = math.hypot(nx - px, ny - py)
+                r = max(-1.0, min(1.0, (dist - ndist) / travel)) if travel > 0 else 0.0
+                ret += discount * r
+                discount *= c.gamma
+                px, py, dist = nx, ny, ndist
+                trial_steps += 1
+            psis.append(psi)
+            rets.append(ret)
+        den = sum(p * p for p in psis) / N
+        base = sum(p * p * r for p, r in zip(psis, rets, strict=True)) / N / den if den > 0 else 0.0
+        g = sum(p * (r - base) for p, r in zip(psis, rets, strict=True)) / N
+        new.append(th + c.lr * g)
+    return new, trial_steps
+
+
+# ---------------------------------------------------------------------------------------------
+# The package's own update
+# ---------------------------------------------------------------------------------------------
+
+
+def torch_updater(P: int, N: int, dtype: str, engine: str, device: str, seed: int = 0) -> Callable[[], int]:
+    """A closure running one full update of the package (as ``train.train`` does); returns trial-steps."""
+    cfg = Config(
+        human=IdealHumanConfig(),
+        train=TrainConfig(trials_per_update=N, population=P, engine=Engine(engine)),
+        dtype=Dtype(dtype),
+        device=device,
+        seed=seed,
+    )
+    dev, dt = cfg.torch_device, cfg.torch_dtype
+    task = _make_task(cfg.env).to(dev, dt)
+    human = make_human(cfg.human, P, cfg.env.v_max).to(dev, dt)
+    policy = make_policy(cfg.policy, P).to(dev, dt)
+    optimizer = make_optimizer(cfg.optim, policy)
+    generator = make_generator(cfg)
+    estimate = make_estimator(cfg.estimator)
+
+    def update() -> int:
+        batch = rollout(
+            task, human, policy, N, cfg.estimator.gamma, generator,
+            check_every=cfg.train.check_every, engine=cfg.train.engine,
+        )  # fmt: skip
+        est = estimate(batch)
+        optimizer.zero_grad(set_to_none=True)
+        set_grads(policy, est.grad)
+        optimizer.step()
+        human.learn(batch.outcome())
+        if dev.type == "cuda":
+            torch.cuda.synchronize(dev)
+        return batch.trial_steps
+
+    return update
+
+
+# ---------------------------------------------------------------------------------------------
+# Measuring
+# ---------------------------------------------------------------------------------------------
+
+
+def _rss_mb(field_name: str) -> float | None:
+    try:
+        for line in Path("/proc/self/status").read_text().splitlines():
+            if line.startswith(field_name + ":"):
+                return int(line.split()[1]) / 1024
+    except OSError:
+        pass
+    return None
+
+
+def _reset_peak_rss() -> bool:
+    """Reset the kernel's peak-RSS mark to the current RSS (Linux ``clear_refs`` 5)."""
+    try:
+        Path("/proc/self/clear_refs").write_text("5")
+        return True
+    except OSError:
+        return False
+
+
+def peak_rss_mb() -> float:
+    """The process's peak resident set, MB (VmHWM; ``ru_maxrss`` where /proc is missing)."""
+    hwm = _rss_mb("VmHWM")
+    if hwm is not None:
+        return hwm
+    scale = 1 / 2**20 if sys.platform == "darwin" else 1 / 1024
+    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss * scale
+
+
+@dataclass
+class Method:
+    """One thing to time at one batch size and dtype."""
+
+    name: str
+    run: Callable[[], int]  # one update; returns the live trial-steps it simulated
+    trials: int  # trials per update (the naive loop runs a sample of the batch)
+    device: str = "cpu"
+    rates: list[float] = field(default_factory=list)  # trial-steps/s, one per repeat
+    first_s: float = 0.0  # the first update (compiles, allocates)
+    rss_peak_mb: float | None = None
+    rss_delta_mb: float | None = None
+    cuda_peak_mb: float | None = None
+
+
+def measure_once(m: Method, min_time: float) -> float:
+    steps, t0 = 0, time.perf_counter()
+    while True:
+        steps += m.run()
+        elapsed = time.perf_counter() - t0
+        if elapsed >= min_time:
+            return steps / elapsed
+
+
+def first_update(m: Method) -> None:
+    """Run the first update alone: its time (compilation included) and the peak memory it needs."""
+    cuda = m.device.startswith("cuda")
+    if cuda:
+        torch.cuda.reset_peak_memory_stats(m.device)
+    reset = _reset_peak_rss()
+    before = _rss_mb("VmRSS")
+    t0 = time.perf_counter()
+    m.run()
+    m.first_s = time.perf_counter() - t0
+    m.rss_peak_mb = peak_rss_mb()
+    if reset and before is not None:
+        m.rss_delta_mb = m.rss_peak_mb - before
+    if cuda:
+        m.cuda_peak_mb = torch.cuda.max_memory_allocated(m.device) / 2**20
+
+
+def split(batch: int, trials: int) -> tuple[int, int]:
+    """Learners ``P`` and trials ``N`` of a batch of ``batch = P x N`` trials."""
+    N = min(batch, trials)
+    if batch % N:
+        raise ValueError(f"batch {batch} is not a multiple of {N} trials per learner")
+    return batch // N, N
+
+
+def methods_for(
+    batch: int, dtype: str, engines: list[str], device: str, args: argparse.Namespace
+) -> list[Method]:
+    P, N = split(batch, args.trials)
+    c = Paper()
+    suffix = "" if device == "cpu" else f"@{device}"
+    out = [
+        Method(f"torch-{e}{suffix}", torch_updater(P, N, dtype, e, device), batch, device) for e in engines
+    ]
+    if device != "cpu":
+        return out
+    np_dtype = np.float32 if dtype == "float32" else np.float64
+    state: dict[str, Any] = {"theta": np.zeros(P, dtype=np_dtype), "rng": np.random.default_rng(0)}
+
+    def run_numpy() -> int:
+        state["theta"], steps = numpy_update(state["theta"], N, state["rng"], c)
+        return steps
+
+    out.append(Method("numpy", run_numpy, batch))
+    if dtype == "float64" and args.naive_trials > 0:  # Python floats are float64
+        nN = min(N, args.naive_trials)
+        nP = max(1, min(P, args.naive_trials // nN))
+        naive: dict[str, Any] = {"theta": [0.0] * nP, "rnd": random.Random(0)}
+
+        def run_naive() -> int:
+            naive["theta"], steps = naive_update(naive["theta"], nN, naive["rnd"], c)
+            return steps
+
+        out.append(Method("naive", run_naive, nP * nN))
+    return out
+
+
+def time_train(overrides: list[str], timeout: float) -> dict[str, Any]:
+    """Wall time of ``python -m torchcoadapt.train <overrides>``, split into startup and training."""
+    with tempfile.TemporaryDirectory() as tmp:
+        cmd = [sys.executable, "-m", "torchcoadapt.train", *overrides, f"hydra.run.dir={tmp}"]
+        t0 = time.perf_counter()
+        proc = subprocess.run(cmd, capture_output=True, text=True, timeout=timeout)
+        wall = time.perf_counter() - t0
+        if proc.returncode != 0:
+            raise RuntimeError(f"{' '.join(cmd)} failed:\n{proc.stderr[-2000:]}")
+        summary = json.loads((Path(tmp) / "summary.json").read_text())
+    return {
+        "command": "python -m torchcoadapt.train " + " ".join(overrides),
+        "wall_s": wall,
+        "train_s": summary["train_s"],
+        "startup_s": wall - summary["train_s"],
+        "trial_steps": summary["trial_steps"],
+        "trial_steps_per_s": summary["trial_steps"] / summary["train_s"],
+    }
+
+
+def environment() -> dict[str, Any]:
+    cuda = torch.cuda.is_available()
+    return {
+        "python": platform.python_version(),
+        "torch": torch.__version__,
+        "numpy": np.__version__,
+        "machine": platform.machine(),
+        "cpu_count": os.cpu_count(),
+        "torch_threads": torch.get_num_threads(),
+        "load_average": list(os.getloadavg()) if hasattr(os, "getloadavg") else None,
+        "cuda_device": torch.cuda.get_device_name(0) if cuda else None,
+    }
+
+
+def run(args: argparse.Namespace) -> dict[str, Any]:
+    """Measure everything the arguments ask for; returns the JSON document."""
+    if args.threads:
+        torch.set_num_threads(args.threads)
+    results: list[dict[str, Any]] = []
+    cells: list[tuple[int, str, str]] = [(b, d, "cpu") for b in args.sizes for d in args.dtypes]
+    if torch.cuda.is_available() and not args.no_cuda:
+        cells += [(b, d, "cuda") for b in [*args.sizes, CUDA_SIZE] for d in args.dtypes]
+    for batch, dtype, device in cells:
+        methods = methods_for(batch, dtype, args.engines, device, args)
+        for m in methods:
+            first_update(m)
+        for _ in range(args.repeats):
+            for m in methods:
+                m.rates.append(measure_once(m, args.min_time))
+        ref = {m.name: statistics.median(m.rates) for m in methods}
+        for m in methods:
+            rate = ref[m.name]
+            results.append(
+                {
+                    "batch": batch,
+                    "dtype": dtype,
+                    "device": device,
+                    "method": m.name,
+                    "trials_timed": m.trials,
+                    "trial_steps_per_s": rate,
+                    "rates": m.rates,
+                    "vs_numpy": rate / ref["numpy"] if "numpy" in ref else None,
+                    "vs_naive": rate / ref["naive"] if "naive" in ref else None,
+                    "first_update_s": m.first_s,
+                    "rss_peak_mb": m.rss_peak_mb,
+                    "rss_delta_mb": m.rss_delta_mb,
+                    "cuda_peak_mb": m.cuda_peak_mb,
+                }
+            )
+            print(_row(results[-1]), flush=True)
+    train = [time_train(list(o.split()), args.train_timeout) for o in args.train] if args.train else []
+    for t in train:
+        print(
+            f"{t['command']}: {t['wall_s']:.1f} s wall = {t['startup_s']:.1f} s startup"
+            f" + {t['train_s']:.1f} s training ({t['trial_steps_per_s']:.3g} trial-steps/s)",
+            flush=True,
+        )
+    return {
+        "command": "python -m torchcoadapt.bench " + " ".join(args.argv),
+        "environment": environment(),
+        "settings": {
+            "sizes": args.sizes,
+            "dtypes": args.dtypes,
+            "engines": args.engines,
+            "repeats": args.repeats,
+            "min_time_s": args.min_time,
+            "trials_per_learner": args.trials,
+        },
+        "results": results,
+        "train": train,
+    }
+
+
+HEADER = (
+    f"{'batch':>7} {'dtype':>7} {'method':>16} {'trial-steps/s':>14} {'x numpy':>8} {'x naive':>8}"
+    f" {'1st s':>6} {'RSS MB':>7}"
+)
+
+
+def _row(r: dict[str, Any]) -> str:
+    def ratio(x: float | None) -> str:
+        return f"{x:8.2f}" if x is not None else f"{'-':>8}"
+
+    rss = f"{r['rss_peak_mb']:7.0f}" if r["rss_peak_mb"] is not None else f"{'-':>7}"
+    return (
+        f"{r['batch']:>7} {r['dtype']:>7} {r['method']:>16} {r['trial_steps_per_s']:14.3g}"
+        f" {ratio(r['vs_numpy'])} {ratio(r['vs_naive'])} {r['first_update_s']:6.2f} {rss}"
+    )
+
+
+def parse(argv: list[str]) -> argparse.Namespace:
+    p = argparse.ArgumentParser(prog="python -m torchcoadapt.bench", description=__doc__.split("\n\n")[0])
+    p.add_argument("--sizes", type=int, nargs="+", default=list(SIZES), help="total batch sizes P x N")
+    p.add_argument("--dtypes", nargs="+", default=["float32", "float64"], choices=[d.value for d in Dtype])
+    p.add_argument(
+        "--engines", nargs="+", default=[e.value for e in Engine], choices=[e.value for e in Engine]
+    )
+    p.add_argument("--trials", type=int, default=TRIALS, help="trials per learner N (default %(default)s)")
+    p.add_argument("--repeats", type=int, default=5, help="timed repeats per method (median)")
+    p.add_argument("--min-time", type=float, default=0.5, help="seconds per repeat, at least")
+    p.add_argument("--naive-trials", type=int, default=512, help="trials the naive loop runs (0: skip)")
+    p.add_argument("--threads", type=int, default=0, help="torch intra-op threads (0: torch's default)")
+    p.add_argument(
+        "--train",
+        nargs="*",
+        default=["human=ideal"],
+        help="override sets of python -m torchcoadapt.train to time, each one quoted string",
+    )
+    p.add_argument("--train-timeout", type=float, default=600)
+    p.add_argument("--no-cuda", action="store_true", help="skip CUDA even when a device is present")
+    p.add_argument("--quick", action="store_true", help="a reduced run for tests: tiny sizes, one repeat")
+    p.add_argument("--out", type=Path, default=Path("outputs/bench.json"), help="where the JSON goes")
+    args = p.parse_args(argv)
+    if args.quick:
+        args.sizes, args.repeats, args.min_time, args.naive_trials = [16, 64], 1, 0.0, 16
+        args.train = [f"{o} debug=smoke log.tensorboard=false" for o in args.train]
+    for key, value, ok, allowed in [
+        ("--sizes", args.sizes, all(b >= 2 for b in args.sizes), "integers >= 2"),
+        ("--trials", args.trials, args.trials >= 2, "an integer >= 2"),
+        ("--repeats", args.repeats, args.repeats >= 1, "an integer >= 1"),
+        ("--min-time", args.min_time, args.min_time >= 0, ">= 0"),
+        ("--naive-trials", args.naive_trials, args.naive_trials >= 0, "an integer >= 0"),
+        ("--threads", args.threads, args.threads >= 0, "an integer >= 0"),
+    ]:
+        if not ok:
+            p.error(f"{key}={value} is not allowed: {key} must be {allowed}")
+    for b in args.sizes:
+        if b % min(b, args.trials):
+            p.error(f"--sizes: {b} is not a multiple of --trials {args.trials}")
+    args.argv = argv
+    return args
+
+
+def main(argv: list[str] | None = None) -> None:
+    argv = sys.argv[1:] if argv is None else argv
+    args = parse(argv)
+    print(HEADER, flush=True)
+    doc = run(args)
+    write_json_atomic(args.out, doc)
+    print(f"wrote {args.out}")
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,244 @@
+"""Fused rollouts: the same trials as :func:`torchcoadapt.rollout.rollout`, with less work per step.
+
+What changes against the generic loop (the per-step sums of ``rollout.py``):
+
+- **Scores from one autograd call per update.** A step accumulates each trial's sufficient
+  statistics (:class:`torchcoadapt.scores.GaussianStats`: ``sum e x^T``, ``sum x x^T``,
+  ``sum e * e``, the step count) instead of running a backward. After the last step
+  :func:`torchcoadapt.scores.stats_scores` differentiates each trial's log-likelihood, written in
+  those statistics, once for all trials: the exact ``psi_k = sum_t grad log pi(a_t | x_t)``.
+- **No trigonometry per step.** The mean's matrix ``M(theta)`` is formed once per update; the
+  human aims along the normalised vector to the target and the twist is a fixed 2 x 2 matrix.
+- **Steps in blocks.** The ``check_every`` steps between two host checks for "all trials ended"
+  run as one call, :func:`steps_block`; ``engine=compiled`` hands that call to ``torch.compile``,
+  which fuses the block's steps into a few loops over the trials (one call per block amortises the
+  per-call overhead at small batches). Without a working compiler it falls back to eager.
+- **The same draws.** ``eps_t ~ N(0, I)`` is one float32 draw (P, N, 2) per step from the run's
+  generator, exactly as :meth:`~torchcoadapt.policy.RotationPolicy.sample` makes it, so both
+  loops simulate the same trials; float32 and float64 runs of one seed do too.
+
+Used when there are no step hooks, the policy is a :class:`~torchcoadapt.policy.RotationPolicy`
+and the human is :attr:`~torchcoadapt.humans.Human.fusable`; anything else runs the generic loop.
+"""
+
+from __future__ import annotations
+
+import logging
+from collections.abc import Callable
+from typing import Any
+
+import torch
+from torch import Tensor
+
+from torchcoadapt.humans import Human, IdealHuman
+from torchcoadapt.policy import RotationPolicy
+from torchcoadapt.scores import GaussianStats, mean_matrix, stats_scores
+from torchcoadapt.task import ReachTask
+
+log = logging.getLogger("torchcoadapt.fused")
+
+NOISE_DTYPE = torch.float32
+"""The dtype the policy's noise is drawn in, whatever the run's dtype, as RotationPolicy.sample does."""
+
+
+def fusable(human: Human, policy: torch.nn.Module) -> bool:
+    """Whether :func:`fused_rollout` can run this pair (else the generic loop must).
+
+    The fused step writes out the ideal human and the rotation policy; subclasses may change
+    either, so only these exact classes qualify.
+    """
+    return type(policy) is RotationPolicy and type(human) is IdealHuman
+
+
+CARRY = (
+    "px", "py", "dist", "done", "steps", "ret", "discount", "reward_sum", "path_length",
+    "see_x", "see_y", "sex_xx", "sex_xy", "sex_yx", "sex_yy", "sxx_xx", "sxx_xy", "sxx_yy",
+)  # fmt: skip
+"""What a block carries from step to step: (P, N) tensors (``discount`` is a scalar).
+
+Every vector is held as its x and y components, two (P, N) tensors: with a trailing dim of 2 the
+compiled kernel would loop over pairs instead of vectorising over trials.
+"""
+
+
+def steps_block(
+    params: tuple[Tensor, ...], tx: Tensor, ty: Tensor, carry: tuple[Tensor, ...], eps: Tensor, record: int
+) -> tuple[tuple[Tensor, ...], tuple[Tensor, Tensor], Tensor]:
+    """``K = len(eps)`` steps of all ``P x N`` trials, as :func:`~torchcoadapt.rollout.rollout` does them.
+
+    ``params``: (twist (2, 2), the four entries of ``M0 = M(theta)`` as (P, N) tensors, sigma
+    (2,), scalars: v_max, dt, lo, hi, target_radius, gamma, max_steps); ``tx, ty`` (P, N): the
+    targets; ``carry``: see :data:`CARRY`; ``eps`` (K, 2, P, N): the noise. Returns the new
+    carry, the action (x, y) of the block's first step (for the first error) and the positions
+    (K, record, 2) of learner 0's first ``record`` trials. Per step, with ``d = target - pos``::
+
+        u = v_max d / |d|                          the ideal human (IdealHuman)
+        x = R(gamma_bias) u                        the twisted joystick (ReachTask.joystick)
+        a = M0 x + sigma eps                       the policy's action (RotationPolicy.sample)
+        pos' = clamp(pos + a dt)                   only for live trials (ReachTask.step)
+        r = (|d| - |d'|) / |pos' - pos|            0 without motion, clamped to [-1, 1]
+    """
+    twist, (m_xx, m_xy, m_yx, m_yy), sigma, (v_max, dt, lo, hi, radius, gamma, max_steps) = params
+    px, py, dist, done, steps, ret, discount, reward_sum, path_length, *stats = carry
+    see_x, see_y, sex_xx, sex_xy, sex_yx, sex_yy, sxx_xx, sxx_xy, sxx_yy = stats
+    tiny = torch.finfo(px.dtype).tiny
+    first_a = (px, py)
+    recorded = []
+    for k in range(eps.shape[0]):
+        live = ~done  # (P, N)
+        w = live.to(px.dtype)  # (P, N) 1 for live trials: ended ones add nothing to the sums
+        scale = v_max / dist.clamp_min(tiny)  # (P, N) the human: full speed towards the target
+        ux, uy = (tx - px) * scale, (ty - py) * scale
+        x_x = twist[0, 0] * ux + twist[0, 1] * uy  # (P, N) x = R(gamma_bias) u
+        x_y = twist[1, 0] * ux + twist[1, 1] * uy
+        mu_x = m_xx * x_x + m_xy * x_y  # (P, N) mu = M(theta) x
+        mu_y = m_yx * x_x + m_yy * x_y
+        e_x = sigma[0] * eps[k, 0].to(px.dtype)  # (P, N) a - mu
+        e_y = sigma[1] * eps[k, 1].to(px.dtype)
+        a_x, a_y = mu_x + e_x, mu_y + e_y
+        if k == 0:
+            first_a = (a_x, a_y)
+        nx = torch.where(live, (px + a_x * dt).clamp(lo, hi), px)  # (P, N) ended trials stay
+        ny = torch.where(live, (py + a_y * dt).clamp(lo, hi), py)
+        d_now = torch.sqrt((tx - nx).square() + (ty - ny).square())  # (P, N) |d_t|
+        travel = torch.sqrt((nx - px).square() + (ny - py).square())  # (P, N) |p_t - p_{t-1}|
+        r = torch.where(travel > 0, (dist - d_now) / travel.clamp_min(tiny), 0.0).clamp(-1.0, 1.0)
+        ret = ret + discount * r
+        reward_sum = reward_sum + r
+        path_length = path_length + travel
+        ew_x, ew_y, xw_x = e_x * w, e_y * w, x_x * w
+        see_x, see_y = see_x + ew_x * e_x, see_y + ew_y * e_y  # sum e * e
+        sex_xx, sex_xy = sex_xx + ew_x * x_x, sex_xy + ew_x * x_y  # sum e x^T
+        sex_yx, sex_yy = sex_yx + ew_y * x_x, sex_yy + ew_y * x_y
+        sxx_xx, sxx_xy, sxx_yy = sxx_xx + xw_x * x_x, sxx_xy + xw_x * x_y, sxx_yy + w * x_y * x_y
+        steps = steps + live.to(steps.dtype)
+        done = done | (d_now <= radius) | (steps >= max_steps)
+        px, py, dist = nx, ny, d_now
+        discount = discount * gamma
+        if record:
+            recorded.append(torch.stack([px[0, :record], py[0, :record]], -1))
+    paths = torch.stack(recorded) if record else px.new_zeros(0, 0, 2)
+    stats = [see_x, see_y, sex_xx, sex_xy, sex_yx, sex_yy, sxx_xx, sxx_xy, sxx_yy]
+    carry = (px, py, dist, done, steps, ret, discount, reward_sum, path_length, *stats)
+    return carry, first_a, paths
+
+
+_COMPILED: Callable[..., Any] | None = None
+_COMPILE_FAILED = False
+
+
+def _compiled_block() -> Callable[..., Any]:
+    """``torch.compile(steps_block)``, built once per process (graphs are cached per shape)."""
+    global _COMPILED
+    if _COMPILED is None:
+        import torch._dynamo.config as dynamo_config
+
+        # Each (shape, dtype, block length, record) is one graph; a benchmark sweep needs more than 8.
+        dynamo_config.recompile_limit = max(dynamo_config.recompile_limit, 64)
+        _COMPILED = torch.compile(steps_block, dynamic=False)
+    return _COMPILED
+
+
+def run_block(compiled: bool, *args: Any) -> tuple[tuple[Tensor, ...], tuple[Tensor, Tensor], Tensor]:
+    """One block, compiled when asked and possible; a failed compile falls back to eager, once."""
+    global _COMPILE_FAILED
+    if compiled and not _COMPILE_FAILED:
+        try:
+            return _compiled_block()(*args)
+        except Exception as err:  # no C++ compiler, unsupported platform, ...
+            _COMPILE_FAILED = True
+            log.warning("torch.compile failed (%s: %s); running eager instead", type(err).__name__, err)
+    return steps_block(*args)
+
+
+def fused_rollout(
+    task: ReachTask,
+    human: Human,
+    policy: RotationPolicy,
+    N: int,
+    gamma: float,
+    generator: torch.Generator,
+    *,
+    check_every: int = 8,
+    record: int = 0,
+    compiled: bool = False,
+) -> Any:
+    """:func:`~torchcoadapt.rollout.rollout` for the ideal human and the rotation policy.
+
+    Same trials (the same draws from ``generator``), same ``Rollout``.
+    """
+    from torchcoadapt.rollout import Rollout, signed_angle
+
+    P = policy.population
+    state = task.reset(P, N, generator)
+    human.begin(N, generator)
+    pos0, target = state.pos, state.target  # (P, N, 2)
+    dtype, device = pos0.dtype, pos0.device
+    weights = {name: p.detach() for name, p in policy.named_parameters()}
+    M0 = mean_matrix(policy, weights, (P, 1))  # (P, 1, 2, 2)
+    p = task.params
+    scalars = (
+        p.v_max,
+        p.dt,
+        p.object_radius,
+        p.screen - p.object_radius,
+        p.target_radius,
+        gamma,
+        p.max_steps,
+    )
+    # Full (P, N) copies of M0's entries: with every operand (P, N) the compiled block is one loop.
+    m0 = tuple(c.contiguous() for c in M0.expand(P, N, 2, 2).reshape(P, N, 4).unbind(-1))
+    params = (task.twist, m0, policy.get_buffer("sigma").to(dtype), scalars)
+    zeros = torch.zeros(P, N, dtype=dtype, device=device)
+    # Contiguous components: strided operands would keep the compiled loop from vectorising.
+    tx, ty = (c.contiguous() for c in target.unbind(-1))  # (P, N) each
+    dist0 = torch.linalg.vector_norm(target - pos0, dim=-1)  # (P, N) |d_0|
+    carry: tuple[Tensor, ...] = (
+        *(c.contiguous() for c in pos0.unbind(-1)), dist0, state.done, state.steps,
+        zeros, torch.ones((), dtype=dtype, device=device), *([zeros] * 11),
+    )  # fmt: skip
+    assert len(carry) == len(CARRY)
+    # The shortest path ends on the target's rim: max(|d_0| - target_radius, 0).
+    shortest = (dist0 - p.target_radius).clamp_min(0)
+    first_error = zeros
+    paths = [pos0[0, :record].clone()] if record else []
+    eps = torch.empty(check_every, P, N, 2, dtype=NOISE_DTYPE, device=device)  # (K, P, N, 2)
+    t = 0
+    while t < p.max_steps and not bool(carry[3].all()):  # the one host sync per block
+        K = min(check_every, p.max_steps - t)
+        for k in range(K):  # one draw per step, as RotationPolicy.sample makes it
+            eps[k].normal_(generator=generator)
+        live = ~carry[3]
+        eps_soa = eps[:K].permute(0, 3, 1, 2).contiguous()  # (K, 2, P, N): x and y contiguous
+        carry, first_a, block_paths = run_block(compiled, params, tx, ty, carry, eps_soa, record)
+        if t == 0:
+            a0 = torch.stack(first_a, -1)  # (P, N, 2)
+            first_error = torch.where(live, signed_angle(a0, target - pos0), 0.0)
+        if record:
+            paths.extend(block_paths.unbind(0))
+        t += K
+    c = dict(zip(CARRY, carry, strict=True))
+    pos = torch.stack([c["px"], c["py"]], -1)  # (P, N, 2)
+    steps, path_length = c["steps"], c["path_length"]
+    stats = GaussianStats(
+        n=steps,
+        see=torch.stack([c["see_x"], c["see_y"]], -1),  # (P, N, 2)
+        sex=torch.stack([c["sex_xx"], c["sex_xy"], c["sex_yx"], c["sex_yy"]], -1).reshape(P, N, 2, 2),
+        sxx=torch.stack([c["sxx_xx"], c["sxx_xy"], c["sxx_xy"], c["sxx_yy"]], -1).reshape(P, N, 2, 2),
+        M0=M0,
+    )
+    psi = stats_scores(policy, stats)  # (P, N, D): one autograd call for all trials
+    return Rollout(
+        psi=psi,
+        ret=c["ret"],
+        reward=c["reward_sum"] / steps.clamp_min(1),  # a trial of no step has reward_sum 0
+        steps=steps,
+        success=task.reached(pos, target),
+        first_error_rad=first_error,
+        # 1 for a straight path to the rim; a trial with no distance to go counts as efficient.
+        path_efficiency=torch.where(path_length > 0, shortest / path_length.clamp_min(1e-12), 1.0).clamp(
+            0, 1
+        ),
+        paths=torch.stack(paths) if record else None,
+        path_targets=target[0, :record].clone() if record else None,
+    )
