@@ -178,8 +178,18 @@ def naive_update(theta: list[float], N: int, rnd: random.Random, c: Paper) -> tu
 # ---------------------------------------------------------------------------------------------
 
 
-def torch_updater(P: int, N: int, dtype: str, engine: str, device: str, seed: int = 0) -> Callable[[], int]:
-    """A closure running one full update of the package (as ``train.train`` does); returns trial-steps."""
+class TorchUpdate:
+    """One full update of the package per call, as ``train.train`` runs it; returns the trial-steps."""
+
+    def __init__(self, run: Callable[[], int], policy: torch.nn.Module) -> None:
+        self.run, self.policy = run, policy
+
+    def __call__(self) -> int:
+        return self.run()
+
+
+def torch_updater(P: int, N: int, dtype: str, engine: str, device: str, seed: int = 0) -> TorchUpdate:
+    """The package's update for ``P`` learners x ``N`` trials with the given dtype, engine and device."""
     cfg = Config(
         human=IdealHumanConfig(),
         train=TrainConfig(trials_per_update=N, population=P, engine=Engine(engine)),
@@ -209,7 +219,7 @@ def torch_updater(P: int, N: int, dtype: str, engine: str, device: str, seed: in
             torch.cuda.synchronize(dev)
         return batch.trial_steps
 
-    return update
+    return TorchUpdate(update, policy)
 
 
 # ---------------------------------------------------------------------------------------------

@@ -1,0 +1,190 @@
+"""Every execution path (``train.engine``) gives the training result of eager float64."""
+
+from __future__ import annotations
+
+import logging
+import math
+from pathlib import Path
+
+import pytest
+import torch
+from hydra.errors import ConfigCompositionException
+
+import torchcoadapt.fused as fused
+from torchcoadapt.config import ConfigError, Engine, EnvConfig, to_config
+from torchcoadapt.factory import make_task
+from torchcoadapt.humans import IdealHuman
+from torchcoadapt.policy import RotationPolicy
+from torchcoadapt.rollout import rollout
+from torchcoadapt.scores import GaussianStats, mean_matrix, per_trial_scores, stats_scores, trial_log_prob
+from torchcoadapt.train import train
+
+FIELDS = ("psi", "ret", "reward", "steps", "success", "first_error_rad", "path_efficiency", "paths")
+
+
+def _setup(P: int, dtype: torch.dtype, theta0_deg: float = -3.0, device: str = "cpu") -> tuple:
+    task = make_task(EnvConfig()).to(device, dtype)
+    human = IdealHuman(P).to(device, dtype)
+    policy = RotationPolicy(theta0_deg=theta0_deg, sigma=(0.1, 0.2), population=P).to(device, dtype)
+    return task, human, policy
+
+
+def _stats_by_hand(
+    policy: RotationPolicy, x: torch.Tensor, a: torch.Tensor, live: torch.Tensor
+) -> GaussianStats:
+    """The statistics of steps ``x, a`` (T, P, N, 2), summed where ``live`` (T, P, N)."""
+    P = x.shape[1]
+    M0 = mean_matrix(policy, {"theta": policy.theta.detach()}, (P, 1))  # (P, 1, 2, 2)
+    w = live.to(x.dtype)[..., None]
+    e = (a - (M0 @ x[..., None])[..., 0]) * w  # (T, P, N, 2)
+    return GaussianStats(
+        n=live.sum(0),
+        see=(e * e).sum(0),
+        sex=(e[..., :, None] * x[..., None, :]).sum(0),
+        sxx=((x * w)[..., :, None] * x[..., None, :]).sum(0),
+        M0=M0,
+    )
+
+
+def test_trial_log_prob_from_statistics_equals_the_sum_of_per_step_log_probs() -> None:
+    g = torch.Generator().manual_seed(3)
+    T, P, N = 7, 2, 5
+    policy = RotationPolicy(theta0_deg=4.0, sigma=(0.1, 0.3), population=P).double()
+    x = torch.randn(T, P, N, 2, generator=g, dtype=torch.float64)
+    a = torch.randn(T, P, N, 2, generator=g, dtype=torch.float64)
+    live = torch.rand(T, P, N, generator=g) < 0.7
+    stats = _stats_by_hand(policy, x, a, live)
+    for theta_deg in (4.0, -11.0):  # at the parameters the steps were drawn with, and away from them
+        theta = torch.full((P, N), math.radians(theta_deg), dtype=torch.float64)
+        per_step = torch.stack([policy.log_prob(a[t], x[t], theta) for t in range(T)])  # (T, P, N)
+        expected = (per_step * live).sum(0)
+        got = trial_log_prob(policy, {"theta": theta}, stats)
+        torch.testing.assert_close(got, expected, rtol=1e-12, atol=1e-10)
+
+
+def test_scores_from_statistics_equal_the_per_step_autograd_scores() -> None:
+    g = torch.Generator().manual_seed(4)
+    T, P, N = 6, 3, 4
+    policy = RotationPolicy(theta0_deg=-7.0, sigma=(0.2, 0.1), population=P).double()
+    x = torch.randn(T, P, N, 2, generator=g, dtype=torch.float64)
+    a = torch.randn(T, P, N, 2, generator=g, dtype=torch.float64)
+    live = torch.rand(T, P, N, generator=g) < 0.8
+    expected = sum(per_trial_scores(policy, x[t], a[t]) * live[t, ..., None] for t in range(T))
+    got = stats_scores(policy, _stats_by_hand(policy, x, a, live))
+    torch.testing.assert_close(got, expected, rtol=1e-12, atol=1e-10)
+
+
+@pytest.mark.parametrize(("dtype", "rtol"), [(torch.float64, 1e-11), (torch.float32, 1e-4)])
+def test_fused_rollout_simulates_the_generic_loops_trials(dtype: torch.dtype, rtol: float) -> None:
+    """Same draws, same trials; only the rounding of the scores' sums differs."""
+    out = {}
+    for engine in ("generic", "eager"):
+        task, human, policy = _setup(3, dtype)
+        g = torch.Generator().manual_seed(1)
+        out[engine] = rollout(task, human, policy, 40, 0.5, g, check_every=4, record=3, engine=engine)
+    assert out["generic"].psi.abs().max() > 1  # a non-trivial score
+    for name in FIELDS:
+        ref, got = getattr(out["generic"], name), getattr(out["eager"], name)
+        if ref.dtype.is_floating_point:
+            scale = ref.abs().max().clamp_min(1)  # psi sums terms of either sign: compare to its scale
+            torch.testing.assert_close(got, ref, rtol=0, atol=rtol * float(scale), msg=name)
+        else:
+            assert torch.equal(got, ref), name
+
+
+def test_step_hooks_run_the_generic_loop_on_the_same_trials() -> None:
+    seen: list[int] = []
+    out = {}
+    for hooks in ((), (lambda t, score, r, live: seen.append(t),)):
+        task, human, policy = _setup(2, torch.float64)
+        g = torch.Generator().manual_seed(5)
+        out[bool(hooks)] = rollout(task, human, policy, 16, 0.5, g, step_hooks=hooks, engine="eager")
+    assert seen == list(range(len(seen))) and len(seen) >= int(out[True].steps.max())
+    torch.testing.assert_close(out[True].psi, out[False].psi, rtol=1e-11, atol=1e-11)
+    assert torch.equal(out[True].steps, out[False].steps)
+
+
+def test_only_the_ideal_human_and_the_rotation_policy_are_fused() -> None:
+    class Other(IdealHuman):
+        pass
+
+    assert fused.fusable(IdealHuman(), RotationPolicy())
+    assert not fused.fusable(Other(), RotationPolicy())
+
+
+SMALL = ["train.updates=4", "train.trials_per_update=16", "train.population=3", "train.check_every=4"]
+QUIET = ["log.tensorboard=false", "log.figure_every=0", "log.progress=false", "policy.theta0_deg=-4"]
+
+
+def _theta(make_cfg, tmp_path: Path, *overrides: str) -> torch.Tensor:
+    cfg = make_cfg(*SMALL, *QUIET, *overrides)
+    run = tmp_path / "_".join(o.replace("=", "-") for o in overrides)
+    return torch.tensor(train(cfg, run)["theta_deg_per_learner"], dtype=torch.float64)
+
+
+# Tolerances on the final theta (degrees) against eager float64, 4 updates of 3 x 16 trials on
+# the same trials: float64 paths differ by rounding only (measured: 2e-13 deg); float32 rounds
+# the simulation at ~1e-7 relative, which reaches theta through the scores (measured: 2.4e-4 deg).
+TOL_DEG = {"float64": 1e-9, "float32": 2e-3}
+
+
+@pytest.mark.parametrize(
+    ("engine", "dtype"), [("generic", "float64"), ("eager", "float32"), ("generic", "float32")]
+)
+def test_every_eager_path_trains_to_the_result_of_eager_float64(
+    make_cfg, tmp_path: Path, engine, dtype
+) -> None:
+    ref = _theta(make_cfg, tmp_path, "train.engine=eager", "dtype=float64")
+    got = _theta(make_cfg, tmp_path, f"train.engine={engine}", f"dtype={dtype}")
+    assert (ref + 4).abs().max() > 1e-3  # the runs did learn something
+    torch.testing.assert_close(got, ref, rtol=0, atol=TOL_DEG[dtype])
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("dtype", ["float64", "float32"])
+def test_compiled_engine_trains_to_the_result_of_eager_float64(make_cfg, tmp_path: Path, dtype: str) -> None:
+    """Compiled code rounds differently from eager (~1e-6 relative in float32, ~1e-15 in float64)."""
+    ref = _theta(make_cfg, tmp_path, "train.engine=eager", "dtype=float64")
+    got = _theta(make_cfg, tmp_path, "train.engine=compiled", f"dtype={dtype}")
+    assert not fused._COMPILE_FAILED, "torch.compile failed on this machine; the run fell back to eager"
+    torch.testing.assert_close(got, ref, rtol=0, atol=TOL_DEG[dtype])
+
+
+def test_a_failed_compile_falls_back_to_eager_with_a_warning(monkeypatch, caplog) -> None:
+    def broken(*args, **kwargs):
+        raise RuntimeError("no compiler here")
+
+    monkeypatch.setattr(fused, "_COMPILED", broken)
+    monkeypatch.setattr(fused, "_COMPILE_FAILED", False)
+    out = {}
+    with caplog.at_level(logging.WARNING, logger="torchcoadapt.fused"):
+        for engine in ("compiled", "eager"):
+            task, human, policy = _setup(2, torch.float64)
+            out[engine] = rollout(
+                task, human, policy, 8, 0.5, torch.Generator().manual_seed(2), engine=engine
+            )
+    assert "running eager instead" in caplog.text
+    assert torch.equal(out["compiled"].psi, out["eager"].psi)
+
+
+@pytest.mark.skipif(not torch.cuda.is_available(), reason="no CUDA device on this machine")
+@pytest.mark.parametrize("engine", ["eager", "compiled", "generic"])
+def test_cuda_engines_match_cuda_eager(engine: str) -> None:
+    out = {}
+    for e in ("eager", engine):
+        task, human, policy = _setup(4, torch.float64, device="cuda")
+        g = torch.Generator(device="cuda").manual_seed(7)
+        out[e] = rollout(task, human, policy, 32, 0.5, g, engine=e)
+    assert out[engine].psi.device.type == "cuda"
+    torch.testing.assert_close(out[engine].psi, out["eager"].psi, rtol=1e-9, atol=1e-9)
+    assert torch.equal(out[engine].steps, out["eager"].steps)
+
+
+@pytest.mark.parametrize("engine", [e.value for e in Engine])
+def test_every_engine_option_composes(make_cfg, engine: str) -> None:
+    assert to_config(make_cfg(f"train.engine={engine}")).train.engine == engine
+
+
+def test_an_unknown_engine_is_refused_when_the_config_is_composed(make_cfg) -> None:
+    with pytest.raises((ConfigError, ConfigCompositionException), match=r"train\.engine=turbo"):
+        to_config(make_cfg("train.engine=turbo"))
