@@ -135,7 +135,9 @@ def _compiled_block() -> Callable[..., Any]:
 
         # Each (shape, dtype, block length, record) is one graph; a benchmark sweep needs more than 8.
         dynamo_config.recompile_limit = max(dynamo_config.recompile_limit, 64)
-        _COMPILED = torch.compile(steps_block, dynamic=False)
+        # A block of K steps is some 60 K nodes; inductor's default cap of 64 nodes per fused
+        # kernel splits it into several loops that store and reload the carry (about 2.5x slower).
+        _COMPILED = torch.compile(steps_block, dynamic=False, options={"max_fusion_size": 4096})
     return _COMPILED
 
 
