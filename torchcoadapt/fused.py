@@ -196,9 +196,14 @@ def fused_rollout(
     tx, ty = (c.contiguous() for c in target.unbind(-1))  # (P, N) each
     dist0 = torch.linalg.vector_norm(target - pos0, dim=-1)  # (P, N) |d_0|
     carry: tuple[Tensor, ...] = (
-        *(c.contiguous() for c in pos0.unbind(-1)), dist0, state.done, state.steps,
-        zeros, torch.ones((), dtype=dtype, device=device), *([zeros] * 11),
-    )  # fmt: skip
+        *(c.contiguous() for c in pos0.unbind(-1)),
+        dist0,
+        state.done,
+        state.steps,
+        zeros.clone(),
+        torch.ones((), dtype=dtype, device=device),
+        *(zeros.clone() for _ in range(11)),
+    )  # fmt: skip: distinct tensors, else the first block compiles a graph of its own for the aliases
     assert len(carry) == len(CARRY)
     # The shortest path ends on the target's rim: max(|d_0| - target_radius, 0).
     shortest = (dist0 - p.target_radius).clamp_min(0)
