@@ -11,14 +11,17 @@ What changes against the generic loop (the per-step sums of ``rollout.py``):
   human aims along the normalised vector to the target and the twist is a fixed 2 x 2 matrix.
 - **Steps in blocks.** The ``check_every`` steps between two host checks for "all trials ended"
   run as one call, :func:`steps_block`; ``engine=compiled`` hands that call to ``torch.compile``,
-  which fuses the block's steps into a few loops over the trials (one call per block amortises the
+  which fuses the block's steps into one loop over the trials (one call per block amortises the
   per-call overhead at small batches). Without a working compiler it falls back to eager.
+- **x and y apart.** Every vector is two (P, N) tensors, so that kernels vectorise over trials
+  instead of looping over pairs.
 - **The same draws.** ``eps_t ~ N(0, I)`` is one float32 draw (P, N, 2) per step from the run's
   generator, exactly as :meth:`~torchcoadapt.policy.RotationPolicy.sample` makes it, so both
   loops simulate the same trials; float32 and float64 runs of one seed do too.
 
 Used when there are no step hooks, the policy is a :class:`~torchcoadapt.policy.RotationPolicy`
-and the human is :attr:`~torchcoadapt.humans.Human.fusable`; anything else runs the generic loop.
+and the human an :class:`~torchcoadapt.humans.IdealHuman` (those exact classes: the step below
+writes both out); anything else runs the generic loop. docs/performance.md has the measurements.
 """
 
 from __future__ import annotations
@@ -134,7 +137,8 @@ def _compiled_block() -> Callable[..., Any]:
         import torch._dynamo.config as dynamo_config
 
         # Each (shape, dtype, block length, record) is one graph; a benchmark sweep needs more than 8.
-        dynamo_config.recompile_limit = max(dynamo_config.recompile_limit, 64)
+        key = "recompile_limit" if hasattr(dynamo_config, "recompile_limit") else "cache_size_limit"
+        setattr(dynamo_config, key, max(getattr(dynamo_config, key), 64))
         # A block of K steps is some 60 K nodes; inductor's default cap of 64 nodes per fused
         # kernel splits it into several loops that store and reload the carry (about 2.5x slower).
         _COMPILED = torch.compile(steps_block, dynamic=False, options={"max_fusion_size": 4096})

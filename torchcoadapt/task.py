@@ -99,7 +99,7 @@ class ReachTask(nn.Module):
         """New trials: start and target uniform on the screen, drawn from ``generator``."""
         p = self.params
         device, dtype = self.twist.device, self.twist.dtype
-        # Drawn in float64 whatever the dtype: float32 and float64 runs of one seed share their trials.
+        # (2, P, N, 2), drawn in float64 whatever the dtype: float32 and float64 runs share their trials.
         u = torch.rand(2, P, N, 2, generator=generator, device=device, dtype=torch.float64).to(dtype)
         pos = p.object_radius + u[0] * (p.screen - 2 * p.object_radius)  # (P, N, 2)
         target = p.target_radius + u[1] * (p.screen - 2 * p.target_radius)  # (P, N, 2)
