@@ -15,7 +15,7 @@ What changes against the generic loop (the per-step sums of ``rollout.py``):
   per-call overhead at small batches). Without a working compiler it falls back to eager.
 - **x and y apart.** Every vector is two (P, N) tensors, so that kernels vectorise over trials
   instead of looping over pairs.
-- **The same draws.** ``eps_t ~ N(0, I)`` is one float32 draw (P, N, 2) per step from the run's
+- **The same draws.** ``eps_t ~ N(0, I)`` is one float32 draw (2, P, N) per step from the run's
   generator, exactly as :meth:`~torchcoadapt.policy.RotationPolicy.sample` makes it, so both
   loops simulate the same trials; float32 and float64 runs of one seed do too.
 
@@ -213,15 +213,14 @@ def fused_rollout(
     shortest = (dist0 - p.target_radius).clamp_min(0)
     first_error = zeros
     paths = [pos0[0, :record].clone()] if record else []
-    eps = torch.empty(check_every, P, N, 2, dtype=NOISE_DTYPE, device=device)  # (K, P, N, 2)
+    eps = torch.empty(check_every, 2, P, N, dtype=NOISE_DTYPE, device=device)  # (K, 2, P, N)
     t = 0
     while t < p.max_steps and not bool(carry[3].all()):  # the one host sync per block
         K = min(check_every, p.max_steps - t)
         for k in range(K):  # one draw per step, as RotationPolicy.sample makes it
             eps[k].normal_(generator=generator)
         live = ~carry[3]
-        eps_soa = eps[:K].permute(0, 3, 1, 2).contiguous()  # (K, 2, P, N): x and y contiguous
-        carry, first_a, block_paths = run_block(compiled, params, tx, ty, carry, eps_soa, record)
+        carry, first_a, block_paths = run_block(compiled, params, tx, ty, carry, eps[:K], record)
         if t == 0:
             a0 = torch.stack(first_a, -1)  # (P, N, 2)
             first_error = torch.where(live, signed_angle(a0, target - pos0), 0.0)

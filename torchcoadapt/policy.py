@@ -67,8 +67,10 @@ class RotationPolicy(nn.Module):
         """``a = mu + sigma * eps``, ``eps ~ N(0, I)`` from ``generator`` (P, N, 2), no gradient."""
         with torch.no_grad():
             # Drawn in float32 whatever the dtype (its sampler is several times faster than
-            # float64's), so float32 and float64 runs of one seed share their noise.
-            eps = torch.randn(x.shape, generator=generator, device=x.device, dtype=torch.float32).to(x.dtype)
+            # float64's), so float32 and float64 runs of one seed share their noise; drawn as
+            # (2, P, N), x then y, which a fused loop can use without a copy.
+            eps = torch.randn(2, *x.shape[:-1], generator=generator, device=x.device, dtype=torch.float32)
+            eps = eps.movedim(0, -1).to(x.dtype)  # (P, N, 2)
             return self.mean(x) + self.sigma * eps
 
     def log_prob(self, a: Tensor, x: Tensor, theta: Tensor | None = None) -> Tensor:
