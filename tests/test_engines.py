@@ -104,6 +104,16 @@ def test_step_hooks_run_the_generic_loop_on_the_same_trials() -> None:
     assert torch.equal(out[True].steps, out[False].steps)
 
 
+def test_the_fused_loop_uses_the_humans_own_speed() -> None:
+    out = {}
+    for engine in ("generic", "eager"):
+        task, _, policy = _setup(2, torch.float64)
+        human = IdealHuman(2, v_max=0.6).double()
+        out[engine] = rollout(task, human, policy, 8, 0.5, torch.Generator().manual_seed(6), engine=engine)
+    assert torch.equal(out["eager"].steps, out["generic"].steps)
+    torch.testing.assert_close(out["eager"].ret, out["generic"].ret, rtol=1e-12, atol=1e-12)
+
+
 def test_only_the_ideal_human_and_the_rotation_policy_are_fused() -> None:
     class Other(IdealHuman):
         pass

@@ -184,7 +184,7 @@ def fused_rollout(
     M0 = mean_matrix(policy, weights, (P, 1))  # (P, 1, 2, 2)
     p = task.params
     scalars = (
-        p.v_max,
+        float(human.v_max),  # the human's speed, as IdealHuman.forward uses it
         p.dt,
         p.object_radius,
         p.screen - p.object_radius,
