@@ -42,6 +42,14 @@ class OptimName(str, Enum):
     sgd = "sgd"
 
 
+class Engine(str, Enum):
+    """How a rollout is executed (docs/performance.md); every engine gives the same training result."""
+
+    eager = "eager"
+    compiled = "compiled"
+    generic = "generic"
+
+
 class ConfigError(ValueError):
     """A config value outside what is allowed; the message names the key and the allowed values."""
 
@@ -310,6 +318,10 @@ class TrainConfig:
     """Steps between host checks for 'all trials ended'."""
     checkpoint_every: int = 10
     """Updates between checkpoints in the run directory (0: only at the end); see docs/checkpoints.md."""
+    engine: Engine = Engine.eager
+    """eager: fused steps, scores by one autograd call per update from per-trial sufficient
+    statistics; compiled: the same steps fused by torch.compile (eager fallback when it cannot
+    compile); generic: per-step autograd scores, for any human and policy."""
 
     def __post_init__(self) -> None:
         _require(self.updates >= 1, "train.updates", "an integer >= 1", self.updates)

@@ -110,6 +110,7 @@ def train(cfg: Config | DictConfig, run_dir: Path | str) -> dict[str, Any]:
             generator,
             check_every=cfg.train.check_every,
             record=FIGURE_TRIALS if fig_now else 0,
+            engine=cfg.train.engine,
         )
         batch, est = upd.batch, upd.est  # est: (P, D)
         state.trials += int(upd.trials.sum())  # summed over learners

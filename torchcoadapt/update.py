@@ -68,10 +68,11 @@ def estimate_update(
     *,
     check_every: int = 8,
     record: int = 0,
+    engine: str = "eager",
 ) -> Update:
     """Run the trials of one update and estimate ``g``: ``N`` trials, or with
     ``estimator.cfg.until_converged`` chunks of ``N`` until the standard error is ``<= tol``
-    or ``max_trials`` (per learner)."""
+    or ``max_trials`` (per learner). ``engine`` is :func:`~torchcoadapt.rollout.rollout`'s."""
     cfg = estimator.cfg
     chunks: list[Rollout] = []
 
@@ -86,6 +87,7 @@ def estimate_update(
             check_every=check_every,
             record=record if not chunks else 0,
             step_hooks=estimator.step_hooks(),
+            engine=engine,
         )
         chunks.append(batch)
         return estimator(batch)
