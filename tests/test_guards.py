@@ -14,7 +14,7 @@ from hydra.errors import ConfigCompositionException
 from omegaconf import DictConfig, OmegaConf
 from omegaconf.errors import ValidationError
 
-import torchcoadapt.train as train_module
+import torchcoadapt.factory as factory_module
 import torchcoadapt.update as update_module
 from torchcoadapt.checkpoint import read_checkpoint
 from torchcoadapt.config import ConfigError, to_config
@@ -41,7 +41,7 @@ def poison_rollout(monkeypatch, field: str) -> None:
 
 
 def poison_estimator(monkeypatch, value: float) -> None:
-    real = train_module.make_estimator
+    real = factory_module.make_estimator
 
     def make_estimator(cfg):
         calls = [0]
@@ -56,7 +56,7 @@ def poison_estimator(monkeypatch, value: float) -> None:
 
         return Poisoned(cfg)
 
-    monkeypatch.setattr(train_module, "make_estimator", make_estimator)
+    monkeypatch.setattr(factory_module, "make_estimator", make_estimator)
 
 
 @pytest.mark.parametrize(

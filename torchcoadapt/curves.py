@@ -13,15 +13,7 @@ import torch
 from torch import Tensor
 
 from torchcoadapt.config import Config
-from torchcoadapt.factory import (
-    make_estimator,
-    make_generator,
-    make_human,
-    make_optimizer,
-    make_policy,
-    make_task,
-)
-from torchcoadapt.scores import set_grads
+from torchcoadapt.factory import make_learners
 from torchcoadapt.update import estimate_update
 
 
@@ -51,14 +43,9 @@ class Curves:
 
 def learning_curves(cfg: Config) -> Curves:
     """Train ``cfg.train.population`` learners for ``cfg.train.updates`` updates; keep every curve."""
-    device, dtype = cfg.torch_device, cfg.torch_dtype
-    P, N, U = cfg.train.population, cfg.train.trials_per_update, cfg.train.updates
-    task = make_task(cfg.env).to(device, dtype)
-    human = make_human(cfg.human, P, cfg.env.v_max).to(device, dtype)
-    policy = make_policy(cfg.policy, P).to(device, dtype)
-    optimizer = make_optimizer(cfg.optim, policy)
-    generator = make_generator(cfg)
-    estimator = make_estimator(cfg.estimator)
+    N, U = cfg.train.trials_per_update, cfg.train.updates
+    learners = make_learners(cfg)
+    task, human, policy, generator = learners.task, learners.human, learners.policy, learners.generator
     bias = cfg.env.bias_deg
 
     def residual() -> tuple[Tensor, Tensor]:
@@ -69,10 +56,17 @@ def learning_curves(cfg: Config) -> Curves:
     theta0, res0 = residual()
     thetas, residuals, grads, trials = [theta0.cpu()], [res0.cpu()], [], []
     for _ in range(U):
-        upd = estimate_update(task, human, policy, estimator, N, generator, check_every=cfg.train.check_every)
-        optimizer.zero_grad(set_to_none=True)
-        set_grads(policy, upd.est.grad)
-        optimizer.step()
+        upd = estimate_update(
+            task,
+            human,
+            policy,
+            learners.estimator,
+            N,
+            generator,
+            check_every=cfg.train.check_every,
+            engine=cfg.train.engine,
+        )
+        learners.step_machine(upd.est.grad)
         human.learn(upd.batch.outcome())
         theta, res = residual()
         thetas.append(theta.cpu())

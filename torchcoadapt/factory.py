@@ -6,8 +6,10 @@ The one place that maps config options to objects, shared by training and every 
 from __future__ import annotations
 
 from collections.abc import Callable
+from dataclasses import dataclass
 
 import torch
+from torch import Tensor
 
 from torchcoadapt.config import (
     Config,
@@ -22,6 +24,7 @@ from torchcoadapt.human_models import AdaptiveHuman, NoisyHuman, PGHuman
 from torchcoadapt.humans import Human, IdealHuman
 from torchcoadapt.policy import RotationPolicy
 from torchcoadapt.replay import ReplayHuman
+from torchcoadapt.scores import set_grads
 from torchcoadapt.task import ReachTask, TaskParams
 from torchcoadapt.update import GradientEstimator
 
@@ -100,3 +103,44 @@ def make_estimator(cfg: EstimatorConfig) -> GradientEstimator:
     """The configured gradient estimate of one update's trials, dispatched on ``cfg.name``
     (reinforce, gpomdp, enac): ``estimator(batch)``, after ``rollout(step_hooks=estimator.step_hooks())``."""
     return GradientEstimator(cfg)
+
+
+@dataclass
+class Learners:
+    """Everything one run trains, built from one config by :func:`make_learners`."""
+
+    task: ReachTask
+    human: Human
+    policy: RotationPolicy
+    optimizer: torch.optim.Optimizer
+    generator: torch.Generator
+    estimator: GradientEstimator
+    decay: float = 0.0
+    """The machine's forgetting, ``optim.decay``."""
+
+    def step_machine(self, grad: Tensor) -> None:
+        """``theta <- theta + lr g`` (``grad`` (P, D)), then ``theta <- (1 - decay) theta``."""
+        self.optimizer.zero_grad(set_to_none=True)
+        set_grads(self.policy, grad)
+        self.optimizer.step()
+        if self.decay > 0:  # the machine forgets: pulled back toward theta = 0
+            with torch.no_grad():
+                for param in self.policy.parameters():
+                    param.mul_(1 - self.decay)
+
+
+def make_learners(cfg: Config, population: int | None = None, seed: int | None = None) -> Learners:
+    """The task, human, policy, optimiser, generator and estimator of ``cfg`` on its device and
+    dtype, for ``population`` learners (default ``train.population``) and ``seed`` (default ``seed``)."""
+    device, dtype = cfg.torch_device, cfg.torch_dtype
+    P = cfg.train.population if population is None else population
+    policy = make_policy(cfg.policy, P).to(device, dtype)
+    return Learners(
+        task=make_task(cfg.env).to(device, dtype),
+        human=make_human(cfg.human, P, cfg.env.v_max).to(device, dtype),
+        policy=policy,
+        optimizer=make_optimizer(cfg.optim, policy),
+        generator=torch.Generator(device=device).manual_seed(cfg.seed if seed is None else seed),
+        estimator=make_estimator(cfg.estimator),
+        decay=cfg.optim.decay,
+    )

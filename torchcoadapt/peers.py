@@ -93,24 +93,13 @@ class Result:
 
 def run_reinforce(cfg: Config, seed: int, cap: int, tol: float, ev: Evaluator) -> Result:
     """This project's learner, one learner (P = 1), stepped until the criterion or the cap."""
-    from torchcoadapt.factory import (
-        make_estimator,
-        make_human,
-        make_optimizer,
-        make_policy,
-        make_task,
-    )
-    from torchcoadapt.rollout import rollout
-    from torchcoadapt.scores import set_grads
+    from torchcoadapt.factory import make_learners
+    from torchcoadapt.update import estimate_update
 
     t0 = time.perf_counter()
     device, dtype = cfg.torch_device, cfg.torch_dtype
-    task = make_task(cfg.env).to(device, dtype)
-    human = make_human(cfg.human, 1, cfg.env.v_max).to(device, dtype)
-    policy = make_policy(cfg.policy, 1).to(device, dtype)
-    optimizer = make_optimizer(cfg.optim, policy)
-    estimate = make_estimator(cfg.estimator)
-    generator = torch.Generator(device=device).manual_seed(seed)
+    learners = make_learners(cfg, population=1, seed=seed)
+    human, policy = learners.human, learners.policy
 
     def act(obs: np.ndarray, x: torch.Tensor) -> np.ndarray:
         with torch.no_grad():
@@ -119,20 +108,19 @@ def run_reinforce(cfg: Config, seed: int, cap: int, tol: float, ev: Evaluator) -
     steps, curve = 0, []
     err = ev.error_deg(act)
     while err > tol and steps < cap:
-        batch = rollout(
-            task,
+        upd = estimate_update(
+            learners.task,
             human,
             policy,
+            learners.estimator,
             cfg.train.trials_per_update,
-            cfg.estimator.gamma,
-            generator,
+            learners.generator,
             check_every=cfg.train.check_every,
+            engine=cfg.train.engine,
         )
-        optimizer.zero_grad(set_to_none=True)
-        set_grads(policy, estimate(batch).grad)
-        optimizer.step()
-        human.learn(batch.outcome())
-        steps += batch.trial_steps
+        learners.step_machine(upd.est.grad)
+        human.learn(upd.batch.outcome())
+        steps += upd.trial_steps
         err = ev.error_deg(act)
         curve.append((steps, err))
     return Result("reinforce", seed, err <= tol, steps, time.perf_counter() - t0, err, curve)

@@ -29,18 +29,10 @@ from torchcoadapt import STARTED, conf_dir
 from torchcoadapt.checkpoint import SPLIT_TAGS, Checkpointer, CheckpointError, RunState
 from torchcoadapt.config import Config, ConfigError, register, to_config
 from torchcoadapt.estimators import Estimate
-from torchcoadapt.factory import (
-    make_estimator,
-    make_generator,
-    make_human,
-    make_optimizer,
-    make_policy,
-    make_task,
-)
+from torchcoadapt.factory import make_learners
 from torchcoadapt.guards import NonFiniteError, SignalStop, check_update, exit_code
 from torchcoadapt.logs import RunLogger, flatten, mean_std, trajectory_figure, write_json_atomic
 from torchcoadapt.rollout import Rollout
-from torchcoadapt.scores import set_grads
 from torchcoadapt.update import estimate_update
 
 log = logging.getLogger("torchcoadapt.train")
@@ -58,15 +50,11 @@ def train(cfg: Config | DictConfig, run_dir: Path | str) -> dict[str, Any]:
     run_dir = Path(run_dir)
     if cfg.resume is None:  # a resumed run's directory must exist already
         run_dir.mkdir(parents=True, exist_ok=True)
-    device, dtype = cfg.torch_device, cfg.torch_dtype
     P, N, U = cfg.train.population, cfg.train.trials_per_update, cfg.train.updates
 
-    task = make_task(cfg.env).to(device, dtype)
-    human = make_human(cfg.human, P, cfg.env.v_max).to(device, dtype)
-    policy = make_policy(cfg.policy, P).to(device, dtype)
-    optimizer = make_optimizer(cfg.optim, policy)
-    generator = make_generator(cfg)
-    estimate = make_estimator(cfg.estimator)
+    learners = make_learners(cfg)
+    task, human, policy, optimizer = learners.task, learners.human, learners.policy, learners.optimizer
+    generator, estimate = learners.generator, learners.estimator
     ckpt, state = Checkpointer(run_dir, cfg), RunState()
     if cfg.resume is not None:  # refused, if it is, before anything in run_dir changes
         state = ckpt.restore(Path(cfg.resume), policy, human, optimizer, generator)
@@ -114,13 +102,7 @@ def train(cfg: Config | DictConfig, run_dir: Path | str) -> dict[str, Any]:
         )
         batch, est = upd.batch, upd.est  # est: (P, D)
         state.trials += int(upd.trials.sum())  # summed over learners
-        optimizer.zero_grad(set_to_none=True)
-        set_grads(policy, est.grad)
-        optimizer.step()
-        if cfg.optim.decay > 0:  # the machine forgets: theta <- (1 - decay) theta
-            with torch.no_grad():
-                for param in policy.parameters():
-                    param.mul_(1 - cfg.optim.decay)
+        learners.step_machine(est.grad)
         human.learn(batch.outcome())
         rewards = {"reward": batch.reward, "return": batch.ret}
         check_update(
