@@ -57,23 +57,34 @@ CARRY = (
     "px", "py", "dist", "done", "steps", "ret", "discount", "reward_sum", "path_length",
     "see_x", "see_y", "sex_xx", "sex_xy", "sex_yx", "sex_yy", "sxx_xx", "sxx_xy", "sxx_yy",
 )  # fmt: skip
-"""What a block carries from step to step: (P, N) tensors (``discount`` is a scalar).
+"""What a block carries from step to step: (n,) tensors (``discount`` is a scalar).
 
-Every vector is held as its x and y components, two (P, N) tensors: with a trailing dim of 2 the
+Every vector is held as its x and y components, two (n,) tensors: with a trailing dim of 2 the
 compiled kernel would loop over pairs instead of vectorising over trials.
 """
 
 
 def steps_block(
-    params: tuple[Tensor, ...], tx: Tensor, ty: Tensor, carry: tuple[Tensor, ...], eps: Tensor, record: int
+    params: tuple[Tensor, ...],
+    tx: Tensor,
+    ty: Tensor,
+    carry: tuple[Tensor, ...],
+    eps: Tensor,
+    rank: Tensor | None,
+    record: int,
 ) -> tuple[tuple[Tensor, ...], tuple[Tensor, Tensor], Tensor]:
     """``K = len(eps)`` steps of all ``P x N`` trials, as :func:`~torchcoadapt.rollout.rollout` does them.
 
-    ``params``: (twist (2, 2), the four entries of ``M0 = M(theta)`` as (P, N) tensors, sigma
-    (2,), scalars: v_max, dt, lo, hi, target_radius, gamma, max_steps); ``tx, ty`` (P, N): the
-    targets; ``carry``: see :data:`CARRY`; ``eps`` (K, 2, P, N): the noise. Returns the new
-    carry, the action (x, y) of the block's first step (for the first error) and the positions
-    (K, record, 2) of learner 0's first ``record`` trials. Per step, with ``d = target - pos``::
+    The ``n`` trials are a flat batch (the full ``P x N`` in row-major order, or the live trials
+    gathered from it). ``params``: (twist (2, 2), the four entries of ``M0 = M(theta)`` as (n,)
+    tensors, sigma (2,), scalars: v_max, dt, lo, hi, target_radius, gamma, max_steps); ``tx, ty``
+    (n,): the targets; ``carry``: see :data:`CARRY`; ``eps`` (K, 2, m): the noise of the ``m``
+    trials live at the block's start, which trial ``i`` reads at ``rank[i]`` (its place among
+    them; any place for an ended trial, whose noise is unused), or at ``i`` when ``rank`` is
+    None (all ``n`` live). Returns the
+    new carry, the action (x, y) of the block's first step (for the first error) and the
+    positions (K, record, 2) of the batch's first ``record`` trials (learner 0's, uncompacted).
+    Per step, with ``d = target - pos``::
 
         u = v_max d / |d|                          the ideal human (IdealHuman)
         x = R(gamma_bias) u                        the twisted joystick (ReachTask.joystick)
@@ -88,23 +99,24 @@ def steps_block(
     first_a = (px, py)
     recorded = []
     for k in range(eps.shape[0]):
-        live = ~done  # (P, N)
-        w = live.to(px.dtype)  # (P, N) 1 for live trials: ended ones add nothing to the sums
-        scale = v_max / dist.clamp_min(tiny)  # (P, N) the human: full speed towards the target
+        live = ~done  # (n,)
+        w = live.to(px.dtype)  # (n,) 1 for live trials: ended ones add nothing to the sums
+        scale = v_max / dist.clamp_min(tiny)  # (n,) the human: full speed towards the target
         ux, uy = (tx - px) * scale, (ty - py) * scale
-        x_x = twist[0, 0] * ux + twist[0, 1] * uy  # (P, N) x = R(gamma_bias) u
+        x_x = twist[0, 0] * ux + twist[0, 1] * uy  # (n,) x = R(gamma_bias) u
         x_y = twist[1, 0] * ux + twist[1, 1] * uy
-        mu_x = m_xx * x_x + m_xy * x_y  # (P, N) mu = M(theta) x
+        mu_x = m_xx * x_x + m_xy * x_y  # (n,) mu = M(theta) x
         mu_y = m_yx * x_x + m_yy * x_y
-        e_x = sigma[0] * eps[k, 0].to(px.dtype)  # (P, N) a - mu
-        e_y = sigma[1] * eps[k, 1].to(px.dtype)
+        eps_x, eps_y = (eps[k, 0], eps[k, 1]) if rank is None else (eps[k, 0][rank], eps[k, 1][rank])
+        e_x = sigma[0] * eps_x.to(px.dtype)  # (n,) a - mu
+        e_y = sigma[1] * eps_y.to(px.dtype)
         a_x, a_y = mu_x + e_x, mu_y + e_y
         if k == 0:
             first_a = (a_x, a_y)
-        nx = torch.where(live, (px + a_x * dt).clamp(lo, hi), px)  # (P, N) ended trials stay
+        nx = torch.where(live, (px + a_x * dt).clamp(lo, hi), px)  # (n,) ended trials stay
         ny = torch.where(live, (py + a_y * dt).clamp(lo, hi), py)
-        d_now = torch.sqrt((tx - nx).square() + (ty - ny).square())  # (P, N) |d_t|
-        travel = torch.sqrt((nx - px).square() + (ny - py).square())  # (P, N) |p_t - p_{t-1}|
+        d_now = torch.sqrt((tx - nx).square() + (ty - ny).square())  # (n,) |d_t|
+        travel = torch.sqrt((nx - px).square() + (ny - py).square())  # (n,) |p_t - p_{t-1}|
         r = torch.where(travel > 0, (dist - d_now) / travel.clamp_min(tiny), 0.0).clamp(-1.0, 1.0)
         ret = ret + discount * r
         reward_sum = reward_sum + r
@@ -119,7 +131,7 @@ def steps_block(
         px, py, dist = nx, ny, d_now
         discount = discount * gamma
         if record:
-            recorded.append(torch.stack([px[0, :record], py[0, :record]], -1))
+            recorded.append(torch.stack([px[:record], py[:record]], -1))  # learner 0's first trials
     paths = torch.stack(recorded) if record else px.new_zeros(0, 0, 2)
     stats = [see_x, see_y, sex_xx, sex_xy, sex_yx, sex_yy, sxx_xx, sxx_xy, sxx_yy]
     carry = (px, py, dist, done, steps, ret, discount, reward_sum, path_length, *stats)
@@ -141,7 +153,9 @@ def _compiled_block() -> Callable[..., Any]:
         setattr(dynamo_config, key, max(getattr(dynamo_config, key), 64))
         # A block of K steps is some 60 K nodes; inductor's default cap of 64 nodes per fused
         # kernel splits it into several loops that store and reload the carry (about 2.5x slower).
-        _COMPILED = torch.compile(steps_block, dynamic=False, options={"max_fusion_size": 4096})
+        # Static for the full batch; the compacted batches (a new size every few blocks) share
+        # one graph with a dynamic trial count, compiled when the second size is seen.
+        _COMPILED = torch.compile(steps_block, dynamic=None, options={"max_fusion_size": 4096})
     return _COMPILED
 
 
@@ -171,11 +185,15 @@ def fused_rollout(
 ) -> Any:
     """:func:`~torchcoadapt.rollout.rollout` for the ideal human and the rotation policy.
 
-    Same trials (the same draws from ``generator``), same ``Rollout``.
+    Same trials (the same draws from ``generator``), same ``Rollout``. The trials run as one flat
+    batch of ``P x N``; once at most half of the batch is live at a block's start, the live trials
+    are gathered into a smaller batch (their original indices kept) and the ended ones' sums
+    written back to the full-size results, so ended trials stop costing simulation.
     """
     from torchcoadapt.rollout import Rollout, signed_angle
 
     P = policy.population
+    B = P * N
     state = task.reset(P, N, generator)
     human.begin(N, generator)
     pos0, target = state.pos, state.target  # (P, N, 2)
@@ -192,18 +210,19 @@ def fused_rollout(
         gamma,
         p.max_steps,
     )
-    # Full (P, N) copies of M0's entries: with every operand (P, N) the compiled block is one loop.
-    m0 = tuple(c.contiguous() for c in M0.expand(P, N, 2, 2).reshape(P, N, 4).unbind(-1))
-    params = (task.twist, m0, policy.get_buffer("sigma").to(dtype), scalars)
-    zeros = torch.zeros(P, N, dtype=dtype, device=device)
+    # Per-trial copies of M0's entries, flat (B,): with every operand of one shape the compiled
+    # block is one loop, and they are gathered with the trials when the batch is compacted.
+    m0 = [c.contiguous() for c in M0.expand(P, N, 2, 2).reshape(B, 4).unbind(-1)]
+    twist, sigma = task.twist, policy.get_buffer("sigma").to(dtype)
+    zeros = torch.zeros(B, dtype=dtype, device=device)
     # Contiguous components: strided operands would keep the compiled loop from vectorising.
-    tx, ty = (c.contiguous() for c in target.unbind(-1))  # (P, N) each
-    dist0 = torch.linalg.vector_norm(target - pos0, dim=-1)  # (P, N) |d_0|
+    tx, ty = (c.contiguous() for c in target.reshape(B, 2).unbind(-1))  # (B,) each
+    dist0 = torch.linalg.vector_norm(target - pos0, dim=-1).reshape(B)  # (B,) |d_0|
     carry: tuple[Tensor, ...] = (
-        *(c.contiguous() for c in pos0.unbind(-1)),
+        *(c.contiguous() for c in pos0.reshape(B, 2).unbind(-1)),
         dist0,
-        state.done,
-        state.steps,
+        state.done.reshape(B),
+        state.steps.reshape(B),
         zeros.clone(),
         torch.ones((), dtype=dtype, device=device),
         *(zeros.clone() for _ in range(11)),
@@ -211,23 +230,59 @@ def fused_rollout(
     assert len(carry) == len(CARRY)
     # The shortest path ends on the target's rim: max(|d_0| - target_radius, 0).
     shortest = (dist0 - p.target_radius).clamp_min(0)
-    first_error = zeros
+    first_error = zeros.clone()
     paths = [pos0[0, :record].clone()] if record else []
-    eps = torch.empty(check_every, 2, P, N, dtype=NOISE_DTYPE, device=device)  # (K, 2, P, N)
+    index: Tensor | None = None  # (n,) original flat index of each trial of a compacted batch
+    full = list(carry)  # the full-size results, written where the batch is compacted
     t = 0
-    while t < p.max_steps and not bool(carry[3].all()):  # the one host sync per block
+    while t < p.max_steps:
+        live = ~carry[3]  # (n,) the trials live at the block's start
+        n_live = int(live.sum())  # the one host sync per block
+        if n_live == 0:
+            break
+        n = live.shape[0]
+        if (
+            not record and 2 * n_live <= n and n_live > 1
+        ):  # (a batch of 1 would compile apart)  # compact: keep the live trials, in their order
+            keep = live.nonzero().squeeze(1)
+            if index is None:
+                index = torch.arange(B, device=device)
+            for i, c in enumerate(carry):
+                if c.dim():  # the discount is a scalar shared by all trials
+                    full[i].index_copy_(0, index, c)
+            carry = tuple(c[keep] if c.dim() else c for c in carry)
+            tx, ty, m0 = tx[keep], ty[keep], [m[keep] for m in m0]
+            index, live, n = index[keep], live[keep], n_live
         K = min(check_every, p.max_steps - t)
-        for k in range(K):  # one draw per step, as RotationPolicy.sample makes it
-            eps[k].normal_(generator=generator)
-        live = ~carry[3]
-        carry, first_a, block_paths = run_block(compiled, params, tx, ty, carry, eps[:K], record)
+        # One draw per step of the trials live at the block's start, as RotationPolicy.sample
+        # makes it when the rollout passes it the live trials.
+        drawn = torch.empty(K, 2, n_live, dtype=NOISE_DTYPE, device=device)  # (K, 2, n_live)
+        for k in range(K):
+            drawn[k].normal_(generator=generator)
+        # A live trial's place among the live ones: where its noise is (inside the block, so
+        # that the compiled loop reads it in place of a separate scatter).
+        rank = None if n_live == n else (live.cumsum(0) - 1).clamp_min(0)
+        params = (twist, tuple(m0), sigma, scalars)
+        px, py = carry[0], carry[1]
+        carry, first_a, block_paths = run_block(compiled, params, tx, ty, carry, drawn, rank, record)
         if t == 0:
-            a0 = torch.stack(first_a, -1)  # (P, N, 2)
-            first_error = torch.where(live, signed_angle(a0, target - pos0), 0.0)
+            a0 = torch.stack(first_a, -1)  # (n, 2)
+            err = torch.where(live, signed_angle(a0, torch.stack([tx - px, ty - py], -1)), 0.0)
+            if index is None:
+                first_error = err
+            else:
+                first_error.index_copy_(0, index, err)
         if record:
             paths.extend(block_paths.unbind(0))
         t += K
-    c = dict(zip(CARRY, carry, strict=True))
+    if index is None:
+        full = list(carry)
+    else:
+        for i, c in enumerate(carry):
+            if c.dim():
+                full[i].index_copy_(0, index, c)
+        full[CARRY.index("discount")] = carry[CARRY.index("discount")]
+    c = {name: v.reshape(P, N) if v.dim() else v for name, v in zip(CARRY, full, strict=True)}
     pos = torch.stack([c["px"], c["py"]], -1)  # (P, N, 2)
     steps, path_length = c["steps"], c["path_length"]
     stats = GaussianStats(
@@ -244,11 +299,11 @@ def fused_rollout(
         reward=c["reward_sum"] / steps.clamp_min(1),  # a trial of no step has reward_sum 0
         steps=steps,
         success=task.reached(pos, target),
-        first_error_rad=first_error,
+        first_error_rad=first_error.reshape(P, N),
         # 1 for a straight path to the rim; a trial with no distance to go counts as efficient.
-        path_efficiency=torch.where(path_length > 0, shortest / path_length.clamp_min(1e-12), 1.0).clamp(
-            0, 1
-        ),
+        path_efficiency=torch.where(
+            path_length > 0, shortest.reshape(P, N) / path_length.clamp_min(1e-12), 1.0
+        ).clamp(0, 1),
         paths=torch.stack(paths) if record else None,
         path_targets=target[0, :record].clone() if record else None,
     )

@@ -63,13 +63,22 @@ class RotationPolicy(nn.Module):
         """
         return Independent(Normal(self.mean(x, theta), self.sigma), 1)
 
-    def sample(self, x: Tensor, generator: torch.Generator) -> Tensor:
-        """``a = mu + sigma * eps``, ``eps ~ N(0, I)`` from ``generator`` (P, N, 2), no gradient."""
+    def sample(self, x: Tensor, generator: torch.Generator, live: Tensor | None = None) -> Tensor:
+        """``a = mu + sigma * eps``, ``eps ~ N(0, I)`` from ``generator`` (P, N, 2), no gradient.
+
+        ``live`` (P, N) bool: draw noise only for those trials, ``n = live.sum()`` pairs as one
+        (2, n) draw handed out in row-major order; the others get ``eps = 0`` (rollouts pass the
+        trials live at the last termination check, so that ended trials cost no draws).
+        """
         with torch.no_grad():
             # Drawn in float32 whatever the dtype (its sampler is several times faster than
             # float64's), so float32 and float64 runs of one seed share their noise; drawn as
-            # (2, P, N), x then y, which a fused loop can use without a copy.
-            eps = torch.randn(2, *x.shape[:-1], generator=generator, device=x.device, dtype=torch.float32)
+            # (2, P, N) or (2, n), x then y, which a fused loop can use without a copy.
+            shape = x.shape[:-1] if live is None else (int(live.sum()),)
+            eps = torch.randn(2, *shape, generator=generator, device=x.device, dtype=torch.float32)
+            if live is not None:
+                drawn, eps = eps, eps.new_zeros(2, *x.shape[:-1])
+                eps[:, live] = drawn
             eps = eps.movedim(0, -1).to(x.dtype)  # (P, N, 2)
             return self.mean(x) + self.sigma * eps
 

@@ -10,7 +10,7 @@ One step for all ``P x N`` trials::
 
 Nothing of size ``T`` is kept, so memory grows with ``P x N``, not with the trial length.
 Termination is checked on the host only every ``check_every`` steps; steps of ended trials are
-masked out of every sum.
+masked out of every sum, and the policy's noise is drawn only for the trials live at the last check.
 """
 
 from __future__ import annotations
@@ -107,13 +107,16 @@ def rollout(
     ).clamp_min(0)
     paths = [state.pos[0, :record].clone()] if record else []
     discount = 1.0
+    drawn_for = ~state.done  # (P, N) the trials live at the last check: the policy's noise is theirs
     for t in range(task.params.max_steps):
-        if t % check_every == 0 and bool(state.done.all()):
-            break
+        if t % check_every == 0:
+            if bool(state.done.all()):
+                break
+            drawn_for = ~state.done
         live = ~state.done  # (P, N)
         u = human(Observation(pos=state.pos, target=state.target, live=live), generator)  # (P, N, 2)
         x = task.joystick(u)  # (P, N, 2)
-        a = policy.sample(x, generator)  # (P, N, 2)
+        a = policy.sample(x, generator, drawn_for)  # (P, N, 2): noise only for drawn_for
         score = per_trial_scores(policy, x, a) * live[..., None]  # (P, N, D)
         psi += score
         if t == 0:
