@@ -35,7 +35,7 @@ from torch import Tensor
 
 from torchcoadapt.humans import Human, IdealHuman
 from torchcoadapt.policy import RotationPolicy
-from torchcoadapt.scores import GaussianStats, mean_matrix, stats_scores
+from torchcoadapt.scores import GaussianStats, mean_matrix, stats_scores, trial_log_prob
 from torchcoadapt.task import ReachTask
 
 log = logging.getLogger("torchcoadapt.fused")
@@ -138,6 +138,14 @@ def steps_block(
     return carry, first_a, paths
 
 
+RESULTS = tuple(i for i, name in enumerate(CARRY) if name not in ("dist", "done", "discount"))
+"""The carry's entries that are results of a trial (what a compacted batch writes back)."""
+
+COMPACT_AT = 0.5
+"""A block whose batch is at most this fraction live first gathers the live trials (measured at
+65 536 trials in float32: 0.5 ran 2.74e7 trial-steps/s, 0.75 2.41e7, 0.9 2.55e7)."""
+
+
 _COMPILED: Callable[..., Any] | None = None
 _COMPILE_FAILED = False
 
@@ -157,6 +165,27 @@ def _compiled_block() -> Callable[..., Any]:
         # one graph with a dynamic trial count, compiled when the second size is seen.
         _COMPILED = torch.compile(steps_block, dynamic=None, options={"max_fusion_size": 4096})
     return _COMPILED
+
+
+_COMPILED_LOG_PROB: Callable[..., Any] | None = None
+
+
+def scores(policy: RotationPolicy, stats: GaussianStats, compiled: bool) -> Tensor:
+    """:func:`~torchcoadapt.scores.stats_scores`, its log-likelihood compiled when asked and possible.
+
+    Autograd differentiates the compiled forward as it does the eager one (one call for all
+    trials); at 65 536 trials the compiled pair took half the time of the eager one.
+    """
+    global _COMPILED_LOG_PROB, _COMPILE_FAILED
+    if compiled and not _COMPILE_FAILED:
+        if _COMPILED_LOG_PROB is None:
+            _COMPILED_LOG_PROB = torch.compile(trial_log_prob, dynamic=False)
+        try:
+            return stats_scores(policy, stats, _COMPILED_LOG_PROB)
+        except Exception as err:  # as run_block: no compiler, unsupported platform, ...
+            _COMPILE_FAILED = True
+            log.warning("torch.compile failed (%s: %s); running eager instead", type(err).__name__, err)
+    return stats_scores(policy, stats)
 
 
 def run_block(compiled: bool, *args: Any) -> tuple[tuple[Tensor, ...], tuple[Tensor, Tensor], Tensor]:
@@ -194,6 +223,7 @@ def fused_rollout(
 
     P = policy.population
     B = P * N
+    record = min(record, N)  # learner 0's trials are the flat batch's first N
     state = task.reset(P, N, generator)
     human.begin(N, generator)
     pos0, target = state.pos, state.target  # (P, N, 2)
@@ -241,18 +271,16 @@ def fused_rollout(
         if n_live == 0:
             break
         n = live.shape[0]
-        if (
-            not record and 2 * n_live <= n and n_live > 1
-        ):  # (a batch of 1 would compile apart)  # compact: keep the live trials, in their order
-            keep = live.nonzero().squeeze(1)
-            if index is None:
-                index = torch.arange(B, device=device)
-            for i, c in enumerate(carry):
-                if c.dim():  # the discount is a scalar shared by all trials
-                    full[i].index_copy_(0, index, c)
-            carry = tuple(c[keep] if c.dim() else c for c in carry)
+        if not record and n_live <= COMPACT_AT * n and n_live > 1:  # (a batch of 1 compiles apart)
+            # Compact: write the ended trials' results back, keep the live ones in their order.
+            keep, ended = live.nonzero().squeeze(1), (~live).nonzero().squeeze(1)
+            at = ended if index is None else index[ended]
+            for i in RESULTS:
+                full[i].index_copy_(0, at, carry[i][ended])
+            carry = tuple(c[keep] if c.dim() else c for c in carry)  # the discount is a scalar
             tx, ty, m0 = tx[keep], ty[keep], [m[keep] for m in m0]
-            index, live, n = index[keep], live[keep], n_live
+            index = keep if index is None else index[keep]
+            live, n = live[keep], n_live
         K = min(check_every, p.max_steps - t)
         # One draw per step of the trials live at the block's start, as RotationPolicy.sample
         # makes it when the rollout passes it the live trials.
@@ -278,10 +306,8 @@ def fused_rollout(
     if index is None:
         full = list(carry)
     else:
-        for i, c in enumerate(carry):
-            if c.dim():
-                full[i].index_copy_(0, index, c)
-        full[CARRY.index("discount")] = carry[CARRY.index("discount")]
+        for i in RESULTS:
+            full[i].index_copy_(0, index, carry[i])
     c = {name: v.reshape(P, N) if v.dim() else v for name, v in zip(CARRY, full, strict=True)}
     pos = torch.stack([c["px"], c["py"]], -1)  # (P, N, 2)
     steps, path_length = c["steps"], c["path_length"]
@@ -292,7 +318,7 @@ def fused_rollout(
         sxx=torch.stack([c["sxx_xx"], c["sxx_xy"], c["sxx_xy"], c["sxx_yy"]], -1).reshape(P, N, 2, 2),
         M0=M0,
     )
-    psi = stats_scores(policy, stats)  # (P, N, D): one autograd call for all trials
+    psi = scores(policy, stats, compiled)  # (P, N, D): one autograd call for all trials
     return Rollout(
         psi=psi,
         ret=c["ret"],

@@ -9,6 +9,7 @@ copy, **one** backward of the summed log-probability yields every trial's score 
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 from dataclasses import dataclass
 
 import torch
@@ -100,19 +101,23 @@ def trial_log_prob(policy: nn.Module, params: dict[str, Tensor], stats: Gaussian
     return -stats.n.to(sq) * log_norm - 0.5 * (sq / sigma.square()).sum(-1)  # (P, N)
 
 
-def stats_scores(policy: nn.Module, stats: GaussianStats) -> Tensor:
+def stats_scores(
+    policy: nn.Module, stats: GaussianStats, log_prob: Callable[..., Tensor] | None = None
+) -> Tensor:
     """``psi_k = sum_t grad_theta log pi_theta(a_t | x_t)`` (P, N, D) in **one** autograd call.
 
     The gradient of :func:`trial_log_prob` with respect to per-trial copies of the parameters (as
     in :func:`per_trial_scores`) at the parameters the actions were drawn with: exactly the sum of
-    the per-step scores, without a per-step backward.
+    the per-step scores, without a per-step backward. ``log_prob`` replaces
+    :func:`trial_log_prob` by an equivalent function (e.g. its ``torch.compile``).
     """
+    log_prob = trial_log_prob if log_prob is None else log_prob
     P, N = stats.n.shape
     copies = {
         name: p.detach().unsqueeze(1).expand(P, N, *p.shape[1:]).clone().requires_grad_(True)
         for name, p in policy.named_parameters()
     }  # name -> (P, N, ...)
     with torch.enable_grad():
-        logp = trial_log_prob(policy, copies, stats)  # (P, N)
+        logp = log_prob(policy, copies, stats)  # (P, N)
         grads = torch.autograd.grad(logp.sum(), list(copies.values()))
     return torch.cat([g.reshape(P, N, -1) for g in grads], dim=-1)  # (P, N, D)
