@@ -182,7 +182,9 @@ def test_pg_human_alone_learns_to_compensate(make_cfg, tmp_path) -> None:
         "optim.lr=0",
         "train.updates=15",
         "train.trials_per_update=16",
-        "train.population=8",
+        # 64 learners: with 8 the learners' mean end point spread by 1.3 to 1.6 deg over seeds, and
+        # 6 of 28 seeds fell outside the 1.5 deg below; with 64, 10 seeds gave 8.6 to 10.8 deg.
+        "train.population=64",
         "log.tensorboard=false",
         "log.figure_every=0",
     )
