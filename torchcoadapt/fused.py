@@ -13,11 +13,18 @@ What changes against the generic loop (the per-step sums of ``rollout.py``):
   run as one call, :func:`steps_block`; ``engine=compiled`` hands that call to ``torch.compile``,
   which fuses the block's steps into one loop over the trials (one call per block amortises the
   per-call overhead at small batches). Without a working compiler it falls back to eager.
-- **x and y apart.** Every vector is two (P, N) tensors, so that kernels vectorise over trials
-  instead of looping over pairs.
-- **The same draws.** ``eps_t ~ N(0, I)`` is one float32 draw (2, P, N) per step from the run's
-  generator, exactly as :meth:`~torchcoadapt.policy.RotationPolicy.sample` makes it, so both
-  loops simulate the same trials; float32 and float64 runs of one seed do too.
+- **x and y apart.** Every vector is two flat (n,) tensors, so that kernels vectorise over
+  trials instead of looping over pairs.
+- **Ended trials leave the batch.** Once at most half of the batch is live at a block's start,
+  the live trials are gathered into a smaller batch (in their order) and the ended ones' results
+  written back to the full-size (P x N) results; in a compiled run the smaller batches share one
+  graph with a dynamic trial count. With ``engine=compiled`` the scores' log-likelihood is
+  compiled too (autograd differentiates it as it does the eager one).
+- **The same draws.** ``eps_t ~ N(0, I)`` is one float32 draw (2, n) per step from the run's
+  generator for the ``n`` trials live at the last termination check, in row-major order, exactly
+  as :meth:`~torchcoadapt.policy.RotationPolicy.sample` makes it when the generic loop passes it
+  those trials, so both loops simulate the same trials; float32 and float64 runs of one seed do
+  too.
 
 Used when there are no step hooks, the policy is a :class:`~torchcoadapt.policy.RotationPolicy`
 and the human an :class:`~torchcoadapt.humans.IdealHuman` (those exact classes: the step below
