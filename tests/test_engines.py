@@ -92,6 +92,43 @@ def test_fused_rollout_simulates_the_generic_loops_trials(dtype: torch.dtype, rt
             assert torch.equal(got, ref), name
 
 
+@pytest.mark.parametrize(
+    ("engine", "rtol"), [("eager", 1e-11), pytest.param("compiled", 1e-9, marks=pytest.mark.slow)]
+)
+def test_a_compacted_batch_simulates_the_generic_loops_trials(monkeypatch, engine: str, rtol: float) -> None:
+    """With the batch compacted (once half have ended, from any size), still the same trials."""
+    monkeypatch.setattr(fused, "COMPACT_MIN", 0)
+    sizes: list[int] = []
+    block = fused.run_block
+    monkeypatch.setattr(fused, "run_block", lambda c, *a: sizes.append(a[3][0].shape[0]) or block(c, *a))
+    out = {}
+    for e in ("generic", engine):
+        task, human, policy = _setup(3, torch.float64)
+        out[e] = rollout(
+            task, human, policy, 40, 0.5, torch.Generator().manual_seed(8), check_every=4, engine=e
+        )
+    assert sizes[0] == 120 and min(sizes) < 60  # the batch did shrink
+    for name in FIELDS[:-1]:  # no paths: recording keeps the batch whole
+        ref, got = getattr(out["generic"], name), getattr(out[engine], name)
+        if ref.dtype.is_floating_point:
+            scale = ref.abs().max().clamp_min(1)
+            torch.testing.assert_close(got, ref, rtol=0, atol=rtol * float(scale), msg=name)
+        else:
+            assert torch.equal(got, ref), name
+    if engine == "compiled":
+        assert not fused._COMPILE_FAILED
+
+
+def test_noise_goes_only_to_the_trials_live_at_the_last_check() -> None:
+    policy = RotationPolicy(sigma=(1.0, 1.0), population=2).double()
+    x = torch.zeros(2, 3, 2, dtype=torch.float64)
+    live = torch.tensor([[True, False, True], [False, True, False]])
+    a = policy.sample(x, torch.Generator().manual_seed(0), live)
+    eps = torch.randn(2, 3, generator=torch.Generator().manual_seed(0), dtype=torch.float32).double()
+    assert torch.equal(a[~live], torch.zeros(3, 2, dtype=torch.float64))
+    assert torch.equal(a[live], eps.T)  # x then y, in row-major order of the live trials
+
+
 def test_step_hooks_run_the_generic_loop_on_the_same_trials() -> None:
     seen: list[int] = []
     out = {}

@@ -86,9 +86,9 @@ def steps_block(
     gathered from it). ``params``: (twist (2, 2), the four entries of ``M0 = M(theta)`` as (n,)
     tensors, sigma (2,), scalars: v_max, dt, lo, hi, target_radius, gamma, max_steps); ``tx, ty``
     (n,): the targets; ``carry``: see :data:`CARRY`; ``eps`` (K, 2, m): the noise of the ``m``
-    trials live at the block's start, which trial ``i`` reads at ``rank[i]`` (its place among
-    them; any place for an ended trial, whose noise is unused), or at ``i`` when ``rank`` is
-    None (all ``n`` live). Returns the
+    trials live at the block's start, which trial ``i`` reads at ``rank[i] - 1`` (``rank`` the
+    running count of live trials: its place among them; any place for an ended trial, whose
+    noise is unused), or at ``i`` when ``rank`` is None (all ``n`` live). Returns the
     new carry, the action (x, y) of the block's first step (for the first error) and the
     positions (K, record, 2) of the batch's first ``record`` trials (learner 0's, uncompacted).
     Per step, with ``d = target - pos``::
@@ -114,7 +114,11 @@ def steps_block(
         x_y = twist[1, 0] * ux + twist[1, 1] * uy
         mu_x = m_xx * x_x + m_xy * x_y  # (n,) mu = M(theta) x
         mu_y = m_yx * x_x + m_yy * x_y
-        eps_x, eps_y = (eps[k, 0], eps[k, 1]) if rank is None else (eps[k, 0][rank], eps[k, 1][rank])
+        if rank is None:
+            eps_x, eps_y = eps[k, 0], eps[k, 1]
+        else:
+            at = (rank - 1).clamp_min(0)
+            eps_x, eps_y = eps[k, 0][at], eps[k, 1][at]
         e_x = sigma[0] * eps_x.to(px.dtype)  # (n,) a - mu
         e_y = sigma[1] * eps_y.to(px.dtype)
         a_x, a_y = mu_x + e_x, mu_y + e_y
@@ -151,6 +155,10 @@ RESULTS = tuple(i for i, name in enumerate(CARRY) if name not in ("dist", "done"
 COMPACT_AT = 0.5
 """A block whose batch is at most this fraction live first gathers the live trials (measured at
 65 536 trials in float32: 0.5 ran 2.74e7 trial-steps/s, 0.75 2.41e7, 0.9 2.55e7)."""
+
+COMPACT_MIN = 4096
+"""Batches smaller than this are not compacted: the gather's fixed cost of some 40 calls would
+outweigh the masked work (at 16 trials it cost a third of the compiled engine's rate)."""
 
 
 _COMPILED: Callable[..., Any] | None = None
@@ -278,7 +286,7 @@ def fused_rollout(
         if n_live == 0:
             break
         n = live.shape[0]
-        if not record and n_live <= COMPACT_AT * n and n_live > 1:  # (a batch of 1 compiles apart)
+        if not record and n >= COMPACT_MIN and n_live <= COMPACT_AT * n and n_live > 1:  # (1 compiles apart)
             # Compact: write the ended trials' results back, keep the live ones in their order.
             keep, ended = live.nonzero().squeeze(1), (~live).nonzero().squeeze(1)
             at = ended if index is None else index[ended]
@@ -296,7 +304,7 @@ def fused_rollout(
             drawn[k].normal_(generator=generator)
         # A live trial's place among the live ones: where its noise is (inside the block, so
         # that the compiled loop reads it in place of a separate scatter).
-        rank = None if n_live == n else (live.cumsum(0) - 1).clamp_min(0)
+        rank = None if n_live == n else live.cumsum(0)
         params = (twist, tuple(m0), sigma, scalars)
         px, py = carry[0], carry[1]
         carry, first_a, block_paths = run_block(compiled, params, tx, ty, carry, drawn, rank, record)
