@@ -305,6 +305,8 @@ def fused_rollout(
         # A live trial's place among the live ones: where its noise is (inside the block, so
         # that the compiled loop reads it in place of a separate scatter).
         rank = None if n_live == n else live.cumsum(0)
+        if rank is not None and not compiled:  # eager: one gather per block, not two per step
+            drawn, rank = drawn.index_select(2, (rank - 1).clamp_min(0)), None
         params = (twist, tuple(m0), sigma, scalars)
         px, py = carry[0], carry[1]
         carry, first_a, block_paths = run_block(compiled, params, tx, ty, carry, drawn, rank, record)
