@@ -80,35 +80,54 @@ def numpy_update(
 
     Same task, human, policy and estimator as the package; the score is the paper's closed form
     ``d log pi / d theta = (e / sigma^2) . dmu/dtheta`` with ``dmu/dtheta = (mu_y, -mu_x)``.
+    The trials are one flat batch; once at most half of it is live, the live trials are gathered
+    into a smaller one (their sums of the ended ones kept), as the package's fused loop does:
+    1.8x the rate of masking the ended trials to the end at 65 536 trials.
     Returns the new ``theta`` (P,) and the live trial-steps simulated.
     """
     dtype = theta.dtype
     P = theta.shape[0]
+    B = P * N
     lo, hi = c.object_radius, c.screen - c.object_radius
-    start = lo + rng.random((2, P, N), dtype=dtype) * (c.screen - 2 * c.object_radius)  # (2, P, N)
-    goal = c.target_radius + rng.random((2, P, N), dtype=dtype) * (c.screen - 2 * c.target_radius)
+    start = lo + rng.random((2, B), dtype=dtype) * (c.screen - 2 * c.object_radius)  # (2, B)
+    goal = c.target_radius + rng.random((2, B), dtype=dtype) * (c.screen - 2 * c.target_radius)
     px, py = start[0], start[1]
     tx, ty = goal[0], goal[1]
-    dist = np.hypot(tx - px, ty - py)  # (P, N)
+    dist = np.hypot(tx - px, ty - py)  # (n,) for the n trials of the current batch
     done = dist <= c.target_radius
-    steps = np.zeros((P, N), dtype=np.int64)
-    cs, sn = np.cos(theta)[:, None].astype(dtype), np.sin(theta)[:, None].astype(dtype)  # (P, 1)
+    steps = np.zeros(B, dtype=np.int64)
+    cs = np.repeat(np.cos(theta).astype(dtype), N)  # (B,) each trial's learner's cos, sin
+    sn = np.repeat(np.sin(theta).astype(dtype), N)
     b = math.radians(c.bias_deg)
     cb, sb = dtype.type(math.cos(b)), dtype.type(math.sin(b))
     s1, s2 = (dtype.type(s) for s in c.sigma)
-    psi = np.zeros((P, N), dtype=dtype)
-    ret = np.zeros((P, N), dtype=dtype)
-    eps = np.empty((2, P, N), dtype=dtype)
+    psi = np.zeros(B, dtype=dtype)
+    ret = np.zeros(B, dtype=dtype)
+    psi_all, ret_all, steps_all = np.zeros(B, dtype=dtype), np.zeros(B, dtype=dtype), np.zeros(B, np.int64)
+    index = np.arange(B)  # each trial's place in the full batch
+    buf = np.empty(2 * B, dtype=dtype)
     tiny = np.finfo(dtype).tiny
     discount = dtype.type(1.0)
     for t in range(c.max_steps):
-        if t % check_every == 0 and done.all():
-            break
+        if t % check_every == 0:
+            live = ~done
+            n_live = int(live.sum())
+            if n_live == 0:
+                break
+            if 2 * n_live <= len(live):  # gather the live trials; keep the ended ones' sums
+                ended = index[done]
+                psi_all[ended], ret_all[ended], steps_all[ended] = psi[done], ret[done], steps[done]
+                px, py, tx, ty, dist, steps, psi, ret, cs, sn, index = (
+                    a[live] for a in (px, py, tx, ty, dist, steps, psi, ret, cs, sn, index)
+                )
+                done = np.zeros(n_live, dtype=bool)
         live = ~done
+        n = len(live)
         scale = c.v_max / np.maximum(dist, tiny)  # the human aims at the target, full speed
         ux, uy = (tx - px) * scale, (ty - py) * scale
         xx, xy = cb * ux + sb * uy, -sb * ux + cb * uy  # the twisted joystick R(bias) u
         mx, my = cs * xx + sn * xy, -sn * xx + cs * xy  # mu = R(theta) x
+        eps = buf[: 2 * n].reshape(2, n)
         rng.standard_normal(out=eps, dtype=dtype)
         ex, ey = s1 * eps[0], s2 * eps[1]  # a - mu
         psi += np.where(live, ex / (s1 * s1) * my - ey / (s2 * s2) * mx, 0)
@@ -122,11 +141,13 @@ def numpy_update(
         done = done | (ndist <= c.target_radius) | (steps >= c.max_steps)
         px, py, dist = nx, ny, ndist
         discount *= dtype.type(c.gamma)
+    psi_all[index], ret_all[index], steps_all[index] = psi, ret, steps
+    psi, ret = psi_all.reshape(P, N), ret_all.reshape(P, N)
     w = psi * psi
     den = w.mean(1)  # (P,)
     base = np.where(den > 0, (w * ret).mean(1) / np.maximum(den, tiny), 0)  # optimal baseline
     g = (psi * (ret - base[:, None])).mean(1)
-    return theta + dtype.type(c.lr) * g, int(steps.sum())
+    return theta + dtype.type(c.lr) * g, int(steps_all.sum())
 
 
 def naive_update(theta: list[float], N: int, rnd: random.Random, c: Paper) -> tuple[list[float], int]:
