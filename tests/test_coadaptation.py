@@ -22,13 +22,7 @@ ROOT = Path(__file__).resolve().parent.parent
 EXPERIMENTS = sorted(p.stem for p in (ROOT / "conf" / "experiment").glob("*.yaml"))
 
 
-@pytest.fixture(autouse=True)
-def one_thread():
-    """These tests run many tiny tensor ops: one thread avoids oversubscribing a shared machine."""
-    threads = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(threads)
+pytestmark = pytest.mark.usefixtures("one_thread")
 
 
 def loop_matrix(retention: np.ndarray, gain: np.ndarray) -> np.ndarray:

@@ -20,13 +20,7 @@ from torchcoadapt.train import train
 BIAS = 10.0
 
 
-@pytest.fixture(autouse=True)
-def one_thread():
-    """These tests run many tiny tensor ops: one thread avoids oversubscribing a shared machine."""
-    threads = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(threads)
+pytestmark = pytest.mark.usefixtures("one_thread")
 
 
 def f64(*values: float) -> torch.Tensor:

@@ -46,8 +46,7 @@ from torch import Tensor
 from torchcoadapt import conf_dir
 from torchcoadapt.config import CoadaptConfig, Config, ConfigError, register, to_config
 from torchcoadapt.estimators import reinforce
-from torchcoadapt.factory import make_estimator, make_generator, make_policy, make_task
-from torchcoadapt.human_models import AdaptiveHuman, PGHuman
+from torchcoadapt.factory import make_estimator, make_generator, make_human, make_policy, make_task
 from torchcoadapt.humans import Human, IdealHuman
 from torchcoadapt.logs import write_json_atomic
 from torchcoadapt.policy import RotationPolicy
@@ -160,32 +159,8 @@ def fixed_point(states: list[tuple[str, float, float]], bias_deg: float) -> dict
 
 
 def make_map_human(cfg: Any, population: int, v_max: float, rate: Tensor) -> Human:
-    """The configured human with its rate (B or lr) set per learner by ``rate`` (P,)."""
-    if cfg.name == "pg":
-        return PGHuman(
-            population,
-            v_max,
-            sigma_deg=cfg.sigma_deg,
-            lr=rate,
-            decay=cfg.decay,
-            phi0_deg=cfg.phi0_deg,
-            planning_deg=cfg.planning_deg,
-            execution_deg=cfg.execution_deg,
-            signal_dependent=cfg.signal_dependent,
-        )
-    return AdaptiveHuman(
-        population,
-        v_max,
-        a_slow=cfg.a_slow,
-        b_slow=rate,
-        single_rate=True,
-        error_clip_deg=cfg.error_clip_deg,
-        trial_mapping=cfg.trial_mapping,
-        x0_deg=cfg.x0_deg,
-        planning_deg=cfg.planning_deg,
-        execution_deg=cfg.execution_deg,
-        signal_dependent=cfg.signal_dependent,
-    )
+    """The configured human with its rate (``lr`` of ``pg``, ``B`` of the single-rate human) per learner."""
+    return make_human(cfg, population, v_max, **{("lr" if cfg.name == "pg" else "b_slow"): rate})
 
 
 def _none_if_nan(x: float) -> float | None:

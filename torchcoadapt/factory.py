@@ -28,39 +28,47 @@ from torchcoadapt.scores import set_grads
 from torchcoadapt.task import ReachTask, TaskParams
 from torchcoadapt.update import GradientEstimator
 
-HUMANS: dict[str, Callable[[HumanConfig, int, float], Human]] = {
+HUMANS: dict[str, Callable[..., Human]] = {
     "ideal": lambda cfg, population, v_max: IdealHuman(population, v_max),
     "replay": lambda cfg, population, v_max: ReplayHuman(cfg.path, population, v_max, cfg.mode),
     "noisy": lambda cfg, population, v_max: NoisyHuman(
         population, v_max, cfg.planning_deg, cfg.execution_deg, cfg.signal_dependent
     ),
-    "adaptive": lambda cfg, population, v_max: AdaptiveHuman(
+    "adaptive": lambda cfg, population, v_max, **per_learner: AdaptiveHuman(
         population,
         v_max,
-        a_fast=cfg.a_fast,
-        b_fast=cfg.b_fast,
-        a_slow=cfg.a_slow,
-        b_slow=cfg.b_slow,
-        single_rate=cfg.rates == "one",
-        error_clip_deg=cfg.error_clip_deg,
-        trial_mapping=cfg.trial_mapping,
-        x0_deg=cfg.x0_deg,
-        planning_deg=cfg.planning_deg,
-        execution_deg=cfg.execution_deg,
-        signal_dependent=cfg.signal_dependent,
+        **{
+            "a_fast": cfg.a_fast,
+            "b_fast": cfg.b_fast,
+            "a_slow": cfg.a_slow,
+            "b_slow": cfg.b_slow,
+            "single_rate": cfg.rates == "one",
+            "error_clip_deg": cfg.error_clip_deg,
+            "trial_mapping": cfg.trial_mapping,
+            "x0_deg": cfg.x0_deg,
+            "planning_deg": cfg.planning_deg,
+            "execution_deg": cfg.execution_deg,
+            "signal_dependent": cfg.signal_dependent,
+            **per_learner,
+        },
     ),
-    "pg": lambda cfg, population, v_max: PGHuman(
+    "pg": lambda cfg, population, v_max, **per_learner: PGHuman(
         population,
         v_max,
-        sigma_deg=cfg.sigma_deg,
-        lr=cfg.lr,
-        decay=cfg.decay,
-        phi0_deg=cfg.phi0_deg,
-        planning_deg=cfg.planning_deg,
-        execution_deg=cfg.execution_deg,
-        signal_dependent=cfg.signal_dependent,
+        **{
+            "sigma_deg": cfg.sigma_deg,
+            "lr": cfg.lr,
+            "decay": cfg.decay,
+            "phi0_deg": cfg.phi0_deg,
+            "planning_deg": cfg.planning_deg,
+            "execution_deg": cfg.execution_deg,
+            "signal_dependent": cfg.signal_dependent,
+            **per_learner,
+        },
     ),
 }
+"""name -> builder ``(cfg, population, v_max, **per_learner)``; the learning humans take keyword
+overrides of their constructor (e.g. a rate of shape (P,)) on top of the config's values."""
 
 
 def make_task(cfg: EnvConfig) -> ReachTask:
@@ -77,10 +85,11 @@ def make_task(cfg: EnvConfig) -> ReachTask:
     )
 
 
-def make_human(cfg: HumanConfig, population: int, v_max: float) -> Human:
+def make_human(cfg: HumanConfig, population: int, v_max: float, **per_learner: object) -> Human:
+    """The configured human; ``per_learner`` overrides constructor arguments of a learning human."""
     if cfg.name not in HUMANS:
         raise ConfigError(f"human={cfg.name!r} is not allowed: human must be one of {', '.join(HUMANS)}")
-    return HUMANS[cfg.name](cfg, population, v_max)
+    return HUMANS[cfg.name](cfg, population, v_max, **per_learner)
 
 
 def make_policy(cfg: PolicyConfig, population: int) -> RotationPolicy:
