@@ -100,7 +100,7 @@ def test_a_compacted_batch_simulates_the_generic_loops_trials(monkeypatch, engin
     monkeypatch.setattr(fused, "COMPACT_MIN", 0)
     sizes: list[int] = []
     block = fused.run_block
-    monkeypatch.setattr(fused, "run_block", lambda c, *a: sizes.append(a[3][0].shape[0]) or block(c, *a))
+    monkeypatch.setattr(fused, "run_block", lambda c, *a: sizes.append(a[5][0].shape[0]) or block(c, *a))
     out = {}
     for e in ("generic", engine):
         task, human, policy = _setup(3, torch.float64)
@@ -119,14 +119,30 @@ def test_a_compacted_batch_simulates_the_generic_loops_trials(monkeypatch, engin
         assert not fused._COMPILE_FAILED
 
 
-def test_noise_goes_only_to_the_trials_live_at_the_last_check() -> None:
-    policy = RotationPolicy(sigma=(1.0, 1.0), population=2).double()
-    x = torch.zeros(2, 3, 2, dtype=torch.float64)
-    live = torch.tensor([[True, False, True], [False, True, False]])
-    a = policy.sample(x, torch.Generator().manual_seed(0), live)
-    eps = torch.randn(2, 3, generator=torch.Generator().manual_seed(0), dtype=torch.float32).double()
-    assert torch.equal(a[~live], torch.zeros(3, 2, dtype=torch.float64))
-    assert torch.equal(a[live], eps.T)  # x then y, in row-major order of the live trials
+def test_the_generic_loop_adds_each_trials_counter_noise(monkeypatch) -> None:
+    """``a_t = M(theta) x_t + sigma eps_t(seeds)``, the seeds drawn once, right after the human's begin."""
+    import torchcoadapt.rollout as rollout_module
+    from torchcoadapt.noise import gaussian_pairs, trial_seeds
+
+    actions: list[torch.Tensor] = []
+    sample = RotationPolicy.sample
+
+    def spy(self: RotationPolicy, x: torch.Tensor, eps: torch.Tensor) -> torch.Tensor:
+        actions.append(x)
+        return sample(self, x, eps)
+
+    monkeypatch.setattr(RotationPolicy, "sample", spy)
+    task, human, policy = _setup(2, torch.float64)
+    g = torch.Generator().manual_seed(9)
+    out = rollout_module.rollout(task, human, policy, 5, 0.5, g, engine="generic", record=5)
+    g = torch.Generator().manual_seed(9)
+    task.reset(2, 5, g)
+    seeds = trial_seeds(g, (2, 5), torch.device("cpu"))
+    a0 = policy.mean(actions[0]) + policy.sigma * gaussian_pairs(seeds, 0, torch.float64)
+    live = out.steps > 0
+    moved = (out.paths[1] - out.paths[0]) / task.params.dt  # learner 0's first step, unclamped here
+    assert live[0].any()
+    torch.testing.assert_close(moved[live[0]], a0[0][live[0]], rtol=1e-12, atol=1e-12)
 
 
 def test_step_hooks_run_the_generic_loop_on_the_same_trials() -> None:
@@ -170,13 +186,19 @@ def _theta(make_cfg, tmp_path: Path, *overrides: str) -> torch.Tensor:
 
 
 # Tolerances on the final theta (degrees) against eager float64, 4 updates of 3 x 16 trials on
-# the same trials: float64 paths differ by rounding only (measured: 2e-13 deg); float32 rounds
-# the simulation at ~1e-7 relative, which reaches theta through the scores (measured: 2.4e-4 deg).
+# the same trials: float64 paths differ by rounding only (and native's log/sin/cos by a few
+# units in the last place); float32 rounds the simulation at ~1e-7 relative, which reaches theta
+# through the scores (measured: 2.4e-4 deg).
 TOL_DEG = {"float64": 1e-9, "float32": 2e-3}
 
 
 @pytest.mark.parametrize(
-    ("engine", "dtype"), [("generic", "float64"), ("eager", "float32"), ("generic", "float32")]
+    ("engine", "dtype"),
+    [
+        ("generic", "float64"),
+        ("eager", "float32"),
+        ("generic", "float32"),
+    ],
 )
 def test_every_eager_path_trains_to_the_result_of_eager_float64(
     make_cfg, tmp_path: Path, engine, dtype

@@ -7,7 +7,7 @@ import math
 import pytest
 import torch
 
-from torchcoadapt.policy import RotationPolicy, paper_score
+from torchcoadapt.policy import RotationPolicy, paper_score, standard_normal
 from torchcoadapt.scores import per_trial_scores, set_grads
 from torchcoadapt.task import rotation_matrix
 
@@ -69,14 +69,22 @@ def test_constructor_defaults_and_bad_sigma() -> None:
             RotationPolicy(sigma=bad)
 
 
-def test_sample_uses_only_the_given_generator() -> None:
-    policy = RotationPolicy(population=2)
-    x = torch.ones(2, 4, 2, dtype=torch.float64)
-    a1 = policy.sample(x, torch.Generator().manual_seed(5))
+def test_sample_adds_sigma_times_the_given_noise() -> None:
+    policy = RotationPolicy(theta0_deg=20.0, sigma=(0.1, 0.3), population=2).double()
+    x = torch.randn(2, 4, 2, generator=torch.Generator().manual_seed(5), dtype=torch.float64)
+    eps = torch.randn(2, 4, 2, generator=torch.Generator().manual_seed(6), dtype=torch.float64)
+    a = policy.sample(x, eps)
+    torch.testing.assert_close(a, policy.mean(x) + torch.tensor([0.1, 0.3], dtype=torch.float64) * eps)
+    assert not a.requires_grad
+
+
+def test_standard_normal_uses_only_the_given_generator() -> None:
+    like = torch.zeros((), dtype=torch.float64)
+    e1 = standard_normal((3, 4, 2), torch.Generator().manual_seed(5), like)
     torch.manual_seed(123)  # the global RNG must not matter
-    a2 = policy.sample(x, torch.Generator().manual_seed(5))
-    assert torch.equal(a1, a2)
-    assert not torch.equal(a1, policy.sample(x, torch.Generator().manual_seed(6)))
+    assert torch.equal(e1, standard_normal((3, 4, 2), torch.Generator().manual_seed(5), like))
+    assert e1.shape == (3, 4, 2) and e1.dtype == torch.float64
+    assert not torch.equal(e1, standard_normal((3, 4, 2), torch.Generator().manual_seed(6), like))
 
 
 def test_scores_of_one_learner_do_not_depend_on_another() -> None:

@@ -20,11 +20,11 @@ What changes against the generic loop (the per-step sums of ``rollout.py``):
   written back to the full-size (P x N) results; in a compiled run the smaller batches share one
   graph with a dynamic trial count. With ``engine=compiled`` the scores' log-likelihood is
   compiled too (autograd differentiates it as it does the eager one).
-- **The same draws.** ``eps_t ~ N(0, I)`` is one float32 draw (2, n) per step from the run's
-  generator for the ``n`` trials live at the last termination check, in row-major order, exactly
-  as :meth:`~torchcoadapt.policy.RotationPolicy.sample` makes it when the generic loop passes it
-  those trials, so both loops simulate the same trials; float32 and float64 runs of one seed do
-  too.
+- **Noise made where it is used.** ``eps_t`` is the counter-based noise of
+  :mod:`torchcoadapt.noise`, a function of each trial's two seed words (drawn once per update,
+  as the generic loop draws them) and of ``t``: the block computes it inside its loop, with no
+  draw from a generator per step, and a compacted batch gathers the seeds with its trials. So
+  both loops simulate the same trials, whichever trials are live.
 
 Used when there are no step hooks, the policy is a :class:`~torchcoadapt.policy.RotationPolicy`
 and the human an :class:`~torchcoadapt.humans.IdealHuman` (those exact classes: the step below
@@ -41,14 +41,12 @@ import torch
 from torch import Tensor
 
 from torchcoadapt.humans import Human, IdealHuman
+from torchcoadapt.noise import gaussian, step_words_of, trial_seeds
 from torchcoadapt.policy import RotationPolicy
 from torchcoadapt.scores import GaussianStats, mean_matrix, stats_scores, trial_log_prob
 from torchcoadapt.task import ReachTask
 
 log = logging.getLogger("torchcoadapt.fused")
-
-NOISE_DTYPE = torch.float32
-"""The dtype the policy's noise is drawn in, whatever the run's dtype, as RotationPolicy.sample does."""
 
 
 def fusable(human: Human, policy: torch.nn.Module) -> bool:
@@ -75,27 +73,26 @@ def steps_block(
     params: tuple[Tensor, ...],
     tx: Tensor,
     ty: Tensor,
+    seeds: tuple[Tensor, Tensor],
+    words: Tensor,
     carry: tuple[Tensor, ...],
-    eps: Tensor,
-    rank: Tensor | None,
     record: int,
 ) -> tuple[tuple[Tensor, ...], tuple[Tensor, Tensor], Tensor]:
-    """``K = len(eps)`` steps of all ``P x N`` trials, as :func:`~torchcoadapt.rollout.rollout` does them.
+    """Steps ``t0 .. t0 + K - 1`` of all ``n`` trials, as :func:`~torchcoadapt.rollout.rollout` does them.
 
     The ``n`` trials are a flat batch (the full ``P x N`` in row-major order, or the live trials
     gathered from it). ``params``: (twist (2, 2), the four entries of ``M0 = M(theta)`` as (n,)
     tensors, sigma (2,), scalars: v_max, dt, lo, hi, target_radius, gamma, max_steps); ``tx, ty``
-    (n,): the targets; ``carry``: see :data:`CARRY`; ``eps`` (K, 2, m): the noise of the ``m``
-    trials live at the block's start, which trial ``i`` reads at ``rank[i] - 1`` (``rank`` the
-    running count of live trials: its place among them; any place for an ended trial, whose
-    noise is unused), or at ``i`` when ``rank`` is None (all ``n`` live). Returns the
+    (n,): the targets; ``seeds`` (n,) each: the trials' seed words; ``words`` (K, 2): the step
+    words of the block's steps (:func:`~torchcoadapt.noise.step_words_of`: made on the host, one
+    graph for every block start); ``carry``: see :data:`CARRY`. Returns the
     new carry, the action (x, y) of the block's first step (for the first error) and the
     positions (K, record, 2) of the batch's first ``record`` trials (learner 0's, uncompacted).
     Per step, with ``d = target - pos``::
 
         u = v_max d / |d|                          the ideal human (IdealHuman)
         x = R(gamma_bias) u                        the twisted joystick (ReachTask.joystick)
-        a = M0 x + sigma eps                       the policy's action (RotationPolicy.sample)
+        a = M0 x + sigma eps_t(seeds)              the policy's action (RotationPolicy.sample, noise.gaussian)
         pos' = clamp(pos + a dt)                   only for live trials (ReachTask.step)
         r = (|d| - |d'|) / |pos' - pos|            0 without motion, clamped to [-1, 1]
     """
@@ -105,7 +102,7 @@ def steps_block(
     tiny = torch.finfo(px.dtype).tiny
     first_a = (px, py)
     recorded = []
-    for k in range(eps.shape[0]):
+    for k in range(words.shape[0]):
         live = ~done  # (n,)
         w = live.to(px.dtype)  # (n,) 1 for live trials: ended ones add nothing to the sums
         scale = v_max / dist.clamp_min(tiny)  # (n,) the human: full speed towards the target
@@ -114,13 +111,9 @@ def steps_block(
         x_y = twist[1, 0] * ux + twist[1, 1] * uy
         mu_x = m_xx * x_x + m_xy * x_y  # (n,) mu = M(theta) x
         mu_y = m_yx * x_x + m_yy * x_y
-        if rank is None:
-            eps_x, eps_y = eps[k, 0], eps[k, 1]
-        else:
-            at = (rank - 1).clamp_min(0)
-            eps_x, eps_y = eps[k, 0][at], eps[k, 1][at]
-        e_x = sigma[0] * eps_x.to(px.dtype)  # (n,) a - mu
-        e_y = sigma[1] * eps_y.to(px.dtype)
+        eps_x, eps_y = gaussian(seeds[0], seeds[1], 0, px.dtype, words[k])  # (n,) eps_t
+        e_x = sigma[0] * eps_x  # (n,) a - mu
+        e_y = sigma[1] * eps_y
         a_x, a_y = mu_x + e_x, mu_y + e_y
         if k == 0:
             first_a = (a_x, a_y)
@@ -243,6 +236,7 @@ def fused_rollout(
     human.begin(N, generator)
     pos0, target = state.pos, state.target  # (P, N, 2)
     dtype, device = pos0.dtype, pos0.device
+    seeds = tuple(trial_seeds(generator, (B,), device).unbind(0))  # (B,) each: as the generic loop draws them
     weights = {name: p.detach() for name, p in policy.named_parameters()}
     M0 = mean_matrix(policy, weights, (P, 1))  # (P, 1, 2, 2)
     p = task.params
@@ -293,23 +287,15 @@ def fused_rollout(
             for i in RESULTS:
                 full[i].index_copy_(0, at, carry[i][ended])
             carry = tuple(c[keep] if c.dim() else c for c in carry)  # the discount is a scalar
-            tx, ty, m0 = tx[keep], ty[keep], [m[keep] for m in m0]
+            tx, ty, m0, seeds = tx[keep], ty[keep], [m[keep] for m in m0], tuple(s[keep] for s in seeds)
             index = keep if index is None else index[keep]
             live, n = live[keep], n_live
         K = min(check_every, p.max_steps - t)
-        # One draw per step of the trials live at the block's start, as RotationPolicy.sample
-        # makes it when the rollout passes it the live trials.
-        drawn = torch.empty(K, 2, n_live, dtype=NOISE_DTYPE, device=device)  # (K, 2, n_live)
-        for k in range(K):
-            drawn[k].normal_(generator=generator)
-        # A live trial's place among the live ones: where its noise is (inside the block, so
-        # that the compiled loop reads it in place of a separate scatter).
-        rank = None if n_live == n else live.cumsum(0)
-        if rank is not None and not compiled:  # eager: one gather per block, not two per step
-            drawn, rank = drawn.index_select(2, (rank - 1).clamp_min(0)), None
         params = (twist, tuple(m0), sigma, scalars)
         px, py = carry[0], carry[1]
-        carry, first_a, block_paths = run_block(compiled, params, tx, ty, carry, drawn, rank, record)
+        carry, first_a, block_paths = run_block(
+            compiled, params, tx, ty, seeds, step_words_of(t, K, device), carry, record
+        )
         if t == 0:
             a0 = torch.stack(first_a, -1)  # (n, 2)
             err = torch.where(live, signed_angle(a0, torch.stack([tx - px, ty - py], -1)), 0.0)

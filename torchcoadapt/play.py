@@ -59,6 +59,7 @@ from torchcoadapt.factory import (
 )
 from torchcoadapt.humans import Human, Observation
 from torchcoadapt.logs import RunLogger, flatten, write_json_atomic
+from torchcoadapt.policy import standard_normal
 from torchcoadapt.rollout import Rollout, signed_angle
 from torchcoadapt.scores import parameter_size, per_trial_scores, set_grads
 from torchcoadapt.session import SessionWriter
@@ -593,7 +594,7 @@ class _Session:
                 u_xy = command(raw, cfg.env.v_max, p.deadzone, p.full_speed)
             u = torch.tensor(u_xy, dtype=dtype, device=device).reshape(1, 1, 2)  # (1, 1, 2)
             x = task.joystick(u)  # (1, 1, 2)
-            a = policy.sample(x, self.generator)  # (1, 1, 2)
+            a = policy.sample(x, standard_normal(x.shape, self.generator, x))  # (1, 1, 2)
             psi += per_trial_scores(policy, x, a)  # (1, 1, D)
             if t == 0:
                 first_error = signed_angle(a, state.target - state.pos)  # (1, 1)

@@ -50,6 +50,10 @@ class RotationPolicy(nn.Module):
     def population(self) -> int:
         return self.theta.shape[0]
 
+    def matrix(self, params: dict[str, Tensor]) -> Tensor:
+        """The mean's matrix ``M(theta) = R(theta)`` (*theta.shape, 2, 2) for parameters ``params``."""
+        return rotation_matrix(params["theta"])
+
     def mean(self, x: Tensor, theta: Tensor | None = None) -> Tensor:
         """``mu = R(theta) x`` for joystick velocities ``x`` (P, N, 2)."""
         theta = self.theta if theta is None else theta
@@ -63,28 +67,27 @@ class RotationPolicy(nn.Module):
         """
         return Independent(Normal(self.mean(x, theta), self.sigma), 1)
 
-    def sample(self, x: Tensor, generator: torch.Generator, live: Tensor | None = None) -> Tensor:
-        """``a = mu + sigma * eps``, ``eps ~ N(0, I)`` from ``generator`` (P, N, 2), no gradient.
+    def sample(self, x: Tensor, eps: Tensor) -> Tensor:
+        """``a = mu + sigma * eps`` for standard normal noise ``eps`` (P, N, 2), no gradient.
 
-        ``live`` (P, N) bool: draw noise only for those trials, ``n = live.sum()`` pairs as one
-        (2, n) draw handed out in row-major order; the others get ``eps = 0`` (rollouts pass the
-        trials live at the last termination check, so that ended trials cost no draws).
+        Rollouts pass :func:`torchcoadapt.noise.gaussian_pairs` of the trials' seeds, which
+        every engine computes alike; :func:`standard_normal` draws it from a generator.
         """
         with torch.no_grad():
-            # Drawn in float32 whatever the dtype (its sampler is several times faster than
-            # float64's), so float32 and float64 runs of one seed share their noise; drawn as
-            # (2, P, N) or (2, n), x then y, which a fused loop can use without a copy.
-            shape = x.shape[:-1] if live is None else (int(live.sum()),)
-            eps = torch.randn(2, *shape, generator=generator, device=x.device, dtype=torch.float32)
-            if live is not None:
-                drawn, eps = eps, eps.new_zeros(2, *x.shape[:-1])
-                eps[:, live] = drawn
-            eps = eps.movedim(0, -1).to(x.dtype)  # (P, N, 2)
-            return self.mean(x) + self.sigma * eps
+            return self.mean(x) + self.sigma * eps.to(x.dtype)
 
     def log_prob(self, a: Tensor, x: Tensor, theta: Tensor | None = None) -> Tensor:
         """``log pi_theta(a | x)`` (P, N)."""
         return self(x, theta).log_prob(a)
+
+
+def standard_normal(shape: tuple[int, ...], generator: torch.Generator, like: Tensor) -> Tensor:
+    """``eps ~ N(0, I)`` of ``shape`` (..., 2) from ``generator``, drawn in float32 as (2, ...), x then y.
+
+    For one trial at a time (a person in the loop), where no kernel needs counter-based noise.
+    """
+    eps = torch.randn(2, *shape[:-1], generator=generator, device=like.device, dtype=torch.float32)
+    return eps.movedim(0, -1).to(like.dtype)
 
 
 def paper_score(a: Tensor, x: Tensor, theta: Tensor, sigma: Tensor | Sequence[float]) -> Tensor:

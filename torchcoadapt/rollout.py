@@ -10,7 +10,8 @@ One step for all ``P x N`` trials::
 
 Nothing of size ``T`` is kept, so memory grows with ``P x N``, not with the trial length.
 Termination is checked on the host only every ``check_every`` steps; steps of ended trials are
-masked out of every sum, and the policy's noise is drawn only for the trials live at the last check.
+masked out of every sum. The policy's noise is counter-based (:mod:`torchcoadapt.noise`): two
+seed words per trial drawn once per update, ``eps_t`` a function of a trial's seeds and ``t``.
 """
 
 from __future__ import annotations
@@ -23,6 +24,7 @@ import torch
 from torch import Tensor
 
 from torchcoadapt.humans import Human, Observation, Outcome
+from torchcoadapt.noise import gaussian_pairs, trial_seeds
 from torchcoadapt.policy import RotationPolicy
 from torchcoadapt.scores import parameter_size, per_trial_scores
 from torchcoadapt.task import ReachTask
@@ -96,6 +98,7 @@ def rollout(
     state = task.reset(P, N, generator)
     human.begin(N, generator)
     dtype, device = state.pos.dtype, state.pos.device
+    seeds = trial_seeds(generator, (P, N), device)  # (2, P, N): the policy's noise, eps_t = f(seeds, t)
     psi = torch.zeros(P, N, parameter_size(policy), dtype=dtype, device=device)  # (P, N, D)
     ret = torch.zeros(P, N, dtype=dtype, device=device)  # (P, N)
     reward_sum = torch.zeros(P, N, dtype=dtype, device=device)  # (P, N)
@@ -107,16 +110,13 @@ def rollout(
     ).clamp_min(0)
     paths = [state.pos[0, :record].clone()] if record else []
     discount = 1.0
-    drawn_for = ~state.done  # (P, N) the trials live at the last check: the policy's noise is theirs
     for t in range(task.params.max_steps):
-        if t % check_every == 0:
-            if bool(state.done.all()):
-                break
-            drawn_for = ~state.done
+        if t % check_every == 0 and bool(state.done.all()):
+            break
         live = ~state.done  # (P, N)
         u = human(Observation(pos=state.pos, target=state.target, live=live), generator)  # (P, N, 2)
         x = task.joystick(u)  # (P, N, 2)
-        a = policy.sample(x, generator, drawn_for)  # (P, N, 2): noise only for drawn_for
+        a = policy.sample(x, gaussian_pairs(seeds, t, dtype))  # (P, N, 2)
         score = per_trial_scores(policy, x, a) * live[..., None]  # (P, N, D)
         psi += score
         if t == 0:

@@ -75,9 +75,14 @@ class GaussianStats:
 def mean_matrix(policy: nn.Module, params: dict[str, Tensor], batch: tuple[int, int]) -> Tensor:
     """``M(theta)`` (*batch, 2, 2) of a policy whose mean is linear in ``x``: ``mu = M(theta) x``.
 
-    Read off the policy's own mean at the basis vectors, ``M e_j`` for ``j = 1, 2``, with the
-    parameters ``params`` (per learner (P, ...) or per trial (P, N, ...)).
+    A policy that knows its matrix says so with a method ``matrix(params) -> (*shape, 2, 2)``
+    (:meth:`torchcoadapt.policy.RotationPolicy.matrix`); any other is read off at the basis
+    vectors, ``M e_j`` for ``j = 1, 2``, with the parameters ``params`` (per learner (P, ...) or
+    per trial (P, N, ...)). Both give the same numbers: ``M e_j`` is column ``j`` exactly.
     """
+    matrix = getattr(policy, "matrix", None)
+    if matrix is not None:
+        return matrix(params).reshape(*batch, 2, 2)
     ref = next(iter(params.values()))
     basis = torch.eye(2, dtype=ref.dtype, device=ref.device).expand(*batch, 2, 2)  # (*batch, j, 2)
     return functional_call(policy, params, (basis,)).mean.mT  # (*batch, 2, 2): column j is M e_j
@@ -90,15 +95,23 @@ def trial_log_prob(policy: nn.Module, params: dict[str, Tensor], stats: Gaussian
         sum_t (a_t - M x_t)_i^2 = see_i - 2 sum_j Delta_ij sex_ij + (Delta sxx Delta^T)_ii
         log L = -n log(2 pi sigma1 sigma2) - 1/2 sum_i [that sum]_i / sigma_i^2
 
+    with ``sxx`` symmetric, ``(Delta sxx Delta^T)_ii = sxx_11 D_i1^2 + 2 sxx_12 D_i1 D_i2 + sxx_22 D_i2^2``
+    (written out: elementwise over trials, no batched 2 x 2 products).
     ``params`` are per-trial (P, N, ...) or per-learner (P, ...) values of the policy's parameters.
     """
     P, N = stats.n.shape
     M = mean_matrix(policy, params, (P, N) if next(iter(params.values())).dim() > 1 else (P, 1))
     delta = M - stats.M0  # (P, N, 2, 2)
-    sq = stats.see - 2 * (delta * stats.sex).sum(-1) + ((delta @ stats.sxx) * delta).sum(-1)  # (P, N, 2)
-    sigma = policy.get_buffer("sigma").to(sq)  # (2,)
+    sigma = policy.get_buffer("sigma").to(delta)  # (2,)
+    s11, s12, s22 = stats.sxx[..., 0, 0], stats.sxx[..., 0, 1], stats.sxx[..., 1, 1]  # (P, N)
+    sq = []
+    for i in range(2):  # the rows: one (P, N) sum of squares each, from (P, N) components
+        d1, d2 = delta[..., i, 0], delta[..., i, 1]
+        cross = d1 * stats.sex[..., i, 0] + d2 * stats.sex[..., i, 1]  # sum_j Delta_ij sex_ij
+        quad = s11 * d1 * d1 + 2 * s12 * d1 * d2 + s22 * d2 * d2  # (Delta sxx Delta^T)_ii
+        sq.append((stats.see[..., i] - 2 * cross + quad) / sigma[i].square())
     log_norm = torch.log(2 * math.pi * sigma.prod())
-    return -stats.n.to(sq) * log_norm - 0.5 * (sq / sigma.square()).sum(-1)  # (P, N)
+    return -stats.n.to(delta) * log_norm - 0.5 * (sq[0] + sq[1])  # (P, N)
 
 
 def stats_scores(
