@@ -198,6 +198,8 @@ TOL_DEG = {"float64": 1e-9, "float32": 2e-3}
         ("generic", "float64"),
         ("eager", "float32"),
         ("generic", "float32"),
+        ("native", "float64"),
+        ("native", "float32"),
     ],
 )
 def test_every_eager_path_trains_to_the_result_of_eager_float64(

@@ -3,7 +3,7 @@
 A **full update** is what one iteration of ``python -m torchcoadapt.train`` does: the trials of
 the task with the ideal human, the autograd scores, the optimal-baseline estimate (Table 1) and
 the parameter step ``theta <- theta + lr g``. It is timed for every execution path the project
-offers (``train.engine``: eager, compiled, generic), and for two references that live here:
+offers (``train.engine``: native, eager, compiled, generic), and for two references that live here:
 
 - :func:`numpy_update`: a plain, vectorised numpy implementation of the same update (the whole
   batch per array operation, closed-form score, since numpy has no autograd);
@@ -43,6 +43,7 @@ from torchcoadapt.config import Config, Dtype, Engine, IdealHumanConfig, TrainCo
 from torchcoadapt.factory import make_estimator, make_generator, make_human, make_optimizer, make_policy
 from torchcoadapt.factory import make_task as _make_task
 from torchcoadapt.logs import write_json_atomic
+from torchcoadapt.native import available as native_available
 from torchcoadapt.rollout import rollout
 from torchcoadapt.scores import set_grads
 
@@ -331,6 +332,9 @@ def methods_for(
     P, N = split(batch, args.trials)
     c = Paper()
     suffix = "" if device == "cpu" else f"@{device}"
+    # native is a CPU kernel: elsewhere, or without a C compiler, it would run another engine
+    # under its name, so it is left out there.
+    engines = [e for e in engines if e != "native" or (device == "cpu" and native_available())]
     out = [
         Method(f"torch-{e}{suffix}", torch_updater(P, N, dtype, e, device), batch, device) for e in engines
     ]

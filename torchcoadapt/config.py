@@ -47,6 +47,7 @@ class Engine(str, Enum):
 
     eager = "eager"
     compiled = "compiled"
+    native = "native"
     generic = "generic"
 
 
@@ -318,10 +319,13 @@ class TrainConfig:
     """Steps between host checks for 'all trials ended'."""
     checkpoint_every: int = 10
     """Updates between checkpoints in the run directory (0: only at the end); see docs/checkpoints.md."""
-    engine: Engine = Engine.eager
-    """eager: fused steps, scores by one autograd call per update from per-trial sufficient
-    statistics; compiled: the same steps fused by torch.compile (eager fallback when it cannot
-    compile); generic: per-step autograd scores, for any human and policy."""
+    engine: Engine = Engine.native
+    """native: each trial simulated to its end in a C kernel built on first use (CPU; eager when
+    no C compiler, compiled on other devices, eager for updates that record paths); eager: fused
+    steps, scores by one autograd call per update from per-trial sufficient statistics;
+    compiled: the same steps fused by torch.compile (eager fallback when it cannot compile);
+    generic: per-step autograd scores, for any human and policy. The ideal human and the rotation
+    policy only: any other pair runs generic whatever the engine."""
 
     def __post_init__(self) -> None:
         _require(self.updates >= 1, "train.updates", "an integer >= 1", self.updates)

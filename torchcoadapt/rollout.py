@@ -85,11 +85,21 @@ def rollout(
 
     ``engine`` (``train.engine``): ``eager`` or ``compiled`` run the same trials through
     :func:`torchcoadapt.fused.fused_rollout` when there are no step hooks and the human and policy
-    allow it; ``generic`` (and every other case) runs the loop below.
+    allow it, ``native`` through :func:`torchcoadapt.native.native_rollout` (on the CPU, without
+    recorded paths; else as ``compiled`` or ``eager``, see :func:`~torchcoadapt.native.native_or_fallback`);
+    ``generic`` (and every other case) runs the loop below.
     """
     from torchcoadapt.fused import fusable, fused_rollout
 
     if engine != "generic" and not step_hooks and fusable(human, policy):
+        if engine == "native":
+            from torchcoadapt.native import native_or_fallback
+
+            engine = native_or_fallback(task.twist.device, record)
+            if engine == "native":
+                from torchcoadapt.native import native_rollout
+
+                return native_rollout(task, human, policy, N, gamma, generator)
         return fused_rollout(
             task, human, policy, N, gamma, generator, check_every=check_every, record=record,
             compiled=engine == "compiled",

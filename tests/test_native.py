@@ -1,0 +1,145 @@
+"""``engine=native``: the C kernel simulates the trials of the generic loop, and falls back cleanly."""
+
+from __future__ import annotations
+
+import logging
+import os
+import subprocess
+import sys
+
+import pytest
+import torch
+
+import torchcoadapt.native as native
+from torchcoadapt.config import EnvConfig
+from torchcoadapt.factory import make_task
+from torchcoadapt.humans import IdealHuman
+from torchcoadapt.policy import RotationPolicy
+from torchcoadapt.rollout import rollout
+
+pytestmark = pytest.mark.skipif(
+    not native.available(), reason="no C compiler: the native kernel cannot be built"
+)
+
+FIELDS = ("psi", "ret", "reward", "steps", "success", "first_error_rad", "path_efficiency")
+# Per-field tolerance relative to the field's scale: the C library's log/sin/cos differ from
+# torch's by a few units in the last place, the rest rounds alike (no fast-math, no contraction).
+RTOL = {torch.float64: 1e-11, torch.float32: 2e-4}
+
+
+def _rollouts(
+    engines, dtype, P=3, N=40, env: EnvConfig | None = None, theta0_deg=-3.0, sigma=(0.1, 0.2), seed=1
+):
+    out = {}
+    for engine in engines:
+        task = make_task(env or EnvConfig()).to("cpu", dtype)
+        human = IdealHuman(P).to("cpu", dtype)
+        policy = RotationPolicy(theta0_deg=theta0_deg, sigma=sigma, population=P).to("cpu", dtype)
+        g = torch.Generator().manual_seed(seed)
+        out[engine] = rollout(task, human, policy, N, 0.5, g, check_every=4, engine=engine)
+    return out
+
+
+def _assert_same_trials(out: dict, dtype: torch.dtype, ref: str = "generic", got: str = "native") -> None:
+    for name in FIELDS:
+        a, b = getattr(out[ref], name), getattr(out[got], name)
+        if a.dtype.is_floating_point:
+            scale = float(a.abs().max().clamp_min(1))
+            torch.testing.assert_close(b, a, rtol=0, atol=RTOL[dtype] * scale, msg=name)
+        else:
+            assert torch.equal(b, a), name
+
+
+@pytest.mark.parametrize("dtype", [torch.float64, torch.float32])
+def test_native_simulates_the_generic_loops_trials(dtype: torch.dtype) -> None:
+    out = _rollouts(("generic", "native"), dtype)
+    assert out["generic"].psi.abs().max() > 1 and out["generic"].steps.min() >= 0
+    _assert_same_trials(out, dtype)
+
+
+@pytest.mark.parametrize(
+    "case",
+    [
+        {"env": EnvConfig(bias_deg=-25.0), "theta0_deg": 12.0, "sigma": (0.3, 0.05)},
+        {"env": EnvConfig(max_steps=9)},  # trials cut off by the step limit
+        {"env": EnvConfig(target_radius=20.0)},  # many trials start inside their target
+        {"env": EnvConfig(screen=12.0), "sigma": (1.0, 1.0)},  # walls: clamped moves
+    ],
+    ids=["bias-25", "max-steps-9", "big-target", "small-screen"],
+)
+def test_native_matches_the_generic_loop_at_the_edges_of_the_task(case: dict) -> None:
+    out = _rollouts(("generic", "native"), torch.float64, N=64, **case)
+    steps = out["generic"].steps
+    assert steps.numel() == 3 * 64
+    if case["env"].max_steps == 9:
+        assert int(steps.max()) == 9
+    if case["env"].target_radius == 20.0:
+        assert int((steps == 0).sum()) > 0
+    _assert_same_trials(out, torch.float64)
+
+
+def test_the_kernel_result_does_not_depend_on_the_number_of_threads() -> None:
+    task = make_task(EnvConfig()).to("cpu", torch.float64)
+    policy = RotationPolicy(population=2 * native.PARALLEL_MIN // 64).double()
+    runs = []
+    threads = torch.get_num_threads()
+    try:
+        for n in (1, 2):
+            torch.set_num_threads(n)
+            human = IdealHuman(policy.population).double()
+            out = rollout(task, human, policy, 64, 0.5, torch.Generator().manual_seed(3), engine="native")
+            runs.append(out)
+    finally:
+        torch.set_num_threads(threads)
+    for name in FIELDS:
+        assert torch.equal(getattr(runs[0], name), getattr(runs[1], name)), name
+
+
+def test_without_a_compiler_native_runs_eager_with_one_warning(monkeypatch, tmp_path, caplog) -> None:
+    monkeypatch.setenv("CC", "no-such-compiler-anywhere")
+    monkeypatch.setenv("TORCHCOADAPT_CACHE", str(tmp_path))
+    monkeypatch.setattr(native, "_LIB", None)
+    monkeypatch.setattr(native, "_LOAD_FAILED", None)
+    monkeypatch.setattr(native, "_WARNED", set())
+    with caplog.at_level(logging.WARNING, logger="torchcoadapt.native"):
+        out = _rollouts(("eager", "native", "native"), torch.float64)
+    assert caplog.text.count("running eager instead") == 1 and "no C compiler" in caplog.text
+    _assert_same_trials(out, torch.float64, ref="eager")
+    assert list(tmp_path.iterdir()) == []  # nothing half-built left behind
+
+
+def test_a_corrupt_cached_kernel_is_rebuilt(tmp_path) -> None:
+    """In a fresh process (one that has not loaded the kernel yet), as a later run would meet it."""
+    env = {**os.environ, "TORCHCOADAPT_CACHE": str(tmp_path)}
+    load = [sys.executable, "-c", "import torchcoadapt.native as n; print(n.load().tca_abi_version())"]
+    assert subprocess.run(load, env=env, capture_output=True, text=True, check=True).stdout.strip() == "1"
+    (built,) = tmp_path.glob("rollout-*.so")
+    built.write_bytes(b"not a shared object")
+    assert subprocess.run(load, env=env, capture_output=True, text=True, check=True).stdout.strip() == "1"
+    assert built.read_bytes()[:4] == b"\x7fELF"
+
+
+def test_recorded_paths_run_the_step_by_step_loop_on_the_same_trials() -> None:
+    out = {}
+    for engine in ("eager", "native"):
+        task = make_task(EnvConfig()).double()
+        human, policy = IdealHuman(2).double(), RotationPolicy(population=2).double()
+        g = torch.Generator().manual_seed(4)
+        out[engine] = rollout(task, human, policy, 8, 0.5, g, record=3, engine=engine)
+    assert out["native"].paths is not None and torch.equal(out["native"].paths, out["eager"].paths)
+
+
+def test_the_cache_key_changes_with_the_flags(monkeypatch, tmp_path) -> None:
+    monkeypatch.setenv("TORCHCOADAPT_CACHE", str(tmp_path))
+    monkeypatch.setattr(native, "_LIB", None)
+    monkeypatch.setattr(native, "_LOAD_FAILED", None)
+    native.load()
+    first = {p.name for p in tmp_path.glob("rollout-*.so")}
+    monkeypatch.setattr(native, "FLAG_SETS", tuple(replace_flags(f) for f in native.FLAG_SETS))
+    monkeypatch.setattr(native, "_LIB", None)
+    native.load()
+    assert len(first) == 1 and len({p.name for p in tmp_path.glob("rollout-*.so")} - first) == 1
+
+
+def replace_flags(flags: tuple[str, ...]) -> tuple[str, ...]:
+    return tuple("-O2" if f == "-O3" else f for f in flags)

@@ -1,0 +1,331 @@
+"""``train.engine=native``: the fused rollout as a C kernel (torchcoadapt/native/), CPU only.
+
+What it changes against ``engine=compiled`` (:mod:`torchcoadapt.fused`): each trial is simulated
+from its first step to its last before its lane takes the next trial (``W = 16`` lanes stepped
+together in SIMD), so no step is spent on an ended trial, nothing is compacted and the host
+checks nothing; the noise is the counter-based noise of :mod:`torchcoadapt.noise`, made inside
+the loop. The batch is split into one range of trials per thread (``torch.get_num_threads()``),
+run concurrently (ctypes releases the GIL). The kernel returns the sums of
+:data:`torchcoadapt.fused.CARRY`; the scores are then differentiated by autograd from them, as in
+the other fused engines (:func:`torchcoadapt.scores.stats_scores`).
+
+Same trials as every other engine: the same seeds, the same integer noise; its ``log``, ``sin``
+and ``cos`` come from the C library (glibc's vector variants where present), within a few units
+in the last place of torch's, which is why the engines agree to a stated tolerance
+(tests/test_native.py).
+
+The kernel is compiled on first use with the machine's C compiler (``$CC``, else ``cc``, ``gcc``,
+``clang``) into a cache keyed by the source and the flags (``$TORCHCOADAPT_CACHE``, else
+``~/.cache/torchcoadapt``), written atomically so that concurrent runs can share it, and keyed by
+the CPU too (``-march=native``). Without a compiler the run uses ``engine=eager`` instead, with
+one warning; see :func:`native_or_fallback` for recorded paths and other devices.
+"""
+
+from __future__ import annotations
+
+import ctypes
+import hashlib
+import itertools
+import logging
+import os
+import platform
+import shutil
+import subprocess
+import tempfile
+from concurrent.futures import ThreadPoolExecutor
+from pathlib import Path
+from typing import Any
+
+import torch
+from torch import Tensor
+
+from torchcoadapt.humans import Human
+from torchcoadapt.noise import trial_seeds
+from torchcoadapt.policy import RotationPolicy
+from torchcoadapt.scores import GaussianStats, mean_matrix
+from torchcoadapt.task import ReachTask
+
+log = logging.getLogger("torchcoadapt.native")
+
+SOURCE_DIR = Path(__file__).with_name("native")
+SOURCES = ("rollout.c", "kernel.h")
+ABI_VERSION = 1
+OUTPUTS = (
+    "px", "py", "ret", "reward_sum", "path_length", "see_x", "see_y", "sex_xx", "sex_xy", "sex_yx",
+    "sex_yy", "sxx_xx", "sxx_xy", "sxx_yy", "a0x", "a0y",
+)  # fmt: skip
+"""The kernel's per-trial results, the rows of its ``(len(OUTPUTS), B)`` output."""
+
+PARALLEL_MIN = 4096
+"""Batches smaller than this run in the calling thread: below it, starting threads costs more
+than it saves."""
+
+COMPILED_SCORES_MIN = 16384
+"""From this many trials the scores' log-likelihood is compiled (``torch.compile``, as
+``engine=compiled`` does; eager where it cannot be): at 65 536 trials the eager autograd call
+took longer than a third of the kernel."""
+
+_VECTOR_MATH = [
+    "-DTCA_VECTOR_MATH",
+    *(f"-fno-builtin-{f}" for f in ("log", "logf", "sin", "sinf", "cos", "cosf")),
+]
+FLAG_SETS: tuple[tuple[str, ...], ...] = (
+    # OpenMP threads, vectorised lanes with glibc's SIMD log/sin/cos (x86-64 Linux)
+    ("-O3", "-march=native", "-mprefer-vector-width=512", "-fopenmp", *_VECTOR_MATH, "-lmvec", "-lm"),
+    # OpenMP threads, vectorised lanes, scalar math (other C libraries)
+    ("-O3", "-march=native", "-fopenmp", "-lm"),
+    # no OpenMP (threads from Python instead), no -march=native
+    ("-O3", "-lm"),
+)
+"""Compiler flags, tried in order; every set keeps IEEE arithmetic (no -ffast-math: the kernel
+rounds as torch does) and never contracts ``a * b + c`` into one rounding."""
+COMMON_FLAGS = ("-shared", "-fPIC", "-fno-math-errno", "-fno-trapping-math", "-ffp-contract=off")
+
+_LIB: ctypes.CDLL | None = None
+_LOAD_FAILED: str | None = None
+_POOL: ThreadPoolExecutor | None = None
+
+
+class NativeUnavailableError(RuntimeError):
+    """The kernel could not be built or loaded here; the message says why."""
+
+
+def cache_dir() -> Path:
+    """Where built kernels are kept: ``$TORCHCOADAPT_CACHE``, else ``$XDG_CACHE_HOME/torchcoadapt``."""
+    if env := os.environ.get("TORCHCOADAPT_CACHE"):
+        return Path(env)
+    return Path(os.environ.get("XDG_CACHE_HOME") or Path.home() / ".cache") / "torchcoadapt"
+
+
+def _compilers() -> list[str]:
+    names = [os.environ["CC"]] if os.environ.get("CC") else ["cc", "gcc", "clang"]
+    return [path for name in names if (path := shutil.which(name))]
+
+
+def _build(compiler: str, flags: tuple[str, ...], target: Path) -> str | None:
+    """Compile the kernel into ``target`` (atomically); None on success, else the compiler's complaint."""
+    target.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(suffix=".so", dir=target.parent)
+    os.close(fd)
+    links = [f for f in flags if f.startswith("-l")]
+    cmd = [compiler, *COMMON_FLAGS, *(f for f in flags if not f.startswith("-l"))]
+    cmd += [str(SOURCE_DIR / "rollout.c"), "-o", tmp, *links]
+    try:
+        done = subprocess.run(cmd, capture_output=True, text=True, timeout=120)
+        if done.returncode != 0:
+            return (
+                (done.stderr or done.stdout).strip().splitlines()[-1:][0]
+                if (done.stderr or done.stdout)
+                else "failed"
+            )
+        os.replace(tmp, target)
+        return None
+    except (OSError, subprocess.SubprocessError) as err:
+        return f"{type(err).__name__}: {err}"
+    finally:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+
+
+def _open(path: Path) -> ctypes.CDLL:
+    lib = ctypes.CDLL(str(path))
+    if lib.tca_abi_version() != ABI_VERSION or lib.tca_outputs() != len(OUTPUTS):
+        raise NativeUnavailableError(f"{path} is a kernel of another version")
+    tail = [ctypes.c_void_p] * 5 + [ctypes.c_int64] + [ctypes.c_void_p] * 2
+    for dtype in ("f64", "f32"):
+        fn = getattr(lib, f"tca_rollout_{dtype}")
+        fn.restype, fn.argtypes = ctypes.c_int, [ctypes.c_int64] * 4 + tail
+        fn = getattr(lib, f"tca_rollout_all_{dtype}")
+        fn.restype, fn.argtypes = ctypes.c_int, [ctypes.c_int64, ctypes.c_int64, ctypes.c_int, *tail]
+    return lib
+
+
+def load() -> ctypes.CDLL:
+    """The kernel, built on first use (then cached); :class:`NativeUnavailableError` if it cannot be."""
+    global _LIB, _LOAD_FAILED
+    if _LIB is not None:
+        return _LIB
+    if _LOAD_FAILED is not None:
+        raise NativeUnavailableError(_LOAD_FAILED)
+    source = b"".join((SOURCE_DIR / name).read_bytes() for name in SOURCES)
+    complaints = []
+    compilers = _compilers()
+    for compiler in compilers:
+        for flags in FLAG_SETS:
+            ident = repr((compiler, COMMON_FLAGS, flags, _cpu_signature())).encode()
+            target = cache_dir() / f"rollout-{hashlib.sha256(source + ident).hexdigest()[:16]}.so"
+            for attempt in range(2):  # a cached file that does not load is rebuilt once
+                if not target.exists() and (why := _build(compiler, flags, target)) is not None:
+                    complaints.append(f"{Path(compiler).name} {' '.join(flags[:3])}: {why}")
+                    break
+                try:
+                    _LIB = _open(target)
+                    log.debug("native kernel %s (%s %s)", target, compiler, " ".join(flags))
+                    return _LIB
+                except (OSError, AttributeError, NativeUnavailableError) as err:
+                    complaints.append(f"{target}: {err}")
+                    if attempt == 0:
+                        target.unlink(missing_ok=True)
+    _LOAD_FAILED = "no C compiler found (set CC)" if not compilers else "; ".join(complaints[-3:])
+    raise NativeUnavailableError(_LOAD_FAILED)
+
+
+def _cpu_signature() -> str:
+    """What ``-march=native`` depends on: the machine and its CPU's feature flags (Linux), so that a
+    cache shared between different machines never hands one a kernel built for another."""
+    flags = ""
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith(("flags", "Features")):
+                flags = line
+                break
+    except OSError:
+        pass
+    return f"{platform.machine()} {platform.processor()} {hashlib.sha256(flags.encode()).hexdigest()[:16]}"
+
+
+def available() -> bool:
+    """Whether the kernel builds and loads on this machine."""
+    try:
+        load()
+        return True
+    except NativeUnavailableError:
+        return False
+
+
+_WARNED: set[str] = set()
+
+
+def native_or_fallback(device: torch.device, record: int) -> str:
+    """The engine a ``native`` rollout runs as: ``native``, or why not and what instead.
+
+    Recorded paths (``record > 0``, the figures' trajectories) need the step-by-step loop: those
+    rollouts run ``eager``. A device other than the CPU runs ``compiled`` (the fused loop, in
+    kernels for that device). Without a kernel (no C compiler) every rollout runs ``eager``, with
+    one warning. All of them simulate the same trials.
+    """
+    if device.type != "cpu":
+        if "device" not in _WARNED:
+            _WARNED.add("device")
+            log.warning("train.engine=native runs on the CPU only; running compiled on %s", device)
+        return "compiled"
+    if record:
+        return "eager"
+    try:
+        load()
+    except NativeUnavailableError as err:
+        if "build" not in _WARNED:
+            _WARNED.add("build")
+            log.warning("the native kernel is not available (%s); running eager instead", err)
+        return "eager"
+    return "native"
+
+
+def _pool(threads: int) -> ThreadPoolExecutor:
+    global _POOL
+    if _POOL is None or _POOL._max_workers < threads:  # grown, never shrunk
+        _POOL = ThreadPoolExecutor(max_workers=threads, thread_name_prefix="torchcoadapt-native")
+    return _POOL
+
+
+def run_kernel(
+    pos0: Tensor, target: Tensor, seeds: Tensor, M0: Tensor, params: Tensor, N: int, max_steps: int
+) -> tuple[Tensor, Tensor]:
+    """The kernel on ``B`` flat trials: ``pos0, target`` (B, 2), ``seeds`` (2, B) int64, ``M0`` (P, 4),
+    ``params`` (13,): twist (4), sigma (2), v_max, dt, lo, hi, target_radius, gamma, tiny.
+
+    Returns ``out`` (len(OUTPUTS), B) in the dtype of ``pos0`` and ``steps`` (B,) int64.
+    """
+    lib = load()
+    dtype = pos0.dtype
+    suffix = {torch.float64: "f64", torch.float32: "f32"}[dtype]
+    args = [t.detach().to("cpu").contiguous() for t in (pos0, target)]
+    seeds = seeds.to("cpu", torch.int64).contiguous()
+    M0, params = (t.detach().to("cpu", dtype).contiguous() for t in (M0, params))
+    B = args[0].shape[0]
+    out = torch.empty(len(OUTPUTS), B, dtype=dtype)
+    steps = torch.empty(B, dtype=torch.int64)
+    ptrs = [t.data_ptr() for t in (*args, seeds, M0, params)]
+    results = (max_steps, out.data_ptr(), steps.data_ptr())
+    threads = max(1, min(torch.get_num_threads(), B // PARALLEL_MIN))
+    if lib.tca_openmp():  # the threads of the OpenMP runtime torch uses
+        codes = [getattr(lib, f"tca_rollout_all_{suffix}")(B, N, threads, *ptrs, *results)]
+    else:  # ranges of trials in Python threads (ctypes releases the GIL)
+        fn = getattr(lib, f"tca_rollout_{suffix}")
+        bounds = [B * k // threads for k in range(threads + 1)]
+        chunks = list(itertools.pairwise(bounds))
+        if threads == 1:
+            codes = [fn(B, N, 0, B, *ptrs, *results)]
+        else:
+            codes = list(_pool(threads).map(lambda c: fn(B, N, *c, *ptrs, *results), chunks))
+    if any(codes):
+        raise RuntimeError(f"the native kernel failed (codes {codes})")
+    return out, steps
+
+
+def native_rollout(
+    task: ReachTask, human: Human, policy: RotationPolicy, N: int, gamma: float, generator: torch.Generator
+) -> Any:
+    """:func:`~torchcoadapt.rollout.rollout` for the ideal human and the rotation policy, on the CPU.
+
+    The same generator draws as the other engines (the trials, then the seeds), the same trials.
+    """
+    from torchcoadapt.fused import scores
+    from torchcoadapt.rollout import Rollout, signed_angle
+
+    P = policy.population
+    B = P * N
+    state = task.reset(P, N, generator)
+    human.begin(N, generator)
+    pos0, target = state.pos, state.target  # (P, N, 2)
+    dtype = pos0.dtype
+    seeds = trial_seeds(generator, (B,), pos0.device)  # (2, B): as the generic loop draws them
+    weights = {name: p.detach() for name, p in policy.named_parameters()}
+    M0 = mean_matrix(policy, weights, (P, 1))  # (P, 1, 2, 2)
+    p = task.params
+    params = torch.tensor(
+        [
+            *task.twist.reshape(4).tolist(),
+            *policy.get_buffer("sigma").tolist(),
+            float(human.v_max),  # the human's speed, as IdealHuman.forward uses it
+            p.dt,
+            p.object_radius,
+            p.screen - p.object_radius,
+            p.target_radius,
+            gamma,
+            torch.finfo(dtype).tiny,
+        ],
+        dtype=dtype,
+    )
+    out, steps = run_kernel(
+        pos0.reshape(B, 2), target.reshape(B, 2), seeds, M0.reshape(P, 4), params, N, p.max_steps
+    )
+    out, steps = out.to(pos0.device), steps.to(pos0.device)
+    c = {name: row.reshape(P, N) for name, row in zip(OUTPUTS, out, strict=True)}
+    steps = steps.reshape(P, N)
+    pos = torch.stack([c["px"], c["py"]], -1)  # (P, N, 2)
+    stats = GaussianStats(
+        n=steps,
+        see=torch.stack([c["see_x"], c["see_y"]], -1),  # (P, N, 2)
+        sex=torch.stack([c["sex_xx"], c["sex_xy"], c["sex_yx"], c["sex_yy"]], -1).reshape(P, N, 2, 2),
+        sxx=torch.stack([c["sxx_xx"], c["sxx_xy"], c["sxx_xy"], c["sxx_yy"]], -1).reshape(P, N, 2, 2),
+        M0=M0,
+    )
+    # (P, N, D): one autograd call for all trials; compiled where it pays for its compilation
+    psi = scores(policy, stats, compiled=B >= COMPILED_SCORES_MIN)
+    live = steps > 0
+    a0 = torch.stack([c["a0x"], c["a0y"]], -1)  # (P, N, 2)
+    first_error = torch.where(live, signed_angle(a0, target - pos0), 0.0)
+    shortest = (torch.linalg.vector_norm(target - pos0, dim=-1) - p.target_radius).clamp_min(0)
+    path_length = c["path_length"]
+    return Rollout(
+        psi=psi,
+        ret=c["ret"],
+        reward=c["reward_sum"] / steps.clamp_min(1),  # a trial of no step has reward_sum 0
+        steps=steps,
+        success=task.reached(pos, target),
+        first_error_rad=first_error,
+        path_efficiency=torch.where(path_length > 0, shortest / path_length.clamp_min(1e-12), 1.0).clamp(
+            0, 1
+        ),
+    )
