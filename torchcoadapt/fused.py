@@ -102,6 +102,9 @@ def steps_block(
     tiny = torch.finfo(px.dtype).tiny
     first_a = (px, py)
     recorded = []
+    # Eager pays per operation, not per element: there the block's noise is one batched call
+    # (K, n); compiled code makes each step's noise inside the fused loop. The same numbers.
+    eager_eps = None if torch.compiler.is_compiling() else gaussian(*seeds, 0, px.dtype, words.T[..., None])
     for k in range(words.shape[0]):
         live = ~done  # (n,)
         w = live.to(px.dtype)  # (n,) 1 for live trials: ended ones add nothing to the sums
@@ -111,7 +114,10 @@ def steps_block(
         x_y = twist[1, 0] * ux + twist[1, 1] * uy
         mu_x = m_xx * x_x + m_xy * x_y  # (n,) mu = M(theta) x
         mu_y = m_yx * x_x + m_yy * x_y
-        eps_x, eps_y = gaussian(seeds[0], seeds[1], 0, px.dtype, words[k])  # (n,) eps_t
+        if eager_eps is None:
+            eps_x, eps_y = gaussian(seeds[0], seeds[1], 0, px.dtype, words[k])  # (n,) eps_t
+        else:
+            eps_x, eps_y = eager_eps[0][k], eager_eps[1][k]
         e_x = sigma[0] * eps_x  # (n,) a - mu
         e_y = sigma[1] * eps_y
         a_x, a_y = mu_x + e_x, mu_y + e_y

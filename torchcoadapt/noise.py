@@ -76,7 +76,8 @@ def uniforms(
     """``(u_1, u_2)`` of step ``t`` for seeds ``s_a, s_b`` (same shape): u_1 in (0, 1), u_2 in [0, 1).
 
     ``t`` is an int or an int64 tensor broadcastable to the seeds (each trial its own step);
-    ``words``: the step's ``(c_0, c_1)`` already made (a (2,) tensor), in place of ``t``.
+    ``words``: the step's ``(c_0, c_1)`` already made (a (2,) tensor, or (2, K, 1) for K steps
+    at once, giving (K, *shape)), in place of ``t``.
     """
     if words is not None:
         c0, c1 = words[0], words[1]
