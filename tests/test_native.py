@@ -112,10 +112,11 @@ def test_a_corrupt_cached_kernel_is_rebuilt(tmp_path) -> None:
     """In a fresh process (one that has not loaded the kernel yet), as a later run would meet it."""
     env = {**os.environ, "TORCHCOADAPT_CACHE": str(tmp_path)}
     load = [sys.executable, "-c", "import torchcoadapt.native as n; print(n.load().tca_abi_version())"]
-    assert subprocess.run(load, env=env, capture_output=True, text=True, check=True).stdout.strip() == "1"
+    version = str(native.ABI_VERSION)
+    assert subprocess.run(load, env=env, capture_output=True, text=True, check=True).stdout.strip() == version
     (built,) = tmp_path.glob("rollout-*.so")
     built.write_bytes(b"not a shared object")
-    assert subprocess.run(load, env=env, capture_output=True, text=True, check=True).stdout.strip() == "1"
+    assert subprocess.run(load, env=env, capture_output=True, text=True, check=True).stdout.strip() == version
     assert built.read_bytes()[:4] == b"\x7fELF"
 
 

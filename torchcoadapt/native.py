@@ -49,12 +49,14 @@ log = logging.getLogger("torchcoadapt.native")
 
 SOURCE_DIR = Path(__file__).with_name("native")
 SOURCES = ("rollout.c", "kernel.h")
-ABI_VERSION = 1
+ABI_VERSION = 2
 OUTPUTS = (
     "px", "py", "ret", "reward_sum", "path_length", "see_x", "see_y", "sex_xx", "sex_xy", "sex_yx",
-    "sex_yy", "sxx_xx", "sxx_xy", "sxx_yy", "a0x", "a0y",
+    "sex_yy", "sxx_xx", "sxx_xy", "sxx_yx", "sxx_yy", "a0x", "a0y", "d0", "dist",
 )  # fmt: skip
-"""The kernel's per-trial results, the rows of its ``(len(OUTPUTS), B)`` output."""
+"""The kernel's per-trial results, the rows of its ``(len(OUTPUTS), B)`` output: the end position,
+the sums of :data:`torchcoadapt.fused.CARRY` (``sxx`` written out in full, so that the statistics
+are views of the rows), the first action, and the distance to the target at the start and the end."""
 
 PARALLEL_MIN = 4096
 """Batches smaller than this run in the calling thread: below it, starting threads costs more
@@ -303,27 +305,32 @@ def native_rollout(
     out, steps = out.to(pos0.device), steps.to(pos0.device)
     c = {name: row.reshape(P, N) for name, row in zip(OUTPUTS, out, strict=True)}
     steps = steps.reshape(P, N)
-    pos = torch.stack([c["px"], c["py"]], -1)  # (P, N, 2)
+    at = OUTPUTS.index
+
+    def rows(first: str, k: int, shape: tuple[int, ...]) -> Tensor:
+        """``k`` consecutive rows as a (P, N, *shape) view (no copy)."""
+        block = out[at(first) : at(first) + k].reshape(*shape, P, N)
+        return block.permute(*range(len(shape), len(shape) + 2), *range(len(shape)))
+
     stats = GaussianStats(
         n=steps,
-        see=torch.stack([c["see_x"], c["see_y"]], -1),  # (P, N, 2)
-        sex=torch.stack([c["sex_xx"], c["sex_xy"], c["sex_yx"], c["sex_yy"]], -1).reshape(P, N, 2, 2),
-        sxx=torch.stack([c["sxx_xx"], c["sxx_xy"], c["sxx_xy"], c["sxx_yy"]], -1).reshape(P, N, 2, 2),
+        see=rows("see_x", 2, (2,)),  # (P, N, 2)
+        sex=rows("sex_xx", 4, (2, 2)),  # (P, N, 2, 2)
+        sxx=rows("sxx_xx", 4, (2, 2)),
         M0=M0,
     )
-    # (P, N, D): one autograd call for all trials; compiled where it pays for its compilation
     psi = scores(policy, stats, compiled=B >= COMPILED_SCORES_MIN)
     live = steps > 0
     a0 = torch.stack([c["a0x"], c["a0y"]], -1)  # (P, N, 2)
     first_error = torch.where(live, signed_angle(a0, target - pos0), 0.0)
-    shortest = (torch.linalg.vector_norm(target - pos0, dim=-1) - p.target_radius).clamp_min(0)
+    shortest = (c["d0"] - p.target_radius).clamp_min(0)  # the kernel's |d_0|, as fused.py's
     path_length = c["path_length"]
     return Rollout(
         psi=psi,
         ret=c["ret"],
         reward=c["reward_sum"] / steps.clamp_min(1),  # a trial of no step has reward_sum 0
         steps=steps,
-        success=task.reached(pos, target),
+        success=c["dist"] <= p.target_radius,  # task.reached, from the kernel's last |d_t|
         first_error_rad=first_error,
         path_efficiency=torch.where(path_length > 0, shortest / path_length.clamp_min(1e-12), 1.0).clamp(
             0, 1

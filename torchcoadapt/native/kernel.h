@@ -44,7 +44,7 @@ int CAT(tca_rollout_, SUFFIX)(int64_t B, int64_t N, int64_t begin, int64_t end,
     const REAL tiny = prm[12];
     /* the lanes: one trial each */
     REAL px[W], py[W], tx[W], ty[W], d[W], m0[W], m1[W], m2[W], m3[W], disc[W];
-    REAL ret[W], rsum[W], path[W], a0x[W], a0y[W], ex[W], ey[W];
+    REAL ret[W], rsum[W], path[W], a0x[W], a0y[W], ex[W], ey[W], dstart[W];
     REAL see_x[W], see_y[W], sex_xx[W], sex_xy[W], sex_yx[W], sex_yy[W], sxx_xx[W], sxx_xy[W], sxx_yy[W];
     uint32_t sa[W], sb[W];
     int64_t t[W], idx[W];
@@ -59,7 +59,7 @@ int CAT(tca_rollout_, SUFFIX)(int64_t B, int64_t N, int64_t begin, int64_t end,
                 int64_t i = idx[l];
                 REAL v[NOUT_] = {px[l], py[l], ret[l], rsum[l], path[l], see_x[l], see_y[l],
                                  sex_xx[l], sex_xy[l], sex_yx[l], sex_yy[l], sxx_xx[l], sxx_xy[l],
-                                 sxx_yy[l], a0x[l], a0y[l]};
+                                 sxx_xy[l], sxx_yy[l], a0x[l], a0y[l], dstart[l], d[l]};
                 for (int q = 0; q < NOUT_; q++) out[q * B + i] = v[q];
                 steps_out[i] = t[l];
                 idx[l] = -1;
@@ -73,12 +73,14 @@ int CAT(tca_rollout_, SUFFIX)(int64_t B, int64_t N, int64_t begin, int64_t end,
                     for (int q = 0; q < NOUT_; q++) out[q * B + i] = 0;
                     out[O_PX * B + i] = x0;
                     out[O_PY * B + i] = y0;
+                    out[O_D0 * B + i] = d0;
+                    out[O_DIST * B + i] = d0;
                     steps_out[i] = 0;
                     continue;
                 }
                 int64_t p = i / N;
                 idx[l] = i; act[l] = 1; t[l] = 0; any = 1;
-                px[l] = x0; py[l] = y0; tx[l] = gx; ty[l] = gy; d[l] = d0;
+                px[l] = x0; py[l] = y0; tx[l] = gx; ty[l] = gy; d[l] = d0; dstart[l] = d0;
                 m0[l] = M0[4 * p]; m1[l] = M0[4 * p + 1]; m2[l] = M0[4 * p + 2]; m3[l] = M0[4 * p + 3];
                 disc[l] = 1; ret[l] = 0; rsum[l] = 0; path[l] = 0; a0x[l] = 0; a0y[l] = 0;
                 see_x[l] = see_y[l] = sex_xx[l] = sex_xy[l] = sex_yx[l] = sex_yy[l] = 0;
