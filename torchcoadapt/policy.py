@@ -54,6 +54,11 @@ class RotationPolicy(nn.Module):
         """The mean's matrix ``M(theta) = R(theta)`` (*theta.shape, 2, 2) for parameters ``params``."""
         return rotation_matrix(params["theta"])
 
+    def matrix_entries(self, params: dict[str, Tensor]) -> tuple[Tensor, Tensor, Tensor, Tensor]:
+        """``M(theta)``'s entries ``(m11, m12, m21, m22) = (cos, sin, -sin, cos)``, each shaped as theta."""
+        c, s = torch.cos(params["theta"]), torch.sin(params["theta"])
+        return c, s, -s, c
+
     def mean(self, x: Tensor, theta: Tensor | None = None) -> Tensor:
         """``mu = R(theta) x`` for joystick velocities ``x`` (P, N, 2)."""
         theta = self.theta if theta is None else theta

@@ -100,18 +100,24 @@ def trial_log_prob(policy: nn.Module, params: dict[str, Tensor], stats: Gaussian
     ``params`` are per-trial (P, N, ...) or per-learner (P, ...) values of the policy's parameters.
     """
     P, N = stats.n.shape
-    M = mean_matrix(policy, params, (P, N) if next(iter(params.values())).dim() > 1 else (P, 1))
-    delta = M - stats.M0  # (P, N, 2, 2)
-    sigma = policy.get_buffer("sigma").to(delta)  # (2,)
+    batch = (P, N) if next(iter(params.values())).dim() > 1 else (P, 1)
+    entries = getattr(policy, "matrix_entries", None)
+    if entries is not None:  # (m11, m12, m21, m22), each (*batch): no (2, 2) tensors to differentiate
+        m = [e.reshape(batch) for e in entries(params)]
+    else:
+        M = mean_matrix(policy, params, batch)
+        m = [M[..., i, j] for i in range(2) for j in range(2)]
+    M0 = stats.M0
+    sigma = policy.get_buffer("sigma").to(m[0])  # (2,)
     s11, s12, s22 = stats.sxx[..., 0, 0], stats.sxx[..., 0, 1], stats.sxx[..., 1, 1]  # (P, N)
     sq = []
     for i in range(2):  # the rows: one (P, N) sum of squares each, from (P, N) components
-        d1, d2 = delta[..., i, 0], delta[..., i, 1]
+        d1, d2 = m[2 * i] - M0[..., i, 0], m[2 * i + 1] - M0[..., i, 1]  # Delta_i1, Delta_i2
         cross = d1 * stats.sex[..., i, 0] + d2 * stats.sex[..., i, 1]  # sum_j Delta_ij sex_ij
         quad = s11 * d1 * d1 + 2 * s12 * d1 * d2 + s22 * d2 * d2  # (Delta sxx Delta^T)_ii
         sq.append((stats.see[..., i] - 2 * cross + quad) / sigma[i].square())
     log_norm = torch.log(2 * math.pi * sigma.prod())
-    return -stats.n.to(delta) * log_norm - 0.5 * (sq[0] + sq[1])  # (P, N)
+    return -stats.n.to(m[0]) * log_norm - 0.5 * (sq[0] + sq[1])  # (P, N)
 
 
 def stats_scores(
