@@ -239,7 +239,7 @@ def test_a_failed_compile_falls_back_to_eager_with_a_warning(monkeypatch, caplog
 
 
 @pytest.mark.skipif(not torch.cuda.is_available(), reason="no CUDA device on this machine")
-@pytest.mark.parametrize("engine", ["eager", "compiled", "generic"])
+@pytest.mark.parametrize("engine", ["eager", "compiled", "native", "generic"])
 def test_cuda_engines_match_cuda_eager(engine: str) -> None:
     out = {}
     for e in ("eager", engine):
