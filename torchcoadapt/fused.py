@@ -214,6 +214,13 @@ def run_block(compiled: bool, *args: Any) -> tuple[tuple[Tensor, ...], tuple[Ten
     return steps_block(*args)
 
 
+def step_constants(task: ReachTask, human: Human, gamma: float) -> tuple[float, ...]:
+    """The scalars of a step (:func:`steps_block`, the native kernel): v_max, dt, lo, hi,
+    target_radius, gamma; ``v_max`` is the human's own speed, as ``IdealHuman.forward`` uses it."""
+    p = task.params
+    return (float(human.v_max), p.dt, p.object_radius, p.screen - p.object_radius, p.target_radius, gamma)
+
+
 def fused_rollout(
     task: ReachTask,
     human: Human,
@@ -246,15 +253,7 @@ def fused_rollout(
     weights = {name: p.detach() for name, p in policy.named_parameters()}
     M0 = mean_matrix(policy, weights, (P, 1))  # (P, 1, 2, 2)
     p = task.params
-    scalars = (
-        float(human.v_max),  # the human's speed, as IdealHuman.forward uses it
-        p.dt,
-        p.object_radius,
-        p.screen - p.object_radius,
-        p.target_radius,
-        gamma,
-        p.max_steps,
-    )
+    scalars = (*step_constants(task, human, gamma), p.max_steps)
     # Per-trial copies of M0's entries, flat (B,): with every operand of one shape the compiled
     # block is one loop, and they are gathered with the trials when the batch is compacted.
     m0 = [c.contiguous() for c in M0.expand(P, N, 2, 2).reshape(B, 4).unbind(-1)]

@@ -272,7 +272,7 @@ def native_rollout(
 
     The same generator draws as the other engines (the trials, then the seeds), the same trials.
     """
-    from torchcoadapt.fused import scores
+    from torchcoadapt.fused import scores, step_constants
     from torchcoadapt.rollout import Rollout, signed_angle
 
     P = policy.population
@@ -289,12 +289,7 @@ def native_rollout(
         [
             *task.twist.reshape(4).tolist(),
             *policy.get_buffer("sigma").tolist(),
-            float(human.v_max),  # the human's speed, as IdealHuman.forward uses it
-            p.dt,
-            p.object_radius,
-            p.screen - p.object_radius,
-            p.target_radius,
-            gamma,
+            *step_constants(task, human, gamma),  # v_max, dt, lo, hi, target_radius, gamma
             torch.finfo(dtype).tiny,
         ],
         dtype=dtype,
