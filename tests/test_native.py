@@ -95,15 +95,20 @@ def test_the_kernel_result_does_not_depend_on_the_number_of_threads() -> None:
         assert torch.equal(getattr(runs[0], name), getattr(runs[1], name)), name
 
 
-def test_without_a_compiler_native_runs_eager_with_one_warning(monkeypatch, tmp_path, caplog) -> None:
-    monkeypatch.setenv("CC", "no-such-compiler-anywhere")
+@pytest.mark.parametrize(
+    ("cc", "why"), [("no-such-compiler-anywhere", "no C compiler"), ("false", "exit status 1")]
+)
+def test_without_a_working_compiler_native_runs_eager_with_one_warning(
+    monkeypatch, tmp_path, caplog, cc: str, why: str
+) -> None:
+    monkeypatch.setenv("CC", cc)
     monkeypatch.setenv("TORCHCOADAPT_CACHE", str(tmp_path))
     monkeypatch.setattr(native, "_LIB", None)
     monkeypatch.setattr(native, "_LOAD_FAILED", None)
     monkeypatch.setattr(native, "_WARNED", set())
     with caplog.at_level(logging.WARNING, logger="torchcoadapt.native"):
         out = _rollouts(("eager", "native", "native"), torch.float64)
-    assert caplog.text.count("running eager instead") == 1 and "no C compiler" in caplog.text
+    assert caplog.text.count("running eager instead") == 1 and why in caplog.text
     _assert_same_trials(out, torch.float64, ref="eager")
     assert list(tmp_path.iterdir()) == []  # nothing half-built left behind
 

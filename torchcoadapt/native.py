@@ -115,11 +115,8 @@ def _build(compiler: str, flags: tuple[str, ...], target: Path) -> str | None:
     try:
         done = subprocess.run(cmd, capture_output=True, text=True, timeout=120)
         if done.returncode != 0:
-            return (
-                (done.stderr or done.stdout).strip().splitlines()[-1:][0]
-                if (done.stderr or done.stdout)
-                else "failed"
-            )
+            said = (done.stderr or done.stdout).strip().splitlines()
+            return said[-1] if said else f"exit status {done.returncode}"
         os.replace(tmp, target)
         return None
     except (OSError, subprocess.SubprocessError) as err:
