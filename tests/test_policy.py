@@ -78,6 +78,18 @@ def test_sample_adds_sigma_times_the_given_noise() -> None:
     assert not a.requires_grad
 
 
+def test_the_matrix_entries_equal_the_matrix_read_off_the_mean() -> None:
+    from torch.func import functional_call
+
+    from torchcoadapt.scores import mean_matrix
+
+    policy = RotationPolicy(population=3).double()
+    theta = torch.tensor([[0.3, -1.2], [2.0, 0.0], [-3.0, 0.7]], dtype=torch.float64)  # per trial
+    basis = torch.eye(2, dtype=torch.float64).expand(3, 2, 2, 2)
+    read_off = functional_call(policy, {"theta": theta}, (basis,)).mean.mT  # (3, 2, 2, 2)
+    assert torch.equal(mean_matrix(policy, {"theta": theta}, (3, 2)), read_off)
+
+
 def test_standard_normal_uses_only_the_given_generator() -> None:
     like = torch.zeros((), dtype=torch.float64)
     e1 = standard_normal((3, 4, 2), torch.Generator().manual_seed(5), like)

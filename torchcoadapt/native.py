@@ -49,14 +49,14 @@ log = logging.getLogger("torchcoadapt.native")
 
 SOURCE_DIR = Path(__file__).with_name("native")
 SOURCES = ("rollout.c", "kernel.h")
-ABI_VERSION = 2
+ABI_VERSION = 3
 OUTPUTS = (
-    "px", "py", "ret", "reward_sum", "path_length", "see_x", "see_y", "sex_xx", "sex_xy", "sex_yx",
+    "ret", "reward_sum", "path_length", "see_x", "see_y", "sex_xx", "sex_xy", "sex_yx",
     "sex_yy", "sxx_xx", "sxx_xy", "sxx_yx", "sxx_yy", "a0x", "a0y", "d0", "dist",
 )  # fmt: skip
-"""The kernel's per-trial results, the rows of its ``(len(OUTPUTS), B)`` output: the end position,
-the sums of :data:`torchcoadapt.fused.CARRY` (``sxx`` written out in full, so that the statistics
-are views of the rows), the first action, and the distance to the target at the start and the end."""
+"""The kernel's per-trial results, the rows of its ``(len(OUTPUTS), B)`` output: the sums of
+:data:`torchcoadapt.fused.CARRY` (``sxx`` written out in full, so that the statistics are views
+of the rows), the first action, and the distance to the target at the start and the end."""
 
 PARALLEL_MIN = 4096
 """Batches smaller than this run in the calling thread: below it, starting threads costs more

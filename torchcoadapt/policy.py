@@ -50,12 +50,9 @@ class RotationPolicy(nn.Module):
     def population(self) -> int:
         return self.theta.shape[0]
 
-    def matrix(self, params: dict[str, Tensor]) -> Tensor:
-        """The mean's matrix ``M(theta) = R(theta)`` (*theta.shape, 2, 2) for parameters ``params``."""
-        return rotation_matrix(params["theta"])
-
     def matrix_entries(self, params: dict[str, Tensor]) -> tuple[Tensor, Tensor, Tensor, Tensor]:
-        """``M(theta)``'s entries ``(m11, m12, m21, m22) = (cos, sin, -sin, cos)``, each shaped as theta."""
+        """The mean's matrix ``M(theta) = R(theta)`` by its entries ``(m11, m12, m21, m22) =
+        (cos, sin, -sin, cos)``, each shaped as theta, for parameters ``params``."""
         c, s = torch.cos(params["theta"]), torch.sin(params["theta"])
         return c, s, -s, c
 

@@ -75,14 +75,15 @@ class GaussianStats:
 def mean_matrix(policy: nn.Module, params: dict[str, Tensor], batch: tuple[int, int]) -> Tensor:
     """``M(theta)`` (*batch, 2, 2) of a policy whose mean is linear in ``x``: ``mu = M(theta) x``.
 
-    A policy that knows its matrix says so with a method ``matrix(params) -> (*shape, 2, 2)``
-    (:meth:`torchcoadapt.policy.RotationPolicy.matrix`); any other is read off at the basis
-    vectors, ``M e_j`` for ``j = 1, 2``, with the parameters ``params`` (per learner (P, ...) or
-    per trial (P, N, ...)). Both give the same numbers: ``M e_j`` is column ``j`` exactly.
+    A policy that knows its matrix gives its entries, ``matrix_entries(params) -> (m11, m12,
+    m21, m22)`` each of the parameters' shape (:meth:`torchcoadapt.policy.RotationPolicy.matrix_entries`);
+    any other is read off at the basis vectors, ``M e_j`` for ``j = 1, 2``, with the parameters
+    ``params`` (per learner (P, ...) or per trial (P, N, ...)). Both give the same numbers:
+    ``M e_j`` is column ``j`` exactly.
     """
-    matrix = getattr(policy, "matrix", None)
-    if matrix is not None:
-        return matrix(params).reshape(*batch, 2, 2)
+    entries = getattr(policy, "matrix_entries", None)
+    if entries is not None:
+        return torch.stack(entries(params), -1).reshape(*batch, 2, 2)
     ref = next(iter(params.values()))
     basis = torch.eye(2, dtype=ref.dtype, device=ref.device).expand(*batch, 2, 2)  # (*batch, j, 2)
     return functional_call(policy, params, (basis,)).mean.mT  # (*batch, 2, 2): column j is M e_j

@@ -57,7 +57,7 @@ int CAT(tca_rollout_, SUFFIX)(int64_t B, int64_t N, int64_t begin, int64_t end,
             if (act[l]) { any = 1; continue; }
             if (idx[l] >= 0) { /* the lane's trial ended: write its results */
                 int64_t i = idx[l];
-                REAL v[NOUT_] = {px[l], py[l], ret[l], rsum[l], path[l], see_x[l], see_y[l],
+                REAL v[NOUT_] = {ret[l], rsum[l], path[l], see_x[l], see_y[l],
                                  sex_xx[l], sex_xy[l], sex_yx[l], sex_yy[l], sxx_xx[l], sxx_xy[l],
                                  sxx_xy[l], sxx_yy[l], a0x[l], a0y[l], dstart[l], d[l]};
                 for (int q = 0; q < NOUT_; q++) out[q * B + i] = v[q];
@@ -71,8 +71,6 @@ int CAT(tca_rollout_, SUFFIX)(int64_t B, int64_t N, int64_t begin, int64_t end,
                 REAL d0 = SQRT(qx * qx + qy * qy);
                 if (d0 <= rad || max_steps <= 0) {
                     for (int q = 0; q < NOUT_; q++) out[q * B + i] = 0;
-                    out[O_PX * B + i] = x0;
-                    out[O_PY * B + i] = y0;
                     out[O_D0 * B + i] = d0;
                     out[O_DIST * B + i] = d0;
                     steps_out[i] = 0;

@@ -38,7 +38,7 @@ static inline uint32_t h32(uint32_t x) {
     return x ^ (x >> 15);
 }
 
-int tca_abi_version(void) { return 2; }
+int tca_abi_version(void) { return 3; }
 
 /* 1 when built with OpenMP: tca_rollout_all_* then runs its threads itself. */
 int tca_openmp(void) {
@@ -50,7 +50,7 @@ int tca_openmp(void) {
 }
 
 /* Indices into out (NOUT, B). */
-enum { O_PX, O_PY, O_RET, O_REWARD, O_PATH, O_SEE_X, O_SEE_Y, O_SEX_XX, O_SEX_XY, O_SEX_YX,
+enum { O_RET, O_REWARD, O_PATH, O_SEE_X, O_SEE_Y, O_SEX_XX, O_SEX_XY, O_SEX_YX,
        O_SEX_YY, O_SXX_XX, O_SXX_XY, O_SXX_YX, O_SXX_YY, O_A0X, O_A0Y, O_D0, O_DIST, NOUT_ };
 int tca_outputs(void) { return NOUT_; }
 
