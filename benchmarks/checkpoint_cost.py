@@ -19,9 +19,9 @@ from hydra import compose, initialize_config_dir
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
 from torchcoadapt import conf_dir
-from torchcoadapt.checkpoint import FILENAME, Checkpointer, RunState, read_checkpoint
-from torchcoadapt.config import register, to_config
 from torchcoadapt.factory import make_generator, make_human, make_optimizer, make_policy
+from torchcoadapt.infra.checkpoint import FILENAME, Checkpointer, RunState, read_checkpoint
+from torchcoadapt.infra.config import register, to_config
 
 
 def main(updates: int = 100, repeats: int = 20) -> None:

@@ -18,9 +18,9 @@ from typing import Any
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
-import torchcoadapt.fused as fused
-import torchcoadapt.native as native
-import torchcoadapt.task as task
+import torchcoadapt.engines.chooser as chooser
+import torchcoadapt.engines.native as native
+import torchcoadapt.model.task as task
 from torchcoadapt.bench import torch_updater
 
 PARTS: dict[str, list[float]] = {}
@@ -48,8 +48,8 @@ def main() -> None:
     task.ReachTask.reset = timed("starts and targets", task.ReachTask.reset)
     native.trial_seeds = timed("noise seeds", native.trial_seeds)
     native.run_kernel = timed("kernel", native.run_kernel)
-    fused.scores = timed("scores (autograd)", fused.scores)
-    native.native_rollout = timed("rollout", native.native_rollout)
+    native.scores = timed("scores (autograd)", native.scores)
+    chooser.native_rollout = timed("rollout", chooser.native_rollout)
     P = args.batch // args.trials
     update = timed("update", torch_updater(P, args.trials, args.dtype, "native", "cpu"))
     for _ in range(3):

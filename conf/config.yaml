@@ -1,4 +1,4 @@
-# The paper's experiment (section V). Every key is documented in torchcoadapt/config.py and the README.
+# The paper's experiment (section V). Every key is documented in torchcoadapt/infra/config.py and the README.
 defaults:
   - base_config
   - env: paper

@@ -1,7 +1,7 @@
 # python -m torchcoadapt.play: a person steers, the machine adapts online.
 # The groups mean what they mean in training (env.bias_deg, policy.*, estimator.*, optim.lr);
 # of train only trials_per_update is used; human steers only with play.input=auto.
-# Every key of play is documented in torchcoadapt/config.py (PlayConfig) and docs/play.md.
+# Every key of play is documented in torchcoadapt/infra/config.py (PlayConfig) and docs/play.md.
 defaults:
   - play_config
   - env: paper

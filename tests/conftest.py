@@ -14,7 +14,7 @@ from hydra import compose, initialize_config_dir
 from omegaconf import DictConfig
 
 from torchcoadapt import conf_dir
-from torchcoadapt.config import register
+from torchcoadapt.infra.config import register
 
 ROOT = Path(__file__).resolve().parent.parent
 

@@ -10,13 +10,19 @@ import pytest
 import torch
 from hydra.errors import ConfigCompositionException
 
-import torchcoadapt.fused as fused
-from torchcoadapt.config import ConfigError, Engine, EnvConfig, to_config
+import torchcoadapt.engines.fused as fused
+from torchcoadapt.engines.chooser import rollout
 from torchcoadapt.factory import make_task
-from torchcoadapt.humans import IdealHuman
-from torchcoadapt.policy import RotationPolicy
-from torchcoadapt.rollout import rollout
-from torchcoadapt.scores import GaussianStats, mean_matrix, per_trial_scores, stats_scores, trial_log_prob
+from torchcoadapt.infra.config import ConfigError, Engine, EnvConfig, to_config
+from torchcoadapt.model.humans import IdealHuman
+from torchcoadapt.model.policy import RotationPolicy
+from torchcoadapt.model.scores import (
+    GaussianStats,
+    mean_matrix,
+    per_trial_scores,
+    stats_scores,
+    trial_log_prob,
+)
 from torchcoadapt.train import train
 
 FIELDS = ("psi", "ret", "reward", "steps", "success", "first_error_rad", "path_efficiency", "paths")
@@ -121,8 +127,8 @@ def test_a_compacted_batch_simulates_the_generic_loops_trials(monkeypatch, engin
 
 def test_the_generic_loop_adds_each_trials_counter_noise(monkeypatch) -> None:
     """``a_t = M(theta) x_t + sigma eps_t(seeds)``, the seeds drawn once, right after the human's begin."""
-    import torchcoadapt.rollout as rollout_module
-    from torchcoadapt.noise import gaussian_pairs, trial_seeds
+    import torchcoadapt.engines.generic as rollout_module
+    from torchcoadapt.model.noise import gaussian_pairs, trial_seeds
 
     actions: list[torch.Tensor] = []
     sample = RotationPolicy.sample
@@ -134,7 +140,7 @@ def test_the_generic_loop_adds_each_trials_counter_noise(monkeypatch) -> None:
     monkeypatch.setattr(RotationPolicy, "sample", spy)
     task, human, policy = _setup(2, torch.float64)
     g = torch.Generator().manual_seed(9)
-    out = rollout_module.rollout(task, human, policy, 5, 0.5, g, engine="generic", record=5)
+    out = rollout_module.generic_rollout(task, human, policy, 5, 0.5, g, record=5)
     g = torch.Generator().manual_seed(9)
     task.reset(2, 5, g)
     seeds = trial_seeds(g, (2, 5), torch.device("cpu"))
@@ -228,7 +234,7 @@ def test_a_failed_compile_falls_back_to_eager_with_a_warning(monkeypatch, caplog
     monkeypatch.setattr(fused, "_COMPILED", broken)
     monkeypatch.setattr(fused, "_COMPILE_FAILED", False)
     out = {}
-    with caplog.at_level(logging.WARNING, logger="torchcoadapt.fused"):
+    with caplog.at_level(logging.WARNING, logger="torchcoadapt.engines.fused"):
         for engine in ("compiled", "eager"):
             task, human, policy = _setup(2, torch.float64)
             out[engine] = rollout(

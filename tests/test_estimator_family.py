@@ -8,13 +8,14 @@ import math
 import pytest
 import torch
 
-from torchcoadapt.config import ConfigError, to_config
-from torchcoadapt.estimators import (
+from torchcoadapt.infra.config import ConfigError, to_config
+from torchcoadapt.model.estimators import (
     BASELINES,
     Estimate,
-    GpomdpAccumulator,
+    StepSums,
     enac,
     enac_reference,
+    gpomdp,
     gpomdp_reference,
     reinforce,
     standard_error,
@@ -59,18 +60,32 @@ def _gpomdp_loop(score, r, live, gamma, kind):
 
 
 @pytest.mark.parametrize("kind", BASELINES)
-def test_gpomdp_reference_and_step_hook_match_a_plain_loop(kind: str) -> None:
+def test_gpomdp_reference_and_step_sums_match_a_plain_loop(kind: str) -> None:
     score, r, live = _random_episodes()
     gamma = 0.7
     loop = _gpomdp_loop(score, r, live, gamma, kind)
     ref = gpomdp_reference(score, r, gamma, kind, live=live)
-    acc = GpomdpAccumulator(gamma, kind)
-    for t in range(score.shape[2]):  # what rollout(step_hooks=[acc]) does: masked score and reward
-        m = live[:, :, t]
-        acc(t, score[:, :, t] * m[..., None], r[:, :, t] * m, m)
     torch.testing.assert_close(ref.grad, loop, rtol=1e-10, atol=1e-12)
-    torch.testing.assert_close(acc.estimate().grad, loop, rtol=1e-10, atol=1e-12)
-    torch.testing.assert_close(acc.estimate().baseline, ref.baseline, rtol=1e-10, atol=1e-12)
+    # The engines' form: sums over trials per step, padded past the last step (ended trials hold c).
+    for T in (score.shape[2], score.shape[2] + 5):
+        est = gpomdp(StepSums.of(score, r, gamma, live, T=T), kind)
+        torch.testing.assert_close(est.grad, loop, rtol=1e-10, atol=1e-12)
+        torch.testing.assert_close(est.baseline, ref.baseline, rtol=1e-10, atol=1e-12)
+
+
+def test_step_sums_of_disjoint_trials_add_up() -> None:
+    """A person's trials, summed one at a time, give the batch's sums (and so its estimate)."""
+    score, r, live = _random_episodes(N=5)
+    whole = StepSums.of(score, r, 0.6, live, T=9)
+    parts = [
+        StepSums.of(score[:, k : k + 1], r[:, k : k + 1], 0.6, live[:, k : k + 1], T=9) for k in range(5)
+    ]
+    total = parts[0]
+    for part in parts[1:]:
+        total = total + part
+    assert total.n == whole.n == 5
+    for kind in BASELINES:
+        torch.testing.assert_close(gpomdp(total, kind).grad, gpomdp(whole, kind).grad, rtol=1e-12, atol=1e-12)
 
 
 def test_gpomdp_with_one_step_is_reinforce() -> None:
@@ -283,13 +298,13 @@ def test_bad_until_converged_values_are_refused(make_cfg, override: str, key: st
         to_config(make_cfg("estimator.until_converged=true", override))
 
 
-def test_gpomdp_hook_in_a_real_rollout_matches_the_reference_on_its_recorded_steps() -> None:
-    """The accumulator inside ``rollout`` against ``gpomdp_reference`` on the same steps, recorded
-    by a second hook: checks the masking of ended trials as the rollout really does it."""
-    from torchcoadapt.humans import IdealHuman
-    from torchcoadapt.policy import RotationPolicy
-    from torchcoadapt.rollout import rollout
-    from torchcoadapt.task import ReachTask, TaskParams
+def test_gpomdp_step_sums_of_a_real_rollout_match_the_reference_on_its_recorded_steps() -> None:
+    """The step sums the generic loop keeps against ``gpomdp_reference`` on the same steps,
+    recorded by a hook: checks the masking of ended trials as the rollout really does it."""
+    from torchcoadapt.engines.chooser import rollout
+    from torchcoadapt.model.humans import IdealHuman
+    from torchcoadapt.model.policy import RotationPolicy
+    from torchcoadapt.model.task import ReachTask, TaskParams
 
     steps: list[tuple[torch.Tensor, torch.Tensor, torch.Tensor]] = []
 
@@ -301,14 +316,21 @@ def test_gpomdp_hook_in_a_real_rollout_matches_the_reference_on_its_recorded_ste
     policy = RotationPolicy(theta0_deg=5.0, population=P)
     for kind in BASELINES:
         steps.clear()
-        acc = GpomdpAccumulator(0.6, kind)
         batch = rollout(
-            task, IdealHuman(P), policy, N, 0.6, torch.Generator().manual_seed(4), step_hooks=[acc, record]
+            task,
+            IdealHuman(P),
+            policy,
+            N,
+            0.6,
+            torch.Generator().manual_seed(4),
+            step_hooks=[record],
+            step_sums=True,
         )
+        assert batch.step_sums is not None
         score = torch.stack([s for s, _, _ in steps], 2)  # (P, N, T, D)
         r = torch.stack([x for _, x, _ in steps], 2)  # (P, N, T)
         live = torch.stack([m for _, _, m in steps], 2)  # (P, N, T)
         assert batch.steps.unique().numel() > 1  # trials of different lengths
         ref = gpomdp_reference(score, r, 0.6, kind, live=live)
-        torch.testing.assert_close(acc.estimate().grad, ref.grad)
+        torch.testing.assert_close(gpomdp(batch.step_sums, kind).grad, ref.grad)
         torch.testing.assert_close(score.sum(2), batch.psi)  # the same steps as the rollout's sums

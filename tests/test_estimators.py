@@ -7,11 +7,11 @@ import math
 import pytest
 import torch
 
-from torchcoadapt.estimators import baseline, optimal_baseline, reinforce
-from torchcoadapt.humans import IdealHuman
-from torchcoadapt.policy import RotationPolicy
-from torchcoadapt.rollout import rollout
-from torchcoadapt.task import ReachTask
+from torchcoadapt.engines.chooser import rollout
+from torchcoadapt.model.estimators import baseline, optimal_baseline, reinforce
+from torchcoadapt.model.humans import IdealHuman
+from torchcoadapt.model.policy import RotationPolicy
+from torchcoadapt.model.task import ReachTask
 
 
 def _table1_loop(

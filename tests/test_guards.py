@@ -14,12 +14,11 @@ from hydra.errors import ConfigCompositionException
 from omegaconf import DictConfig, OmegaConf
 from omegaconf.errors import ValidationError
 
-import torchcoadapt.factory as factory_module
-import torchcoadapt.update as update_module
-from torchcoadapt.checkpoint import read_checkpoint
-from torchcoadapt.config import ConfigError, to_config
-from torchcoadapt.estimators import Estimate
-from torchcoadapt.guards import NonFiniteError, check_finite
+import torchcoadapt.learning as update_module
+from torchcoadapt.infra.checkpoint import read_checkpoint
+from torchcoadapt.infra.config import ConfigError, to_config
+from torchcoadapt.infra.guards import NonFiniteError, check_finite
+from torchcoadapt.model.estimators import Estimate
 from torchcoadapt.train import train
 
 FAST = ("train.updates=6", "train.checkpoint_every=2", "env.max_steps=15", "log.figure_every=0")
@@ -41,22 +40,17 @@ def poison_rollout(monkeypatch, field: str) -> None:
 
 
 def poison_estimator(monkeypatch, value: float) -> None:
-    real = factory_module.make_estimator
+    real = update_module.estimate
+    calls = [0]
 
-    def make_estimator(cfg):
-        calls = [0]
+    def estimate(cfg, batch):
+        est = real(cfg, batch)
+        calls[0] += 1
+        if calls[0] > BAD_UPDATE:
+            est = Estimate(grad=torch.full_like(est.grad, value), baseline=est.baseline)
+        return est
 
-        class Poisoned(type(real(cfg))):
-            def __call__(self, batch):
-                est = super().__call__(batch)
-                calls[0] += 1
-                if calls[0] > BAD_UPDATE:
-                    est = Estimate(grad=torch.full_like(est.grad, value), baseline=est.baseline)
-                return est
-
-        return Poisoned(cfg)
-
-    monkeypatch.setattr(factory_module, "make_estimator", make_estimator)
+    monkeypatch.setattr(update_module, "estimate", estimate)
 
 
 @pytest.mark.parametrize(

@@ -7,14 +7,14 @@ import math
 import pytest
 import torch
 
-from torchcoadapt.config import AdaptiveHumanConfig, ConfigError, to_config
-from torchcoadapt.estimators import reinforce
+from torchcoadapt.engines.chooser import rollout
 from torchcoadapt.factory import make_human, make_task
-from torchcoadapt.human_models import AdaptiveHuman, NoisyHuman, PGHuman
-from torchcoadapt.humans import IdealHuman, Observation, Outcome
-from torchcoadapt.policy import RotationPolicy
-from torchcoadapt.rollout import rollout, signed_angle
-from torchcoadapt.task import ReachTask, TaskParams
+from torchcoadapt.infra.config import AdaptiveHumanConfig, ConfigError, to_config
+from torchcoadapt.model.estimators import reinforce
+from torchcoadapt.model.human_models import AdaptiveHuman, NoisyHuman, PGHuman
+from torchcoadapt.model.humans import IdealHuman, Observation, Outcome
+from torchcoadapt.model.policy import RotationPolicy
+from torchcoadapt.model.task import ReachTask, TaskParams, signed_angle
 from torchcoadapt.train import train
 
 BIAS = 10.0

@@ -10,12 +10,12 @@ import sys
 import pytest
 import torch
 
-import torchcoadapt.native as native
-from torchcoadapt.config import EnvConfig
+import torchcoadapt.engines.native as native
+from torchcoadapt.engines.chooser import rollout
 from torchcoadapt.factory import make_task
-from torchcoadapt.humans import IdealHuman
-from torchcoadapt.policy import RotationPolicy
-from torchcoadapt.rollout import rollout
+from torchcoadapt.infra.config import EnvConfig
+from torchcoadapt.model.humans import IdealHuman
+from torchcoadapt.model.policy import RotationPolicy
 
 pytestmark = pytest.mark.skipif(
     not native.available(), reason="no C compiler: the native kernel cannot be built"
@@ -106,7 +106,7 @@ def test_without_a_working_compiler_native_runs_eager_with_one_warning(
     monkeypatch.setattr(native, "_LIB", None)
     monkeypatch.setattr(native, "_LOAD_FAILED", None)
     monkeypatch.setattr(native, "_WARNED", set())
-    with caplog.at_level(logging.WARNING, logger="torchcoadapt.native"):
+    with caplog.at_level(logging.WARNING, logger="torchcoadapt.engines.native"):
         out = _rollouts(("eager", "native", "native"), torch.float64)
     assert caplog.text.count("running eager instead") == 1 and why in caplog.text
     _assert_same_trials(out, torch.float64, ref="eager")
@@ -116,7 +116,11 @@ def test_without_a_working_compiler_native_runs_eager_with_one_warning(
 def test_a_corrupt_cached_kernel_is_rebuilt(tmp_path) -> None:
     """In a fresh process (one that has not loaded the kernel yet), as a later run would meet it."""
     env = {**os.environ, "TORCHCOADAPT_CACHE": str(tmp_path)}
-    load = [sys.executable, "-c", "import torchcoadapt.native as n; print(n.load().tca_abi_version())"]
+    load = [
+        sys.executable,
+        "-c",
+        "import torchcoadapt.engines.native as n; print(n.load().tca_abi_version())",
+    ]
     version = str(native.ABI_VERSION)
     assert subprocess.run(load, env=env, capture_output=True, text=True, check=True).stdout.strip() == version
     (built,) = tmp_path.glob("rollout-*.so")

@@ -6,7 +6,15 @@ import math
 
 import torch
 
-from torchcoadapt.noise import MASK32, gaussian, gaussian_pairs, hash32, step_words, trial_seeds, uniforms
+from torchcoadapt.model.noise import (
+    MASK32,
+    gaussian,
+    gaussian_pairs,
+    hash32,
+    step_words,
+    trial_seeds,
+    uniforms,
+)
 
 
 def _hash_by_hand(x: int) -> int:

@@ -13,7 +13,7 @@ import torch
 pytest.importorskip("gymnasium")
 from torchcoadapt import peers
 from torchcoadapt.gym import compose
-from torchcoadapt.policy import RotationPolicy
+from torchcoadapt.model.policy import RotationPolicy
 
 
 @pytest.fixture(scope="module")

@@ -14,10 +14,10 @@ import torch
 from conftest import ROOT
 from session_files import play_cfg
 
-from torchcoadapt.config import ConfigError, to_play_config
-from torchcoadapt.estimators import reinforce
-from torchcoadapt.policy import paper_score
-from torchcoadapt.session import read_session
+from torchcoadapt.infra.config import ConfigError, to_play_config
+from torchcoadapt.infra.session import read_session
+from torchcoadapt.model.estimators import reinforce
+from torchcoadapt.model.policy import paper_score
 
 
 @pytest.fixture
@@ -246,7 +246,7 @@ KILL_MID_TRIAL = """
 import os, signal, sys
 sys.path.insert(0, "tests")
 from session_files import play_cfg
-from torchcoadapt.config import register
+from torchcoadapt.infra.config import register
 from torchcoadapt.play import play
 
 register()

@@ -7,9 +7,9 @@ import math
 import pytest
 import torch
 
-from torchcoadapt.policy import RotationPolicy, paper_score, standard_normal
-from torchcoadapt.scores import per_trial_scores, set_grads
-from torchcoadapt.task import rotation_matrix
+from torchcoadapt.model.policy import RotationPolicy, paper_score, standard_normal
+from torchcoadapt.model.scores import per_trial_scores, set_grads
+from torchcoadapt.model.task import rotation_matrix
 
 
 def _random_batch(P: int = 3, N: int = 5, seed: int = 0) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
@@ -81,7 +81,7 @@ def test_sample_adds_sigma_times_the_given_noise() -> None:
 def test_the_matrix_entries_equal_the_matrix_read_off_the_mean() -> None:
     from torch.func import functional_call
 
-    from torchcoadapt.scores import mean_matrix
+    from torchcoadapt.model.scores import mean_matrix
 
     policy = RotationPolicy(population=3).double()
     theta = torch.tensor([[0.3, -1.2], [2.0, 0.0], [-3.0, 0.7]], dtype=torch.float64)  # per trial

@@ -15,12 +15,12 @@ import torch
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from torchcoadapt.config import MAX_MAGNITUDE, MIN_SIGMA, ConfigError, EnvConfig, PolicyConfig
-from torchcoadapt.estimators import optimal_baseline, reinforce
-from torchcoadapt.humans import IdealHuman
-from torchcoadapt.policy import RotationPolicy
-from torchcoadapt.rollout import rollout
-from torchcoadapt.task import ReachTask, TaskParams, TaskState
+from torchcoadapt.engines.chooser import rollout
+from torchcoadapt.infra.config import MAX_MAGNITUDE, MIN_SIGMA, ConfigError, EnvConfig, PolicyConfig
+from torchcoadapt.model.estimators import optimal_baseline, reinforce
+from torchcoadapt.model.humans import IdealHuman
+from torchcoadapt.model.policy import RotationPolicy
+from torchcoadapt.model.task import ReachTask, TaskParams, TaskState
 
 SETTINGS = settings(max_examples=40, deadline=None, suppress_health_check=[HealthCheck.too_slow])
 SCREEN, R_OBJ, R_TGT = 70.0, 0.5, 1.0

@@ -8,9 +8,10 @@ import pytest
 import torch
 from session_files import write_session
 
-from torchcoadapt.config import ConfigError, to_config
-from torchcoadapt.humans import Observation
-from torchcoadapt.replay import ReplayHuman
+from torchcoadapt.infra.config import ConfigError, to_config
+from torchcoadapt.infra.session import read_session
+from torchcoadapt.model.humans import Observation
+from torchcoadapt.model.replay import ReplayHuman
 from torchcoadapt.train import train
 
 
@@ -26,7 +27,7 @@ def _angle_deg(v):
 
 def test_relative_replay_applies_the_recorded_aim_error_to_the_new_target(tmp_path):
     path = write_session(tmp_path / "s.jsonl", [[10.0, 20.0], [-30.0]], speed=0.5, v_max=2.0)
-    human = ReplayHuman(path, population=1, v_max=1.0)
+    human = ReplayHuman(read_session(path), population=1, v_max=1.0)
     g = torch.Generator().manual_seed(0)
     human.begin(2, g)
     # New trials: trial 0 aims at a target straight up, trial 1 at one to the left.
@@ -44,7 +45,7 @@ def test_relative_replay_applies_the_recorded_aim_error_to_the_new_target(tmp_pa
 
 def test_replay_cycles_through_the_recorded_trials_and_absolute_mode_keeps_vectors(tmp_path):
     path = write_session(tmp_path / "s.jsonl", [[0.0], [90.0], [180.0]])
-    human = ReplayHuman(path, population=2, v_max=1.0, mode="absolute")
+    human = ReplayHuman(read_session(path), population=2, v_max=1.0, mode="absolute")
     g = torch.Generator().manual_seed(0)
     human.begin(2, g)
     obs = _obs([[0.0, 0.0]] * 2, [[0.0, -10.0]] * 2)  # the new target does not matter

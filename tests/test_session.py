@@ -7,7 +7,14 @@ import json
 import pytest
 from session_files import write_session
 
-from torchcoadapt.session import FORMAT, VERSION, SessionError, SessionWarning, SessionWriter, read_session
+from torchcoadapt.infra.session import (
+    FORMAT,
+    VERSION,
+    SessionError,
+    SessionWarning,
+    SessionWriter,
+    read_session,
+)
 
 
 def test_round_trip_keeps_every_step_and_record(tmp_path):

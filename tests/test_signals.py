@@ -9,7 +9,7 @@ from pathlib import Path
 import pytest
 from cli_runs import FAST, checkpoint_update, scalars, start_cli, wait_for_checkpoint
 
-from torchcoadapt.guards import exit_code
+from torchcoadapt.infra.guards import exit_code
 
 
 def test_sigint_and_sigterm_stop_cleanly(tmp_path: Path) -> None:

@@ -6,10 +6,10 @@ import math
 
 import torch
 
-from torchcoadapt.humans import IdealHuman, Observation
-from torchcoadapt.policy import RotationPolicy
-from torchcoadapt.rollout import rollout
-from torchcoadapt.task import ReachTask, TaskParams, TaskState, unit
+from torchcoadapt.engines.chooser import rollout
+from torchcoadapt.model.humans import IdealHuman, Observation
+from torchcoadapt.model.policy import RotationPolicy
+from torchcoadapt.model.task import ReachTask, TaskParams, TaskState, unit
 
 
 def _state(pos: list[list[float]], target: list[list[float]]) -> TaskState:

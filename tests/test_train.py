@@ -10,7 +10,7 @@ from tensorboard.backend.event_processing.event_accumulator import EventAccumula
 
 from tests.conftest import ROOT, compose_config, run_cli
 from tests.session_files import write_session
-from torchcoadapt.config import to_config
+from torchcoadapt.infra.config import to_config
 from torchcoadapt.train import train
 
 TAGS = [

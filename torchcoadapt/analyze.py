@@ -29,9 +29,9 @@ from typing import Any
 import torch
 from torch import Tensor
 
-from torchcoadapt.logs import write_json_atomic
-from torchcoadapt.rollout import signed_angle
-from torchcoadapt.session import Session, SessionError, SessionWarning, Trial, read_session
+from torchcoadapt.infra.logs import write_json_atomic
+from torchcoadapt.infra.session import Session, SessionError, SessionWarning, Trial, read_session
+from torchcoadapt.model.task import signed_angle
 
 USAGE = (
     "usage: python -m torchcoadapt.analyze session=<session.jsonl> [out=<dir>] [block=10] [heading_steps=5]"

@@ -39,13 +39,22 @@ from typing import Any
 import numpy as np
 import torch
 
-from torchcoadapt.config import Config, Dtype, Engine, IdealHumanConfig, TrainConfig
-from torchcoadapt.factory import make_estimator, make_generator, make_human, make_optimizer, make_policy
-from torchcoadapt.factory import make_task as _make_task
-from torchcoadapt.logs import write_json_atomic
-from torchcoadapt.native import available as native_available
-from torchcoadapt.rollout import rollout
-from torchcoadapt.scores import set_grads
+from torchcoadapt.engines.native import available as native_available
+from torchcoadapt.factory import make_learners
+from torchcoadapt.infra.config import (
+    Config,
+    Dtype,
+    Engine,
+    EstimatorConfig,
+    EstimatorName,
+    IdealHumanConfig,
+    OptimConfig,
+    PolicyConfig,
+    TrainConfig,
+)
+from torchcoadapt.infra.logs import write_json_atomic
+from torchcoadapt.learning import Learners, learning_step
+from torchcoadapt.model.task import TaskParams
 
 SIZES = (16, 1024, 65536)
 CUDA_SIZE = 2**20
@@ -59,19 +68,13 @@ TRIALS = 64
 
 
 @dataclass
-class Paper:
-    """The constants of the update (the defaults of ``conf/``)."""
+class Paper(TaskParams):
+    """The constants of the update: the task's (:class:`TaskParams`) and the config's defaults
+    for the policy's sigma, the reward factor gamma and the learning rate."""
 
-    screen: float = 70.0
-    object_radius: float = 0.5
-    target_radius: float = 1.0
-    v_max: float = 1.0
-    dt: float = 1.0
-    max_steps: int = 200
-    bias_deg: float = 10.0
-    sigma: tuple[float, float] = (0.1, 0.1)
-    gamma: float = 0.5
-    lr: float = 0.1
+    sigma: tuple[float, ...] = field(default_factory=lambda: tuple(PolicyConfig().sigma))
+    gamma: float = EstimatorConfig.gamma
+    lr: float = OptimConfig.lr
 
 
 def numpy_update(
@@ -201,47 +204,35 @@ def naive_update(theta: list[float], N: int, rnd: random.Random, c: Paper) -> tu
 
 
 class TorchUpdate:
-    """One full update of the package per call, as ``train.train`` runs it; returns the trial-steps."""
+    """One full update of the package per call; returns the trial-steps. ``learners``: what it trains."""
 
-    def __init__(self, run: Callable[[], int], policy: torch.nn.Module) -> None:
-        self.run, self.policy = run, policy
+    def __init__(self, learners: Learners) -> None:
+        self.learners = learners
+        self.policy = learners.policy
 
     def __call__(self) -> int:
-        return self.run()
+        upd = learning_step(self.learners)
+        assert upd is not None  # simulated trials always complete the update
+        if self.learners.policy.theta.device.type == "cuda":
+            torch.cuda.synchronize(self.learners.policy.theta.device)
+        return upd.trial_steps
 
 
-def torch_updater(P: int, N: int, dtype: str, engine: str, device: str, seed: int = 0) -> TorchUpdate:
-    """The package's update for ``P`` learners x ``N`` trials with the given dtype, engine and device."""
+def torch_updater(
+    P: int, N: int, dtype: str, engine: str, device: str, seed: int = 0, estimator: str = "reinforce"
+) -> TorchUpdate:
+    """The package's update (:func:`~torchcoadapt.learning.learning_step`, as training runs it) for
+    ``P`` learners x ``N`` trials with the given dtype, engine, device and estimator; each call
+    returns the live trial-steps it simulated."""
     cfg = Config(
         human=IdealHumanConfig(),
+        estimator=EstimatorConfig(name=EstimatorName(estimator)),
         train=TrainConfig(trials_per_update=N, population=P, engine=Engine(engine)),
         dtype=Dtype(dtype),
         device=device,
         seed=seed,
     )
-    dev, dt = cfg.torch_device, cfg.torch_dtype
-    task = _make_task(cfg.env).to(dev, dt)
-    human = make_human(cfg.human, P, cfg.env.v_max).to(dev, dt)
-    policy = make_policy(cfg.policy, P).to(dev, dt)
-    optimizer = make_optimizer(cfg.optim, policy)
-    generator = make_generator(cfg)
-    estimate = make_estimator(cfg.estimator)
-
-    def update() -> int:
-        batch = rollout(
-            task, human, policy, N, cfg.estimator.gamma, generator,
-            check_every=cfg.train.check_every, engine=cfg.train.engine,
-        )  # fmt: skip
-        est = estimate(batch)
-        optimizer.zero_grad(set_to_none=True)
-        set_grads(policy, est.grad)
-        optimizer.step()
-        human.learn(batch.outcome())
-        if dev.type == "cuda":
-            torch.cuda.synchronize(dev)
-        return batch.trial_steps
-
-    return TorchUpdate(update, policy)
+    return TorchUpdate(make_learners(cfg))
 
 
 # ---------------------------------------------------------------------------------------------
@@ -337,6 +328,17 @@ def methods_for(
     engines = [e for e in engines if e != "native" or (device == "cpu" and native_available())]
     out = [
         Method(f"torch-{e}{suffix}", torch_updater(P, N, dtype, e, device), batch, device) for e in engines
+    ]
+    # One row per other estimator, on the first engine asked for (the default: native).
+    out += [
+        Method(
+            f"torch-{engines[0]}/{name}{suffix}",
+            torch_updater(P, N, dtype, engines[0], device, estimator=name),
+            batch,
+            device,
+        )
+        for name in args.estimators
+        if name != "reinforce" and engines
     ]
     if device != "cpu":
         return out
@@ -445,6 +447,7 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
             "sizes": args.sizes,
             "dtypes": args.dtypes,
             "engines": args.engines,
+            "estimators": args.estimators,
             "repeats": args.repeats,
             "min_time_s": args.min_time,
             "trials_per_learner": args.trials,
@@ -455,7 +458,7 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
 
 
 HEADER = (
-    f"{'batch':>7} {'dtype':>7} {'method':>16} {'trial-steps/s':>14} {'x numpy':>8} {'x naive':>8}"
+    f"{'batch':>7} {'dtype':>7} {'method':>22} {'trial-steps/s':>14} {'x numpy':>8} {'x naive':>8}"
     f" {'1st s':>6} {'RSS MB':>7}"
 )
 
@@ -466,7 +469,7 @@ def _row(r: dict[str, Any]) -> str:
 
     rss = f"{r['rss_peak_mb']:7.0f}" if r["rss_peak_mb"] is not None else f"{'-':>7}"
     return (
-        f"{r['batch']:>7} {r['dtype']:>7} {r['method']:>16} {r['trial_steps_per_s']:14.3g}"
+        f"{r['batch']:>7} {r['dtype']:>7} {r['method']:>22} {r['trial_steps_per_s']:14.3g}"
         f" {ratio(r['vs_numpy'])} {ratio(r['vs_naive'])} {r['first_update_s']:6.2f} {rss}"
     )
 
@@ -478,6 +481,13 @@ def parse(argv: list[str]) -> argparse.Namespace:
     p.add_argument(
         "--engines", nargs="+", default=[e.value for e in Engine], choices=[e.value for e in Engine]
     )
+    p.add_argument(
+        "--estimators",
+        nargs="+",
+        default=[e.value for e in EstimatorName],
+        choices=[e.value for e in EstimatorName],
+        help="estimators timed (reinforce on every engine, the others on the first engine)",
+    )
     p.add_argument("--trials", type=int, default=TRIALS, help="trials per learner N (default %(default)s)")
     p.add_argument("--repeats", type=int, default=5, help="timed repeats per method (median)")
     p.add_argument("--min-time", type=float, default=0.5, help="seconds per repeat, at least")
@@ -486,7 +496,7 @@ def parse(argv: list[str]) -> argparse.Namespace:
     p.add_argument(
         "--train",
         nargs="*",
-        default=["human=ideal"],
+        default=["human=ideal", "human=ideal estimator=gpomdp", "human=ideal estimator=enac"],
         help="override sets of python -m torchcoadapt.train to time, each one quoted string",
     )
     p.add_argument("--train-timeout", type=float, default=600)
@@ -496,7 +506,7 @@ def parse(argv: list[str]) -> argparse.Namespace:
     args = p.parse_args(argv)
     if args.quick:
         args.sizes, args.repeats, args.min_time, args.naive_trials = [16, 64], 1, 0.0, 16
-        args.train = [f"{o} debug=smoke log.tensorboard=false" for o in args.train]
+        args.train = [f"{o} debug=smoke log.tensorboard=false" for o in args.train[:1]]
     for key, value, ok, allowed in [
         ("--sizes", args.sizes, all(b >= 2 for b in args.sizes), "integers >= 2"),
         ("--trials", args.trials, args.trials >= 2, "an integer >= 2"),

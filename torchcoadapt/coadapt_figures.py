@@ -16,6 +16,10 @@ from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
+from torchcoadapt import conf_dir
+from torchcoadapt.coadapt_theory import fixed_point, loop_states
+from torchcoadapt.infra.config import register, to_config
+
 EXPERIMENTS = ("human_alone", "machine_alone", "both_adaptive", "both_pg", "forgetting_machine")
 """The experiment configs of conf/experiment/, in the order the split figure shows them."""
 
@@ -153,8 +157,6 @@ def _compose(overrides: list[str]) -> Any:
     """The config ``python -m torchcoadapt.train <overrides>`` saw (re-composed from its overrides)."""
     from hydra import compose, initialize_config_dir
 
-    from torchcoadapt import conf_dir
-
     keep = [o for o in overrides if not o.startswith(("hydra.", "log."))]
     with initialize_config_dir(config_dir=str(conf_dir()), version_base="1.3"):
         return compose(config_name="config", overrides=keep)
@@ -164,9 +166,6 @@ def report(runs_dir: Path, G: float | None = None) -> str:
     """A markdown table: each experiment's tail (last 10 % of updates, mean over learners) beside
     the noiseless linearised loop's fixed point (:func:`torchcoadapt.coadapt.fixed_point`)."""
     from omegaconf import OmegaConf
-
-    from torchcoadapt.coadapt import fixed_point, loop_states
-    from torchcoadapt.config import register, to_config
 
     register()
     if G is None:

@@ -1,6 +1,7 @@
 """Learning curves of a whole population, per learner, for the figures and the estimator study.
 
-The training loop of :mod:`torchcoadapt.train` without its logs: every update's ``theta``,
+The training loop of :mod:`torchcoadapt.train` (the same
+:func:`~torchcoadapt.learning.learning_step`) without its logs: every update's ``theta``,
 gradient estimate, residual twist and trials used, kept for each of the ``P`` learners so that
 means and bands over learners can be drawn.
 """
@@ -12,9 +13,9 @@ from dataclasses import dataclass
 import torch
 from torch import Tensor
 
-from torchcoadapt.config import Config
 from torchcoadapt.factory import make_learners
-from torchcoadapt.update import estimate_update
+from torchcoadapt.infra.config import Config
+from torchcoadapt.learning import learning_step
 
 
 @dataclass
@@ -43,9 +44,9 @@ class Curves:
 
 def learning_curves(cfg: Config) -> Curves:
     """Train ``cfg.train.population`` learners for ``cfg.train.updates`` updates; keep every curve."""
-    N, U = cfg.train.trials_per_update, cfg.train.updates
+    U = cfg.train.updates
     learners = make_learners(cfg)
-    task, human, policy, generator = learners.task, learners.human, learners.policy, learners.generator
+    human, policy = learners.human, learners.policy
     bias = cfg.env.bias_deg
 
     def residual() -> tuple[Tensor, Tensor]:
@@ -56,18 +57,8 @@ def learning_curves(cfg: Config) -> Curves:
     theta0, res0 = residual()
     thetas, residuals, grads, trials = [theta0.cpu()], [res0.cpu()], [], []
     for _ in range(U):
-        upd = estimate_update(
-            task,
-            human,
-            policy,
-            learners.estimator,
-            N,
-            generator,
-            check_every=cfg.train.check_every,
-            engine=cfg.train.engine,
-        )
-        learners.step_machine(upd.est.grad)
-        human.learn(upd.batch.outcome())
+        upd = learning_step(learners)
+        assert upd is not None  # simulated trials always complete the update
         theta, res = residual()
         thetas.append(theta.cpu())
         residuals.append(res.cpu())

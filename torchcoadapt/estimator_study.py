@@ -36,13 +36,13 @@ from typing import Any
 
 import torch
 
-from torchcoadapt.config import Config, ConfigError, EstimatorName
 from torchcoadapt.curves import learning_curves
-from torchcoadapt.estimators import BASELINES, Baseline, Estimate, GpomdpAccumulator, enac, reinforce
+from torchcoadapt.engines.chooser import rollout
 from torchcoadapt.factory import make_generator, make_human, make_policy, make_task
 from torchcoadapt.figures import UsageError, compose_checked, default_out, parse_floats, pyplot, save_png
-from torchcoadapt.logs import write_json_atomic
-from torchcoadapt.rollout import rollout
+from torchcoadapt.infra.config import Config, ConfigError, EstimatorName
+from torchcoadapt.infra.logs import write_json_atomic
+from torchcoadapt.model.estimators import BASELINES, Baseline, Estimate, enac, gpomdp, reinforce
 
 ESTIMATORS = tuple(e.value for e in EstimatorName)
 
@@ -107,15 +107,22 @@ def fixed_theta(
     task = make_task(cfg.env).to(device, dtype)
     human = make_human(cfg.human, repeats, cfg.env.v_max).to(device, dtype)
     policy = make_policy(replace(cfg.policy, theta0_deg=theta_deg), repeats).to(device, dtype)
-    hooks = {kind: GpomdpAccumulator(cfg.estimator.gamma, kind) for kind in BASELINES}
     batch = rollout(
-        task, human, policy, N, cfg.estimator.gamma, make_generator(cfg), step_hooks=list(hooks.values())
+        task,
+        human,
+        policy,
+        N,
+        cfg.estimator.gamma,
+        make_generator(cfg),
+        step_sums=True,
+        engine=cfg.train.engine.value,
     )
+    assert batch.step_sums is not None
     F_bar = float(batch.psi.square().mean())  # <psi^2>: a trial's Fisher information per element
 
     def estimate(name: str, kind: str) -> Estimate:
         if name == "gpomdp":
-            return hooks[kind].estimate()
+            return gpomdp(batch.step_sums, kind)  # type: ignore[arg-type]
         return (reinforce if name == "reinforce" else enac)(batch.psi, batch.ret, kind)
 
     rows = []

@@ -1,36 +1,29 @@
-"""Build the task, the human, the policy and the optimiser from a validated :class:`Config`.
+"""Build what a run trains from a validated :class:`~torchcoadapt.infra.config.Config`.
 
-The one place that maps config options to objects, shared by training and every other entry point.
+The one place that maps config options to objects (the task, the human, the policy, the
+optimiser, the generator), shared by training and every other entry point; :func:`make_learners`
+bundles them as the :class:`~torchcoadapt.learning.Learners` that the learning step updates.
 """
 
 from __future__ import annotations
 
 from collections.abc import Callable
-from dataclasses import dataclass
 
 import torch
 from torch import Tensor
 
-from torchcoadapt.config import (
-    Config,
-    ConfigError,
-    EnvConfig,
-    EstimatorConfig,
-    HumanConfig,
-    OptimConfig,
-    PolicyConfig,
-)
-from torchcoadapt.human_models import AdaptiveHuman, NoisyHuman, PGHuman
-from torchcoadapt.humans import Human, IdealHuman
-from torchcoadapt.policy import RotationPolicy
-from torchcoadapt.replay import ReplayHuman
-from torchcoadapt.scores import set_grads
-from torchcoadapt.task import ReachTask, TaskParams
-from torchcoadapt.update import GradientEstimator
+from torchcoadapt.infra.config import Config, ConfigError, EnvConfig, HumanConfig, OptimConfig, PolicyConfig
+from torchcoadapt.infra.session import read_session
+from torchcoadapt.learning import Learners
+from torchcoadapt.model.human_models import AdaptiveHuman, NoisyHuman, PGHuman
+from torchcoadapt.model.humans import Human, IdealHuman
+from torchcoadapt.model.policy import RotationPolicy
+from torchcoadapt.model.replay import ReplayHuman
+from torchcoadapt.model.task import ReachTask, TaskParams
 
 HUMANS: dict[str, Callable[..., Human]] = {
     "ideal": lambda cfg, population, v_max: IdealHuman(population, v_max),
-    "replay": lambda cfg, population, v_max: ReplayHuman(cfg.path, population, v_max, cfg.mode),
+    "replay": lambda cfg, population, v_max: ReplayHuman(read_session(cfg.path), population, v_max, cfg.mode),
     "noisy": lambda cfg, population, v_max: NoisyHuman(
         population, v_max, cfg.planning_deg, cfg.execution_deg, cfg.signal_dependent
     ),
@@ -72,17 +65,8 @@ overrides of their constructor (e.g. a rate of shape (P,)) on top of the config'
 
 
 def make_task(cfg: EnvConfig) -> ReachTask:
-    return ReachTask(
-        TaskParams(
-            screen=cfg.screen,
-            object_radius=cfg.object_radius,
-            target_radius=cfg.target_radius,
-            v_max=cfg.v_max,
-            dt=cfg.dt,
-            max_steps=cfg.max_steps,
-            bias_deg=cfg.bias_deg,
-        )
-    )
+    """The task of ``env.*`` (an :class:`EnvConfig` is a :class:`TaskParams`)."""
+    return ReachTask(TaskParams(**{f: getattr(cfg, f) for f in TaskParams.__dataclass_fields__}))
 
 
 def make_human(cfg: HumanConfig, population: int, v_max: float, **per_learner: object) -> Human:
@@ -96,60 +80,47 @@ def make_policy(cfg: PolicyConfig, population: int) -> RotationPolicy:
     return RotationPolicy(theta0_deg=cfg.theta0_deg, sigma=tuple(cfg.sigma), population=population)
 
 
-def make_optimizer(cfg: OptimConfig, policy: torch.nn.Module) -> torch.optim.Optimizer:
-    """Gradient **ascent** on the expected return: ``theta <- theta + lr g``.
+def make_optimizer(
+    cfg: OptimConfig, policy: torch.nn.Module, lr: float | None = None
+) -> torch.optim.Optimizer:
+    """Gradient **ascent** on the expected return: ``theta <- theta + lr g`` (``lr``: ``optim.lr``).
 
-    ``cfg.decay`` (the machine's forgetting) is applied by the training loop after each step.
+    ``optim.decay`` (the machine's forgetting) is applied by the learning step after each step.
     """
-    return torch.optim.SGD(policy.parameters(), lr=cfg.lr, maximize=True)
+    return torch.optim.SGD(policy.parameters(), lr=cfg.lr if lr is None else lr, maximize=True)
 
 
-def make_generator(cfg: Config) -> torch.Generator:
-    return torch.Generator(device=cfg.torch_device).manual_seed(cfg.seed)
+def make_generator(cfg: Config, seed: int | None = None) -> torch.Generator:
+    return torch.Generator(device=cfg.torch_device).manual_seed(cfg.seed if seed is None else seed)
 
 
-def make_estimator(cfg: EstimatorConfig) -> GradientEstimator:
-    """The configured gradient estimate of one update's trials, dispatched on ``cfg.name``
-    (reinforce, gpomdp, enac): ``estimator(batch)``, after ``rollout(step_hooks=estimator.step_hooks())``."""
-    return GradientEstimator(cfg)
+def make_learners(
+    cfg: Config,
+    population: int | None = None,
+    seed: int | None = None,
+    *,
+    machine_lr: Tensor | None = None,
+    human: Human | None = None,
+    **per_learner: object,
+) -> Learners:
+    """The task, human, policy, optimiser and generator of ``cfg`` on its device and dtype, for
+    ``population`` learners (default ``train.population``) and ``seed`` (default ``seed``).
 
-
-@dataclass
-class Learners:
-    """Everything one run trains, built from one config by :func:`make_learners`."""
-
-    task: ReachTask
-    human: Human
-    policy: RotationPolicy
-    optimizer: torch.optim.Optimizer
-    generator: torch.Generator
-    estimator: GradientEstimator
-    decay: float = 0.0
-    """The machine's forgetting, ``optim.decay``."""
-
-    def step_machine(self, grad: Tensor) -> None:
-        """``theta <- theta + lr g`` (``grad`` (P, D)), then ``theta <- (1 - decay) theta``."""
-        self.optimizer.zero_grad(set_to_none=True)
-        set_grads(self.policy, grad)
-        self.optimizer.step()
-        if self.decay > 0:  # the machine forgets: pulled back toward theta = 0
-            with torch.no_grad():
-                for param in self.policy.parameters():
-                    param.mul_(1 - self.decay)
-
-
-def make_learners(cfg: Config, population: int | None = None, seed: int | None = None) -> Learners:
-    """The task, human, policy, optimiser, generator and estimator of ``cfg`` on its device and
-    dtype, for ``population`` learners (default ``train.population``) and ``seed`` (default ``seed``)."""
+    ``machine_lr`` (P,) gives every learner its own learning rate (the co-adaptation map);
+    ``per_learner`` overrides constructor arguments of a learning human (e.g. its rate, (P,));
+    ``human`` replaces the configured one (a person at the controls in ``play``).
+    """
     device, dtype = cfg.torch_device, cfg.torch_dtype
     P = cfg.train.population if population is None else population
     policy = make_policy(cfg.policy, P).to(device, dtype)
+    if human is None:
+        human = make_human(cfg.human, P, cfg.env.v_max, **per_learner)
     return Learners(
+        cfg=cfg,
         task=make_task(cfg.env).to(device, dtype),
-        human=make_human(cfg.human, P, cfg.env.v_max).to(device, dtype),
+        human=human.to(device, dtype),
         policy=policy,
-        optimizer=make_optimizer(cfg.optim, policy),
-        generator=torch.Generator(device=device).manual_seed(cfg.seed if seed is None else seed),
-        estimator=make_estimator(cfg.estimator),
-        decay=cfg.optim.decay,
+        optimizer=make_optimizer(cfg.optim, policy, lr=None if machine_lr is None else 1.0),
+        generator=make_generator(cfg, seed),
+        lr_scale=None if machine_lr is None else machine_lr.to(device, dtype),
     )

@@ -33,9 +33,9 @@ from omegaconf.errors import OmegaConfBaseException
 from torch import Tensor
 
 from torchcoadapt import conf_dir
-from torchcoadapt.config import Config, ConfigError, register, to_config
 from torchcoadapt.curves import Curves, learning_curves
-from torchcoadapt.logs import write_json_atomic
+from torchcoadapt.infra.config import Config, ConfigError, register, to_config
+from torchcoadapt.infra.logs import write_json_atomic
 
 GAMMAS: tuple[float, ...] = (0.0, 0.25, 0.5, 0.75, 0.9, 0.99)
 """Fig. 4's reward factors."""

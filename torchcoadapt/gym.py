@@ -51,11 +51,11 @@ from omegaconf import DictConfig
 from torch import Tensor
 
 from torchcoadapt import conf_dir
-from torchcoadapt.config import Config, register, to_config
 from torchcoadapt.factory import make_human, make_task
-from torchcoadapt.humans import Observation, Outcome
-from torchcoadapt.rollout import signed_angle
-from torchcoadapt.task import TaskState
+from torchcoadapt.infra.config import Config, register, to_config
+from torchcoadapt.learning import learn_human
+from torchcoadapt.model.humans import Observation, Outcome
+from torchcoadapt.model.task import TaskState, signed_angle
 
 ENV_ID = "torchcoadapt/Reach-v0"
 
@@ -189,12 +189,13 @@ class TrialBatch:
         terminated = ended & self.task.reached(new.pos, new.target)
         truncated = ended & ~terminated
         if bool(ended.any()):
-            self.human.learn(
+            learn_human(
+                self.human,
                 Outcome(
                     ret=self.ret[ended][None],
                     steps=new.steps[ended][None],
                     first_error_rad=self.first_error[ended][None],
-                )
+                ),
             )
         obs = self.observe() if observe else None
         reward = r[0].detach().cpu().numpy().astype(np.float64)

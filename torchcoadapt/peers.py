@@ -4,7 +4,7 @@
 
 Every agent learns the machine's side of ``torchcoadapt/Reach-v0`` (:mod:`torchcoadapt.gym`) with
 the same configured human and twist. REINFORCE with the optimal baseline (Table 1) runs through
-the project's batched :func:`~torchcoadapt.rollout.rollout` with one learner (``P = 1``) and
+the project's batched :func:`~torchcoadapt.engines.generic.rollout` with one learner (``P = 1``) and
 ``train.trials_per_update`` trials per update; PPO and SAC run at Stable-Baselines3's defaults on
 the single-trial Gymnasium env.
 
@@ -37,8 +37,11 @@ import numpy as np
 import torch
 from tqdm import tqdm
 
-from torchcoadapt.config import Config, ConfigError
-from torchcoadapt.logs import write_json_atomic
+from torchcoadapt.factory import make_learners
+from torchcoadapt.infra.config import Config, ConfigError
+from torchcoadapt.infra.logs import write_json_atomic
+from torchcoadapt.learning import learning_step
+from torchcoadapt.model.task import signed_angle
 
 log = logging.getLogger("torchcoadapt.peers")
 
@@ -69,8 +72,6 @@ class Evaluator:
 
     def error_deg(self, act: Act) -> float:
         """``(1/K) sum_k |angle(a_k) - angle(target_k - pos_k)|`` in degrees."""
-        from torchcoadapt.rollout import signed_angle
-
         a = torch.as_tensor(np.asarray(act(self.obs, self.x), dtype=np.float64)).reshape(-1, 2)  # (K, 2)
         return math.degrees(float(signed_angle(a, self.direction).abs().mean()))
 
@@ -93,13 +94,10 @@ class Result:
 
 def run_reinforce(cfg: Config, seed: int, cap: int, tol: float, ev: Evaluator) -> Result:
     """This project's learner, one learner (P = 1), stepped until the criterion or the cap."""
-    from torchcoadapt.factory import make_learners
-    from torchcoadapt.update import estimate_update
-
     t0 = time.perf_counter()
     device, dtype = cfg.torch_device, cfg.torch_dtype
     learners = make_learners(cfg, population=1, seed=seed)
-    human, policy = learners.human, learners.policy
+    policy = learners.policy
 
     def act(obs: np.ndarray, x: torch.Tensor) -> np.ndarray:
         with torch.no_grad():
@@ -108,18 +106,8 @@ def run_reinforce(cfg: Config, seed: int, cap: int, tol: float, ev: Evaluator) -
     steps, curve = 0, []
     err = ev.error_deg(act)
     while err > tol and steps < cap:
-        upd = estimate_update(
-            learners.task,
-            human,
-            policy,
-            learners.estimator,
-            cfg.train.trials_per_update,
-            learners.generator,
-            check_every=cfg.train.check_every,
-            engine=cfg.train.engine,
-        )
-        learners.step_machine(upd.est.grad)
-        human.learn(upd.batch.outcome())
+        upd = learning_step(learners)
+        assert upd is not None  # simulated trials always complete the update
         steps += upd.trial_steps
         err = ev.error_deg(act)
         curve.append((steps, err))

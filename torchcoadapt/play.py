@@ -17,7 +17,7 @@ turns the batch ``psi (1, N, D)``, ``R (1, N)`` into ``g`` and the configured op
 ``theta <- theta + lr g``, exactly as in training; ``play.adapt=false`` logs ``g`` but keeps
 ``theta`` frozen (the control condition).
 
-Everything is recorded in ``session.jsonl`` (:mod:`torchcoadapt.session`) in the run directory,
+Everything is recorded in ``session.jsonl`` (:mod:`torchcoadapt.infra.session`) in the run directory,
 with TensorBoard scalars and ``summary.json`` as in training. Keys: Escape ends the session,
 ``play.overlay_key`` (F1) toggles the experimenter's overlay, F12 saves a screenshot.
 
@@ -48,22 +48,17 @@ from omegaconf import DictConfig
 from torch import Tensor
 
 from torchcoadapt import conf_dir
-from torchcoadapt.config import ConfigError, PlaySessionConfig, register, to_play_config
-from torchcoadapt.factory import (
-    make_estimator,
-    make_generator,
-    make_human,
-    make_optimizer,
-    make_policy,
-    make_task,
-)
-from torchcoadapt.humans import Human, Observation
-from torchcoadapt.logs import RunLogger, flatten, write_json_atomic
-from torchcoadapt.policy import standard_normal
-from torchcoadapt.rollout import Rollout, signed_angle
-from torchcoadapt.scores import parameter_size, per_trial_scores, set_grads
-from torchcoadapt.session import SessionWriter
-from torchcoadapt.task import ReachTask, TaskState
+from torchcoadapt.engines.result import assemble, concat
+from torchcoadapt.factory import make_human, make_learners
+from torchcoadapt.infra.config import ConfigError, PlaySessionConfig, register, to_play_config
+from torchcoadapt.infra.logs import RunLogger, flatten, write_json_atomic
+from torchcoadapt.infra.session import SessionWriter
+from torchcoadapt.learning import learning_step, needs_step_sums
+from torchcoadapt.model.estimators import StepSums
+from torchcoadapt.model.humans import Human, Observation
+from torchcoadapt.model.policy import standard_normal
+from torchcoadapt.model.scores import per_trial_scores
+from torchcoadapt.model.task import ReachTask, TaskState
 from torchcoadapt.train import update_scalars
 
 log = logging.getLogger("torchcoadapt.play")
@@ -421,12 +416,15 @@ class _Session:
     ) -> None:
         self.cfg, self.p, self.run_dir, self.pg, self.source = cfg, cfg.play, run_dir, pygame, source
         self.overlay_code, self.on_frame, self.overlay = overlay_code, on_frame, cfg.play.overlay
-        device, dtype = cfg.torch_device, cfg.torch_dtype
-        self.task = make_task(cfg.env).to(device, dtype)
-        self.policy = make_policy(cfg.policy, 1).to(device, dtype)
-        self.optimizer = make_optimizer(cfg.optim, self.policy)
-        self.estimate = make_estimator(cfg.estimator)
-        self.generator = make_generator(cfg)
+        # The person at the controls: a human model with play.input=auto (it learns as in training),
+        # else a person whose learning is theirs, not the model's.
+        person = source.human if isinstance(source, AutoInput) else Human(1, cfg.env.v_max)
+        self.learners = make_learners(cfg, population=1, human=person)
+        self.task, self.policy, self.generator = (
+            self.learners.task,
+            self.learners.policy,
+            self.learners.generator,
+        )
         self.view = View(cfg.env.screen, self.p.window_px)
         self.surface = pygame.display.set_mode((self.p.window_px, self.p.window_px))
         pygame.display.set_caption("torchcoadapt")
@@ -573,11 +571,11 @@ class _Session:
         state = self.state
         self.source.begin_trial()
         dtype, device = state.pos.dtype, state.pos.device
-        psi = torch.zeros(1, 1, parameter_size(policy), dtype=dtype, device=device)  # (1, 1, D)
+        scores: list[Tensor] = []  # per step: (1, 1, D) grad log pi(a_t | x_t)
+        rewards: list[Tensor] = []  # per step: (1, 1) r_t
         ret = torch.zeros(1, 1, dtype=dtype, device=device)  # (1, 1)
-        reward_sum = torch.zeros(1, 1, dtype=dtype, device=device)  # (1, 1)
         path_length = torch.zeros(1, 1, dtype=dtype, device=device)  # (1, 1)
-        first_error = torch.zeros(1, 1, dtype=dtype, device=device)  # (1, 1)
+        first_action = torch.zeros(1, 1, 2, dtype=dtype, device=device)  # (1, 1, 2)
         start, target = state.pos[0, 0].clone(), state.target[0, 0].clone()  # (2,), (2,)
         theta_deg = self.theta_deg
         gamma, discount = cfg.estimator.gamma, 1.0
@@ -595,15 +593,15 @@ class _Session:
             u = torch.tensor(u_xy, dtype=dtype, device=device).reshape(1, 1, 2)  # (1, 1, 2)
             x = task.joystick(u)  # (1, 1, 2)
             a = policy.sample(x, standard_normal(x.shape, self.generator, x))  # (1, 1, 2)
-            psi += per_trial_scores(policy, x, a)  # (1, 1, D)
+            scores.append(per_trial_scores(policy, x, a))  # (1, 1, D)
             if t == 0:
-                first_error = signed_angle(a, state.target - state.pos)  # (1, 1)
+                first_action = a
             prev = state.pos
             state, r = task.step(state, a)
             self.state = state
+            rewards.append(r)
             ret += discount * r
             discount *= gamma
-            reward_sum += r
             path_length += torch.linalg.vector_norm(state.pos - prev, dim=-1)
             self.writer.step(
                 trial=k,
@@ -628,8 +626,26 @@ class _Session:
         steps = int(state.steps[0, 0])
         reached = bool(task.reached(state.pos, state.target)[0, 0])
         reach_s = time.perf_counter() - began
-        shortest = (torch.linalg.vector_norm(target - start) - cfg.env.target_radius).clamp_min(0)
-        efficiency = torch.where(path_length > 0, shortest / path_length.clamp_min(1e-12), 1.0).clamp(0, 1)
+        score = torch.stack(scores, 2)  # (1, 1, T', D)
+        trial = assemble(
+            psi=score.sum(2),
+            ret=ret,
+            reward_sum=torch.stack(rewards, 2).sum(2),
+            steps=state.steps.clone(),
+            start=start.reshape(1, 1, 2),
+            target=target.reshape(1, 1, 2),
+            end_distance=torch.linalg.vector_norm(state.target - state.pos, dim=-1),
+            first_action=first_action,
+            path_length=path_length,
+            target_radius=cfg.env.target_radius,
+            engine="person",
+            step_sums=(
+                StepSums.of(score, torch.stack(rewards, 2), gamma, T=cfg.env.max_steps)
+                if needs_step_sums(cfg.estimator)
+                else None
+            ),
+        )
+        efficiency = trial.path_efficiency
         self.writer.end_trial(
             k,
             steps=steps,
@@ -653,31 +669,21 @@ class _Session:
             },
             k,
         )
-        self.batch.append(
-            {
-                "psi": psi,
-                "ret": ret,
-                "reward": reward_sum / max(steps, 1),
-                "steps": state.steps.clone(),
-                "success": torch.tensor([[reached]], device=device),
-                "first_error_rad": first_error,
-                "path_efficiency": efficiency,
-            }
-        )
+        self.batch.append(trial)
         self.trial += 1
         if len(self.batch) == cfg.train.trials_per_update:
             self.update()
 
     def update(self) -> None:
-        """Estimate ``g`` from the batch of ``N`` trials and step ``theta``, as training does."""
-        batch = Rollout(**{key: torch.cat([b[key] for b in self.batch], dim=1) for key in self.batch[0]})
-        # psi (1, N, D), ret (1, N), ...
-        est = self.estimate(batch)  # grad, baseline (1, D)
+        """The learning step on the ``N`` trials just played, as training runs it (with
+        ``estimator.until_converged`` the step may wait for further chunks of ``N`` trials)."""
+        batch = concat(self.batch)  # psi (1, N, D), ret (1, N), ...
+        self.batch = []
         before = self.theta_deg
-        if self.p.adapt:
-            self.optimizer.zero_grad(set_to_none=True)
-            set_grads(self.policy, est.grad)
-            self.optimizer.step()
+        upd = learning_step(self.learners, trials=batch, adapt=self.p.adapt)
+        if upd is None:  # until converged: the next chunk of trials is still to be played
+            return
+        est = upd.est  # grad, baseline (1, D)
         self.writer.update(
             update=self.updates,
             after_trial=self.trial - 1,
@@ -688,10 +694,10 @@ class _Session:
             theta_deg=self.theta_deg,
         )
         theta = torch.rad2deg(self.policy.theta.detach())  # (1,)
-        values = update_scalars(theta, torch.zeros_like(theta), est, batch, self.cfg.env.bias_deg)
+        human = self.learners.human.compensation_deg.to(theta)
+        values = update_scalars(theta, human, est, upd.batch, self.cfg.env.bias_deg)
         self.logger.scalars(values, self.updates)
         self.updates += 1
-        self.batch = []
 
     def summary_lines(self) -> list[str]:
         reach = [r["reach_s"] for r in self.records]

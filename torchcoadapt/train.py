@@ -26,14 +26,14 @@ from torch import Tensor
 from tqdm import tqdm
 
 from torchcoadapt import STARTED, conf_dir
-from torchcoadapt.checkpoint import SPLIT_TAGS, Checkpointer, CheckpointError, RunState
-from torchcoadapt.config import Config, ConfigError, register, to_config
-from torchcoadapt.estimators import Estimate
+from torchcoadapt.engines.result import Rollout
 from torchcoadapt.factory import make_learners
-from torchcoadapt.guards import NonFiniteError, SignalStop, check_update, exit_code
-from torchcoadapt.logs import RunLogger, flatten, mean_std, trajectory_figure, write_json_atomic
-from torchcoadapt.rollout import Rollout
-from torchcoadapt.update import estimate_update
+from torchcoadapt.infra.checkpoint import SPLIT_TAGS, Checkpointer, CheckpointError, RunState
+from torchcoadapt.infra.config import Config, ConfigError, register, to_config
+from torchcoadapt.infra.guards import NonFiniteError, SignalStop, check_update, exit_code
+from torchcoadapt.infra.logs import RunLogger, flatten, mean_std, trajectory_figure, write_json_atomic
+from torchcoadapt.learning import learning_step
+from torchcoadapt.model.estimators import Estimate
 
 log = logging.getLogger("torchcoadapt.train")
 FIGURE_TRIALS = 6
@@ -53,8 +53,13 @@ def train(cfg: Config | DictConfig, run_dir: Path | str) -> dict[str, Any]:
     P, N, U = cfg.train.population, cfg.train.trials_per_update, cfg.train.updates
 
     learners = make_learners(cfg)
-    task, human, policy, optimizer = learners.task, learners.human, learners.policy, learners.optimizer
-    generator, estimate = learners.generator, learners.estimator
+    human, policy, optimizer, generator = (
+        learners.human,
+        learners.policy,
+        learners.optimizer,
+        learners.generator,
+    )
+    engines: dict[str, int] = {}  # the engine that ran -> updates it ran
     ckpt, state = Checkpointer(run_dir, cfg), RunState()
     if cfg.resume is not None:  # refused, if it is, before anything in run_dir changes
         state = ckpt.restore(Path(cfg.resume), policy, human, optimizer, generator)
@@ -88,22 +93,12 @@ def train(cfg: Config | DictConfig, run_dir: Path | str) -> dict[str, Any]:
     start, t0 = state.update, time.perf_counter()
     for update in bar:
         fig_now = cfg.log.figure_every > 0 and (update % cfg.log.figure_every == 0 or update == U - 1)
-        # N trials, or with estimator.until_converged chunks of N until g converged (Table 1).
-        upd = estimate_update(
-            task,
-            human,
-            policy,
-            estimate,
-            N,
-            generator,
-            check_every=cfg.train.check_every,
-            record=FIGURE_TRIALS if fig_now else 0,
-            engine=cfg.train.engine,
-        )
+        # N trials (or chunks of N until g converged) -> estimate -> machine step -> human learns.
+        upd = learning_step(learners, record=FIGURE_TRIALS if fig_now else 0)
+        assert upd is not None  # simulated trials always complete the update
         batch, est = upd.batch, upd.est  # est: (P, D)
+        engines[upd.engine] = engines.get(upd.engine, 0) + 1
         state.trials += int(upd.trials.sum())  # summed over learners
-        learners.step_machine(est.grad)
-        human.learn(batch.outcome())
         rewards = {"reward": batch.reward, "return": batch.ret}
         check_update(
             update, rewards, est.grad, {"policy": policy, "human": human}, ckpt.describe_last(), cleanup
@@ -152,6 +147,8 @@ def train(cfg: Config | DictConfig, run_dir: Path | str) -> dict[str, Any]:
         "trials": state.trials,
         "trial_steps": state.trial_steps,
         "train_s": train_s,
+        "engine": max(engines, key=engines.__getitem__) if engines else None,
+        "engines": engines,
         "seed": cfg.seed,
         "interrupted": stop.requested,
         "curves": {
@@ -232,7 +229,7 @@ def resume_config(resume: str) -> DictConfig:
     """The config of ``resume=<dir>``: that run's own overrides, then this command's on top.
 
     So ``resume=<dir>`` alone continues the run as it was started; a changed key other than
-    :data:`~torchcoadapt.checkpoint.RESUMABLE_KEYS` is then refused against the checkpoint.
+    :data:`~torchcoadapt.infra.checkpoint.RESUMABLE_KEYS` is then refused against the checkpoint.
     """
     saved = Path(resume) / ".hydra" / "overrides.yaml"
     merged = {_override_key(o): o for o in (OmegaConf.load(saved) if saved.is_file() else [])}

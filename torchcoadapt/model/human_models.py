@@ -27,9 +27,9 @@ import math
 import torch
 from torch import Tensor
 
-from torchcoadapt.estimators import reinforce
-from torchcoadapt.humans import Human, Observation, Outcome
-from torchcoadapt.task import unit
+from torchcoadapt.model.estimators import reinforce
+from torchcoadapt.model.humans import Human, Observation, Outcome
+from torchcoadapt.model.task import unit
 
 Rate = float | Tensor
 """A parameter given for all learners at once (float) or per learner (tensor (P,))."""

@@ -76,7 +76,8 @@ def mean_matrix(policy: nn.Module, params: dict[str, Tensor], batch: tuple[int, 
     """``M(theta)`` (*batch, 2, 2) of a policy whose mean is linear in ``x``: ``mu = M(theta) x``.
 
     A policy that knows its matrix gives its entries, ``matrix_entries(params) -> (m11, m12,
-    m21, m22)`` each of the parameters' shape (:meth:`torchcoadapt.policy.RotationPolicy.matrix_entries`);
+    m21, m22)`` each of the parameters' shape
+    (:meth:`torchcoadapt.model.policy.RotationPolicy.matrix_entries`);
     any other is read off at the basis vectors, ``M e_j`` for ``j = 1, 2``, with the parameters
     ``params`` (per learner (P, ...) or per trial (P, N, ...)). Both give the same numbers:
     ``M e_j`` is column ``j`` exactly.
@@ -141,3 +142,38 @@ def stats_scores(
         logp = log_prob(policy, copies, stats)  # (P, N)
         grads = torch.autograd.grad(logp.sum(), list(copies.values()))
     return torch.cat([g.reshape(P, N, -1) for g in grads], dim=-1)  # (P, N, D)
+
+
+def score_coefficients(policy: nn.Module) -> Tensor:
+    """``K`` (P, D, 4): the per-step score of a Gaussian policy with a mean linear in ``x`` as a
+    linear function of the step's residual and state, by autograd from the mean's matrix::
+
+        grad_h log pi(a_t | x_t) = sum_ij (e_ti / sigma_i^2) x_tj dM_ij / dtheta_h
+                                 = sum_q K_hq (e_t x_t^T)_q,   K_h,(ij) = (dM_ij / dtheta_h) / sigma_i^2
+
+    with ``e_t = a_t - M x_t`` and ``q = (ij)`` in the order ``11, 12, 21, 22``. So a trial's
+    cumulated score is ``c_th = sum_q K_hq sum_{k<=t} (e_k x_k^T)_q``: what an engine that keeps
+    running sums instead of per-step gradients gives G(PO)MDP
+    (:class:`~torchcoadapt.model.estimators.StepSums`).
+    """
+    P = next(policy.parameters()).shape[0]
+    params = {name: p.detach().clone().requires_grad_(True) for name, p in policy.named_parameters()}
+    with torch.enable_grad():
+        M = mean_matrix(policy, params, (P, 1)).reshape(P, 4)  # (P, 4) the entries m_11 .. m_22
+        rows = []
+        for q in range(4):  # learners are independent: the gradient of the sum is each learner's own
+            grads = torch.autograd.grad(
+                M[:, q].sum(), list(params.values()), retain_graph=q < 3, allow_unused=True
+            )
+            rows.append(
+                torch.cat(
+                    [
+                        (torch.zeros_like(p) if g is None else g).reshape(P, -1)
+                        for g, p in zip(grads, params.values(), strict=True)
+                    ],
+                    -1,
+                )
+            )  # (P, D)
+    sigma = policy.get_buffer("sigma").to(M)  # (2,)
+    row_var = sigma.square().repeat_interleave(2)  # (4,) sigma_i^2 of entry q = (ij)
+    return torch.stack(rows, -1) / row_var  # (P, D, 4)

@@ -39,7 +39,7 @@ from typing import Any
 import torch
 from torch import Tensor, nn
 
-from torchcoadapt.config import Config
+from torchcoadapt.infra.config import Config
 
 FORMAT = "torchcoadapt-checkpoint"
 VERSION = 1

@@ -1,5 +1,5 @@
 /* The native engine (train.engine=native): the fused rollout as a C kernel, loaded by
- * torchcoadapt/native.py through ctypes. Built on first use with the machine's C compiler; a
+ * torchcoadapt/engines/native.py through ctypes. Built on first use with the machine's C compiler; a
  * machine without one runs the eager engine instead. kernel.h holds the loop, once per dtype. */
 
 #include <stdint.h>
@@ -38,7 +38,11 @@ static inline uint32_t h32(uint32_t x) {
     return x ^ (x >> 15);
 }
 
-int tca_abi_version(void) { return 3; }
+int tca_abi_version(void) { return 4; }
+
+/* The most parameter elements D whose G(PO)MDP sums the kernel keeps (the linear policy's 4). */
+#define DMAX 4
+int tca_max_params(void) { return DMAX; }
 
 /* 1 when built with OpenMP: tca_rollout_all_* then runs its threads itself. */
 int tca_openmp(void) {

@@ -1,13 +1,13 @@
-"""``train.engine=native``: the fused rollout as a C kernel (torchcoadapt/native/), CPU only.
+"""``train.engine=native``: the fused rollout as a C kernel (torchcoadapt/engines/native_src/), CPU only.
 
-What it changes against ``engine=compiled`` (:mod:`torchcoadapt.fused`): each trial is simulated
+What it changes against ``engine=compiled`` (:mod:`torchcoadapt.engines.fused`): each trial is simulated
 from its first step to its last before its lane takes the next trial (``W = 16`` lanes stepped
 together in SIMD), so no step is spent on an ended trial, nothing is compacted and the host
-checks nothing; the noise is the counter-based noise of :mod:`torchcoadapt.noise`, made inside
+checks nothing; the noise is the counter-based noise of :mod:`torchcoadapt.model.noise`, made inside
 the loop. The batch is split into one range of trials per thread (``torch.get_num_threads()``),
 run concurrently (ctypes releases the GIL). The kernel returns the sums of
-:data:`torchcoadapt.fused.CARRY`; the scores are then differentiated by autograd from them, as in
-the other fused engines (:func:`torchcoadapt.scores.stats_scores`).
+:data:`torchcoadapt.engines.fused.CARRY`; the scores are then differentiated by autograd from them, as in
+the other fused engines (:func:`torchcoadapt.model.scores.stats_scores`).
 
 Same trials as every other engine: the same seeds, the same integer noise; its ``log``, ``sin``
 and ``cos`` come from the C library (glibc's vector variants where present), within a few units
@@ -34,28 +34,30 @@ import subprocess
 import tempfile
 from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
-from typing import Any
 
 import torch
 from torch import Tensor
 
-from torchcoadapt.humans import Human
-from torchcoadapt.noise import trial_seeds
-from torchcoadapt.policy import RotationPolicy
-from torchcoadapt.scores import GaussianStats, mean_matrix
-from torchcoadapt.task import ReachTask
+from torchcoadapt.engines.fused import scores, step_constants
+from torchcoadapt.engines.result import Rollout, assemble
+from torchcoadapt.model.estimators import StepSums
+from torchcoadapt.model.humans import Human
+from torchcoadapt.model.noise import trial_seeds
+from torchcoadapt.model.policy import RotationPolicy
+from torchcoadapt.model.scores import GaussianStats, mean_matrix, score_coefficients
+from torchcoadapt.model.task import ReachTask
 
-log = logging.getLogger("torchcoadapt.native")
+log = logging.getLogger("torchcoadapt.engines.native")
 
-SOURCE_DIR = Path(__file__).with_name("native")
+SOURCE_DIR = Path(__file__).with_name("native_src")
 SOURCES = ("rollout.c", "kernel.h")
-ABI_VERSION = 3
+ABI_VERSION = 4
 OUTPUTS = (
     "ret", "reward_sum", "path_length", "see_x", "see_y", "sex_xx", "sex_xy", "sex_yx",
     "sex_yy", "sxx_xx", "sxx_xy", "sxx_yx", "sxx_yy", "a0x", "a0y", "d0", "dist",
 )  # fmt: skip
 """The kernel's per-trial results, the rows of its ``(len(OUTPUTS), B)`` output: the sums of
-:data:`torchcoadapt.fused.CARRY` (``sxx`` written out in full, so that the statistics are views
+:data:`torchcoadapt.engines.fused.CARRY` (``sxx`` written out in full, so that the statistics are views
 of the rows), the first action, and the distance to the target at the start and the end."""
 
 PARALLEL_MIN = 4096
@@ -130,7 +132,13 @@ def _open(path: Path) -> ctypes.CDLL:
     lib = ctypes.CDLL(str(path))
     if lib.tca_abi_version() != ABI_VERSION or lib.tca_outputs() != len(OUTPUTS):
         raise NativeUnavailableError(f"{path} is a kernel of another version")
-    tail = [ctypes.c_void_p] * 5 + [ctypes.c_int64] + [ctypes.c_void_p] * 2
+    tail = (
+        [ctypes.c_void_p] * 5
+        + [ctypes.c_int64]
+        + [ctypes.c_void_p] * 2
+        + [ctypes.c_int64]
+        + [ctypes.c_void_p] * 2
+    )
     for dtype in ("f64", "f32"):
         fn = getattr(lib, f"tca_rollout_{dtype}")
         fn.restype, fn.argtypes = ctypes.c_int, [ctypes.c_int64] * 4 + tail
@@ -228,12 +236,21 @@ def _pool(threads: int) -> ThreadPoolExecutor:
 
 
 def run_kernel(
-    pos0: Tensor, target: Tensor, seeds: Tensor, M0: Tensor, params: Tensor, N: int, max_steps: int
-) -> tuple[Tensor, Tensor]:
+    pos0: Tensor,
+    target: Tensor,
+    seeds: Tensor,
+    M0: Tensor,
+    params: Tensor,
+    N: int,
+    max_steps: int,
+    coef: Tensor | None = None,
+) -> tuple[Tensor, Tensor, Tensor | None]:
     """The kernel on ``B`` flat trials: ``pos0, target`` (B, 2), ``seeds`` (2, B) int64, ``M0`` (P, 4),
-    ``params`` (13,): twist (4), sigma (2), v_max, dt, lo, hi, target_radius, gamma, tiny.
+    ``params`` (13,): twist (4), sigma (2), v_max, dt, lo, hi, target_radius, gamma, tiny;
+    ``coef`` (P, D, 4): the score coefficients for G(PO)MDP's step sums (None: none kept).
 
-    Returns ``out`` (len(OUTPUTS), B) in the dtype of ``pos0`` and ``steps`` (B,) int64.
+    Returns ``out`` (len(OUTPUTS), B) in the dtype of ``pos0``, ``steps`` (B,) int64 and, with
+    ``coef``, the step table (P, max_steps, 1 + 6 D) (see native_src/kernel.h).
     """
     lib = load()
     dtype = pos0.dtype
@@ -242,16 +259,32 @@ def run_kernel(
     seeds = seeds.to("cpu", torch.int64).contiguous()
     M0, params = (t.detach().to("cpu", dtype).contiguous() for t in (M0, params))
     B = args[0].shape[0]
+    P = M0.shape[0]
     out = torch.empty(len(OUTPUTS), B, dtype=dtype)
     steps = torch.empty(B, dtype=torch.int64)
+    D = 0 if coef is None else coef.shape[1]
+    if lib.tca_max_params() < D:
+        raise NativeUnavailableError(
+            f"the kernel keeps step sums for at most {lib.tca_max_params()} parameters"
+        )
+    coef_c = (coef if coef is not None else torch.zeros(1)).detach().to("cpu", dtype).contiguous()
+    table = torch.zeros(P, max_steps, 1 + 6 * D, dtype=dtype) if D else None
     ptrs = [t.data_ptr() for t in (*args, seeds, M0, params)]
-    results = (max_steps, out.data_ptr(), steps.data_ptr())
-    threads = max(1, min(torch.get_num_threads(), B // PARALLEL_MIN))
+    results = (
+        max_steps,
+        out.data_ptr(),
+        steps.data_ptr(),
+        D,
+        coef_c.data_ptr(),
+        0 if table is None else table.data_ptr(),
+    )
+    # With step sums a thread takes whole learners (its rows are its own): no more threads than learners.
+    threads = max(1, min(torch.get_num_threads(), B // PARALLEL_MIN, P if D else B))
     if lib.tca_openmp():  # the threads of the OpenMP runtime torch uses
         codes = [getattr(lib, f"tca_rollout_all_{suffix}")(B, N, threads, *ptrs, *results)]
     else:  # ranges of trials in Python threads (ctypes releases the GIL)
         fn = getattr(lib, f"tca_rollout_{suffix}")
-        bounds = [B * k // threads for k in range(threads + 1)]
+        bounds = [(N * (P * k // threads) if D else B * k // threads) for k in range(threads + 1)]
         chunks = list(itertools.pairwise(bounds))
         if threads == 1:
             codes = [fn(B, N, 0, B, *ptrs, *results)]
@@ -259,19 +292,24 @@ def run_kernel(
             codes = list(_pool(threads).map(lambda c: fn(B, N, *c, *ptrs, *results), chunks))
     if any(codes):
         raise RuntimeError(f"the native kernel failed (codes {codes})")
-    return out, steps
+    return out, steps, table
 
 
 def native_rollout(
-    task: ReachTask, human: Human, policy: RotationPolicy, N: int, gamma: float, generator: torch.Generator
-) -> Any:
-    """:func:`~torchcoadapt.rollout.rollout` for the ideal human and the rotation policy, on the CPU.
+    task: ReachTask,
+    human: Human,
+    policy: RotationPolicy,
+    N: int,
+    gamma: float,
+    generator: torch.Generator,
+    *,
+    step_sums: bool = False,
+) -> Rollout:
+    """:func:`~torchcoadapt.engines.generic.generic_rollout` for the ideal human and the rotation
+    policy, on the CPU; ``step_sums`` keeps G(PO)MDP's per-step sums in the kernel.
 
     The same generator draws as the other engines (the trials, then the seeds), the same trials.
     """
-    from torchcoadapt.fused import scores, step_constants
-    from torchcoadapt.rollout import Rollout, signed_angle
-
     P = policy.population
     B = P * N
     state = task.reset(P, N, generator)
@@ -291,8 +329,9 @@ def native_rollout(
         ],
         dtype=dtype,
     )
-    out, steps = run_kernel(
-        pos0.reshape(B, 2), target.reshape(B, 2), seeds, M0.reshape(P, 4), params, N, p.max_steps
+    coef = score_coefficients(policy).to(dtype) if step_sums else None  # (P, D, 4)
+    out, steps, table = run_kernel(
+        pos0.reshape(B, 2), target.reshape(B, 2), seeds, M0.reshape(P, 4), params, N, p.max_steps, coef
     )
     out, steps = out.to(pos0.device), steps.to(pos0.device)
     c = {name: row.reshape(P, N) for name, row in zip(OUTPUTS, out, strict=True)}
@@ -312,19 +351,24 @@ def native_rollout(
         M0=M0,
     )
     psi = scores(policy, stats, compiled=B >= COMPILED_SCORES_MIN)
-    live = steps > 0
-    a0 = torch.stack([c["a0x"], c["a0y"]], -1)  # (P, N, 2)
-    first_error = torch.where(live, signed_angle(a0, target - pos0), 0.0)
-    shortest = (c["d0"] - p.target_radius).clamp_min(0)  # the kernel's |d_0|, as fused.py's
-    path_length = c["path_length"]
-    return Rollout(
+    sums = None
+    if table is not None:
+        D = coef.shape[1]  # type: ignore[union-attr]
+        table = table.to(pos0.device)
+        # An ended trial's last c^2 and c count from its step count on: the tails, summed up over t.
+        table[..., 1 + 2 * D : 1 + 4 * D] += table[..., 1 + 4 * D :].cumsum(1)
+        sums = StepSums.from_table(table[..., : 1 + 4 * D], N)
+    return assemble(
         psi=psi,
         ret=c["ret"],
-        reward=c["reward_sum"] / steps.clamp_min(1),  # a trial of no step has reward_sum 0
+        reward_sum=c["reward_sum"],
         steps=steps,
-        success=c["dist"] <= p.target_radius,  # task.reached, from the kernel's last |d_t|
-        first_error_rad=first_error,
-        path_efficiency=torch.where(path_length > 0, shortest / path_length.clamp_min(1e-12), 1.0).clamp(
-            0, 1
-        ),
+        start=pos0,
+        target=target,
+        end_distance=c["dist"],  # the kernel's last |d_t|
+        first_action=torch.stack([c["a0x"], c["a0y"]], -1),  # (P, N, 2)
+        path_length=c["path_length"],
+        target_radius=p.target_radius,
+        engine="native",
+        step_sums=sums,
     )

@@ -17,7 +17,7 @@ from dataclasses import dataclass
 import torch
 from torch import Tensor, nn
 
-from torchcoadapt.task import unit
+from torchcoadapt.model.task import unit
 
 
 @dataclass

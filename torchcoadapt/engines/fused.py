@@ -1,11 +1,11 @@
-"""Fused rollouts: the same trials as :func:`torchcoadapt.rollout.rollout`, with less work per step.
+"""Fused rollouts: the same trials as :func:`torchcoadapt.engines.generic.rollout`, with less work per step.
 
 What changes against the generic loop (the per-step sums of ``rollout.py``):
 
 - **Scores from one autograd call per update.** A step accumulates each trial's sufficient
-  statistics (:class:`torchcoadapt.scores.GaussianStats`: ``sum e x^T``, ``sum x x^T``,
+  statistics (:class:`torchcoadapt.model.scores.GaussianStats`: ``sum e x^T``, ``sum x x^T``,
   ``sum e * e``, the step count) instead of running a backward. After the last step
-  :func:`torchcoadapt.scores.stats_scores` differentiates each trial's log-likelihood, written in
+  :func:`torchcoadapt.model.scores.stats_scores` differentiates each trial's log-likelihood, written in
   those statistics, once for all trials: the exact ``psi_k = sum_t grad log pi(a_t | x_t)``.
 - **No trigonometry per step.** The mean's matrix ``M(theta)`` is formed once per update; the
   human aims along the normalised vector to the target and the twist is a fixed 2 x 2 matrix.
@@ -21,13 +21,13 @@ What changes against the generic loop (the per-step sums of ``rollout.py``):
   graph with a dynamic trial count. With ``engine=compiled`` the scores' log-likelihood is
   compiled too (autograd differentiates it as it does the eager one).
 - **Noise made where it is used.** ``eps_t`` is the counter-based noise of
-  :mod:`torchcoadapt.noise`, a function of each trial's two seed words (drawn once per update,
+  :mod:`torchcoadapt.model.noise`, a function of each trial's two seed words (drawn once per update,
   as the generic loop draws them) and of ``t``: the block computes it inside its loop, with no
   draw from a generator per step, and a compacted batch gathers the seeds with its trials. So
   both loops simulate the same trials, whichever trials are live.
 
-Used when there are no step hooks, the policy is a :class:`~torchcoadapt.policy.RotationPolicy`
-and the human an :class:`~torchcoadapt.humans.IdealHuman` (those exact classes: the step below
+Used when there are no step hooks, the policy is a :class:`~torchcoadapt.model.policy.RotationPolicy`
+and the human an :class:`~torchcoadapt.model.humans.IdealHuman` (those exact classes: the step below
 writes both out); anything else runs the generic loop. docs/performance.md has the measurements.
 """
 
@@ -40,13 +40,22 @@ from typing import Any
 import torch
 from torch import Tensor
 
-from torchcoadapt.humans import Human, IdealHuman
-from torchcoadapt.noise import gaussian, step_words_of, trial_seeds
-from torchcoadapt.policy import RotationPolicy
-from torchcoadapt.scores import GaussianStats, mean_matrix, stats_scores, trial_log_prob
-from torchcoadapt.task import ReachTask
+from torchcoadapt.engines.result import Rollout, assemble
+from torchcoadapt.model.estimators import StepSums
+from torchcoadapt.model.humans import Human, IdealHuman
+from torchcoadapt.model.noise import gaussian, step_words_of, trial_seeds
+from torchcoadapt.model.policy import RotationPolicy
+from torchcoadapt.model.scores import (
+    GaussianStats,
+    mean_matrix,
+    parameter_size,
+    score_coefficients,
+    stats_scores,
+    trial_log_prob,
+)
+from torchcoadapt.model.task import ReachTask
 
-log = logging.getLogger("torchcoadapt.fused")
+log = logging.getLogger("torchcoadapt.engines.fused")
 
 
 def fusable(human: Human, policy: torch.nn.Module) -> bool:
@@ -77,17 +86,22 @@ def steps_block(
     words: Tensor,
     carry: tuple[Tensor, ...],
     record: int,
-) -> tuple[tuple[Tensor, ...], tuple[Tensor, Tensor], Tensor]:
-    """Steps ``t0 .. t0 + K - 1`` of all ``n`` trials, as :func:`~torchcoadapt.rollout.rollout` does them.
+    sums: tuple[tuple[Tensor, ...], tuple[Tensor, ...], int] | None = None,
+) -> tuple[tuple[Tensor, ...], tuple[Tensor, Tensor], Tensor, Any]:
+    """Steps ``t0 .. t0 + K - 1`` of all ``n`` trials, as the generic engine does them.
 
     The ``n`` trials are a flat batch (the full ``P x N`` in row-major order, or the live trials
     gathered from it). ``params``: (twist (2, 2), the four entries of ``M0 = M(theta)`` as (n,)
     tensors, sigma (2,), scalars: v_max, dt, lo, hi, target_radius, gamma, max_steps); ``tx, ty``
     (n,): the targets; ``seeds`` (n,) each: the trials' seed words; ``words`` (K, 2): the step
-    words of the block's steps (:func:`~torchcoadapt.noise.step_words_of`: made on the host, one
+    words of the block's steps (:func:`~torchcoadapt.model.noise.step_words_of`: made on the host, one
     graph for every block start); ``carry``: see :data:`CARRY`. Returns the
-    new carry, the action (x, y) of the block's first step (for the first error) and the
-    positions (K, record, 2) of the batch's first ``record`` trials (learner 0's, uncompacted).
+    new carry, the action (x, y) of the block's first step (for the first error), the
+    positions (K, record, 2) of the batch's first ``record`` trials (learner 0's, uncompacted),
+    and, with ``sums = (K coefficients (4 D of (n,)), c (D of (n,)), P)`` for G(PO)MDP on the
+    uncompacted batch, the new cumulated scores ``c_h += sum_q K_hq (e x^T)_q`` and the block's
+    per-step sums over each learner's trials (K, P, 1 + 4 D): rho, c rho, c^2 rho, c^2, c
+    (:func:`~torchcoadapt.model.scores.score_coefficients`, :class:`~torchcoadapt.model.estimators.StepSums`).
     Per step, with ``d = target - pos``::
 
         u = v_max d / |d|                          the ideal human (IdealHuman)
@@ -102,6 +116,10 @@ def steps_block(
     tiny = torch.finfo(px.dtype).tiny
     first_a = (px, py)
     recorded = []
+    coef, cs, P = sums if sums is not None else ((), (), 1)
+    cs = list(cs)
+    D = len(cs)
+    rows = []
     # Eager pays per operation, not per element: there the block's noise is one batched call
     # (K, n); compiled code makes each step's noise inside the fused loop. The same numbers.
     eager_eps = None if torch.compiler.is_compiling() else gaussian(*seeds, 0, px.dtype, words.T[..., None])
@@ -136,6 +154,15 @@ def steps_block(
         sex_xx, sex_xy = sex_xx + ew_x * x_x, sex_xy + ew_x * x_y  # sum e x^T
         sex_yx, sex_yy = sex_yx + ew_y * x_x, sex_yy + ew_y * x_y
         sxx_xx, sxx_xy, sxx_yy = sxx_xx + xw_x * x_x, sxx_xy + xw_x * x_y, sxx_yy + w * x_y * x_y
+        if sums is not None:  # G(PO)MDP: the cumulated scores, and this step's sums per learner
+            rho = discount * r  # (n,) gamma^t r_t: 0 for ended trials (they do not move)
+            for h in range(D):
+                k = coef[4 * h : 4 * h + 4]
+                cs[h] = cs[h] + (
+                    k[0] * ew_x * x_x + k[1] * ew_x * x_y + k[2] * ew_y * x_x + k[3] * ew_y * x_y
+                )
+            cols = [rho, *(c * rho for c in cs), *(c * c * rho for c in cs), *(c * c for c in cs), *cs]
+            rows.append(torch.stack(cols, -1).reshape(P, -1, 1 + 4 * D).sum(1))  # (P, 1 + 4 D)
         steps = steps + live.to(steps.dtype)
         done = done | (d_now <= radius) | (steps >= max_steps)
         px, py, dist = nx, ny, d_now
@@ -145,7 +172,8 @@ def steps_block(
     paths = torch.stack(recorded) if record else px.new_zeros(0, 0, 2)
     stats = [see_x, see_y, sex_xx, sex_xy, sex_yx, sex_yy, sxx_xx, sxx_xy, sxx_yy]
     carry = (px, py, dist, done, steps, ret, discount, reward_sum, path_length, *stats)
-    return carry, first_a, paths
+    sums_out = (tuple(cs), torch.stack(rows)) if sums is not None else None
+    return carry, first_a, paths, sums_out
 
 
 RESULTS = tuple(i for i, name in enumerate(CARRY) if name not in ("dist", "done", "discount"))
@@ -185,7 +213,7 @@ _COMPILED_LOG_PROB: Callable[..., Any] | None = None
 
 
 def scores(policy: RotationPolicy, stats: GaussianStats, compiled: bool) -> Tensor:
-    """:func:`~torchcoadapt.scores.stats_scores`, its log-likelihood compiled when asked and possible.
+    """:func:`~torchcoadapt.model.scores.stats_scores`, its log-likelihood compiled when asked and possible.
 
     Autograd differentiates the compiled forward as it does the eager one (one call for all
     trials); at 65 536 trials the compiled pair took half the time of the eager one.
@@ -202,7 +230,7 @@ def scores(policy: RotationPolicy, stats: GaussianStats, compiled: bool) -> Tens
     return stats_scores(policy, stats)
 
 
-def run_block(compiled: bool, *args: Any) -> tuple[tuple[Tensor, ...], tuple[Tensor, Tensor], Tensor]:
+def run_block(compiled: bool, *args: Any) -> tuple[tuple[Tensor, ...], tuple[Tensor, Tensor], Tensor, Any]:
     """One block, compiled when asked and possible; a failed compile falls back to eager, once."""
     global _COMPILE_FAILED
     if compiled and not _COMPILE_FAILED:
@@ -232,16 +260,16 @@ def fused_rollout(
     check_every: int = 8,
     record: int = 0,
     compiled: bool = False,
-) -> Any:
-    """:func:`~torchcoadapt.rollout.rollout` for the ideal human and the rotation policy.
+    step_sums: bool = False,
+) -> Rollout:
+    """:func:`~torchcoadapt.engines.generic.generic_rollout` for the ideal human and the rotation policy.
 
     Same trials (the same draws from ``generator``), same ``Rollout``. The trials run as one flat
     batch of ``P x N``; once at most half of the batch is live at a block's start, the live trials
     are gathered into a smaller batch (their original indices kept) and the ended ones' sums
-    written back to the full-size results, so ended trials stop costing simulation.
+    written back to the full-size results, so ended trials stop costing simulation. With
+    ``step_sums`` (G(PO)MDP) the batch stays whole, since each step sums over every trial.
     """
-    from torchcoadapt.rollout import Rollout, signed_angle
-
     P = policy.population
     B = P * N
     record = min(record, N)  # learner 0's trials are the flat batch's first N
@@ -272,10 +300,24 @@ def fused_rollout(
         *(zeros.clone() for _ in range(11)),
     )  # fmt: skip: distinct tensors, else the first block compiles a graph of its own for the aliases
     assert len(carry) == len(CARRY)
-    # The shortest path ends on the target's rim: max(|d_0| - target_radius, 0).
-    shortest = (dist0 - p.target_radius).clamp_min(0)
-    first_error = zeros.clone()
+    first_action = torch.zeros(B, 2, dtype=dtype, device=device)  # (B, 2)
     paths = [pos0[0, :record].clone()] if record else []
+    D = parameter_size(policy)
+    coef = (
+        tuple(
+            c.contiguous()
+            for c in score_coefficients(policy)
+            .to(dtype)
+            .reshape(P, 1, 4 * D)
+            .expand(P, N, 4 * D)
+            .reshape(B, 4 * D)
+            .unbind(-1)
+        )
+        if step_sums
+        else ()
+    )
+    cs: tuple[Tensor, ...] = tuple(zeros.clone() for _ in range(D)) if step_sums else ()
+    rows: list[Tensor] = []  # per block: (K, P, 1 + 4 D)
     index: Tensor | None = None  # (n,) original flat index of each trial of a compacted batch
     full = list(carry)  # the full-size results, written where the batch is compacted
     t = 0
@@ -285,7 +327,9 @@ def fused_rollout(
         if n_live == 0:
             break
         n = live.shape[0]
-        if not record and n >= COMPACT_MIN and n_live <= COMPACT_AT * n and n_live > 1:  # (1 compiles apart)
+        if (
+            not record and not step_sums and n >= COMPACT_MIN and n_live <= COMPACT_AT * n and n_live > 1
+        ):  # (1 compiles apart)
             # Compact: write the ended trials' results back, keep the live ones in their order.
             keep, ended = live.nonzero().squeeze(1), (~live).nonzero().squeeze(1)
             at = ended if index is None else index[ended]
@@ -297,17 +341,19 @@ def fused_rollout(
             live, n = live[keep], n_live
         K = min(check_every, p.max_steps - t)
         params = (twist, tuple(m0), sigma, scalars)
-        px, py = carry[0], carry[1]
-        carry, first_a, block_paths = run_block(
-            compiled, params, tx, ty, seeds, step_words_of(t, K, device), carry, record
+        sums = (coef, cs, P) if step_sums else None
+        carry, first_a, block_paths, block_sums = run_block(
+            compiled, params, tx, ty, seeds, step_words_of(t, K, device), carry, record, sums
         )
+        if block_sums is not None:
+            cs = block_sums[0]
+            rows.append(block_sums[1])
         if t == 0:
             a0 = torch.stack(first_a, -1)  # (n, 2)
-            err = torch.where(live, signed_angle(a0, torch.stack([tx - px, ty - py], -1)), 0.0)
             if index is None:
-                first_error = err
+                first_action = a0
             else:
-                first_error.index_copy_(0, index, err)
+                first_action.index_copy_(0, index, a0)
         if record:
             paths.extend(block_paths.unbind(0))
         t += K
@@ -327,17 +373,28 @@ def fused_rollout(
         M0=M0,
     )
     psi = scores(policy, stats, compiled)  # (P, N, D): one autograd call for all trials
-    return Rollout(
+    step_table = None
+    if step_sums:
+        T = p.max_steps
+        step_table = torch.zeros(P, T, 1 + 4 * D, dtype=dtype, device=device)  # (P, T, 1 + 4 D)
+        done_rows = torch.cat(rows) if rows else step_table[0, :0]
+        step_table[:, : done_rows.shape[0]] = done_rows.movedim(0, 1)
+        # After the last block every trial has ended: rho = 0, and each c keeps its last value.
+        last = torch.stack([*(c * c for c in cs), *cs], -1).reshape(P, N, 2 * D).sum(1)  # (P, 2 D)
+        step_table[:, done_rows.shape[0] :, 1 + 2 * D :] = last[:, None]
+    return assemble(
         psi=psi,
         ret=c["ret"],
-        reward=c["reward_sum"] / steps.clamp_min(1),  # a trial of no step has reward_sum 0
+        reward_sum=c["reward_sum"],
         steps=steps,
-        success=task.reached(pos, target),
-        first_error_rad=first_error.reshape(P, N),
-        # 1 for a straight path to the rim; a trial with no distance to go counts as efficient.
-        path_efficiency=torch.where(
-            path_length > 0, shortest.reshape(P, N) / path_length.clamp_min(1e-12), 1.0
-        ).clamp(0, 1),
+        start=pos0,
+        target=target,
+        end_distance=torch.linalg.vector_norm(target - pos, dim=-1),
+        first_action=first_action.reshape(P, N, 2),
+        path_length=path_length,
+        target_radius=p.target_radius,
+        engine="compiled" if compiled else "eager",
+        step_sums=None if step_table is None else StepSums.from_table(step_table, N),
         paths=torch.stack(paths) if record else None,
         path_targets=target[0, :record].clone() if record else None,
     )

@@ -13,7 +13,7 @@ Schaal 2008, "Reinforcement learning of motor skills with policy gradients", eq.
 With one trial, ``b_h = R_k`` and ``g = 0``: an update needs two or more trials.
 
 After it, the rest of the family (docs/estimators.md): :func:`gpomdp_reference` and its
-step-hook form :class:`GpomdpAccumulator` (G(PO)MDP with the time-indexed optimal baseline),
+engine form :func:`gpomdp` on a batch's :class:`StepSums` (G(PO)MDP with the time-indexed optimal baseline),
 :func:`enac` (episodic natural actor-critic) and :func:`until_converged` (Table 1's stopping rule).
 """
 
@@ -44,6 +44,13 @@ class Estimate:
 
     grad: Tensor  # (P, D) g
     baseline: Tensor  # (P, D) b
+    step: Tensor | None = None
+    """(P, D) the direction the machine steps along, where it is not ``grad`` (eNAC: see :func:`enac`)."""
+
+    @property
+    def direction(self) -> Tensor:
+        """What ``theta <- theta + lr * direction`` steps along: ``step``, else ``grad``."""
+        return self.grad if self.step is None else self.step
 
 
 def _check(psi: Tensor, ret: Tensor) -> None:
@@ -109,7 +116,7 @@ def gpomdp_reference(
     Steps after a trial's end carry no score and no reward (``live`` masks them) but the trial
     still counts in every ``<.>``: the ended trial is an absorbing state of reward 0, so a
     constant ``b_th`` stays unbiased. The reported baseline is ``sum_t b_t`` (P, D), on the
-    scale of a return. The reference form for :class:`GpomdpAccumulator`.
+    scale of a return. The reference form for :func:`gpomdp`.
     """
     if score.dim() != 4 or r.shape != score.shape[:3]:
         raise ValueError(
@@ -134,45 +141,107 @@ def gpomdp_reference(
     return Estimate(grad=g, baseline=b.sum(1))
 
 
-class GpomdpAccumulator:
-    """G(PO)MDP accumulated step by step, as a rollout ``step_hook``: nothing of size ``T`` is kept.
+@dataclass
+class StepSums:
+    """What G(PO)MDP needs of a batch, summed over its ``N`` trials per learner and step ``t``.
 
-    With ``C_th = <c_th gamma^t r_t>`` and ``E_th = <c_th>``, :func:`gpomdp_reference`'s
-    estimate is ``g_h = sum_t (C_th - b_th E_th)``, and ``b_th`` needs only the trials of step
-    ``t``: each step adds its term to ``g`` (P, D). Create one per rollout.
+    With the cumulated score ``c_kth = sum_{k' <= t} grad_h log pi(A_k' | x_k')`` of trial ``k``
+    (it keeps its last value after the trial ended) and ``rho_kt = gamma^t r_kt`` (0 after the
+    end)::
+
+        rho    = sum_k rho_kt             (P, T)
+        c_rho  = sum_k c_kth rho_kt       (P, T, D)
+        c2_rho = sum_k c_kth^2 rho_kt     (P, T, D)
+        c2     = sum_k c_kth^2            (P, T, D)   every trial, ended ones too
+        c      = sum_k c_kth              (P, T, D)   every trial, ended ones too
+
+    Sums over disjoint sets of trials add (:meth:`__add__`), so the trials of a person, played one
+    at a time, sum to the same as one batch. ``T`` is ``env.max_steps``.
     """
 
-    def __init__(self, gamma: float, kind: Baseline | str = "optimal") -> None:
-        if kind not in BASELINES:
-            raise ValueError(f"unknown baseline {kind!r}; allowed: {', '.join(BASELINES)}")
-        self.gamma, self.kind = gamma, kind
-        self.c: Tensor | None = None  # (P, N, D) cumulated score c_t
-        self.g: Tensor | None = None  # (P, D)
-        self.b_sum: Tensor | None = None  # (P, D) sum_t b_t
+    rho: Tensor  # (P, T)
+    c_rho: Tensor  # (P, T, D)
+    c2_rho: Tensor  # (P, T, D)
+    c2: Tensor  # (P, T, D)
+    c: Tensor  # (P, T, D)
+    n: int  # N, the trials summed
 
-    def __call__(self, t: int, score: Tensor, r: Tensor, live: Tensor) -> None:
-        """``score`` (P, N, D) and ``r`` (P, N) of step ``t``, both 0 where not ``live`` (P, N)."""
-        if self.c is None:
-            self.c = torch.zeros_like(score)
-            self.g = torch.zeros_like(score[:, 0])
-            self.b_sum = torch.zeros_like(score[:, 0])
-        assert self.g is not None and self.b_sum is not None
-        c = self.c = self.c + score * live[..., None]  # (P, N, D)
-        rt = (self.gamma**t) * (r * live)  # (P, N) gamma^t r_t
-        if self.kind == "optimal":
-            w = c.square()  # (P, N, D)
-            b = _guarded_ratio((w * rt[..., None]).mean(1), w.mean(1))  # (P, D)
-        elif self.kind == "mean":
-            b = rt.mean(1, keepdim=True).expand_as(self.g)  # (P, D)
-        else:
-            b = torch.zeros_like(self.g)  # (P, D)
-        self.g += (c * rt[..., None]).mean(1) - b * c.mean(1)  # (P, D)
-        self.b_sum += b
+    def __add__(self, other: StepSums) -> StepSums:
+        return StepSums(
+            rho=self.rho + other.rho,
+            c_rho=self.c_rho + other.c_rho,
+            c2_rho=self.c2_rho + other.c2_rho,
+            c2=self.c2 + other.c2,
+            c=self.c + other.c,
+            n=self.n + other.n,
+        )
 
-    def estimate(self) -> Estimate:
-        if self.g is None or self.b_sum is None:
-            raise RuntimeError("GpomdpAccumulator saw no step: pass it to rollout(step_hooks=...)")
-        return Estimate(grad=self.g.clone(), baseline=self.b_sum.clone())
+    @staticmethod
+    def from_table(table: Tensor, n: int) -> StepSums:
+        """The sums of a table (P, T, 1 + 4 D) whose columns are rho, c_rho, c2_rho, c2, c (views)."""
+        D = (table.shape[-1] - 1) // 4
+        return StepSums(
+            rho=table[..., 0],
+            c_rho=table[..., 1 : 1 + D],
+            c2_rho=table[..., 1 + D : 1 + 2 * D],
+            c2=table[..., 1 + 2 * D : 1 + 3 * D],
+            c=table[..., 1 + 3 * D :],
+            n=n,
+        )
+
+    @staticmethod
+    def of(
+        score: Tensor, r: Tensor, gamma: float, live: Tensor | None = None, T: int | None = None
+    ) -> StepSums:
+        """The sums of full per-step tensors ``score`` (P, N, T', D), ``r`` (P, N, T'), ``live``
+        (P, N, T'), padded with the ended trials' last values to ``T >= T'`` steps."""
+        if score.dim() != 4 or r.shape != score.shape[:3]:
+            raise ValueError(
+                f"expected score (P, N, T, D) and r (P, N, T), got {tuple(score.shape)} and {tuple(r.shape)}"
+            )
+        if live is not None:
+            score, r = score * live[..., None], r * live
+        P, N, T_in, D = score.shape
+        T = T_in if T is None else T
+        if T_in > T:
+            raise ValueError(f"T={T} is shorter than the {T_in} steps given")
+        c = score.cumsum(2)  # (P, N, T', D)
+        if T_in < T:  # after the last step every trial holds its last cumulated score, and rho = 0
+            c = torch.cat([c, c[:, :, -1:].expand(P, N, T - T_in, D)], 2)  # (P, N, T, D)
+            r = torch.cat([r, r.new_zeros(P, N, T - T_in)], 2)  # (P, N, T)
+        rho = r * gamma ** torch.arange(T, dtype=r.dtype, device=r.device)  # (P, N, T)
+        return StepSums(
+            rho=rho.sum(1),
+            c_rho=(c * rho[..., None]).sum(1),
+            c2_rho=(c.square() * rho[..., None]).sum(1),
+            c2=c.square().sum(1),
+            c=c.sum(1),
+            n=N,
+        )
+
+
+def gpomdp(sums: StepSums, kind: Baseline | str = "optimal") -> Estimate:
+    """G(PO)MDP with the time-indexed per-element baseline from a batch's :class:`StepSums`.
+
+    :func:`gpomdp_reference`'s estimate written in the sums (``<.> = sum / N``)::
+
+        b_th = c2_rho_th / c2_th              (optimal; mean: rho_t / N; none: 0)
+        g_h  = sum_t (c_rho_th - b_th c_th) / N
+
+    Every engine accumulates the sums (nothing of size ``N x T`` is kept); the reported baseline
+    is ``sum_t b_t`` (P, D), on the scale of a return.
+    """
+    N = sums.n
+    if kind == "optimal":
+        b = _guarded_ratio(sums.c2_rho, sums.c2)  # (P, T, D)
+    elif kind == "mean":
+        b = (sums.rho / N)[..., None].expand_as(sums.c)  # (P, T, D)
+    elif kind == "none":
+        b = torch.zeros_like(sums.c)  # (P, T, D)
+    else:
+        raise ValueError(f"unknown baseline {kind!r}; allowed: {', '.join(BASELINES)}")
+    g = (sums.c_rho - b * sums.c).sum(1) / N  # (P, D)
+    return Estimate(grad=g, baseline=b.sum(1))
 
 
 def enac(psi: Tensor, ret: Tensor, kind: Baseline | str = "optimal") -> Estimate:
@@ -188,7 +257,15 @@ def enac(psi: Tensor, ret: Tensor, kind: Baseline | str = "optimal") -> Estimate
     term. ``mean`` and ``none`` fix ``J = <R>`` or ``0`` and take ``w = F^-1 <psi (R - J)>``,
     ``F = <psi psi^T>``. A singular system (e.g. all scores 0) is solved by the pseudo-inverse
     (minimum-norm ``w``), never by dividing by 0. The natural gradient is in other units than
-    the vanilla one: its step size is ``F`` times smaller (see docs/estimators.md).
+    the vanilla one, ``F`` times smaller, so the machine does not step along ``w`` itself but
+    along the **normalised natural gradient**::
+
+        step = (tr F / D) w
+
+    the natural direction at the scale of the vanilla gradient (``tr F / D`` is the mean
+    eigenvalue of the Fisher matrix), so ``optim.lr`` means for eNAC what it means for REINFORCE.
+    For ``D = 1`` the direction is the vanilla one and only the baseline differs (the
+    least-squares ``J``); for ``D > 1`` it is turned by ``F^-1`` (docs/estimators.md).
     """
     _check(psi, ret)
     P, N, D = psi.shape
@@ -208,7 +285,8 @@ def enac(psi: Tensor, ret: Tensor, kind: Baseline | str = "optimal") -> Estimate
         F = psi.mT @ psi / N  # (P, D, D)
         v = (psi * (ret - J[:, None])[..., None]).mean(1)  # (P, D)
         w = (torch.linalg.pinv(F, hermitian=True) @ v[..., None])[..., 0]  # (P, D)
-    return Estimate(grad=w, baseline=J[:, None].expand(P, D))
+    fisher_scale = (psi.square().sum(-1).mean(1) / D)[:, None]  # (P, 1) tr F / D, F = <psi psi^T>
+    return Estimate(grad=w, baseline=J[:, None].expand(P, D), step=fisher_scale * w)
 
 
 def enac_reference(psi: Tensor, ret: Tensor) -> Estimate:
@@ -252,38 +330,64 @@ def standard_error(chunks: Tensor, count: Tensor) -> Tensor:
     return torch.where(n >= 2, (ss / (n * (n - 1)).clamp_min(1)).sqrt(), torch.inf)
 
 
+class UntilConverged:
+    """Table 1's "repeat trials ... until the gradient estimate converged", one chunk at a time.
+
+    Each :meth:`add` takes the estimate of a fresh chunk of ``chunk`` trials for every learner.
+    A learner stops once the standard error of the mean of its chunk estimates is ``<= tol`` in
+    every element (:func:`standard_error`, so at least two chunks), or when its next chunk would
+    exceed ``max_trials``; a learner that has stopped keeps its estimate while the others go on
+    (the chunks drawn for it afterwards are neither used nor counted). The same rule serves a
+    simulation (which draws the next chunk at once) and a person (whose next chunk is played).
+    """
+
+    def __init__(self, chunk: int, tol: float, max_trials: int) -> None:
+        self.chunk, self.tol = chunk, tol
+        self.max_chunks = max(max_trials // chunk, 1)
+        self.estimates: list[Estimate] = []  # one (P, D) estimate per chunk
+        self.count: Tensor | None = None  # (P,) chunks used
+        self.active: Tensor | None = None  # (P,) bool
+
+    def add(self, est: Estimate) -> bool:
+        """Take one chunk's estimate; ``True`` once every learner has stopped."""
+        self.estimates.append(est)
+        if self.count is None or self.active is None:
+            self.count = torch.zeros(est.grad.shape[0], dtype=torch.int64, device=est.grad.device)
+            self.active = torch.ones_like(self.count, dtype=torch.bool)
+        self.count = self.count + self.active.to(torch.int64)
+        se = standard_error(torch.stack([e.grad for e in self.estimates]), self.count)  # (P, D)
+        self.active = self.active & ~((se <= self.tol).all(-1) | (self.count >= self.max_chunks))
+        return not bool(self.active.any())
+
+    def result(self) -> tuple[Estimate, Tensor]:
+        """The mean of each learner's used chunk estimates, and the trials it used (P,)."""
+        if self.count is None:
+            raise RuntimeError("UntilConverged.result() before any chunk was added")
+        J = len(self.estimates)
+        used = (torch.arange(J, device=self.count.device)[:, None] < self.count[None])[..., None]  # (J, P, 1)
+        n = self.count[:, None].to(self.estimates[0].grad.dtype)  # (P, 1)
+
+        def mean(values: list[Tensor]) -> Tensor:
+            return (torch.stack(values) * used).sum(0) / n  # (P, D)
+
+        steps = [e.step for e in self.estimates]
+        step = None if any(s is None for s in steps) else mean(steps)  # type: ignore[arg-type]
+        est = Estimate(
+            grad=mean([e.grad for e in self.estimates]),
+            baseline=mean([e.baseline for e in self.estimates]),
+            step=step,
+        )
+        return est, self.count * self.chunk
+
+
 def until_converged(
     draw: Callable[[], Estimate], chunk: int, tol: float, max_trials: int
 ) -> tuple[Estimate, Tensor]:
-    """Table 1's "repeat trials ... until the gradient estimate converged", per learner.
-
-    ``draw()`` estimates ``g`` from a fresh chunk of ``chunk`` trials for every learner. Chunks
-    are drawn until, for each learner, the standard error of the mean of its chunk estimates is
-    ``<= tol`` in every element (:func:`standard_error`, so at least two chunks), or its next
-    chunk would exceed ``max_trials``. A learner that has stopped keeps its estimate while the
-    others go on (the chunks drawn for it afterwards are not used, nor counted).
+    """:class:`UntilConverged` with ``draw()`` giving each next chunk's estimate at once.
 
     Returns the mean of each learner's used chunk estimates and the trials it used (P,).
     """
-    max_chunks = max(max_trials // chunk, 1)
-    grads: list[Tensor] = []  # each (P, D)
-    bases: list[Tensor] = []  # each (P, D)
-    count: Tensor | None = None  # (P,) chunks used
-    active: Tensor | None = None  # (P,) bool
-    while True:
-        est = draw()
-        grads.append(est.grad)
-        bases.append(est.baseline)
-        if count is None or active is None:
-            count = torch.zeros(est.grad.shape[0], dtype=torch.int64, device=est.grad.device)
-            active = torch.ones_like(count, dtype=torch.bool)
-        count = count + active.to(torch.int64)
-        se = standard_error(torch.stack(grads), count)  # (P, D)
-        active = active & ~((se <= tol).all(-1) | (count >= max_chunks))
-        if not bool(active.any()):
-            break
-    used = (torch.arange(len(grads), device=count.device)[:, None] < count[None])[..., None]  # (J, P, 1)
-    n = count[:, None].to(est.grad.dtype)  # (P, 1)
-    grad = (torch.stack(grads) * used).sum(0) / n  # (P, D)
-    base = (torch.stack(bases) * used).sum(0) / n  # (P, D)
-    return Estimate(grad=grad, baseline=base), count * chunk
+    rule = UntilConverged(chunk, tol, max_trials)
+    while not rule.add(draw()):
+        pass
+    return rule.result()

@@ -34,17 +34,26 @@ import torch
 from torch import Tensor, nn
 
 
-@dataclass(frozen=True)
+@dataclass
 class TaskParams:
-    """Constants of the task (``../shared/notes/paper.md``); the state lives in :class:`TaskState`."""
+    """Constants of the task, the paper's values (section V) and the project's where it is silent;
+    the state lives in :class:`TaskState`. The one list of them: the config schema ``env``
+    (:class:`~torchcoadapt.infra.config.EnvConfig`) extends this class with its range checks."""
 
-    screen: float = 70.0
-    object_radius: float = 0.5
-    target_radius: float = 1.0
-    v_max: float = 1.0
-    dt: float = 1.0
-    max_steps: int = 200
     bias_deg: float = 10.0
+    """The joystick twist gamma_bias, degrees; the machine's optimum is theta = -bias_deg."""
+    max_steps: int = 200
+    """A trial ends after this many steps if the target was not reached."""
+    screen: float = 70.0
+    """Side of the square screen, units."""
+    object_radius: float = 0.5
+    """The object's radius; its centre is clamped to [object_radius, screen - object_radius]."""
+    target_radius: float = 1.0
+    """The target's radius; a trial ends when the object's centre is this close."""
+    v_max: float = 1.0
+    """The human's full speed, units/s."""
+    dt: float = 1.0
+    """Seconds per step."""
 
 
 @dataclass
@@ -137,3 +146,10 @@ class ReachTask(nn.Module):
         steps = state.steps + live.to(torch.int64)
         done = state.done | (d_now <= p.target_radius) | (steps >= p.max_steps)
         return TaskState(pos=pos, target=state.target, done=done, steps=steps), r
+
+
+def signed_angle(v: Tensor, w: Tensor) -> Tensor:
+    """The angle from ``w`` to ``v`` (..., 2), in (-pi, pi]."""
+    cross = w[..., 0] * v[..., 1] - w[..., 1] * v[..., 0]
+    dot = (w * v).sum(-1)
+    return torch.atan2(cross, dot)

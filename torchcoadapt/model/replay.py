@@ -24,15 +24,13 @@ held.
 
 from __future__ import annotations
 
-from pathlib import Path
+from typing import Any
 
 import torch
 from torch import Tensor
 
-from torchcoadapt.humans import Human, Observation
-from torchcoadapt.rollout import signed_angle
-from torchcoadapt.session import read_session
-from torchcoadapt.task import unit
+from torchcoadapt.model.humans import Human, Observation
+from torchcoadapt.model.task import signed_angle, unit
 
 
 class ReplayHuman(Human):
@@ -43,17 +41,16 @@ class ReplayHuman(Human):
     command: Tensor
     length: Tensor
 
-    def __init__(
-        self, path: Path | str, population: int = 1, v_max: float = 1.0, mode: str = "relative"
-    ) -> None:
+    def __init__(self, session: Any, population: int = 1, v_max: float = 1.0, mode: str = "relative") -> None:
+        """``session``: a recorded session as :func:`torchcoadapt.infra.session.read_session` reads it
+        (its ``trials`` with ``steps``, ``u``, ``pos``, ``target``; its ``env`` with ``v_max``)."""
         super().__init__(population, v_max)
         if mode not in ("relative", "absolute"):
             raise ValueError(f"mode must be relative or absolute, got {mode!r}")
         self.mode = mode
-        session = read_session(path)
         trials = [tr for tr in session.trials if tr.steps > 0]
         if not trials:
-            raise ValueError(f"{path}: the session holds no completed trial with a step")
+            raise ValueError("the session holds no completed trial with a step")
         v_rec = float(session.env["v_max"])
         K, T = len(trials), max(tr.steps for tr in trials)
         command = torch.zeros(K, T, 2, dtype=torch.float64)  # (K, T, 2) u / v_max,rec

@@ -10,7 +10,12 @@
  *     pos' = clamp(pos + a dt)
  *     r = (|d| - |d'|) / |pos' - pos|   0 without motion, clamped to [-1, 1]
  *
- * and the sums the scores and the estimators need (CARRY in fused.py).
+ * and the sums the scores and the estimators need (CARRY in fused.py). With D > 0 (G(PO)MDP) each
+ * lane also keeps its trial's cumulated scores c_h += sum_q K_hq (e x^T)_q (K: the coefficients of
+ * scores.score_coefficients, per learner) and adds, per learner p and step t, into
+ * step_out[p, t, :] = [rho, c rho (D), c^2 rho (D), c^2 (D), c (D), tail c^2 (D), tail c (D)],
+ * rho = gamma^t r_t; the tails take an ended trial's last c at its step count, for the steps after
+ * its end (summed up by the caller). A learner's trials must all lie in one call's [begin, end).
  */
 
 #define CAT_(a, b) a##b
@@ -37,8 +42,11 @@ int CAT(tca_rollout_, SUFFIX)(int64_t B, int64_t N, int64_t begin, int64_t end,
                               const REAL *restrict pos0, const REAL *restrict target,
                               const int64_t *restrict seeds, const REAL *restrict M0,
                               const REAL *restrict prm, int64_t max_steps, REAL *restrict out,
-                              int64_t *restrict steps_out) {
+                              int64_t *restrict steps_out, int64_t D, const REAL *restrict coef,
+                              REAL *restrict step_out) {
     /* prm: twist (4, row-major), sigma (2), v_max, dt, lo, hi, target_radius, gamma, tiny */
+    if (D < 0 || D > DMAX) return 2;
+    const int64_t S = 1 + 6 * D; /* columns of step_out */
     const REAL t00 = prm[0], t01 = prm[1], t10 = prm[2], t11 = prm[3], s0 = prm[4], s1 = prm[5];
     const REAL v_max = prm[6], dt = prm[7], lo = prm[8], hi = prm[9], rad = prm[10], gamma = prm[11];
     const REAL tiny = prm[12];
@@ -49,6 +57,8 @@ int CAT(tca_rollout_, SUFFIX)(int64_t B, int64_t N, int64_t begin, int64_t end,
     uint32_t sa[W], sb[W];
     int64_t t[W], idx[W];
     int32_t act[W];
+    REAL c[DMAX][W], kq[4 * DMAX][W], rho[W]; /* G(PO)MDP: cumulated scores, coefficients, gamma^t r_t */
+    int32_t was[W]; /* the lane's trial was live at the step just taken */
     int64_t next = begin;
     for (int l = 0; l < W; l++) { idx[l] = -1; act[l] = 0; t[l] = 0; }
     for (;;) {
@@ -62,6 +72,13 @@ int CAT(tca_rollout_, SUFFIX)(int64_t B, int64_t N, int64_t begin, int64_t end,
                                  sxx_xy[l], sxx_yy[l], a0x[l], a0y[l], dstart[l], d[l]};
                 for (int q = 0; q < NOUT_; q++) out[q * B + i] = v[q];
                 steps_out[i] = t[l];
+                if (D > 0 && t[l] < max_steps) { /* the steps after its end: its last c counts */
+                    REAL *row = step_out + ((i / N) * max_steps + t[l]) * S;
+                    for (int64_t h = 0; h < D; h++) {
+                        row[1 + 4 * D + h] += c[h][l] * c[h][l];
+                        row[1 + 5 * D + h] += c[h][l];
+                    }
+                }
                 idx[l] = -1;
             }
             while (next < end) { /* take the next trial; one that starts ended has no step */
@@ -84,6 +101,10 @@ int CAT(tca_rollout_, SUFFIX)(int64_t B, int64_t N, int64_t begin, int64_t end,
                 see_x[l] = see_y[l] = sex_xx[l] = sex_xy[l] = sex_yx[l] = sex_yy[l] = 0;
                 sxx_xx[l] = sxx_xy[l] = sxx_yy[l] = 0;
                 sa[l] = (uint32_t)seeds[i]; sb[l] = (uint32_t)seeds[B + i];
+                for (int64_t h = 0; h < D; h++) {
+                    c[h][l] = 0;
+                    for (int q = 0; q < 4; q++) kq[4 * h + q][l] = coef[(p * D + h) * 4 + q];
+                }
                 break;
             }
         }
@@ -108,6 +129,13 @@ int CAT(tca_rollout_, SUFFIX)(int64_t B, int64_t N, int64_t begin, int64_t end,
             r = tr > 0 ? r : 0;
             int32_t on = act[l];
             int32_t first = t[l] == 0;
+            was[l] = on;
+            rho[l] = on ? disc[l] * r : 0;
+            for (int64_t h = 0; h < D; h++) {
+                REAL inc = kq[4 * h][l] * e_x * xx + kq[4 * h + 1][l] * e_x * xy + kq[4 * h + 2][l] * e_y * xx +
+                           kq[4 * h + 3][l] * e_y * xy;
+                c[h][l] = on ? c[h][l] + inc : c[h][l];
+            }
             a0x[l] = first ? ax : a0x[l]; a0y[l] = first ? ay : a0y[l];
             ret[l] = on ? ret[l] + disc[l] * r : ret[l];
             rsum[l] = on ? rsum[l] + r : rsum[l];
@@ -127,6 +155,20 @@ int CAT(tca_rollout_, SUFFIX)(int64_t B, int64_t N, int64_t begin, int64_t end,
             t[l] = tn;
             act[l] = on & (dn > rad) & (tn < max_steps);
         }
+        if (D > 0) { /* this step's sums per learner: lanes of one learner may share a row */
+            for (int l = 0; l < W; l++) {
+                if (!was[l]) continue;
+                REAL *row = step_out + ((idx[l] / N) * max_steps + (t[l] - 1)) * S;
+                row[0] += rho[l];
+                for (int64_t h = 0; h < D; h++) {
+                    REAL ch = c[h][l], c2 = ch * ch;
+                    row[1 + h] += ch * rho[l];
+                    row[1 + D + h] += c2 * rho[l];
+                    row[1 + 2 * D + h] += c2;
+                    row[1 + 3 * D + h] += ch;
+                }
+            }
+        }
     }
     return 0;
 }
@@ -138,18 +180,22 @@ int CAT(tca_rollout_all_, SUFFIX)(int64_t B, int64_t N, int threads,
                                   const REAL *restrict pos0, const REAL *restrict target,
                                   const int64_t *restrict seeds, const REAL *restrict M0,
                                   const REAL *restrict prm, int64_t max_steps, REAL *restrict out,
-                                  int64_t *restrict steps_out) {
+                                  int64_t *restrict steps_out, int64_t D, const REAL *restrict coef,
+                                  REAL *restrict step_out) {
     int rc = 0;
 #ifdef _OPENMP
 #pragma omp parallel num_threads(threads) reduction(| : rc)
     {
-        int64_t k = omp_get_thread_num(), n = omp_get_num_threads();
-        rc |= CAT(tca_rollout_, SUFFIX)(B, N, B * k / n, B * (k + 1) / n, pos0, target, seeds, M0, prm,
-                                        max_steps, out, steps_out);
+        /* with step sums, whole learners per thread: a learner's rows are written by one thread only */
+        int64_t k = omp_get_thread_num(), n = omp_get_num_threads(), P = B / N;
+        int64_t begin = D > 0 ? N * (P * k / n) : B * k / n, end = D > 0 ? N * (P * (k + 1) / n) : B * (k + 1) / n;
+        rc |= CAT(tca_rollout_, SUFFIX)(B, N, begin, end, pos0, target, seeds, M0, prm, max_steps, out, steps_out,
+                                        D, coef, step_out);
     }
 #else
     (void)threads;
-    rc = CAT(tca_rollout_, SUFFIX)(B, N, 0, B, pos0, target, seeds, M0, prm, max_steps, out, steps_out);
+    rc = CAT(tca_rollout_, SUFFIX)(B, N, 0, B, pos0, target, seeds, M0, prm, max_steps, out, steps_out, D, coef,
+                                   step_out);
 #endif
     return rc;
 }

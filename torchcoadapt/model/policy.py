@@ -20,7 +20,7 @@ import torch
 from torch import Tensor, nn
 from torch.distributions import Independent, Normal
 
-from torchcoadapt.task import rotation_matrix
+from torchcoadapt.model.task import rotation_matrix
 
 
 def _pad_right(p: Tensor, dims: int) -> Tensor:
@@ -72,7 +72,7 @@ class RotationPolicy(nn.Module):
     def sample(self, x: Tensor, eps: Tensor) -> Tensor:
         """``a = mu + sigma * eps`` for standard normal noise ``eps`` (P, N, 2), no gradient.
 
-        Rollouts pass :func:`torchcoadapt.noise.gaussian_pairs` of the trials' seeds, which
+        Rollouts pass :func:`torchcoadapt.model.noise.gaussian_pairs` of the trials' seeds, which
         every engine computes alike; :func:`standard_normal` draws it from a generator.
         """
         with torch.no_grad():

@@ -18,7 +18,9 @@ import torch
 from hydra.core.config_store import ConfigStore
 from omegaconf import MISSING, DictConfig, OmegaConf
 
-from torchcoadapt.estimators import Baseline
+from torchcoadapt.infra.session import SessionError, read_session
+from torchcoadapt.model.estimators import Baseline
+from torchcoadapt.model.task import TaskParams
 
 
 class Dtype(str, Enum):
@@ -72,23 +74,9 @@ def _in(lo: float, value: float, hi: float) -> bool:
 
 
 @dataclass
-class EnvConfig:
-    """The task and its twisted joystick (paper, section V)."""
-
-    bias_deg: float = 10.0
-    """The joystick twist gamma_bias, degrees; the machine's optimum is theta = -bias_deg."""
-    max_steps: int = 200
-    """A trial ends after this many steps if the target was not reached."""
-    screen: float = 70.0
-    """Side of the square screen, units."""
-    object_radius: float = 0.5
-    """The object's radius; its centre is clamped to [object_radius, screen - object_radius]."""
-    target_radius: float = 1.0
-    """The target's radius; a trial ends when the object's centre is this close."""
-    v_max: float = 1.0
-    """The human's full speed, units/s."""
-    dt: float = 1.0
-    """Seconds per step."""
+class EnvConfig(TaskParams):
+    """The task and its twisted joystick (paper, section V): the fields of
+    :class:`~torchcoadapt.model.task.TaskParams`, range-checked."""
 
     def __post_init__(self) -> None:
         _require(-180 <= self.bias_deg <= 180, "env.bias_deg", "in [-180, 180]", self.bias_deg)
@@ -380,10 +368,9 @@ class Config:
         _require(
             self.resume is None or self.resume.strip() != "", "resume", "null or a run directory", self.resume
         )
-        from torchcoadapt.factory import HUMANS  # here, not at the top: factory imports this module
-
         name = getattr(self.human, "name", None)
-        _require(name in HUMANS, "human.name", f"one of {', '.join(HUMANS)}", name)
+        humans = [n for group, n, _ in SCHEMAS if group == "human"]
+        _require(name in humans, "human.name", f"one of {', '.join(humans)}", name)
         if self.estimator.baseline == "optimal":
             _require(
                 self.train.trials_per_update >= 2,
@@ -557,7 +544,7 @@ class ReplayMode(str, Enum):
 
 @dataclass
 class ReplayHumanConfig(HumanConfig):
-    """A recorded person's intended commands, replayed open-loop (``torchcoadapt.replay``)."""
+    """A recorded person's intended commands, replayed open-loop (``torchcoadapt.model.replay``)."""
 
     name: str = "replay"
     path: str = ""
@@ -568,8 +555,6 @@ class ReplayHumanConfig(HumanConfig):
 
     def __post_init__(self) -> None:
         _require(self.path != "", "human.path", "the path of a recorded session.jsonl", self.path)
-        from torchcoadapt.session import SessionError, read_session
-
         try:
             session = read_session(self.path)
         except SessionError as err:

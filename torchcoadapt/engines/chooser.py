@@ -1,0 +1,94 @@
+"""The engine chooser: :func:`rollout` runs one update's trials on the engine asked for, or says once
+why it runs another.
+
+``train.engine`` (:class:`~torchcoadapt.infra.config.Engine`):
+
+- ``native``: the C kernel (:mod:`~torchcoadapt.engines.native`), on the CPU; ``compiled`` on other
+  devices; ``eager`` without a C compiler, and for updates that record paths (the figures'
+  trajectories need the step-by-step loop);
+- ``eager`` / ``compiled``: the fused blocks of steps (:mod:`~torchcoadapt.engines.fused`);
+- ``generic``: the per-step autograd loop (:mod:`~torchcoadapt.engines.generic`), for any human
+  and any policy; the fast engines write out the ideal human and the rotation policy, so every
+  other pair, and per-step hooks, run here.
+
+Every engine simulates the same trials for a seed, and every one keeps G(PO)MDP's per-step sums
+when asked (``step_sums``). The :class:`~torchcoadapt.engines.result.Rollout` says which ran.
+"""
+
+from __future__ import annotations
+
+import logging
+from collections.abc import Sequence
+
+import torch
+from torch import nn
+
+from torchcoadapt.engines.fused import fusable, fused_rollout
+from torchcoadapt.engines.generic import StepHook, generic_rollout
+from torchcoadapt.engines.native import native_or_fallback, native_rollout
+from torchcoadapt.engines.result import Rollout
+from torchcoadapt.model.humans import Human
+from torchcoadapt.model.task import ReachTask
+
+log = logging.getLogger("torchcoadapt.engines")
+_SAID: set[str] = set()
+
+
+def _say_once(key: str, message: str) -> None:
+    if key not in _SAID:
+        _SAID.add(key)
+        log.warning("%s", message)
+
+
+def choose(
+    engine: str, task: ReachTask, human: Human, policy: nn.Module, *, record: int = 0, hooks: bool = False
+) -> str:
+    """The engine that runs a rollout asked of ``engine``; a fallback is logged once, with its reason."""
+    if engine == "generic":
+        return "generic"
+    if hooks:
+        return "generic"  # per-step hooks see the generic loop's per-step tensors
+    if not fusable(human, policy):
+        _say_once(
+            f"fusable:{type(human).__name__}:{type(policy).__name__}",
+            f"train.engine={engine} runs the ideal human with the rotation policy only; "
+            f"{type(human).__name__} with {type(policy).__name__} runs on the generic engine",
+        )
+        return "generic"
+    if engine == "native":
+        return native_or_fallback(task.twist.device, record)
+    return engine
+
+
+def rollout(
+    task: ReachTask,
+    human: Human,
+    policy: nn.Module,
+    N: int,
+    gamma: float,
+    generator: torch.Generator,
+    *,
+    check_every: int = 8,
+    record: int = 0,
+    step_hooks: Sequence[StepHook] = (),
+    step_sums: bool = False,
+    engine: str = "eager",
+) -> Rollout:
+    """Simulate ``N`` trials for each of the policy's ``P`` learners until all have ended.
+
+    ``record=K`` keeps the paths of learner 0's first ``K`` trials; ``step_sums`` keeps the
+    per-step sums G(PO)MDP needs; ``step_hooks`` (see :func:`~torchcoadapt.engines.generic.generic_rollout`)
+    run the generic loop. ``engine``: see the module docstring.
+    """
+    ran = choose(engine, task, human, policy, record=record, hooks=bool(step_hooks))
+    if ran == "native":
+        return native_rollout(task, human, policy, N, gamma, generator, step_sums=step_sums)  # type: ignore[arg-type]
+    if ran in ("eager", "compiled"):
+        return fused_rollout(
+            task, human, policy, N, gamma, generator, check_every=check_every, record=record,  # type: ignore[arg-type]
+            compiled=ran == "compiled", step_sums=step_sums,
+        )  # fmt: skip
+    return generic_rollout(
+        task, human, policy, N, gamma, generator, check_every=check_every, record=record,
+        step_hooks=step_hooks, step_sums=step_sums,
+    )  # fmt: skip

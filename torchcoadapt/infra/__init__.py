@@ -1,0 +1,1 @@
+"""The run infrastructure: typed configs, checkpoints, signal and non-finite guards, logs, sessions."""

@@ -1,0 +1,184 @@
+"""One learning step, for every app: trials -> estimate -> machine step -> the human learns.
+
+:func:`learning_step` is the only update body of the package. Training, the figures' learning
+curves, the co-adaptation map, the peer comparison, the benchmark and a person's session in
+``play`` all call it, so an estimator, a step rule or a knob added here works in all of them::
+
+    trials      N per learner, simulated by the configured engine (or played by a person);
+                with estimator.until_converged, chunks of N until the estimate converged
+    estimate    g (P, D) by the configured estimator: reinforce (Table 1), gpomdp, enac
+    machine     theta <- (1 - decay) (theta + lr direction)      direction: g, or eNAC's step
+    human       human.learn(outcome of the first chunk)
+
+:class:`Learners` holds what one run trains; :func:`~torchcoadapt.factory.make_learners` builds it
+from a config.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import torch
+from torch import Tensor
+
+from torchcoadapt.engines.chooser import rollout
+from torchcoadapt.engines.result import Rollout
+from torchcoadapt.infra.config import Config, EstimatorConfig
+from torchcoadapt.model.estimators import Estimate, UntilConverged, enac, gpomdp, reinforce
+from torchcoadapt.model.humans import Human, Outcome
+from torchcoadapt.model.scores import set_grads
+from torchcoadapt.model.task import ReachTask
+
+
+def needs_step_sums(cfg: EstimatorConfig) -> bool:
+    """Whether the estimator needs the per-step sums of :class:`~torchcoadapt.model.estimators.StepSums`."""
+    return cfg.name == "gpomdp"
+
+
+def estimate(cfg: EstimatorConfig, batch: Rollout) -> Estimate:
+    """The configured estimate ``g`` (P, D) of one batch of trials."""
+    if cfg.name == "reinforce":
+        return reinforce(batch.psi, batch.ret, cfg.baseline)
+    if cfg.name == "enac":
+        return enac(batch.psi, batch.ret, cfg.baseline)
+    if cfg.name == "gpomdp":
+        if batch.step_sums is None:
+            raise ValueError("estimator=gpomdp needs a rollout with step_sums=True")
+        return gpomdp(batch.step_sums, cfg.baseline)
+    raise ValueError(f"unknown estimator {cfg.name!r}")
+
+
+@dataclass
+class Learners:
+    """Everything one run trains: the task, the ``P`` humans and machines, their optimiser,
+    the generator, and the config the step reads (estimator, ``train.*``, ``optim.decay``)."""
+
+    cfg: Config
+    task: ReachTask
+    human: Human
+    policy: torch.nn.Module
+    optimizer: torch.optim.Optimizer
+    generator: torch.Generator
+    lr_scale: Tensor | None = None
+    """(P,) a learning rate per learner, multiplying the optimiser's (the co-adaptation map's)."""
+    # The update in progress (a person plays its chunks one by one): its first chunk, the
+    # until-converged rule, and the trial-steps so far.
+    _first: Rollout | None = field(default=None, repr=False)
+    _chunks: UntilConverged | None = field(default=None, repr=False)
+    _trial_steps: int = field(default=0, repr=False)
+
+    @property
+    def population(self) -> int:
+        return self.policy.population  # type: ignore[no-any-return]
+
+    def simulate(self, record: int = 0) -> Rollout:
+        """One chunk of ``train.trials_per_update`` trials per learner, on the configured engine."""
+        c = self.cfg
+        return rollout(
+            self.task,
+            self.human,
+            self.policy,
+            c.train.trials_per_update,
+            c.estimator.gamma,
+            self.generator,
+            check_every=c.train.check_every,
+            record=record,
+            step_sums=needs_step_sums(c.estimator),
+            engine=c.train.engine.value,
+        )
+
+
+@dataclass
+class Update:
+    """What one update did."""
+
+    batch: Rollout  # the first (or only) chunk of trials: what the human learned from, and the logs
+    est: Estimate  # (P, D) the estimate the machine stepped along
+    trials: Tensor  # (P,) trials the estimate used per learner
+    trial_steps: int  # live trial-steps simulated, all chunks
+    engine: str  # the engine that simulated the trials (play: "person")
+
+
+def learning_step(
+    learners: Learners,
+    trials: Rollout | None = None,
+    *,
+    record: int = 0,
+    adapt: bool = True,
+    frozen: Tensor | None = None,
+) -> Update | None:
+    """One update of every learner: trials -> estimate -> machine step -> the human learns.
+
+    ``trials=None`` simulates the trials (``record`` paths of learner 0's first trials kept),
+    drawing chunks until the estimate converged when ``estimator.until_converged``. ``trials``
+    given (a person's session) is one chunk of ``N`` trials already played; while
+    until-converged wants another chunk the step returns ``None`` and waits for it.
+    ``adapt=False`` leaves the machine as it is (a control condition); ``frozen`` (P,) bool
+    keeps those learners' machine and human where they are (diverged pairs of the map).
+    """
+    cfg = learners.cfg.estimator
+    N = learners.cfg.train.trials_per_update
+    while True:
+        batch = learners.simulate(record if learners._first is None else 0) if trials is None else trials
+        est = estimate(cfg, batch)
+        if learners._first is None:
+            learners._first = batch
+            learners._chunks = UntilConverged(N, cfg.tol, cfg.max_trials) if cfg.until_converged else None
+        learners._trial_steps += batch.trial_steps
+        chunks = learners._chunks
+        if chunks is None or chunks.add(est):
+            break
+        if trials is not None:
+            return None  # a person plays the next chunk
+    first, trial_steps = learners._first, learners._trial_steps
+    learners._first, learners._chunks, learners._trial_steps = None, None, 0
+    if chunks is None:
+        used = torch.full((learners.population,), N, dtype=torch.int64, device=est.grad.device)
+    else:
+        est, used = chunks.result()
+
+    saved = _snapshot(learners) if frozen is not None and bool(frozen.any()) else None
+    if adapt:
+        step_machine(learners, est.direction)
+    learners.human.learn(first.outcome())
+    if saved is not None and frozen is not None:
+        _restore(learners, saved, frozen)
+    return Update(batch=first, est=est, trials=used, trial_steps=trial_steps, engine=first.engine)
+
+
+def step_machine(learners: Learners, direction: Tensor) -> None:
+    """``theta <- theta + lr direction`` (``direction`` (P, D); ``lr`` per learner with
+    ``lr_scale``), then the machine's forgetting ``theta <- (1 - decay) theta``."""
+    if learners.lr_scale is not None:
+        direction = direction * learners.lr_scale[:, None].to(direction)
+    learners.optimizer.zero_grad(set_to_none=True)
+    set_grads(learners.policy, direction)
+    learners.optimizer.step()
+    decay = learners.cfg.optim.decay
+    if decay > 0:  # the machine forgets: pulled back toward theta = 0
+        with torch.no_grad():
+            for param in learners.policy.parameters():
+                param.mul_(1 - decay)
+
+
+def learn_human(human: Human, outcome: Outcome) -> None:
+    """The human learns from trials that ended outside an update (the Gymnasium env's reaches)."""
+    human.learn(outcome)
+
+
+def _snapshot(learners: Learners) -> dict[str, dict[str, Tensor]]:
+    return {
+        "policy": {k: v.detach().clone() for k, v in learners.policy.state_dict().items()},
+        "human": {k: v.detach().clone() for k, v in learners.human.state_dict().items()},
+    }
+
+
+def _restore(learners: Learners, saved: dict[str, dict[str, Tensor]], frozen: Tensor) -> None:
+    """Put the ``frozen`` learners' per-learner state (leading dim P) back as it was."""
+    P = learners.population
+    with torch.no_grad():
+        for module, before in ((learners.policy, saved["policy"]), (learners.human, saved["human"])):
+            for key, value in module.state_dict().items():
+                if value.dim() >= 1 and value.shape[0] == P:
+                    mask = frozen.to(value.device).reshape(P, *([1] * (value.dim() - 1)))
+                    value.copy_(torch.where(mask, before[key], value))
