@@ -61,6 +61,7 @@ class Evaluator:
 
     @classmethod
     def draw(cls, cfg: Config, K: int, observe_positions: bool) -> Evaluator:
+        # gym needs the [peers] extra (gymnasium), imported only when used
         from torchcoadapt.gym import TrialBatch
 
         batch = TrialBatch(cfg, K, observe_positions)
@@ -121,6 +122,7 @@ def run_sb3(
     from stable_baselines3 import PPO, SAC
     from stable_baselines3.common.callbacks import BaseCallback
 
+    # gym needs the [peers] extra (gymnasium), imported only when used
     from torchcoadapt.gym import ReachEnv
 
     t0 = time.perf_counter()
