@@ -9,11 +9,13 @@ import sys
 
 import pytest
 import torch
+from conftest import compose_config
 
 import torchcoadapt.engines.native as native
 from torchcoadapt.engines.chooser import rollout
-from torchcoadapt.factory import make_task
-from torchcoadapt.infra.config import EnvConfig
+from torchcoadapt.factory import make_learners, make_task
+from torchcoadapt.infra.config import EnvConfig, to_config
+from torchcoadapt.learning import learning_step
 from torchcoadapt.model.humans import IdealHuman
 from torchcoadapt.model.policy import RotationPolicy
 
@@ -105,11 +107,17 @@ def test_without_a_working_compiler_native_runs_eager_with_one_warning(
     monkeypatch.setenv("TORCHCOADAPT_CACHE", str(tmp_path))
     monkeypatch.setattr(native, "_LIB", None)
     monkeypatch.setattr(native, "_LOAD_FAILED", None)
-    monkeypatch.setattr(native, "_WARNED", set())
-    with caplog.at_level(logging.WARNING, logger="torchcoadapt.engines.native"):
-        out = _rollouts(("eager", "native", "native"), torch.float64)
-    assert caplog.text.count("running eager instead") == 1 and why in caplog.text
+    out = _rollouts(("eager", "native", "native"), torch.float64)
+    for engine in ("native",):
+        assert out[engine].engine == "eager" and why in out[engine].fallback
+        assert "running eager instead" in out[engine].fallback
     _assert_same_trials(out, torch.float64, ref="eager")
+    # A run says it once, however many updates fell back.
+    learners = make_learners(to_config(compose_config(["debug=smoke", "log.figure_every=0"])))
+    with caplog.at_level(logging.WARNING, logger="torchcoadapt.engines"):
+        for _ in range(3):
+            learning_step(learners)
+    assert caplog.text.count("running eager instead") == 1 and why in caplog.text
     assert list(tmp_path.iterdir()) == []  # nothing half-built left behind
 
 

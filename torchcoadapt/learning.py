@@ -16,6 +16,7 @@ from a config.
 
 from __future__ import annotations
 
+import logging
 from dataclasses import dataclass, field
 
 import torch
@@ -28,6 +29,8 @@ from torchcoadapt.model.estimators import Estimate, UntilConverged, enac, gpomdp
 from torchcoadapt.model.humans import Human, Outcome
 from torchcoadapt.model.scores import set_grads
 from torchcoadapt.model.task import ReachTask
+
+log = logging.getLogger("torchcoadapt.engines")
 
 
 def needs_step_sums(cfg: EstimatorConfig) -> bool:
@@ -66,6 +69,7 @@ class Learners:
     _first: Rollout | None = field(default=None, repr=False)
     _chunks: UntilConverged | None = field(default=None, repr=False)
     _trial_steps: int = field(default=0, repr=False)
+    _said: set[str] = field(default_factory=set, repr=False)  # the engine fallbacks logged so far
 
     @property
     def population(self) -> int:
@@ -121,6 +125,11 @@ def learning_step(
     while True:
         batch = learners.simulate(record if learners._first is None else 0) if trials is None else trials
         est = estimate(cfg, batch)
+        if batch.fallback is not None and batch.fallback not in learners._said:  # once per run
+            learners._said.add(batch.fallback)
+            # Recording trajectories is the one planned fallback; the others change the run's speed.
+            level = logging.INFO if batch.fallback.startswith("updates that record") else logging.WARNING
+            log.log(level, "%s", batch.fallback)
         if learners._first is None:
             learners._first = batch
             learners._chunks = UntilConverged(N, cfg.tol, cfg.max_trials) if cfg.until_converged else None

@@ -12,12 +12,12 @@ why it runs another.
   other pair, and per-step hooks, run here.
 
 Every engine simulates the same trials for a seed, and every one keeps G(PO)MDP's per-step sums
-when asked (``step_sums``). The :class:`~torchcoadapt.engines.result.Rollout` says which ran.
+when asked (``step_sums``). The :class:`~torchcoadapt.engines.result.Rollout` says which ran, and
+why when it is not the one asked for (``fallback``); the learning step logs that once per run.
 """
 
 from __future__ import annotations
 
-import logging
 from collections.abc import Sequence
 
 import torch
@@ -30,34 +30,23 @@ from torchcoadapt.engines.result import Rollout
 from torchcoadapt.model.humans import Human
 from torchcoadapt.model.task import ReachTask
 
-log = logging.getLogger("torchcoadapt.engines")
-_SAID: set[str] = set()
-
-
-def _say_once(key: str, message: str) -> None:
-    if key not in _SAID:
-        _SAID.add(key)
-        log.warning("%s", message)
-
 
 def choose(
     engine: str, task: ReachTask, human: Human, policy: nn.Module, *, record: int = 0, hooks: bool = False
-) -> str:
-    """The engine that runs a rollout asked of ``engine``; a fallback is logged once, with its reason."""
+) -> tuple[str, str | None]:
+    """The engine that runs a rollout asked of ``engine``, and the reason when it is another."""
     if engine == "generic":
-        return "generic"
-    if hooks:
-        return "generic"  # per-step hooks see the generic loop's per-step tensors
+        return "generic", None
+    if hooks:  # per-step hooks see the generic loop's per-step tensors
+        return "generic", f"train.engine={engine}: per-step hooks run on the generic engine"
     if not fusable(human, policy):
-        _say_once(
-            f"fusable:{type(human).__name__}:{type(policy).__name__}",
+        return "generic", (
             f"train.engine={engine} runs the ideal human with the rotation policy only; "
-            f"{type(human).__name__} with {type(policy).__name__} runs on the generic engine",
+            f"{type(human).__name__} with {type(policy).__name__} runs on the generic engine"
         )
-        return "generic"
     if engine == "native":
         return native_or_fallback(task.twist.device, record)
-    return engine
+    return engine, None
 
 
 def rollout(
@@ -80,15 +69,18 @@ def rollout(
     per-step sums G(PO)MDP needs; ``step_hooks`` (see :func:`~torchcoadapt.engines.generic.generic_rollout`)
     run the generic loop. ``engine``: see the module docstring.
     """
-    ran = choose(engine, task, human, policy, record=record, hooks=bool(step_hooks))
+    ran, why = choose(engine, task, human, policy, record=record, hooks=bool(step_hooks))
     if ran == "native":
-        return native_rollout(task, human, policy, N, gamma, generator, step_sums=step_sums)  # type: ignore[arg-type]
-    if ran in ("eager", "compiled"):
-        return fused_rollout(
+        batch = native_rollout(task, human, policy, N, gamma, generator, step_sums=step_sums)  # type: ignore[arg-type]
+    elif ran in ("eager", "compiled"):
+        batch = fused_rollout(
             task, human, policy, N, gamma, generator, check_every=check_every, record=record,  # type: ignore[arg-type]
             compiled=ran == "compiled", step_sums=step_sums,
         )  # fmt: skip
-    return generic_rollout(
-        task, human, policy, N, gamma, generator, check_every=check_every, record=record,
-        step_hooks=step_hooks, step_sums=step_sums,
-    )  # fmt: skip
+    else:
+        batch = generic_rollout(
+            task, human, policy, N, gamma, generator, check_every=check_every, record=record,
+            step_hooks=step_hooks, step_sums=step_sums,
+        )  # fmt: skip
+    batch.fallback = why
+    return batch

@@ -200,32 +200,23 @@ def available() -> bool:
         return False
 
 
-_WARNED: set[str] = set()
-
-
-def native_or_fallback(device: torch.device, record: int) -> str:
-    """The engine a ``native`` rollout runs as: ``native``, or why not and what instead.
+def native_or_fallback(device: torch.device, record: int) -> tuple[str, str | None]:
+    """The engine a ``native`` rollout runs as, and why when it is not ``native``.
 
     Recorded paths (``record > 0``, the figures' trajectories) need the step-by-step loop: those
     rollouts run ``eager``. A device other than the CPU runs ``compiled`` (the fused loop, in
-    kernels for that device). Without a kernel (no C compiler) every rollout runs ``eager``, with
-    one warning. All of them simulate the same trials.
+    kernels for that device). Without a kernel (no C compiler) every rollout runs ``eager``.
+    All of them simulate the same trials.
     """
     if device.type != "cpu":
-        if "device" not in _WARNED:
-            _WARNED.add("device")
-            log.warning("train.engine=native runs on the CPU only; running compiled on %s", device)
-        return "compiled"
+        return "compiled", f"train.engine=native runs on the CPU only; running compiled on {device}"
     if record:
-        return "eager"
+        return "eager", "updates that record trajectories (log.figure_every) run eager"
     try:
         load()
     except NativeUnavailableError as err:
-        if "build" not in _WARNED:
-            _WARNED.add("build")
-            log.warning("the native kernel is not available (%s); running eager instead", err)
-        return "eager"
-    return "native"
+        return "eager", f"the native kernel is not available ({err}); running eager instead"
+    return "native", None
 
 
 def _pool(threads: int) -> ThreadPoolExecutor:

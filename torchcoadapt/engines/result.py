@@ -28,6 +28,7 @@ class Rollout:
     paths: Tensor | None = None  # (T + 1, K, 2) positions of learner 0's first K trials
     path_targets: Tensor | None = None  # (K, 2) their targets
     engine: str = "generic"  # the engine that simulated the trials
+    fallback: str | None = None  # why that is not the engine asked for (None: it is)
 
     @property
     def trial_steps(self) -> int:
