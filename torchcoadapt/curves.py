@@ -15,6 +15,7 @@ from torch import Tensor
 
 from torchcoadapt.factory import make_learners
 from torchcoadapt.infra.config import Config
+from torchcoadapt.infra.threads import one_torch_thread
 from torchcoadapt.learning import learning_step
 
 
@@ -44,6 +45,11 @@ class Curves:
 
 def learning_curves(cfg: Config) -> Curves:
     """Train ``cfg.train.population`` learners for ``cfg.train.updates`` updates; keep every curve."""
+    with one_torch_thread():
+        return _learning_curves(cfg)
+
+
+def _learning_curves(cfg: Config) -> Curves:
     U = cfg.train.updates
     learners = make_learners(cfg)
     human, policy = learners.human, learners.policy

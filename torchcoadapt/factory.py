@@ -14,7 +14,7 @@ from torch import Tensor
 
 from torchcoadapt.infra.config import Config, ConfigError, EnvConfig, HumanConfig, OptimConfig, PolicyConfig
 from torchcoadapt.infra.session import read_session
-from torchcoadapt.learning import Learners
+from torchcoadapt.learning import Ascent, Learners
 from torchcoadapt.model.human_models import AdaptiveHuman, NoisyHuman, PGHuman
 from torchcoadapt.model.humans import Human, IdealHuman
 from torchcoadapt.model.policy import RotationPolicy
@@ -80,14 +80,9 @@ def make_policy(cfg: PolicyConfig, population: int) -> RotationPolicy:
     return RotationPolicy(theta0_deg=cfg.theta0_deg, sigma=tuple(cfg.sigma), population=population)
 
 
-def make_optimizer(
-    cfg: OptimConfig, policy: torch.nn.Module, lr: float | None = None
-) -> torch.optim.Optimizer:
-    """Gradient **ascent** on the expected return: ``theta <- theta + lr g`` (``lr``: ``optim.lr``).
-
-    ``optim.decay`` (the machine's forgetting) is applied by the learning step after each step.
-    """
-    return torch.optim.SGD(policy.parameters(), lr=cfg.lr if lr is None else lr, maximize=True)
+def make_optimizer(cfg: OptimConfig, policy: torch.nn.Module, lr: float | None = None) -> Ascent:
+    """The machine's step of ``optim.*``: ``theta <- (1 - decay) (theta + lr g)`` (``lr``: ``optim.lr``)."""
+    return Ascent(list(policy.parameters()), cfg.lr if lr is None else lr, cfg.decay)
 
 
 def make_generator(cfg: Config, seed: int | None = None) -> torch.Generator:

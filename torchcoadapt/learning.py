@@ -27,7 +27,6 @@ from torchcoadapt.engines.result import Rollout
 from torchcoadapt.infra.config import Config, EstimatorConfig
 from torchcoadapt.model.estimators import Estimate, UntilConverged, enac, gpomdp, reinforce
 from torchcoadapt.model.humans import Human, Outcome
-from torchcoadapt.model.scores import set_grads
 from torchcoadapt.model.task import ReachTask
 
 log = logging.getLogger("torchcoadapt.engines")
@@ -51,6 +50,45 @@ def estimate(cfg: EstimatorConfig, batch: Rollout) -> Estimate:
     raise ValueError(f"unknown estimator {cfg.name!r}")
 
 
+class Ascent:
+    """The machine's parameter step, gradient **ascent** on the expected return (paper, Table 1 and
+    section II): ``theta <- theta + lr direction``, then its forgetting ``theta <- (1 - decay) theta``.
+
+    ``lr_scale`` (P,) gives each learner its own rate ``lr * lr_scale`` (the co-adaptation map).
+    Plain tensor arithmetic: ``torch.optim`` would cost a second of start-up (it imports
+    ``torch._dynamo``) for a step this simple. ``state_dict`` / ``load_state_dict`` serve the
+    checkpoints (an older checkpoint's ``torch.optim.SGD`` state reads as its ``lr``).
+    """
+
+    def __init__(self, params: list[torch.nn.Parameter], lr: float, decay: float = 0.0) -> None:
+        self.params, self.lr, self.decay = params, float(lr), float(decay)
+
+    @torch.no_grad()
+    def step(self, direction: Tensor, lr_scale: Tensor | None = None) -> None:
+        """Step every parameter along its slice of the flat per-learner ``direction`` (P, D)."""
+        rate = self.lr if lr_scale is None else self.lr * lr_scale[:, None].to(direction)  # (P, 1) or scalar
+        offset = 0
+        for param in self.params:
+            size = param[0].numel()
+            delta = (rate * direction[:, offset : offset + size]).reshape(param.shape).to(param.dtype)
+            param.add_(delta)
+            if self.decay > 0:  # the machine forgets: pulled back toward theta = 0
+                param.mul_(1 - self.decay)
+            offset += size
+        if offset != direction.shape[1]:
+            raise ValueError(f"the step has {direction.shape[1]} elements per learner, the policy {offset}")
+
+    def state_dict(self) -> dict[str, float]:
+        return {"lr": self.lr, "decay": self.decay}
+
+    def load_state_dict(self, state: dict[str, object]) -> None:
+        groups = state.get("param_groups")
+        lr = groups[0]["lr"] if isinstance(groups, list) and groups else state.get("lr")  # type: ignore[index]
+        if not isinstance(lr, float | int):
+            raise ValueError(f"not a state of the machine's step: {sorted(state)}")
+        self.lr = float(lr)
+
+
 @dataclass
 class Learners:
     """Everything one run trains: the task, the ``P`` humans and machines, their optimiser,
@@ -60,7 +98,7 @@ class Learners:
     task: ReachTask
     human: Human
     policy: torch.nn.Module
-    optimizer: torch.optim.Optimizer
+    optimizer: Ascent
     generator: torch.Generator
     lr_scale: Tensor | None = None
     """(P,) a learning rate per learner, multiplying the optimiser's (the co-adaptation map's)."""
@@ -127,9 +165,7 @@ def learning_step(
         est = estimate(cfg, batch)
         if batch.fallback is not None and batch.fallback not in learners._said:  # once per run
             learners._said.add(batch.fallback)
-            # Recording trajectories is the one planned fallback; the others change the run's speed.
-            level = logging.INFO if batch.fallback.startswith("updates that record") else logging.WARNING
-            log.log(level, "%s", batch.fallback)
+            log.warning("%s", batch.fallback)
         if learners._first is None:
             learners._first = batch
             learners._chunks = UntilConverged(N, cfg.tol, cfg.max_trials) if cfg.until_converged else None
@@ -156,18 +192,8 @@ def learning_step(
 
 
 def step_machine(learners: Learners, direction: Tensor) -> None:
-    """``theta <- theta + lr direction`` (``direction`` (P, D); ``lr`` per learner with
-    ``lr_scale``), then the machine's forgetting ``theta <- (1 - decay) theta``."""
-    if learners.lr_scale is not None:
-        direction = direction * learners.lr_scale[:, None].to(direction)
-    learners.optimizer.zero_grad(set_to_none=True)
-    set_grads(learners.policy, direction)
-    learners.optimizer.step()
-    decay = learners.cfg.optim.decay
-    if decay > 0:  # the machine forgets: pulled back toward theta = 0
-        with torch.no_grad():
-            for param in learners.policy.parameters():
-                param.mul_(1 - decay)
+    """``theta <- (1 - decay) (theta + lr direction)`` for every learner (``direction`` (P, D))."""
+    learners.optimizer.step(direction, learners.lr_scale)
 
 
 def learn_human(human: Human, outcome: Outcome) -> None:

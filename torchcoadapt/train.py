@@ -31,7 +31,8 @@ from torchcoadapt.factory import make_learners
 from torchcoadapt.infra.checkpoint import SPLIT_TAGS, Checkpointer, CheckpointError, RunState
 from torchcoadapt.infra.config import Config, ConfigError, register, to_config
 from torchcoadapt.infra.guards import NonFiniteError, SignalStop, check_update, exit_code
-from torchcoadapt.infra.logs import RunLogger, flatten, mean_std, trajectory_figure, write_json_atomic
+from torchcoadapt.infra.logs import RunLogger, flatten, mean_std, trajectory_image, write_json_atomic
+from torchcoadapt.infra.threads import one_torch_thread
 from torchcoadapt.learning import learning_step
 from torchcoadapt.model.estimators import Estimate
 
@@ -44,9 +45,14 @@ def train(cfg: Config | DictConfig, run_dir: Path | str) -> dict[str, Any]:
 
     With ``cfg.resume`` (which must be ``run_dir``) the run continues from its checkpoint. A
     SIGINT/SIGTERM ends it after the current update with ``summary["interrupted"] = True``;
-    :class:`CheckpointError` and :class:`NonFiniteError` stop it with a message.
+    :class:`CheckpointError` and :class:`NonFiniteError` stop it with a message. torch runs on
+    one thread meanwhile (:mod:`torchcoadapt.infra.threads`).
     """
-    cfg = to_config(cfg)
+    with one_torch_thread():
+        return _train(to_config(cfg), Path(run_dir))
+
+
+def _train(cfg: Config, run_dir: Path) -> dict[str, Any]:
     run_dir = Path(run_dir)
     if cfg.resume is None:  # a resumed run's directory must exist already
         run_dir.mkdir(parents=True, exist_ok=True)
@@ -115,8 +121,8 @@ def train(cfg: Config | DictConfig, run_dir: Path | str) -> dict[str, Any]:
             split_hist[tag].append(torch.tensor([values[tag]], dtype=torch.float64))
         if fig_now and batch.paths is not None:
             title = f"update {update}: theta = {float(theta_deg[0]):.2f} deg"
-            fig = trajectory_figure(batch.paths, batch.path_targets, cfg.env.screen, title)
-            logger.figure("task/trajectories", fig, update)
+            image = trajectory_image(batch.paths, batch.path_targets, cfg.env.screen, title)
+            logger.image("task/trajectories", image, update)
         bar.set_postfix(theta_deg=f"{values['machine/theta_deg']:.2f}")
         state.update = update + 1
         if ckpt.due(state.update) or stop.requested:

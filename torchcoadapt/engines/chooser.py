@@ -4,8 +4,7 @@ why it runs another.
 ``train.engine`` (:class:`~torchcoadapt.infra.config.Engine`):
 
 - ``native``: the C kernel (:mod:`~torchcoadapt.engines.native`), on the CPU; ``compiled`` on other
-  devices; ``eager`` without a C compiler, and for updates that record paths (the figures'
-  trajectories need the step-by-step loop);
+  devices; ``eager`` without a C compiler;
 - ``eager`` / ``compiled``: the fused blocks of steps (:mod:`~torchcoadapt.engines.fused`);
 - ``generic``: the per-step autograd loop (:mod:`~torchcoadapt.engines.generic`), for any human
   and any policy; the fast engines write out the ideal human and the rotation policy, so every
@@ -45,7 +44,7 @@ def choose(
             f"{type(human).__name__} with {type(policy).__name__} runs on the generic engine"
         )
     if engine == "native":
-        return native_or_fallback(task.twist.device, record)
+        return native_or_fallback(task.twist.device)
     return engine, None
 
 
@@ -71,7 +70,16 @@ def rollout(
     """
     ran, why = choose(engine, task, human, policy, record=record, hooks=bool(step_hooks))
     if ran == "native":
-        batch = native_rollout(task, human, policy, N, gamma, generator, step_sums=step_sums)  # type: ignore[arg-type]
+        batch = native_rollout(
+            task,
+            human,
+            policy,
+            N,
+            gamma,
+            generator,
+            step_sums=step_sums,
+            record=record,  # type: ignore[arg-type]
+        )
     elif ran in ("eager", "compiled"):
         batch = fused_rollout(
             task, human, policy, N, gamma, generator, check_every=check_every, record=record,  # type: ignore[arg-type]

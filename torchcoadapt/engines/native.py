@@ -4,8 +4,9 @@ What it changes against ``engine=compiled`` (:mod:`torchcoadapt.engines.fused`):
 from its first step to its last before its lane takes the next trial (``W = 16`` lanes stepped
 together in SIMD), so no step is spent on an ended trial, nothing is compacted and the host
 checks nothing; the noise is the counter-based noise of :mod:`torchcoadapt.model.noise`, made inside
-the loop. The batch is split into one range of trials per thread (``torch.get_num_threads()``),
-run concurrently (ctypes releases the GIL). The kernel returns the sums of
+the loop. The batch is split into chunks of trials that :func:`kernel_threads` threads take in
+turn (OpenMP's dynamic schedule; without OpenMP, one range per Python thread: ctypes releases
+the GIL). The kernel returns the sums of
 :data:`torchcoadapt.engines.fused.CARRY`; the scores are then differentiated by autograd from them, as in
 the other fused engines (:func:`torchcoadapt.model.scores.stats_scores`).
 
@@ -51,7 +52,7 @@ log = logging.getLogger("torchcoadapt.engines.native")
 
 SOURCE_DIR = Path(__file__).with_name("native_src")
 SOURCES = ("rollout.c", "kernel.h")
-ABI_VERSION = 4
+ABI_VERSION = 5
 OUTPUTS = (
     "ret", "reward_sum", "path_length", "see_x", "see_y", "sex_xx", "sex_xy", "sex_yx",
     "sex_yy", "sxx_xx", "sxx_xy", "sxx_yx", "sxx_yy", "a0x", "a0y", "d0", "dist",
@@ -63,11 +64,6 @@ of the rows), the first action, and the distance to the target at the start and 
 PARALLEL_MIN = 4096
 """Batches smaller than this run in the calling thread: below it, starting threads costs more
 than it saves."""
-
-COMPILED_SCORES_MIN = 16384
-"""From this many trials the scores' log-likelihood is compiled (``torch.compile``, as
-``engine=compiled`` does; eager where it cannot be): at 65 536 trials the eager autograd call
-took longer than a third of the kernel."""
 
 _VECTOR_MATH = [
     "-DTCA_VECTOR_MATH",
@@ -138,6 +134,7 @@ def _open(path: Path) -> ctypes.CDLL:
         + [ctypes.c_void_p] * 2
         + [ctypes.c_int64]
         + [ctypes.c_void_p] * 2
+        + [ctypes.c_int64, ctypes.c_void_p]
     )
     for dtype in ("f64", "f32"):
         fn = getattr(lib, f"tca_rollout_{dtype}")
@@ -200,23 +197,33 @@ def available() -> bool:
         return False
 
 
-def native_or_fallback(device: torch.device, record: int) -> tuple[str, str | None]:
+def native_or_fallback(device: torch.device) -> tuple[str, str | None]:
     """The engine a ``native`` rollout runs as, and why when it is not ``native``.
 
-    Recorded paths (``record > 0``, the figures' trajectories) need the step-by-step loop: those
-    rollouts run ``eager``. A device other than the CPU runs ``compiled`` (the fused loop, in
-    kernels for that device). Without a kernel (no C compiler) every rollout runs ``eager``.
-    All of them simulate the same trials.
+    A device other than the CPU runs ``compiled`` (the fused loop, in kernels for that device).
+    Without a kernel (no C compiler) every rollout runs ``eager``. All of them simulate the same
+    trials.
     """
     if device.type != "cpu":
         return "compiled", f"train.engine=native runs on the CPU only; running compiled on {device}"
-    if record:
-        return "eager", "updates that record trajectories (log.figure_every) run eager"
     try:
         load()
     except NativeUnavailableError as err:
         return "eager", f"the native kernel is not available ({err}); running eager instead"
     return "native", None
+
+
+def kernel_threads() -> int:
+    """Threads for the kernel: ``$TORCHCOADAPT_THREADS``, else one per core this process may use
+    (its CPU affinity). They take chunks of trials dynamically, so a core that another process
+    keeps busy holds nobody up (torch itself runs on one thread: torchcoadapt/infra/threads.py)."""
+    env = os.environ.get("TORCHCOADAPT_THREADS", "")
+    if env.isdigit() and int(env) > 0:
+        return int(env)
+    try:
+        return max(1, len(os.sched_getaffinity(0)))
+    except AttributeError:  # not on Linux
+        return max(1, os.cpu_count() or 1)
 
 
 def _pool(threads: int) -> ThreadPoolExecutor:
@@ -235,13 +242,17 @@ def run_kernel(
     N: int,
     max_steps: int,
     coef: Tensor | None = None,
-) -> tuple[Tensor, Tensor, Tensor | None]:
+    record: int = 0,
+) -> tuple[Tensor, Tensor, Tensor | None, Tensor | None]:
     """The kernel on ``B`` flat trials: ``pos0, target`` (B, 2), ``seeds`` (2, B) int64, ``M0`` (P, 4),
     ``params`` (13,): twist (4), sigma (2), v_max, dt, lo, hi, target_radius, gamma, tiny;
     ``coef`` (P, D, 4): the score coefficients for G(PO)MDP's step sums (None: none kept).
 
-    Returns ``out`` (len(OUTPUTS), B) in the dtype of ``pos0``, ``steps`` (B,) int64 and, with
-    ``coef``, the step table (P, max_steps, 1 + 6 D) (see native_src/kernel.h).
+    ``record``: the first trials (learner 0's) whose positions are kept.
+
+    Returns ``out`` (len(OUTPUTS), B) in the dtype of ``pos0``, ``steps`` (B,) int64, with
+    ``coef`` the step table (P, max_steps, 1 + 6 D) (see native_src/kernel.h), and with ``record``
+    the positions (record, max_steps + 1, 2), each held at its last one after its trial's end.
     """
     lib = load()
     dtype = pos0.dtype
@@ -260,6 +271,7 @@ def run_kernel(
         )
     coef_c = (coef if coef is not None else torch.zeros(1)).detach().to("cpu", dtype).contiguous()
     table = torch.zeros(P, max_steps, 1 + 6 * D, dtype=dtype) if D else None
+    paths = torch.zeros(record, max_steps + 1, 2, dtype=dtype) if record else None
     ptrs = [t.data_ptr() for t in (*args, seeds, M0, params)]
     results = (
         max_steps,
@@ -268,9 +280,11 @@ def run_kernel(
         D,
         coef_c.data_ptr(),
         0 if table is None else table.data_ptr(),
+        record,
+        0 if paths is None else paths.data_ptr(),
     )
     # With step sums a thread takes whole learners (its rows are its own): no more threads than learners.
-    threads = max(1, min(torch.get_num_threads(), B // PARALLEL_MIN, P if D else B))
+    threads = max(1, min(kernel_threads(), B // PARALLEL_MIN, P if D else B))
     if lib.tca_openmp():  # the threads of the OpenMP runtime torch uses
         codes = [getattr(lib, f"tca_rollout_all_{suffix}")(B, N, threads, *ptrs, *results)]
     else:  # ranges of trials in Python threads (ctypes releases the GIL)
@@ -283,7 +297,12 @@ def run_kernel(
             codes = list(_pool(threads).map(lambda c: fn(B, N, *c, *ptrs, *results), chunks))
     if any(codes):
         raise RuntimeError(f"the native kernel failed (codes {codes})")
-    return out, steps, table
+    if paths is not None:  # a trial stays where it ended
+        T1 = max_steps + 1
+        last = steps[:record].clamp_max(max_steps)  # (record,) the index of each trial's last position
+        after = torch.arange(T1)[None] > last[:, None]  # (record, T + 1)
+        paths = torch.where(after[..., None], paths[torch.arange(record), last][:, None], paths)
+    return out, steps, table, paths
 
 
 def native_rollout(
@@ -295,9 +314,11 @@ def native_rollout(
     generator: torch.Generator,
     *,
     step_sums: bool = False,
+    record: int = 0,
 ) -> Rollout:
     """:func:`~torchcoadapt.engines.generic.generic_rollout` for the ideal human and the rotation
-    policy, on the CPU; ``step_sums`` keeps G(PO)MDP's per-step sums in the kernel.
+    policy, on the CPU; ``step_sums`` keeps G(PO)MDP's per-step sums in the kernel, ``record``
+    the paths of learner 0's first trials.
 
     The same generator draws as the other engines (the trials, then the seeds), the same trials.
     """
@@ -321,8 +342,17 @@ def native_rollout(
         dtype=dtype,
     )
     coef = score_coefficients(policy).to(dtype) if step_sums else None  # (P, D, 4)
-    out, steps, table = run_kernel(
-        pos0.reshape(B, 2), target.reshape(B, 2), seeds, M0.reshape(P, 4), params, N, p.max_steps, coef
+    record = min(record, N)  # learner 0's trials are the flat batch's first N
+    out, steps, table, paths = run_kernel(
+        pos0.reshape(B, 2),
+        target.reshape(B, 2),
+        seeds,
+        M0.reshape(P, 4),
+        params,
+        N,
+        p.max_steps,
+        coef,
+        record,
     )
     out, steps = out.to(pos0.device), steps.to(pos0.device)
     c = {name: row.reshape(P, N) for name, row in zip(OUTPUTS, out, strict=True)}
@@ -341,7 +371,7 @@ def native_rollout(
         sxx=rows("sxx_xx", 4, (2, 2)),
         M0=M0,
     )
-    psi = scores(policy, stats, compiled=B >= COMPILED_SCORES_MIN)
+    psi = scores(policy, stats, compiled=False)  # eager: compiling costs seconds, saves milliseconds
     sums = None
     if table is not None:
         D = coef.shape[1]  # type: ignore[union-attr]
@@ -362,4 +392,9 @@ def native_rollout(
         target_radius=p.target_radius,
         engine="native",
         step_sums=sums,
+        # (T + 1, K, 2) up to the last step any recorded trial took, as the generic loop keeps them
+        paths=None
+        if paths is None
+        else paths[:, : int(steps[0, :record].max()) + 1].transpose(0, 1).to(pos0.device),
+        path_targets=target[0, :record].clone() if record else None,
     )

@@ -36,22 +36,51 @@ def write_json_atomic(path: Path, data: dict[str, Any]) -> None:
         raise
 
 
-def trajectory_figure(paths: Tensor, targets: Tensor, screen: float, title: str) -> Any:
-    """A matplotlib figure of a few trials: ``paths`` (T + 1, K, 2), ``targets`` (K, 2)."""
-    import matplotlib
+COLOURS = [(31, 119, 180), (255, 127, 14), (44, 160, 44), (214, 39, 40), (148, 103, 189), (140, 86, 75)]
+"""The trajectories' colours (matplotlib's first six), one per trial."""
 
-    matplotlib.use("Agg")
-    from matplotlib import pyplot as plt
 
-    fig, ax = plt.subplots(figsize=(4, 4))
+def trajectory_image(paths: Tensor, targets: Tensor, screen: float, title: str, size: int = 400) -> Any:
+    """A picture of a few trials, (H, W, 3) uint8: ``paths`` (T + 1, K, 2), ``targets`` (K, 2).
+
+    Each trial's path in its colour, a dot where it started, a ring of the target's radius 1 where
+    its target was, the screen's frame, a title and a legend. Drawn with Pillow (a dependency of
+    matplotlib) in a few milliseconds: matplotlib would cost the run a second to import and a tenth
+    of a second a figure.
+    """
+    import numpy as np
+    from PIL import Image, ImageDraw
+
+    top, margin = 22, 8  # the title's band, the frame's margin
+    side = size - top - margin
+    scale = side / screen
+    img = Image.new("RGB", (size, size + 18), "white")
+    draw = ImageDraw.Draw(img)
+
+    def px(x: float, y: float) -> tuple[float, float]:  # screen units -> pixels (y up)
+        return margin + x * scale, top + side - y * scale
+
+    draw.rectangle([px(0, screen), px(screen, 0)], outline=(120, 120, 120))
     paths, targets = paths.detach().cpu().double(), targets.detach().cpu().double()
+    r_target = max(2.0, 1.0 * scale)
     for k in range(paths.shape[1]):
-        line = ax.plot(paths[:, k, 0], paths[:, k, 1], lw=1)[0]
-        ax.plot(*paths[0, k], "o", color=line.get_color(), ms=3)
-        ax.add_patch(plt.Circle(tuple(targets[k].tolist()), 1.0, fill=False, color=line.get_color()))
-    ax.set(xlim=(0, screen), ylim=(0, screen), aspect="equal", title=title)
-    fig.tight_layout()
-    return fig
+        colour = COLOURS[k % len(COLOURS)]
+        points = [px(float(x), float(y)) for x, y in paths[:, k].tolist()]
+        draw.line(points, fill=colour, width=2)
+        sx, sy = points[0]
+        draw.ellipse([sx - 3, sy - 3, sx + 3, sy + 3], fill=colour)
+        tx, ty = px(*targets[k].tolist())
+        draw.ellipse([tx - r_target, ty - r_target, tx + r_target, ty + r_target], outline=colour, width=2)
+    draw.text((margin, 4), title, fill="black")
+    # The legend, under the frame: a dot is a start, a ring a target, a line the path moved.
+    y = size + 2
+    draw.ellipse([margin, y + 3, margin + 6, y + 9], fill=(60, 60, 60))
+    draw.text((margin + 10, y), "start", fill="black")
+    draw.ellipse([margin + 52, y + 1, margin + 62, y + 11], outline=(60, 60, 60), width=2)
+    draw.text((margin + 66, y), "target (radius 1)", fill="black")
+    draw.line([(margin + 180, y + 6), (margin + 200, y + 6)], fill=(60, 60, 60), width=2)
+    draw.text((margin + 204, y), "path of one trial", fill="black")
+    return np.asarray(img)
 
 
 class RunLogger:
@@ -68,18 +97,25 @@ class RunLogger:
             self.writer = SummaryWriter(str(run_dir), purge_step=purge_step)
 
     def scalars(self, values: dict[str, float], step: int) -> None:
+        """Every value of one step in **one** event (TensorBoard reads each as its own scalar tag):
+        one protobuf and one write per update instead of one per tag."""
         if self.writer is None:
             return
-        for tag, value in values.items():
-            if math.isfinite(value):  # a non-finite value is reported by the guards, never logged
-                self.writer.add_scalar(tag, value, step)
+        from tensorboard.compat.proto.summary_pb2 import Summary
 
-    def figure(self, tag: str, fig: Any, step: int) -> None:
-        from matplotlib import pyplot as plt
+        summary = Summary(
+            value=[
+                Summary.Value(tag=tag, simple_value=float(value))
+                for tag, value in values.items()
+                if math.isfinite(value)  # a non-finite value is reported by the guards, never logged
+            ]
+        )
+        self.writer.file_writer.add_summary(summary, step)
 
+    def image(self, tag: str, image: Any, step: int) -> None:
+        """An (H, W, 3) uint8 picture, e.g. :func:`trajectory_image`."""
         if self.writer is not None:
-            self.writer.add_figure(tag, fig, step)
-        plt.close(fig)
+            self.writer.add_image(tag, image, step, dataformats="HWC")
 
     def hparams(self, hparams: dict[str, Any], metrics: dict[str, float], step: int = 0) -> None:
         """The run's HParams entry: its hyperparameters and its final metrics as ``hparam/<name>``.

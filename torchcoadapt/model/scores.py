@@ -109,8 +109,13 @@ def trial_log_prob(policy: nn.Module, params: dict[str, Tensor], stats: Gaussian
     else:
         M = mean_matrix(policy, params, batch)
         m = [M[..., i, j] for i in range(2) for j in range(2)]
+    return entries_log_prob(m, policy.get_buffer("sigma").to(m[0]), stats)
+
+
+def entries_log_prob(m: list[Tensor], sigma: Tensor, stats: GaussianStats) -> Tensor:
+    """:func:`trial_log_prob` as a function of the mean's four entries ``m = (m11, m12, m21, m22)``,
+    each (P, N) or (P, 1), and ``sigma`` (2,): every trial's log-likelihood (P, N)."""
     M0 = stats.M0
-    sigma = policy.get_buffer("sigma").to(m[0])  # (2,)
     s11, s12, s22 = stats.sxx[..., 0, 0], stats.sxx[..., 0, 1], stats.sxx[..., 1, 1]  # (P, N)
     sq = []
     for i in range(2):  # the rows: one (P, N) sum of squares each, from (P, N) components
@@ -144,18 +149,9 @@ def stats_scores(
     return torch.cat([g.reshape(P, N, -1) for g in grads], dim=-1)  # (P, N, D)
 
 
-def score_coefficients(policy: nn.Module) -> Tensor:
-    """``K`` (P, D, 4): the per-step score of a Gaussian policy with a mean linear in ``x`` as a
-    linear function of the step's residual and state, by autograd from the mean's matrix::
-
-        grad_h log pi(a_t | x_t) = sum_ij (e_ti / sigma_i^2) x_tj dM_ij / dtheta_h
-                                 = sum_q K_hq (e_t x_t^T)_q,   K_h,(ij) = (dM_ij / dtheta_h) / sigma_i^2
-
-    with ``e_t = a_t - M x_t`` and ``q = (ij)`` in the order ``11, 12, 21, 22``. So a trial's
-    cumulated score is ``c_th = sum_q K_hq sum_{k<=t} (e_k x_k^T)_q``: what an engine that keeps
-    running sums instead of per-step gradients gives G(PO)MDP
-    (:class:`~torchcoadapt.model.estimators.StepSums`).
-    """
+def mean_jacobian(policy: nn.Module) -> Tensor:
+    """``d m_q / d theta_h`` (P, D, 4): the mean's four entries (``11, 12, 21, 22``) by every
+    parameter element, per learner, by autograd."""
     P = next(policy.parameters()).shape[0]
     params = {name: p.detach().clone().requires_grad_(True) for name, p in policy.named_parameters()}
     with torch.enable_grad():
@@ -174,6 +170,21 @@ def score_coefficients(policy: nn.Module) -> Tensor:
                     -1,
                 )
             )  # (P, D)
-    sigma = policy.get_buffer("sigma").to(M)  # (2,)
-    row_var = sigma.square().repeat_interleave(2)  # (4,) sigma_i^2 of entry q = (ij)
-    return torch.stack(rows, -1) / row_var  # (P, D, 4)
+    return torch.stack(rows, -1)  # (P, D, 4)
+
+
+def score_coefficients(policy: nn.Module) -> Tensor:
+    """``K`` (P, D, 4): the per-step score of a Gaussian policy with a mean linear in ``x`` as a
+    linear function of the step's residual and state, by autograd from the mean's matrix::
+
+        grad_h log pi(a_t | x_t) = sum_ij (e_ti / sigma_i^2) x_tj dM_ij / dtheta_h
+                                 = sum_q K_hq (e_t x_t^T)_q,   K_h,(ij) = (dM_ij / dtheta_h) / sigma_i^2
+
+    with ``e_t = a_t - M x_t`` and ``q = (ij)`` in the order ``11, 12, 21, 22``. So a trial's
+    cumulated score is ``c_th = sum_q K_hq sum_{k<=t} (e_k x_k^T)_q``: what an engine that keeps
+    running sums instead of per-step gradients gives G(PO)MDP
+    (:class:`~torchcoadapt.model.estimators.StepSums`).
+    """
+    J = mean_jacobian(policy)  # (P, D, 4)
+    sigma = policy.get_buffer("sigma").to(J)  # (2,)
+    return J / sigma.square().repeat_interleave(2)  # (P, D, 4): entry q = (ij) over sigma_i^2

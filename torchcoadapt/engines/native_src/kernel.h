@@ -16,6 +16,8 @@
  * step_out[p, t, :] = [rho, c rho (D), c^2 rho (D), c^2 (D), c (D), tail c^2 (D), tail c (D)],
  * rho = gamma^t r_t; the tails take an ended trial's last c at its step count, for the steps after
  * its end (summed up by the caller). A learner's trials must all lie in one call's [begin, end).
+ * The first `record` trials (learner 0's) write their positions to paths[i, t, :] (record, T + 1, 2)
+ * for the steps they take (the caller holds the last one to the end).
  */
 
 #define CAT_(a, b) a##b
@@ -43,7 +45,7 @@ int CAT(tca_rollout_, SUFFIX)(int64_t B, int64_t N, int64_t begin, int64_t end,
                               const int64_t *restrict seeds, const REAL *restrict M0,
                               const REAL *restrict prm, int64_t max_steps, REAL *restrict out,
                               int64_t *restrict steps_out, int64_t D, const REAL *restrict coef,
-                              REAL *restrict step_out) {
+                              REAL *restrict step_out, int64_t record, REAL *restrict paths) {
     /* prm: twist (4, row-major), sigma (2), v_max, dt, lo, hi, target_radius, gamma, tiny */
     if (D < 0 || D > DMAX) return 2;
     const int64_t S = 1 + 6 * D; /* columns of step_out */
@@ -98,6 +100,7 @@ int CAT(tca_rollout_, SUFFIX)(int64_t B, int64_t N, int64_t begin, int64_t end,
                 px[l] = x0; py[l] = y0; tx[l] = gx; ty[l] = gy; d[l] = d0; dstart[l] = d0;
                 m0[l] = M0[4 * p]; m1[l] = M0[4 * p + 1]; m2[l] = M0[4 * p + 2]; m3[l] = M0[4 * p + 3];
                 disc[l] = 1; ret[l] = 0; rsum[l] = 0; path[l] = 0; a0x[l] = 0; a0y[l] = 0;
+                if (i < record) { paths[i * (max_steps + 1) * 2] = x0; paths[i * (max_steps + 1) * 2 + 1] = y0; }
                 see_x[l] = see_y[l] = sex_xx[l] = sex_xy[l] = sex_yx[l] = sex_yy[l] = 0;
                 sxx_xx[l] = sxx_xy[l] = sxx_yy[l] = 0;
                 sa[l] = (uint32_t)seeds[i]; sb[l] = (uint32_t)seeds[B + i];
@@ -155,6 +158,11 @@ int CAT(tca_rollout_, SUFFIX)(int64_t B, int64_t N, int64_t begin, int64_t end,
             t[l] = tn;
             act[l] = on & (dn > rad) & (tn < max_steps);
         }
+        for (int l = 0; l < W && record > 0; l++) { /* the recorded trials' new positions */
+            if (!was[l] || idx[l] >= record) continue;
+            REAL *at = paths + (idx[l] * (max_steps + 1) + t[l]) * 2;
+            at[0] = px[l]; at[1] = py[l];
+        }
         if (D > 0) { /* this step's sums per learner: lanes of one learner may share a row */
             for (int l = 0; l < W; l++) {
                 if (!was[l]) continue;
@@ -181,21 +189,25 @@ int CAT(tca_rollout_all_, SUFFIX)(int64_t B, int64_t N, int threads,
                                   const int64_t *restrict seeds, const REAL *restrict M0,
                                   const REAL *restrict prm, int64_t max_steps, REAL *restrict out,
                                   int64_t *restrict steps_out, int64_t D, const REAL *restrict coef,
-                                  REAL *restrict step_out) {
+                                  REAL *restrict step_out, int64_t record, REAL *restrict paths) {
     int rc = 0;
 #ifdef _OPENMP
-#pragma omp parallel num_threads(threads) reduction(| : rc)
-    {
-        /* with step sums, whole learners per thread: a learner's rows are written by one thread only */
-        int64_t k = omp_get_thread_num(), n = omp_get_num_threads(), P = B / N;
-        int64_t begin = D > 0 ? N * (P * k / n) : B * k / n, end = D > 0 ? N * (P * (k + 1) / n) : B * (k + 1) / n;
+    /* Chunks of at least CHUNK trials (whole learners with step sums: a learner's rows are written
+     * by one thread only), taken dynamically: a thread whose core is busy with another process
+     * takes fewer, instead of holding the others up at the end. */
+    int64_t P = B / N, unit = D > 0 ? N : 1, per = (CHUNK + unit - 1) / unit;
+    int64_t units = D > 0 ? P : B, chunks = (units + per - 1) / per;
+#pragma omp parallel for num_threads(threads) schedule(dynamic, 1) reduction(| : rc)
+    for (int64_t k = 0; k < chunks; k++) {
+        int64_t begin = k * per * unit, end = (k + 1) * per * unit;
+        if (end > B) end = B;
         rc |= CAT(tca_rollout_, SUFFIX)(B, N, begin, end, pos0, target, seeds, M0, prm, max_steps, out, steps_out,
-                                        D, coef, step_out);
+                                        D, coef, step_out, record, paths);
     }
 #else
     (void)threads;
     rc = CAT(tca_rollout_, SUFFIX)(B, N, 0, B, pos0, target, seeds, M0, prm, max_steps, out, steps_out, D, coef,
-                                   step_out);
+                                   step_out, record, paths);
 #endif
     return rc;
 }

@@ -38,7 +38,10 @@ static inline uint32_t h32(uint32_t x) {
     return x ^ (x >> 15);
 }
 
-int tca_abi_version(void) { return 4; }
+int tca_abi_version(void) { return 5; }
+
+/* Trials per chunk a thread takes at a time (tca_rollout_all_*). */
+#define CHUNK 2048
 
 /* The most parameter elements D whose G(PO)MDP sums the kernel keeps (the linear policy's 4). */
 #define DMAX 4
