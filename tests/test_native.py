@@ -137,14 +137,24 @@ def test_a_corrupt_cached_kernel_is_rebuilt(tmp_path) -> None:
     assert built.read_bytes()[:4] == b"\x7fELF"
 
 
-def test_recorded_paths_run_the_step_by_step_loop_on_the_same_trials() -> None:
+def test_the_kernel_records_the_paths_the_step_by_step_loop_records() -> None:
+    """The figures' trajectories from the kernel itself: learner 0's first trials, each held at its
+    last position after its end, equal to the generic loop's to 1e-12 (the kernel stops at the
+    last step a recorded trial took, the loop at the next check of all trials)."""
     out = {}
-    for engine in ("eager", "native"):
-        task = make_task(EnvConfig()).double()
+    for engine in ("generic", "native"):
+        task = make_task(EnvConfig(screen=30.0)).double()
         human, policy = IdealHuman(2).double(), RotationPolicy(population=2).double()
         g = torch.Generator().manual_seed(4)
         out[engine] = rollout(task, human, policy, 8, 0.5, g, record=3, engine=engine)
-    assert out["native"].paths is not None and torch.equal(out["native"].paths, out["eager"].paths)
+    native_paths, generic_paths = out["native"].paths, out["generic"].paths
+    assert out["native"].engine == "native" and out["native"].fallback is None
+    assert native_paths is not None and generic_paths is not None
+    T = native_paths.shape[0]
+    assert T == int(out["native"].steps[0, :3].max()) + 1 <= generic_paths.shape[0]
+    torch.testing.assert_close(native_paths, generic_paths[:T], rtol=0, atol=1e-12)
+    torch.testing.assert_close(generic_paths[T:], generic_paths[T - 1 : T].expand_as(generic_paths[T:]))
+    torch.testing.assert_close(out["native"].path_targets, out["generic"].path_targets)
 
 
 def test_the_cache_key_changes_with_the_flags(monkeypatch, tmp_path) -> None:

@@ -383,6 +383,113 @@ def time_train(overrides: list[str], timeout: float) -> dict[str, Any]:
     }
 
 
+HEADLINE_SIZES = (16, 1024, 65536)
+"""Trials per update of the headline: one learner (``train.population=1``), the command's defaults."""
+HEADLINE_UPDATES = 20
+
+
+class BusyCore:
+    """Another process keeping one core busy (a spinning Python loop), for as long as the block runs."""
+
+    def __enter__(self) -> BusyCore:
+        self.proc = subprocess.Popen([sys.executable, "-c", "while True: pass"])
+        time.sleep(0.2)  # let it start spinning
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.proc.kill()
+        self.proc.wait()
+
+
+def numpy_rate(P: int, N: int, updates: int, dtype: type = np.float64) -> float:
+    """The numpy reference's trial-steps/s over ``updates`` updates of ``P`` learners x ``N`` trials."""
+    theta, rng, steps = np.zeros(P, dtype=dtype), np.random.default_rng(0), 0
+    t0 = time.perf_counter()
+    for _ in range(updates):
+        theta, n = numpy_update(theta, N, rng, Paper())
+        steps += n
+    return steps / (time.perf_counter() - t0)
+
+
+def headline(
+    timeout: float, updates: int = HEADLINE_UPDATES, sizes: tuple[int, ...] = HEADLINE_SIZES
+) -> dict[str, Any]:
+    """The training command as users run it, with default logging, checkpoints and figures.
+
+    For each size: ``python -m torchcoadapt.train human=ideal train.population=1
+    train.trials_per_update=N train.updates=20``, its ``trial_steps / train_s`` and wall time,
+    against the numpy reference's rate on the same trials per update, measured right after, and
+    the same with another process keeping one core busy. Then the default run and
+    ``estimator=gpomdp``'s (idle and busy), ``debug=smoke``, and logging's share of ``train_s`` at
+    16 trials (the same run with TensorBoard, figures and checkpoints off).
+    """
+    rows = []
+    for N in sizes:
+        overrides = [
+            "human=ideal",
+            "train.population=1",
+            f"train.trials_per_update={N}",
+            f"train.updates={updates}",
+        ]
+        idle = time_train(overrides, timeout)
+        ref = numpy_rate(1, N, updates)
+        with BusyCore():
+            busy = time_train(overrides, timeout)
+            ref_busy = numpy_rate(1, N, updates)
+        rows.append(
+            {"trials_per_update": N, "idle": idle, "numpy": ref, "busy": busy, "numpy_busy": ref_busy}
+        )
+    quiet = time_train(
+        ["human=ideal", "train.population=1", "train.trials_per_update=16", f"train.updates={updates}",
+         "log.tensorboard=false", "log.figure_every=0", "train.checkpoint_every=0"],
+        timeout,
+    )  # fmt: skip
+    runs = {}
+    for name, overrides in (("default", ["human=ideal"]), ("gpomdp", ["human=ideal", "estimator=gpomdp"])):
+        runs[name] = {"idle": time_train(overrides, timeout)}
+        with BusyCore():
+            runs[name]["busy"] = time_train(overrides, timeout)
+    smoke = time_train(["debug=smoke"], timeout)
+    logged = rows[0]["idle"]["train_s"] if rows and rows[0]["trials_per_update"] == 16 else None
+    return {
+        "updates": updates,
+        "sizes": rows,
+        "default": runs["default"],
+        "gpomdp": runs["gpomdp"],
+        "smoke": smoke,
+        "logging_share_16": None if logged is None else max(0.0, 1 - quiet["train_s"] / logged),
+        "quiet_16": quiet,
+    }
+
+
+def print_headline(h: dict[str, Any]) -> None:
+    head = f"{'train':>10} {'numpy':>10} {'x numpy':>8} {'wall s':>7}"
+    print(
+        f"\nThe training command ({h['updates']} updates, one learner, default logging):"
+    )
+    print(f"{'trials':>7} {head} | {head} (one core busy)")
+
+    def cells(run: dict[str, Any], ref: float) -> str:
+        rate = run["trial_steps_per_s"]
+        return f"{rate:10.3g} {ref:10.3g} {rate / ref:8.2f} {run['wall_s']:7.2f}"
+
+    for r in h["sizes"]:
+        idle, busy = cells(r["idle"], r["numpy"]), cells(r["busy"], r["numpy_busy"])
+        print(f"{r['trials_per_update']:>7} {idle} | {busy}")
+    for name in ("default", "gpomdp"):
+        i, b = h[name]["idle"], h[name]["busy"]
+        print(
+            f"{i['command']}: wall {i['wall_s']:.2f} s, train_s {i['train_s']:.2f} s"
+            f" ({i['trial_steps_per_s']:.3g} trial-steps/s); one core busy: train_s {b['train_s']:.2f} s"
+            f" ({b['train_s'] / i['train_s']:.2f}x idle)"
+        )
+    ratio = h["gpomdp"]["idle"]["trial_steps_per_s"] / h["default"]["idle"]["trial_steps_per_s"]
+    print(f"estimator=gpomdp / reinforce, trial-steps/s of the default run: {ratio:.2f}")
+    print(f"{h['smoke']['command']}: wall {h['smoke']['wall_s']:.2f} s")
+    if h["logging_share_16"] is not None:
+        print(f"logging's share of train_s at 16 trials: {100 * h['logging_share_16']:.0f} %")
+
+
 def environment() -> dict[str, Any]:
     cuda = torch.cuda.is_available()
     return {
@@ -405,6 +512,8 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
     cells: list[tuple[int, str, str]] = [(b, d, "cpu") for b in args.sizes for d in args.dtypes]
     if torch.cuda.is_available() and not args.no_cuda:
         cells += [(b, d, "cuda") for b in [*args.sizes, CUDA_SIZE] for d in args.dtypes]
+    if args.headline_only:
+        cells, args.headline = [], True
     for batch, dtype, device in cells:
         methods = methods_for(batch, dtype, args.engines, device, args)
         for m in methods:
@@ -433,6 +542,9 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
                 }
             )
             print(_row(results[-1]), flush=True)
+    head = headline(args.train_timeout) if args.headline else None
+    if head is not None:
+        print_headline(head)
     train = [time_train(list(o.split()), args.train_timeout) for o in args.train] if args.train else []
     for t in train:
         print(
@@ -453,6 +565,7 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
             "trials_per_learner": args.trials,
         },
         "results": results,
+        "headline": head,
         "train": train,
     }
 
@@ -500,12 +613,20 @@ def parse(argv: list[str]) -> argparse.Namespace:
         help="override sets of python -m torchcoadapt.train to time, each one quoted string",
     )
     p.add_argument("--train-timeout", type=float, default=600)
+    p.add_argument(
+        "--headline",
+        action=argparse.BooleanOptionalAction,
+        default=True,
+        help="time the training command itself at 16, 1024, 65536 trials, idle and with a busy core",
+    )
+    p.add_argument("--headline-only", action="store_true", help="the headline alone (no engine table)")
     p.add_argument("--no-cuda", action="store_true", help="skip CUDA even when a device is present")
     p.add_argument("--quick", action="store_true", help="a reduced run for tests: tiny sizes, one repeat")
     p.add_argument("--out", type=Path, default=Path("outputs/bench.json"), help="where the JSON goes")
     args = p.parse_args(argv)
     if args.quick:
         args.sizes, args.repeats, args.min_time, args.naive_trials = [16, 64], 1, 0.0, 16
+        args.headline = False
         args.train = [f"{o} debug=smoke log.tensorboard=false" for o in args.train[:1]]
     for key, value, ok, allowed in [
         ("--sizes", args.sizes, all(b >= 2 for b in args.sizes), "integers >= 2"),

@@ -83,6 +83,7 @@ def _train(cfg: Config, run_dir: Path) -> dict[str, Any]:
 
     def save() -> None:
         ckpt.save(state, policy, human, optimizer, generator)
+        logger.flush()  # the events on disk reach the checkpoint
 
     def cleanup() -> None:
         logger.close()

@@ -7,6 +7,7 @@ learners and ``<tag>_std`` the spread across them.
 
 from __future__ import annotations
 
+import io
 import json
 import math
 import os
@@ -16,7 +17,10 @@ from enum import Enum
 from pathlib import Path
 from typing import Any
 
+from tensorboard.compat.proto.summary_pb2 import Summary
 from torch import Tensor
+
+from torchcoadapt.infra.events import EventFile
 
 
 def write_json_atomic(path: Path, data: dict[str, Any]) -> None:
@@ -90,19 +94,13 @@ class RunLogger:
         """``purge_step``: on resume, TensorBoard hides the older events at steps >= it."""
         self.run_dir = run_dir
         self.started = time.time()
-        self.writer = None
-        if enabled:
-            from torch.utils.tensorboard import SummaryWriter
-
-            self.writer = SummaryWriter(str(run_dir), purge_step=purge_step)
+        self.writer = EventFile(run_dir, purge_step) if enabled else None
 
     def scalars(self, values: dict[str, float], step: int) -> None:
         """Every value of one step in **one** event (TensorBoard reads each as its own scalar tag):
         one protobuf and one write per update instead of one per tag."""
         if self.writer is None:
             return
-        from tensorboard.compat.proto.summary_pb2 import Summary
-
         summary = Summary(
             value=[
                 Summary.Value(tag=tag, simple_value=float(value))
@@ -110,12 +108,26 @@ class RunLogger:
                 if math.isfinite(value)  # a non-finite value is reported by the guards, never logged
             ]
         )
-        self.writer.file_writer.add_summary(summary, step)
+        self.writer.summary(summary, step)
 
     def image(self, tag: str, image: Any, step: int) -> None:
-        """An (H, W, 3) uint8 picture, e.g. :func:`trajectory_image`."""
+        """An (H, W, 3) uint8 picture, e.g. :func:`trajectory_image`, as a PNG (fastest compression)."""
+        if self.writer is None:
+            return
+        from PIL import Image
+
+        buffer = io.BytesIO()
+        Image.fromarray(image).save(buffer, format="PNG", compress_level=1)
+        height, width, channels = image.shape
+        png = Summary.Image(
+            height=height, width=width, colorspace=channels, encoded_image_string=buffer.getvalue()
+        )
+        self.writer.summary(Summary(value=[Summary.Value(tag=tag, image=png)]), step)
+
+    def flush(self) -> None:
+        """Put every event so far on disk (the run calls it at each checkpoint)."""
         if self.writer is not None:
-            self.writer.add_image(tag, image, step, dataformats="HWC")
+            self.writer.flush()
 
     def hparams(self, hparams: dict[str, Any], metrics: dict[str, float], step: int = 0) -> None:
         """The run's HParams entry: its hyperparameters and its final metrics as ``hparam/<name>``.
@@ -150,12 +162,11 @@ class RunLogger:
             value = metadata.summary_pb2.Summary.Value(
                 tag=tag, metadata=metadata.create_summary_metadata(data), tensor=metadata.NULL_TENSOR
             )
-            self.writer.file_writer.add_summary(metadata.summary_pb2.Summary(value=[value]), step)
+            self.writer.summary(Summary(value=[value]), step)
         self.scalars({f"hparam/{k}": v for k, v in metrics.items()}, step)
 
     def close(self) -> None:
         if self.writer is not None:
-            self.writer.flush()
             self.writer.close()
 
 

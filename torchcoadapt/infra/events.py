@@ -1,0 +1,74 @@
+"""A TensorBoard event file written synchronously, in the format TensorBoard reads.
+
+``torch.utils.tensorboard.SummaryWriter`` hands every event to a writer thread through a queue; on
+a small machine each hand-off costs milliseconds of GIL switching (about 4 ms an event measured
+here, a third of a small run's training time), and the writer flushes only every two minutes.
+This writer appends each event to a buffered file itself and flushes when told to (the run does at
+every checkpoint and at the end), so the events on disk always reach at least the last checkpoint.
+
+Each record is TFRecord-framed: ``length (uint64) | masked crc32c(length) | data | masked
+crc32c(data)``. The checksums come from ``google-crc32c`` (C); tensorboard's own fallback is pure
+Python (20 ms for a 50 kB image).
+"""
+
+from __future__ import annotations
+
+import os
+import socket
+import struct
+import time
+from pathlib import Path
+
+from tensorboard.compat.proto.event_pb2 import Event, SessionLog
+from tensorboard.compat.proto.summary_pb2 import Summary
+
+try:
+    from google_crc32c import value as _crc32c
+except ImportError:  # pragma: no cover - the dependency is declared; tensorboard's slow one otherwise
+    from tensorboard.compat.tensorflow_stub.pywrap_tensorflow import crc32c as _crc32c
+
+
+def masked_crc32c(data: bytes) -> int:
+    """TFRecord's masked CRC-32C: ``((crc >> 15) | (crc << 17)) + 0xa282ead8`` (mod 2^32)."""
+    crc = _crc32c(data)
+    return (((crc >> 15) | (crc << 17)) + 0xA282EAD8) & 0xFFFFFFFF
+
+
+class EventFile:
+    """One ``events.out.tfevents.*`` file in ``log_dir``.
+
+    ``purge_step``: on resume, TensorBoard hides the events of earlier files at steps >= it (the
+    steps the resumed run writes again), as ``SummaryWriter(purge_step=...)`` does.
+    """
+
+    def __init__(self, log_dir: Path, purge_step: int | None = None) -> None:
+        log_dir.mkdir(parents=True, exist_ok=True)
+        name = f"events.out.tfevents.{int(time.time()):010d}.{socket.gethostname()}.{os.getpid()}.0"
+        self.path = log_dir / name
+        self._file = open(self.path, "wb")  # noqa: SIM115 (held for the run's life, closed by close())
+        self._write(Event(wall_time=time.time(), file_version="brain.Event:2"))
+        if purge_step is not None:
+            self._write(
+                Event(wall_time=time.time(), step=purge_step, session_log=SessionLog(status=SessionLog.START))
+            )
+        self.flush()
+
+    def _write(self, event: Event) -> None:
+        data = event.SerializeToString()
+        header = struct.pack("<Q", len(data))
+        self._file.write(
+            header + struct.pack("<I", masked_crc32c(header)) + data + struct.pack("<I", masked_crc32c(data))
+        )
+
+    def summary(self, summary: Summary, step: int) -> None:
+        """Append ``summary`` as the event of ``step``."""
+        self._write(Event(wall_time=time.time(), step=step, summary=summary))
+
+    def flush(self) -> None:
+        self._file.flush()
+
+    def close(self) -> None:
+        if not self._file.closed:
+            self._file.flush()
+            os.fsync(self._file.fileno())
+            self._file.close()
