@@ -206,9 +206,12 @@ def update_scalars(
         "task/success": batch.success.double().mean(1),
         "task/path_efficiency": batch.path_efficiency.mean(1),
     }
+    table = torch.stack([x.detach().to(torch.float64).reshape(-1) for x in per_learner.values()])  # (tags, P)
+    means = table.mean(1).tolist()
+    stds = table.std(1).tolist() if table.shape[1] > 1 else [0.0] * len(per_learner)
     values: dict[str, float] = {}
-    for tag, x in per_learner.items():
-        values[tag], values[f"{tag}_std"] = mean_std(x)
+    for tag, m, sd in zip(per_learner, means, stds, strict=True):  # one host sync for all tags
+        values[tag], values[f"{tag}_std"] = m, sd
     return values
 
 

@@ -112,6 +112,10 @@ def check_update(
     floating parameters and buffers must stay finite (indices named are along their leading dim).
     ``cleanup`` runs before the error is raised (e.g. flush TensorBoard, put back signal handlers).
     """
+    tensors = [*rewards.values(), grad]
+    tensors += [t for m in modules.values() for t in (*m.parameters(), *m.buffers()) if t.is_floating_point()]
+    if bool(torch.cat([t.detach().reshape(-1).to(torch.float64) for t in tensors]).isfinite().all()):
+        return  # one check of everything (one host sync an update); the named checks find what is not
     try:
         for name, r in rewards.items():
             check_finite(name, r, update, last_checkpoint)
