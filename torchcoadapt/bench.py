@@ -363,16 +363,19 @@ def methods_for(
     return out
 
 
-def time_train(overrides: list[str], timeout: float) -> dict[str, Any]:
-    """Wall time of ``python -m torchcoadapt.train <overrides>``, split into startup and training."""
+def time_train(overrides: list[str], timeout: float, env: dict[str, str] | None = None) -> dict[str, Any]:
+    """Wall time of ``python -m torchcoadapt.train <overrides>``, split into startup and training;
+    ``env`` adds to the environment it runs in."""
     with tempfile.TemporaryDirectory() as tmp:
-        cmd = [sys.executable, "-m", "torchcoadapt.train", *overrides, f"hydra.run.dir={tmp}"]
+        cmd = [sys.executable, "-m", "torchcoadapt.train", *overrides, f"hydra.run.dir={tmp}/run"]
         t0 = time.perf_counter()
-        proc = subprocess.run(cmd, capture_output=True, text=True, timeout=timeout)
+        proc = subprocess.run(
+            cmd, capture_output=True, text=True, timeout=timeout, env={**os.environ, **(env or {})}
+        )
         wall = time.perf_counter() - t0
         if proc.returncode != 0:
             raise RuntimeError(f"{' '.join(cmd)} failed:\n{proc.stderr[-2000:]}")
-        summary = json.loads((Path(tmp) / "summary.json").read_text())
+        summary = json.loads((Path(tmp) / "run" / "summary.json").read_text())
     return {
         "command": "python -m torchcoadapt.train " + " ".join(overrides),
         "wall_s": wall,
@@ -380,6 +383,7 @@ def time_train(overrides: list[str], timeout: float) -> dict[str, Any]:
         "startup_s": wall - summary["train_s"],
         "trial_steps": summary["trial_steps"],
         "trial_steps_per_s": summary["trial_steps"] / summary["train_s"],
+        "engine": summary.get("engine"),
     }
 
 
@@ -450,6 +454,19 @@ def headline(
         with BusyCore():
             runs[name]["busy"] = time_train(overrides, timeout)
     smoke = time_train(["debug=smoke"], timeout)
+    # Without a C compiler: the native engine's fallback (eager), from an empty kernel cache.
+    no_compiler = []
+    with tempfile.TemporaryDirectory() as cache:
+        env = {"CC": "no-such-c-compiler", "TORCHCOADAPT_CACHE": cache}
+        for N in (sizes[0], sizes[-1]):
+            overrides = [
+                "human=ideal",
+                "train.population=1",
+                f"train.trials_per_update={N}",
+                f"train.updates={updates}",
+            ]
+            run = time_train(overrides, timeout, env)
+            no_compiler.append({"trials_per_update": N, "run": run, "numpy": numpy_rate(1, N, updates)})
     logged = rows[0]["idle"]["train_s"] if rows and rows[0]["trials_per_update"] == 16 else None
     return {
         "updates": updates,
@@ -457,6 +474,7 @@ def headline(
         "default": runs["default"],
         "gpomdp": runs["gpomdp"],
         "smoke": smoke,
+        "no_compiler": no_compiler,
         "logging_share_16": None if logged is None else max(0.0, 1 - quiet["train_s"] / logged),
         "quiet_16": quiet,
     }
@@ -464,9 +482,7 @@ def headline(
 
 def print_headline(h: dict[str, Any]) -> None:
     head = f"{'train':>10} {'numpy':>10} {'x numpy':>8} {'wall s':>7}"
-    print(
-        f"\nThe training command ({h['updates']} updates, one learner, default logging):"
-    )
+    print(f"\nThe training command ({h['updates']} updates, one learner, default logging):")
     print(f"{'trials':>7} {head} | {head} (one core busy)")
 
     def cells(run: dict[str, Any], ref: float) -> str:
@@ -486,6 +502,9 @@ def print_headline(h: dict[str, Any]) -> None:
     ratio = h["gpomdp"]["idle"]["trial_steps_per_s"] / h["default"]["idle"]["trial_steps_per_s"]
     print(f"estimator=gpomdp / reinforce, trial-steps/s of the default run: {ratio:.2f}")
     print(f"{h['smoke']['command']}: wall {h['smoke']['wall_s']:.2f} s")
+    for r in h["no_compiler"]:
+        where = f"without a C compiler ({r['run']['engine']}), {r['trials_per_update']} trials"
+        print(f"{where}: {cells(r['run'], r['numpy'])}")
     if h["logging_share_16"] is not None:
         print(f"logging's share of train_s at 16 trials: {100 * h['logging_share_16']:.0f} %")
 
