@@ -8,11 +8,13 @@ at once, estimates ``g`` with the configured estimator and steps ``theta <- thet
 
 from __future__ import annotations
 
+import copy
 import dataclasses
 import logging
 import shutil
 import sys
 import time
+from concurrent.futures import Future, ThreadPoolExecutor
 from pathlib import Path
 from typing import Any
 
@@ -81,11 +83,33 @@ def _train(cfg: Config, run_dir: Path) -> dict[str, Any]:
     split_hist = {tag: state.history[tag] for tag in SPLIT_TAGS}
     stop = SignalStop().install()
 
+    writer = ThreadPoolExecutor(max_workers=1, thread_name_prefix="torchcoadapt-checkpoint")
+    pending: list[Future[None]] = []
+
+    def wait_saved() -> None:
+        """Wait for the checkpoint being written; its error, if any, is raised here."""
+        while pending:
+            pending.pop().result()
+
     def save() -> None:
-        ckpt.save(state, policy, human, optimizer, generator)
+        """A checkpoint of the run as it is now, written in the background: the run goes on while
+        the file is written and synced (atomically; the previous one stays until it is replaced)."""
+        wait_saved()
+        frozen = torch.Generator(device=generator.device)
+        frozen.set_state(generator.get_state())
+        snapshot = (
+            dataclasses.replace(state, history={k: list(v) for k, v in state.history.items()}),
+            copy.deepcopy(policy),
+            copy.deepcopy(human),
+            copy.deepcopy(optimizer),
+            frozen,
+        )
         logger.flush()  # the events on disk reach the checkpoint
+        pending.append(writer.submit(ckpt.save, *snapshot))
 
     def cleanup() -> None:
+        wait_saved()
+        writer.shutdown()
         logger.close()
         stop.restore()
 
@@ -108,7 +132,7 @@ def _train(cfg: Config, run_dir: Path) -> dict[str, Any]:
         state.trials += int(upd.trials.sum())  # summed over learners
         rewards = {"reward": batch.reward, "return": batch.ret}
         check_update(
-            update, rewards, est.grad, {"policy": policy, "human": human}, ckpt.describe_last(), cleanup
+            update, rewards, est.grad, {"policy": policy, "human": human}, ckpt.describe_last, cleanup
         )
         state.trial_steps += upd.trial_steps
 
@@ -134,8 +158,11 @@ def _train(cfg: Config, run_dir: Path) -> dict[str, Any]:
             break
     stop.restore()
     state.train_s += time.perf_counter() - t0
+    wait_saved()
     if ckpt.last_update != state.update:
         save()
+    wait_saved()
+    writer.shutdown()
     train_s = state.train_s
 
     U = state.update  # updates done: fewer than train.updates after a signal

@@ -103,28 +103,28 @@ def check_update(
     rewards: dict[str, Tensor],
     grad: Tensor,
     modules: dict[str, nn.Module],
-    last_checkpoint: str,
+    last_checkpoint: str | Callable[[], str],
     cleanup: Callable[[], None] = lambda: None,
 ) -> None:
     """The guards of one update, cause before effect: rewards, then the gradient, then the state.
 
     ``rewards``: name -> (P, N) tensor; ``grad``: (P, D); ``modules``: name -> module whose
     floating parameters and buffers must stay finite (indices named are along their leading dim).
-    ``cleanup`` runs before the error is raised (e.g. flush TensorBoard, put back signal handlers).
+    ``cleanup`` runs before the error is raised (e.g. flush TensorBoard, put back signal handlers,
+    finish a checkpoint being written); ``last_checkpoint`` may be a function, asked after it.
     """
     tensors = [*rewards.values(), grad]
     tensors += [t for m in modules.values() for t in (*m.parameters(), *m.buffers()) if t.is_floating_point()]
     if bool(torch.cat([t.detach().reshape(-1).to(torch.float64) for t in tensors]).isfinite().all()):
         return  # one check of everything (one host sync an update); the named checks find what is not
-    try:
-        for name, r in rewards.items():
-            check_finite(name, r, update, last_checkpoint)
-        check_finite("gradient", grad, update, last_checkpoint)
-        for owner, module in modules.items():
-            for kind, named in (("parameter", module.named_parameters()), ("state", module.named_buffers())):
-                for name, t in named:
-                    if t.is_floating_point():
-                        check_finite(f"{owner} {kind} {name}", t, update, last_checkpoint)
-    except NonFiniteError:
-        cleanup()
-        raise
+    cleanup()  # something is not finite: the run stops here
+    if callable(last_checkpoint):
+        last_checkpoint = last_checkpoint()
+    for name, r in rewards.items():
+        check_finite(name, r, update, last_checkpoint)
+    check_finite("gradient", grad, update, last_checkpoint)
+    for owner, module in modules.items():
+        for kind, named in (("parameter", module.named_parameters()), ("state", module.named_buffers())):
+            for name, t in named:
+                if t.is_floating_point():
+                    check_finite(f"{owner} {kind} {name}", t, update, last_checkpoint)
