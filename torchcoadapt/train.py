@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import copy
 import dataclasses
+import functools
 import logging
 import shutil
 import sys
@@ -146,8 +147,10 @@ def _train(cfg: Config, run_dir: Path) -> dict[str, Any]:
             split_hist[tag].append(torch.tensor([values[tag]], dtype=torch.float64))
         if fig_now and batch.paths is not None:
             title = f"update {update}: theta = {float(theta_deg[0]):.2f} deg"
-            image = trajectory_image(batch.paths, batch.path_targets, cfg.env.screen, title)
-            logger.image("task/trajectories", image, update)
+            draw = functools.partial(
+                trajectory_image, batch.paths.cpu(), batch.path_targets.cpu(), cfg.env.screen, title
+            )
+            logger.picture("task/trajectories", draw, update)  # drawn in a worker thread
         bar.set_postfix(theta_deg=f"{values['machine/theta_deg']:.2f}")
         state.update = update + 1
         if ckpt.due(state.update) or stop.requested:

@@ -13,10 +13,13 @@ import math
 import os
 import tempfile
 import time
+from collections.abc import Callable
+from concurrent.futures import Future, ThreadPoolExecutor
 from enum import Enum
 from pathlib import Path
 from typing import Any
 
+from PIL import Image
 from tensorboard.compat.proto.summary_pb2 import Summary
 from torch import Tensor
 
@@ -53,7 +56,7 @@ def trajectory_image(paths: Tensor, targets: Tensor, screen: float, title: str, 
     of a second a figure.
     """
     import numpy as np
-    from PIL import Image, ImageDraw
+    from PIL import ImageDraw
 
     top, margin = 22, 8  # the title's band, the frame's margin
     side = size - top - margin
@@ -95,6 +98,8 @@ class RunLogger:
         self.run_dir = run_dir
         self.started = time.time()
         self.writer = EventFile(run_dir, purge_step) if enabled else None
+        self._pictures: ThreadPoolExecutor | None = None  # draws and encodes images off the run's path
+        self._pending: list[Future[None]] = []
 
     def scalars(self, values: dict[str, float], step: int) -> None:
         """Every value of one step in **one** event (TensorBoard reads each as its own scalar tag):
@@ -110,11 +115,23 @@ class RunLogger:
         )
         self.writer.summary(summary, step)
 
+    def picture(self, tag: str, draw: Callable[[], Any], step: int) -> None:
+        """The picture ``draw()`` returns ((H, W, 3) uint8), drawn and written in a worker thread
+        while the run goes on (:meth:`flush` and :meth:`close` wait for it)."""
+        if self.writer is None:
+            return
+        if self._pictures is None:
+            self._pictures = ThreadPoolExecutor(max_workers=1, thread_name_prefix="torchcoadapt-pictures")
+        self._pending.append(self._pictures.submit(lambda: self.image(tag, draw(), step)))
+
+    def _wait(self) -> None:
+        while self._pending:
+            self._pending.pop(0).result()
+
     def image(self, tag: str, image: Any, step: int) -> None:
         """An (H, W, 3) uint8 picture, e.g. :func:`trajectory_image`, as a PNG (fastest compression)."""
         if self.writer is None:
             return
-        from PIL import Image
 
         buffer = io.BytesIO()
         Image.fromarray(image).save(buffer, format="PNG", compress_level=1)
@@ -127,6 +144,7 @@ class RunLogger:
     def flush(self) -> None:
         """Put every event so far on disk (the run calls it at each checkpoint)."""
         if self.writer is not None:
+            self._wait()
             self.writer.flush()
 
     def hparams(self, hparams: dict[str, Any], metrics: dict[str, float], step: int = 0) -> None:
@@ -167,7 +185,12 @@ class RunLogger:
 
     def close(self) -> None:
         if self.writer is not None:
-            self.writer.close()
+            try:
+                self._wait()
+            finally:
+                if self._pictures is not None:
+                    self._pictures.shutdown()
+                self.writer.close()
 
 
 def flatten(d: dict[str, Any], prefix: str = "") -> dict[str, Any]:
