@@ -17,7 +17,7 @@ from torchcoadapt.infra.session import read_session
 from torchcoadapt.learning import Learners
 from torchcoadapt.model.human_models import AdaptiveHuman, NoisyHuman, PGHuman
 from torchcoadapt.model.humans import Human, IdealHuman
-from torchcoadapt.model.policy import RotationPolicy
+from torchcoadapt.model.policy import LinearPolicy, RotationPolicy
 from torchcoadapt.model.replay import ReplayHuman
 from torchcoadapt.model.task import ReachTask, TaskParams
 
@@ -76,7 +76,10 @@ def make_human(cfg: HumanConfig, population: int, v_max: float, **per_learner: o
     return HUMANS[cfg.name](cfg, population, v_max, **per_learner)
 
 
-def make_policy(cfg: PolicyConfig, population: int) -> RotationPolicy:
+def make_policy(cfg: PolicyConfig, population: int) -> RotationPolicy | LinearPolicy:
+    """The configured machine: ``policy.name`` rotation (theta) or linear (M)."""
+    if cfg.name == "linear":
+        return LinearPolicy(m0=cfg.m0, sigma=tuple(cfg.sigma), population=population, gain=cfg.gain.value)
     return RotationPolicy(theta0_deg=cfg.theta0_deg, sigma=tuple(cfg.sigma), population=population)
 
 

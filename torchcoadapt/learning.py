@@ -8,6 +8,7 @@ curves, the co-adaptation map, the peer comparison, the benchmark and a person's
                 with estimator.until_converged, chunks of N until the estimate converged
     estimate    g (P, D) by the configured estimator: reinforce (Table 1), gpomdp, enac
     machine     theta <- (1 - decay) (theta + lr direction)      direction: g, or eNAC's step
+                then the policy's own constraint, if it has one (LinearPolicy.project: its gain)
     human       human.learn(outcome of the first chunk)
 
 :class:`Learners` holds what one run trains; :func:`~torchcoadapt.factory.make_learners` builds it
@@ -148,7 +149,8 @@ def learning_step(
 
 def step_machine(learners: Learners, direction: Tensor) -> None:
     """``theta <- theta + lr direction`` (``direction`` (P, D); ``lr`` per learner with
-    ``lr_scale``), then the machine's forgetting ``theta <- (1 - decay) theta``."""
+    ``lr_scale``), then the machine's forgetting ``theta <- (1 - decay) theta``, then the
+    policy's ``project()`` where it has one (the linear machine's gain rule)."""
     if learners.lr_scale is not None:
         direction = direction * learners.lr_scale[:, None].to(direction)
     learners.optimizer.zero_grad(set_to_none=True)
@@ -159,6 +161,9 @@ def step_machine(learners: Learners, direction: Tensor) -> None:
         with torch.no_grad():
             for param in learners.policy.parameters():
                 param.mul_(1 - decay)
+    project = getattr(learners.policy, "project", None)
+    if project is not None:  # a policy's constraint after the step (the linear machine's gain rule)
+        project()
 
 
 def learn_human(human: Human, outcome: Outcome) -> None:

@@ -32,25 +32,34 @@ from torchcoadapt.infra.checkpoint import SPLIT_TAGS, Checkpointer, CheckpointEr
 from torchcoadapt.infra.config import Config, ConfigError, register, to_config
 from torchcoadapt.infra.guards import NonFiniteError, SignalStop, check_update, exit_code
 from torchcoadapt.infra.logs import RunLogger, flatten, mean_std, trajectory_figure, write_json_atomic
-from torchcoadapt.learning import learning_step
+from torchcoadapt.infra.schedule import Schedule, cli_updates, run_length, schedule_of
+from torchcoadapt.learning import Learners, learning_step
+from torchcoadapt.model.distortion import direction_error_deg, linear_optimum, rotation_optimum_of
 from torchcoadapt.model.estimators import Estimate
+from torchcoadapt.model.policy import LinearPolicy, machine_angle_deg
+from torchcoadapt.model.scores import mean_matrix
 
 log = logging.getLogger("torchcoadapt.train")
 FIGURE_TRIALS = 6
 
 
-def train(cfg: Config | DictConfig, run_dir: Path | str) -> dict[str, Any]:
+def train(cfg: Config | DictConfig, run_dir: Path | str, *, cli_updates: int | None = None) -> dict[str, Any]:
     """Run the configured training in ``run_dir``; write and return the summary.
+
+    With ``schedule.blocks`` the task changes at the blocks' boundaries (and along a drift), the
+    machine does not learn in error-clamp blocks, and the run lasts the blocks' total; a
+    ``train.updates`` given on the command line (``cli_updates``) must equal it.
 
     With ``cfg.resume`` (which must be ``run_dir``) the run continues from its checkpoint. A
     SIGINT/SIGTERM ends it after the current update with ``summary["interrupted"] = True``;
     :class:`CheckpointError` and :class:`NonFiniteError` stop it with a message.
     """
     cfg = to_config(cfg)
+    schedule = schedule_of(cfg, cli_updates)  # refused, if it is, before the run directory is made
     run_dir = Path(run_dir)
     if cfg.resume is None:  # a resumed run's directory must exist already
         run_dir.mkdir(parents=True, exist_ok=True)
-    P, N, U = cfg.train.population, cfg.train.trials_per_update, cfg.train.updates
+    P, N, U = cfg.train.population, cfg.train.trials_per_update, run_length(cfg, schedule)
 
     learners = make_learners(cfg)
     human, policy, optimizer, generator = (
@@ -67,7 +76,6 @@ def train(cfg: Config | DictConfig, run_dir: Path | str) -> dict[str, Any]:
     else:
         ckpt.refuse_existing()
     logger = RunLogger(run_dir, enabled=cfg.log.tensorboard, purge_step=state.update or None)
-    bias = cfg.env.bias_deg
 
     # per update: (P,) degrees, (P,) the first element of g
     theta_hist, grad_hist = state.history["theta_deg"], state.history["grad"]
@@ -93,8 +101,12 @@ def train(cfg: Config | DictConfig, run_dir: Path | str) -> dict[str, Any]:
     start, t0 = state.update, time.perf_counter()
     for update in bar:
         fig_now = cfg.log.figure_every > 0 and (update % cfg.log.figure_every == 0 or update == U - 1)
-        # N trials (or chunks of N until g converged) -> estimate -> machine step -> human learns.
-        upd = learning_step(learners, record=FIGURE_TRIALS if fig_now else 0)
+        params = schedule.params_at(update)
+        if schedule.given:
+            learners.task.configure(params)  # this update's block (and drift step)
+        # N trials (or chunks of N until g converged) -> estimate -> machine step -> human learns;
+        # the machine does not learn from error-clamp trials.
+        upd = learning_step(learners, record=FIGURE_TRIALS if fig_now else 0, adapt=not params.clamp)
         assert upd is not None  # simulated trials always complete the update
         batch, est = upd.batch, upd.est  # est: (P, D)
         engines[upd.engine] = engines.get(upd.engine, 0) + 1
@@ -105,10 +117,14 @@ def train(cfg: Config | DictConfig, run_dir: Path | str) -> dict[str, Any]:
         )
         state.trial_steps += upd.trial_steps
 
-        theta_deg = torch.rad2deg(policy.theta.detach())  # (P,)
+        theta_deg = machine_angle_deg(policy)  # (P,) theta, or the linear machine's nearest rotation
         theta_hist.append(theta_deg.cpu())
         grad_hist.append(est.grad[:, 0].detach().cpu())
-        values = update_scalars(theta_deg, human.compensation_deg.to(theta_deg), est, batch, bias)
+        human_deg = human.compensation_deg.to(theta_deg)
+        values = update_scalars(theta_deg, human_deg, est, batch, params.bias_deg)
+        values |= task_scalars(learners, human_deg)
+        if schedule.given:
+            values |= schedule_scalars(schedule, update)
         values["machine/trials"], values["machine/trials_std"] = mean_std(upd.trials.double())
         logger.scalars(values, update)
         for tag in SPLIT_TAGS:
@@ -131,7 +147,7 @@ def train(cfg: Config | DictConfig, run_dir: Path | str) -> dict[str, Any]:
         save()
     train_s = state.train_s
 
-    U = state.update  # updates done: fewer than train.updates after a signal
+    U = state.update  # updates done: fewer than the run's length after a signal
     thetas = torch.stack(theta_hist)  # (U, P)
     grads = torch.stack(grad_hist)  # (U, P)
     tail = thetas[-max(1, U // 10) :]  # the last 10 % of updates
@@ -140,7 +156,7 @@ def train(cfg: Config | DictConfig, run_dir: Path | str) -> dict[str, Any]:
         "theta_deg": float(thetas[-1].mean()),
         "theta_deg_tail": float(tail.mean()),
         "theta_deg_per_learner": thetas[-1].tolist(),
-        "optimum_deg": -bias,
+        "optimum_deg": rotation_optimum_of(learners.task.params),
         "updates": U,
         "population": P,
         "trials_per_update": N,
@@ -160,6 +176,15 @@ def train(cfg: Config | DictConfig, run_dir: Path | str) -> dict[str, Any]:
         "final": {tag: curve[-1] for tag, curve in split.items()},
         "tail": {tag: sum(curve[-len(tail) :]) / len(tail) for tag, curve in split.items()},
     }
+    if schedule.given:  # the blocks (first and end update of each) and each update's block and task
+        summary["blocks"] = schedule.describe()
+        summary["curves"]["schedule/block"] = [schedule.block_at(u).index for u in range(U)]
+        for key in scheduled_keys(schedule):
+            summary["curves"][f"schedule/{key}"] = [getattr(schedule.params_at(u), key) for u in range(U)]
+    if isinstance(policy, LinearPolicy):
+        summary["matrix"] = policy.M.detach().mean(0).reshape(4).tolist()
+        summary["matrix_per_learner"] = policy.M.detach().reshape(P, 4).tolist()
+        summary["optimum_matrix"] = linear_optimum(learners.task.twist.double().cpu()).reshape(4).tolist()
     if stop.requested:
         summary["signal"] = stop.name
     elif state.update > start:  # once per run: its interrupted sessions wrote none
@@ -205,6 +230,38 @@ def update_scalars(
     return values
 
 
+def task_scalars(learners: Learners, human_deg: Tensor) -> dict[str, float]:
+    """``task/direction_error_deg`` (and its ``_std``): the mean absolute angle between intended and
+    screen motion over evenly spread directions, for the current human, distortion and machine
+    (:func:`~torchcoadapt.model.distortion.direction_error_deg`; in a clamp block, of the mapping
+    the clamp hides)."""
+    policy = learners.policy
+    weights = {name: p.detach() for name, p in policy.named_parameters()}
+    M = mean_matrix(policy, weights, (learners.population, 1))[:, 0]  # (P, 2, 2)
+    err = direction_error_deg(learners.task.twist, M, human_deg)  # (P,)
+    values: dict[str, float] = {}
+    values["task/direction_error_deg"], values["task/direction_error_deg_std"] = mean_std(err)
+    return values
+
+
+def scheduled_keys(schedule: Schedule) -> list[str]:
+    """The scalar keys of the task that some block sets or drifts (logged per update)."""
+    keys = {"bias_deg"} | {b.drift.key for b in schedule.blocks if b.drift is not None}
+    for key in ("mirror_deg", "shear"):
+        if len({getattr(b.params, key) for b in schedule.blocks}) > 1:
+            keys.add(key)
+    return sorted(keys)
+
+
+def schedule_scalars(schedule: Schedule, k: int) -> dict[str, float]:
+    """The TensorBoard marks of update (or trial) ``k``: its block, whether it is clamped, and
+    the scheduled keys' values."""
+    params = schedule.params_at(k)
+    values = {"schedule/block": float(schedule.block_at(k).index), "schedule/clamp": float(params.clamp)}
+    values |= {f"schedule/{key}": float(getattr(params, key)) for key in scheduled_keys(schedule)}
+    return values
+
+
 def _remove_fresh_run_dir(run_dir: Path) -> None:
     """Remove a run directory that holds nothing but Hydra's own records of a refused run."""
     if run_dir.is_dir() and {p.name for p in run_dir.iterdir()} <= {".hydra", "train.log"}:
@@ -246,7 +303,7 @@ def main(cfg: DictConfig) -> None:
     try:
         config = to_config(resume_config(cfg.resume) if cfg.resume else cfg)
         log.info("run directory: %s", run_dir)
-        summary = train(config, run_dir)
+        summary = train(config, run_dir, cli_updates=cli_updates(HydraConfig.get().overrides.task))
     except (ConfigError, CheckpointError, HydraException) as err:
         log.error("%s", err)
         (_remove_refused_resume if cfg.resume else _remove_fresh_run_dir)(run_dir)

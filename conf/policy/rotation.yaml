@@ -2,5 +2,6 @@
 defaults:
   - /schema/policy/policy@_here_
 
+name: rotation
 theta0_deg: 0.0
 sigma: [0.1, 0.1]

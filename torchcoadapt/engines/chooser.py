@@ -8,8 +8,8 @@ why it runs another.
   trajectories need the step-by-step loop);
 - ``eager`` / ``compiled``: the fused blocks of steps (:mod:`~torchcoadapt.engines.fused`);
 - ``generic``: the per-step autograd loop (:mod:`~torchcoadapt.engines.generic`), for any human
-  and any policy; the fast engines write out the ideal human and the rotation policy, so every
-  other pair, and per-step hooks, run here.
+  and any policy; the fast engines write out the ideal human and the rotation or linear policy,
+  so every other pair, per-step hooks and error-clamp trials run here.
 
 Every engine simulates the same trials for a seed, and every one keeps G(PO)MDP's per-step sums
 when asked (``step_sums``). The :class:`~torchcoadapt.engines.result.Rollout` says which ran.
@@ -48,10 +48,16 @@ def choose(
         return "generic"
     if hooks:
         return "generic"  # per-step hooks see the generic loop's per-step tensors
+    if task.params.clamp:
+        _say_once(
+            "clamp",
+            f"train.engine={engine}: error-clamp trials (env.clamp) run on the generic engine",
+        )
+        return "generic"
     if not fusable(human, policy):
         _say_once(
             f"fusable:{type(human).__name__}:{type(policy).__name__}",
-            f"train.engine={engine} runs the ideal human with the rotation policy only; "
+            f"train.engine={engine} runs the ideal human with the rotation or linear policy only; "
             f"{type(human).__name__} with {type(policy).__name__} runs on the generic engine",
         )
         return "generic"

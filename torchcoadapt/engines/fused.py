@@ -27,8 +27,9 @@ What changes against the generic loop (the per-step sums of ``rollout.py``):
   both loops simulate the same trials, whichever trials are live.
 
 Used when there are no step hooks, the policy is a :class:`~torchcoadapt.model.policy.RotationPolicy`
-and the human an :class:`~torchcoadapt.model.humans.IdealHuman` (those exact classes: the step below
-writes both out); anything else runs the generic loop. docs/performance.md has the measurements.
+or a :class:`~torchcoadapt.model.policy.LinearPolicy`, the task is not clamped, and the human an
+:class:`~torchcoadapt.model.humans.IdealHuman` (those exact classes: the step below writes both
+out); anything else runs the generic loop. docs/performance.md has the measurements.
 """
 
 from __future__ import annotations
@@ -44,7 +45,7 @@ from torchcoadapt.engines.result import Rollout, assemble
 from torchcoadapt.model.estimators import StepSums
 from torchcoadapt.model.humans import Human, IdealHuman
 from torchcoadapt.model.noise import gaussian, step_words_of, trial_seeds
-from torchcoadapt.model.policy import RotationPolicy
+from torchcoadapt.model.policy import LinearPolicy, RotationPolicy
 from torchcoadapt.model.scores import (
     GaussianStats,
     mean_matrix,
@@ -61,10 +62,11 @@ log = logging.getLogger("torchcoadapt.engines.fused")
 def fusable(human: Human, policy: torch.nn.Module) -> bool:
     """Whether :func:`fused_rollout` can run this pair (else the generic loop must).
 
-    The fused step writes out the ideal human and the rotation policy; subclasses may change
-    either, so only these exact classes qualify.
+    The fused step writes out the ideal human and a policy whose mean is a matrix times the
+    joystick's output, given by its entries (the rotation and the linear policy); subclasses may
+    change either, so only these exact classes qualify.
     """
-    return type(policy) is RotationPolicy and type(human) is IdealHuman
+    return type(policy) in (RotationPolicy, LinearPolicy) and type(human) is IdealHuman
 
 
 CARRY = (

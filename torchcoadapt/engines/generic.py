@@ -4,7 +4,7 @@ per-step autograd scores, for any human and any policy.
 One step for all ``P x N`` trials::
 
     u_t = human(pos_t, target_t)             intended command          (P, N, 2)
-    x_t = R(gamma_bias) u_t                  the twisted joystick      (P, N, 2)
+    x_t = D u_t                              the twisted joystick      (P, N, 2)
     a_t ~ N(M(theta) x_t, Sigma)             the machine's action      (P, N, 2)
     psi += grad_theta log pi(a_t | x_t)      autograd, one backward    (P, N, D)
     R   += gamma^t r_t                       discounted return         (P, N)
@@ -81,7 +81,7 @@ def generic_rollout(
         score = per_trial_scores(policy, x, a) * live[..., None]  # (P, N, D)
         psi += score
         if t == 0:
-            first_action = a
+            first_action = task.shown(state, a)  # the first screen motion (straight on, if clamped)
         prev = state.pos
         state, r = task.step(state, a)  # r = 0 for ended trials
         ret += discount * r

@@ -52,6 +52,7 @@ SPLIT_TAGS = (
     "human/compensation_deg",
     "machine/compensation_deg",
     "task/residual_deg",
+    "task/direction_error_deg",
     "task/steps",
     "task/path_efficiency",
 )

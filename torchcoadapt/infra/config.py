@@ -19,6 +19,7 @@ from hydra.core.config_store import ConfigStore
 from omegaconf import MISSING, DictConfig, OmegaConf
 
 from torchcoadapt.infra.session import SessionError, read_session
+from torchcoadapt.model.distortion import DISTORTIONS
 from torchcoadapt.model.estimators import Baseline
 from torchcoadapt.model.task import TaskParams
 
@@ -109,6 +110,34 @@ class EnvConfig(TaskParams):
         _require(
             _in(0, self.dt, MAX_MAGNITUDE) and self.dt > 0, "env.dt", f"in (0, {MAX_MAGNITUDE:g}]", self.dt
         )
+        check_distortion(self, "env.")
+
+
+def check_distortion(p: TaskParams, prefix: str) -> None:
+    """Refuse a distortion that is not one of :data:`~torchcoadapt.model.distortion.DISTORTIONS`
+    or whose parameters are out of range (``prefix``: where the keys were given, e.g. ``env.``)."""
+    _require(
+        p.distortion in DISTORTIONS, f"{prefix}distortion", f"one of {', '.join(DISTORTIONS)}", p.distortion
+    )
+    _require(_in(-180, p.bias_deg, 180), f"{prefix}bias_deg", "in [-180, 180]", p.bias_deg)
+    _require(_in(-360, p.mirror_deg, 360), f"{prefix}mirror_deg", "in [-360, 360]", p.mirror_deg)
+    _require(_in(-100, p.shear, 100), f"{prefix}shear", "in [-100, 100]", p.shear)
+    gain = list(p.gain)
+    _require(
+        len(gain) == 2 and all(_in(1e-3, g, 1e3) or _in(-1e3, g, -1e-3) for g in gain),
+        f"{prefix}gain",
+        "two numbers with 1e-3 <= |g| <= 1e3, e.g. [2.0, 0.5]",
+        gain,
+    )
+    matrix = list(p.matrix)
+    _require(
+        len(matrix) == 4
+        and all(_in(-1e3, m, 1e3) for m in matrix)
+        and abs(matrix[0] * matrix[3] - matrix[1] * matrix[2]) >= 1e-6,
+        f"{prefix}matrix",
+        "four numbers [m11, m12, m21, m22] in [-1e3, 1e3] of an invertible matrix (|det| >= 1e-6)",
+        matrix,
+    )
 
 
 @dataclass
@@ -233,12 +262,36 @@ class PGHumanConfig(NoisyHumanConfig):
         _require(0 <= self.decay <= 1, "human.decay", "in [0, 1]", self.decay)
 
 
+class PolicyName(str, Enum):
+    """The machine's policies."""
+
+    rotation = "rotation"
+    """``a ~ N(R(theta) x, Sigma)``: one angle per learner (the paper's)."""
+    linear = "linear"
+    """``a ~ N(M x, Sigma)``: a full 2 x 2 matrix per learner."""
+
+
+class Gain(str, Enum):
+    """How the linear machine's scale is set (the reward does not identify it)."""
+
+    fixed = "fixed"
+    """After every step ``M <- sqrt 2 M / |M|_F``: the machine passes on the joystick's mean speed."""
+    free = "free"
+    """``M`` unconstrained (its scale drifts up: a larger mean makes the same noise a smaller angle)."""
+
+
 @dataclass
 class PolicyConfig:
-    """The machine's Gaussian rotation policy."""
+    """The machine's Gaussian policy: rotation (the paper's) or linear."""
 
+    name: PolicyName = PolicyName.rotation
+    """rotation (theta, D = 1) or linear (a 2 x 2 matrix M, D = 4)."""
     theta0_deg: float = 0.0
-    """Initial rotation theta, degrees."""
+    """Initial rotation theta, degrees (rotation)."""
+    m0: list[float] | None = None
+    """Initial matrix [m11, m12, m21, m22] of the linear policy, row by row; null: the identity."""
+    gain: Gain = Gain.fixed
+    """The linear policy's gain rule: fixed (|M|_F = sqrt 2 after every step) or free."""
     sigma: list[float] = field(default_factory=lambda: [0.1, 0.1])
     """Standard deviations (sigma1, sigma2) of the screen velocity, per axis."""
 
@@ -251,6 +304,26 @@ class PolicyConfig:
             f"two numbers in [{MIN_SIGMA:g}, {MAX_MAGNITUDE:g}], e.g. [0.1, 0.1]",
             list(self.sigma),
         )
+        _require(
+            self.m0 is None or (len(self.m0) == 4 and all(_in(-1e3, m, 1e3) for m in self.m0)
+                                and any(m != 0 for m in self.m0)),
+            "policy.m0",
+            "null (the identity) or four numbers [m11, m12, m21, m22] in [-1e3, 1e3], not all 0",
+            None if self.m0 is None else list(self.m0),
+        )  # fmt: skip
+
+
+@dataclass
+class ScheduleConfig:
+    """Blocks of a protocol (baseline, perturbation, clamp, washout, drift): torchcoadapt/infra/schedule.py.
+
+    Each block is a mapping with its length ``updates`` (play counts it in trials), any of the
+    distortion's keys of ``env`` (distortion, bias_deg, gain, mirror_deg, shear, matrix), ``clamp``,
+    and ``drift`` ({kind: ramp|sinusoid|walk, key, to, amplitude, period, sd}). Empty: no schedule.
+    """
+
+    blocks: list[Any] = field(default_factory=list)
+    """The blocks in order; the run's length is their total."""
 
 
 @dataclass
@@ -354,6 +427,7 @@ class Config:
     optim: OptimConfig = field(default_factory=OptimConfig)
     train: TrainConfig = field(default_factory=TrainConfig)
     log: LogConfig = field(default_factory=LogConfig)
+    schedule: ScheduleConfig = field(default_factory=ScheduleConfig)
     seed: int = 0
     """Seed of the run's torch.Generator; the run is a pure function of the config."""
     device: str = "cpu"

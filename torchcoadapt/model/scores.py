@@ -105,7 +105,8 @@ def trial_log_prob(policy: nn.Module, params: dict[str, Tensor], stats: Gaussian
     batch = (P, N) if next(iter(params.values())).dim() > 1 else (P, 1)
     entries = getattr(policy, "matrix_entries", None)
     if entries is not None:  # (m11, m12, m21, m22), each (*batch): no (2, 2) tensors to differentiate
-        m = [e.reshape(batch) for e in entries(params)]
+        m = list(entries(params))
+        m = [e.reshape((P, N) if m[0].dim() > 1 else (P, 1)) for e in m]  # the entries say per trial or not
     else:
         M = mean_matrix(policy, params, batch)
         m = [M[..., i, j] for i in range(2) for j in range(2)]

@@ -8,7 +8,12 @@ Device (the joystick)
     Its axes are twisted by ``gamma_bias = bias_deg``: a command aimed at angle ``gamma`` is
     reported at ``gamma - gamma_bias``:
     ``x = v_max [cos(gamma_target - gamma_bias), sin(gamma_target - gamma_bias)]``.
-    The twist is the task's (it is the device), not the human's.
+    The twist is the task's (it is the device), not the human's. More generally ``x = D u`` for
+    the distortion ``D`` of ``distortion`` (:mod:`torchcoadapt.model.distortion`: rotation,
+    gain, mirror, shear, any matrix).
+Error clamp
+    With ``clamp`` the screen motion goes straight at the target at the action's speed,
+    ``|a| d / |d|``, whatever the command: the human sees no error (Scheidt et al. 2000).
 Action
     The machine's screen velocity ``a = [v_xs, v_ys]`` (units/s); the object moves
     ``p_t = clamp(p_{t-1} + a dt)``, its centre kept in ``[object_radius, screen - object_radius]^2``.
@@ -28,10 +33,14 @@ Every state tensor has the leading dims ``(P, N)``; randomness comes only from t
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, replace
+from dataclasses import dataclass, field, replace
 
 import torch
 from torch import Tensor, nn
+
+from torchcoadapt.model.distortion import distortion_matrix, rotation_matrix
+
+__all__ = ["ReachTask", "TaskParams", "TaskState", "rotation_matrix", "signed_angle", "unit"]
 
 
 @dataclass
@@ -40,8 +49,21 @@ class TaskParams:
     the state lives in :class:`TaskState`. The one list of them: the config schema ``env``
     (:class:`~torchcoadapt.infra.config.EnvConfig`) extends this class with its range checks."""
 
+    distortion: str = "rotation"
+    """The device's distortion x = D u: rotation (bias_deg), gain, mirror, shear or matrix
+    (:mod:`torchcoadapt.model.distortion`, with each one's optimum)."""
     bias_deg: float = 10.0
-    """The joystick twist gamma_bias, degrees; the machine's optimum is theta = -bias_deg."""
+    """The joystick twist gamma_bias, degrees (distortion=rotation); the optimum is theta = -bias_deg."""
+    gain: list[float] = field(default_factory=lambda: [1.0, 1.0])
+    """distortion=gain: the gains (g_x, g_y) of the two axes, D = diag(g_x, g_y)."""
+    mirror_deg: float = 90.0
+    """distortion=mirror: the angle of the mirror's axis, degrees (90: the vertical axis, left-right)."""
+    shear: float = 0.0
+    """distortion=shear: k of D = [[1, k], [0, 1]] (x gains k times y)."""
+    matrix: list[float] = field(default_factory=lambda: [1.0, 0.0, 0.0, 1.0])
+    """distortion=matrix: D = [[m11, m12], [m21, m22]] written row by row."""
+    clamp: bool = False
+    """Error-clamp trials: the screen motion goes straight at the target whatever the command."""
     max_steps: int = 200
     """A trial ends after this many steps if the target was not reached."""
     screen: float = 70.0
@@ -69,15 +91,6 @@ class TaskState:
         return replace(self, **changes)
 
 
-def rotation_matrix(angle: Tensor) -> Tensor:
-    """The paper's matrix ``R(angle) = [[cos, sin], [-sin, cos]]``: it rotates a vector by ``-angle``.
-
-    ``angle`` of any shape ``S`` gives ``(*S, 2, 2)``.
-    """
-    c, s = torch.cos(angle), torch.sin(angle)
-    return torch.stack([torch.stack([c, s], -1), torch.stack([-s, c], -1)], -2)
-
-
 def unit(v: Tensor) -> Tensor:
     """``v / |v|`` over the last dim; a zero vector stays zero (its norm is floored, not divided by 0)."""
     return v / torch.linalg.vector_norm(v, dim=-1, keepdim=True).clamp_min(torch.finfo(v.dtype).tiny)
@@ -96,9 +109,15 @@ class ReachTask(nn.Module):
             raise ValueError(f"max_steps must be >= 1, got {p.max_steps}")
         if not (p.screen > 2 * p.target_radius and p.screen > 2 * p.object_radius):
             raise ValueError("screen must be wider than the object and the target")
-        # The joystick reports angle gamma - gamma_bias: that is the paper's R(gamma_bias).
-        bias = torch.tensor(math.radians(p.bias_deg), dtype=torch.float64)
-        self.register_buffer("twist", rotation_matrix(bias), persistent=False)  # (2, 2)
+        # The joystick reports angle gamma - gamma_bias: that is the paper's R(gamma_bias);
+        # in general x = D u with the distortion's matrix D.
+        self.register_buffer("twist", distortion_matrix(p), persistent=False)  # (2, 2)
+
+    def configure(self, params: TaskParams) -> None:
+        """Switch to ``params`` (a schedule's next block or drift step): the twist is rebuilt in place,
+        on the task's device and dtype; the screen and the trial constants must stay as they are."""
+        self.params = params
+        self.twist.copy_(distortion_matrix(params).to(self.twist))
 
     @property
     def bias_rad(self) -> float:
@@ -124,12 +143,21 @@ class ReachTask(nn.Module):
         """What the twisted joystick reports for the intended command ``u`` (..., 2): ``R(gamma_bias) u``."""
         return u @ self.twist.mT
 
+    def shown(self, state: TaskState, a: Tensor) -> Tensor:
+        """The screen velocity of the machine's action ``a`` (P, N, 2): ``a`` itself, or under an
+        error clamp ``|a| d / |d|``, straight at the target at the action's speed."""
+        if not self.params.clamp:
+            return a
+        return torch.linalg.vector_norm(a, dim=-1, keepdim=True) * unit(state.target - state.pos)
+
     def step(self, state: TaskState, a: Tensor) -> tuple[TaskState, Tensor]:
-        """Move every live trial by the screen velocity ``a`` (P, N, 2) for ``dt``.
+        """Move every live trial by the screen velocity of the action ``a`` (P, N, 2) for ``dt``
+        (:meth:`shown`: ``a`` itself unless clamped).
 
         Returns the new state and the reward ``r_t`` (P, N), 0 for trials that had ended.
         """
         p = self.params
+        a = self.shown(state, a)
         live = ~state.done  # (P, N)
         lo, hi = p.object_radius, p.screen - p.object_radius
         moved = (state.pos + a * p.dt).clamp(lo, hi)  # (P, N, 2)

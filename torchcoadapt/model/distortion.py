@@ -1,0 +1,128 @@
+"""Distortions of the device: what the joystick does to the intended command, ``x = D u``.
+
+``env.distortion`` names one; its parameters are fields of
+:class:`~torchcoadapt.model.task.TaskParams`. Each ``D`` is a 2 x 2 matrix, and each has an
+optimum for the machine (the mean's matrix ``M`` that makes the screen motion ``M D u`` go where
+the human aims):
+
+=========  ============================================  ==============================================
+name       ``D``                                         optimum
+=========  ============================================  ==============================================
+rotation   ``R(b) = [[cos b, sin b], [-sin b, cos b]]``  rotation machine ``theta* = -b``;
+           (``b = bias_deg``; it rotates by ``-b``)      linear ``M* = R(-b)``
+gain       ``diag(g_x, g_y)`` (``gain``)                 linear ``M* = c diag(1/g_x, 1/g_y)``;
+                                                         rotation ``theta* = 0`` (for g_x, g_y > 0)
+mirror     ``[[cos 2a, sin 2a], [sin 2a, -cos 2a]]``:    linear ``M* = D`` (a reflection is its own
+           the reflection about the axis at ``a``        inverse); no rotation undoes it (below)
+           (``mirror_deg``; 90: left-right reversal)
+shear      ``[[1, k], [0, 1]]`` (``shear``: x += k y)    linear ``M* = c [[1, -k], [0, 1]]``
+matrix     ``[[m11, m12], [m21, m22]]`` (``matrix``)     linear ``M* = c D^-1`` (``D`` invertible)
+=========  ============================================  ==============================================
+
+``c`` is the gain rule of the linear machine
+(:meth:`~torchcoadapt.model.policy.LinearPolicy.project`): its matrix keeps ``|M|_F = sqrt 2``,
+so ``c = sqrt 2 / |D^-1|_F`` (``c = 1`` for a rotation or a mirror). The reward is the cosine of
+the motion with the target direction: it identifies the direction of ``M D``, not its scale, so
+every ``c D^-1`` with ``c > 0`` undoes the distortion alike.
+
+A rotation machine ``R(theta)`` cannot undo a mirror: ``R(theta) D`` is a reflection for every
+``theta``, which sends all but two directions (those along its own axis) somewhere else; over
+evenly spread directions the mean absolute error of a reflection is 90 degrees whatever its
+axis (:func:`direction_error_deg`).
+"""
+
+from __future__ import annotations
+
+import math
+from typing import TYPE_CHECKING
+
+import torch
+from torch import Tensor
+
+if TYPE_CHECKING:  # the task builds its twist from here: only the type, no import cycle
+    from torchcoadapt.model.task import TaskParams
+
+DISTORTIONS = ("rotation", "gain", "mirror", "shear", "matrix")
+"""The names ``env.distortion`` allows."""
+
+DISTORTION_KEYS = ("bias_deg", "gain", "mirror_deg", "shear", "matrix")
+"""The fields of :class:`TaskParams` that parameterise a distortion (with ``distortion``, ``clamp``)."""
+
+
+def rotation_matrix(angle: Tensor) -> Tensor:
+    """The paper's matrix ``R(angle) = [[cos, sin], [-sin, cos]]``: it rotates a vector by ``-angle``.
+
+    ``angle`` of any shape ``S`` gives ``(*S, 2, 2)``.
+    """
+    c, s = torch.cos(angle), torch.sin(angle)
+    return torch.stack([torch.stack([c, s], -1), torch.stack([-s, c], -1)], -2)
+
+
+def distortion_matrix(p: TaskParams) -> Tensor:
+    """``D`` (2, 2) float64 of the task's distortion (table above)."""
+    name = p.distortion
+    if name == "rotation":
+        return rotation_matrix(torch.tensor(math.radians(p.bias_deg), dtype=torch.float64))
+    if name == "gain":
+        gx, gy = (float(g) for g in p.gain)
+        return torch.tensor([[gx, 0.0], [0.0, gy]], dtype=torch.float64)
+    if name == "mirror":
+        a = 2 * math.radians(p.mirror_deg)
+        return torch.tensor([[math.cos(a), math.sin(a)], [math.sin(a), -math.cos(a)]], dtype=torch.float64)
+    if name == "shear":
+        return torch.tensor([[1.0, float(p.shear)], [0.0, 1.0]], dtype=torch.float64)
+    if name == "matrix":
+        return torch.tensor([float(m) for m in p.matrix], dtype=torch.float64).reshape(2, 2)
+    raise ValueError(f"distortion must be one of {', '.join(DISTORTIONS)}, got {name!r}")
+
+
+def linear_optimum(D: Tensor) -> Tensor:
+    """The linear machine's optimum ``M* = c D^-1`` (2, 2) under its gain rule ``|M|_F = sqrt 2``."""
+    inv = torch.linalg.inv(D)
+    return inv * (math.sqrt(2.0) / torch.linalg.matrix_norm(inv))
+
+
+def rotation_optimum_deg(D: Tensor, directions: int = 360) -> float:
+    """The rotation machine's best ``theta`` (degrees) against ``D``: the one with the least mean
+    absolute direction error over ``directions`` evenly spread directions (a grid of 0.1 degree).
+
+    ``-bias_deg`` for a rotation; for a distortion no rotation undoes it is the best compromise.
+    """
+    thetas = torch.arange(-1800, 1800, dtype=torch.float64) / 10  # (G,) degrees
+    M = rotation_matrix(torch.deg2rad(thetas))  # (G, 2, 2)
+    err = direction_error_deg(D, M, torch.zeros(len(thetas), dtype=torch.float64), directions)  # (G,)
+    return float(thetas[int(err.argmin())])
+
+
+def direction_error_deg(D: Tensor, M: Tensor, human_deg: Tensor, directions: int = 36) -> Tensor:
+    """Mean absolute angle (degrees) between intended and screen motion, over ``directions``
+    evenly spread directions, per learner (P,)::
+
+        u_k = R_+(c) [cos g_k, sin g_k]       the human's command, re-aimed by its compensation c
+        s_k = M D u_k                         the screen motion (noise-free)
+        error = mean_k |angle(s_k, [cos g_k, sin g_k])|
+
+    ``D`` (2, 2) the distortion, ``M`` (P, 2, 2) the machine's mean matrix, ``human_deg`` (P,) the
+    human's compensation (``R_+`` rotates by ``+c``, as the learning humans re-aim). A screen
+    motion of zero (a singular ``M D``) counts as 90 degrees.
+    """
+    g = torch.arange(directions, dtype=M.dtype, device=M.device) * (2 * math.pi / directions)  # (K,)
+    intended = torch.stack([torch.cos(g), torch.sin(g)], -1)  # (K, 2)
+    c = torch.deg2rad(human_deg.to(M))[:, None]  # (P, 1)
+    gk = g[None, :] + c  # (P, K)
+    u = torch.stack([torch.cos(gk), torch.sin(gk)], -1)  # (P, K, 2)
+    s = u @ (M @ D.to(M)).mT  # (P, K, 2)
+    cross = intended[..., 0] * s[..., 1] - intended[..., 1] * s[..., 0]  # (P, K)
+    dot = (intended * s).sum(-1)  # (P, K)
+    angle = torch.where(
+        (cross == 0) & (dot == 0), torch.full_like(dot, math.pi / 2), torch.atan2(cross, dot).abs()
+    )
+    return torch.rad2deg(angle.mean(-1))  # (P,)
+
+
+def rotation_optimum_of(p: TaskParams) -> float:
+    """The rotation machine's optimum (degrees) for the task ``p``: ``-bias_deg`` under a rotation,
+    else :func:`rotation_optimum_deg` of its matrix."""
+    if p.distortion == "rotation":
+        return -p.bias_deg
+    return rotation_optimum_deg(distortion_matrix(p))
