@@ -34,13 +34,22 @@ axis (:func:`direction_error_deg`).
 from __future__ import annotations
 
 import math
-from typing import TYPE_CHECKING
+from collections.abc import Sequence
+from typing import Protocol
 
 import torch
 from torch import Tensor
 
-if TYPE_CHECKING:  # the task builds its twist from here: only the type, no import cycle
-    from torchcoadapt.model.task import TaskParams
+
+class TaskParams(Protocol):
+    """The distortion's fields of :class:`torchcoadapt.model.task.TaskParams` (which builds its twist here)."""
+
+    distortion: str
+    bias_deg: float
+    gain: Sequence[float]
+    mirror_deg: float
+    shear: float
+    matrix: Sequence[float]
 
 DISTORTIONS = ("rotation", "gain", "mirror", "shear", "matrix")
 """The names ``env.distortion`` allows."""
