@@ -42,7 +42,7 @@ from torch import Tensor
 
 
 class TaskParams(Protocol):
-    """The distortion's fields of :class:`torchcoadapt.model.task.TaskParams` (which builds its twist here)."""
+    """The distortion's fields of :class:`torchcoadapt.model.task.TaskParams` (it builds its twist here)."""
 
     distortion: str
     bias_deg: float
