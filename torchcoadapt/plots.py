@@ -1,7 +1,8 @@
 """Draw theta over updates from a run's ``summary.json``.
 
 ``python -m torchcoadapt.plots <run dir> [--out theta.png]``: the mean over learners and a band of
-one standard deviation across them, with the optimum ``-bias`` as a dashed line.
+one standard deviation across them, with the optimum ``-bias`` as a dashed line (per update under a
+schedule, whose blocks are shaded).
 """
 
 from __future__ import annotations
@@ -11,6 +12,8 @@ import json
 import sys
 from pathlib import Path
 from typing import Any
+
+from torchcoadapt.infra.schedule import shade_blocks
 
 
 def plot_theta(summary: dict[str, Any], out: Path) -> Path:
@@ -27,7 +30,12 @@ def plot_theta(summary: dict[str, Any], out: Path) -> Path:
     fig, ax = plt.subplots(figsize=(5, 3.2), dpi=100)
     ax.fill_between(u, mean - std, mean + std, alpha=0.3, label="± 1 s.d. across learners")
     ax.plot(u, mean, label=f"mean of {summary['population']} learners")
-    ax.axhline(summary["optimum_deg"], ls="--", color="k", lw=1, label="optimum -bias")
+    if "schedule/bias_deg" in summary["curves"]:  # a schedule: the optimum of each update's twist
+        shade_blocks(ax, summary.get("blocks", []))
+        optimum = -np.asarray(summary["curves"]["schedule/bias_deg"])
+        ax.plot(u, optimum, ls="--", color="k", lw=1, label="optimum -bias")
+    else:
+        ax.axhline(summary["optimum_deg"], ls="--", color="k", lw=1, label="optimum -bias")
     ax.set(xlabel="update", ylabel="theta (deg)", title="theta converges to undo the twist")
     ax.legend(loc="upper right", fontsize=8)
     fig.tight_layout()

@@ -268,3 +268,34 @@ def cli_updates(overrides: Sequence[str]) -> int | None:
             except ValueError:
                 return None  # Hydra refuses a non-integer itself
     return None
+
+
+def block_label(block: dict[str, Any]) -> str:
+    """A short name of a block (a ``describe()`` entry) for a figure: its clamp, drift or distortion."""
+    if block.get("clamp"):
+        return "clamp"
+    if "drift" in block:
+        return f"{block['drift']['kind']} {block['drift']['key']}"
+    name = block.get("distortion", "rotation")
+    if name == "rotation":
+        return f"{float(block['bias_deg']):+g} deg"
+    return str(name)
+
+
+def shade_blocks(
+    ax: Any, blocks: Sequence[dict[str, Any]], *, offset: float = 0.5, labels: bool = True
+) -> None:
+    """Shade the blocks (``describe()`` entries, or ``summary.json``'s ``blocks``) on a matplotlib axis
+    whose x is the update (or trial) counted from 1: every other block grey, clamp blocks hatched,
+    each labelled at the top."""
+    for block in blocks:
+        lo, hi = block["start"] + offset, block["end"] + offset
+        if block.get("clamp"):
+            ax.axvspan(lo, hi, facecolor="none", edgecolor="0.6", hatch="//", lw=0, zorder=0)
+        elif block["block"] % 2:
+            ax.axvspan(lo, hi, color="0.92", lw=0, zorder=0)
+        if labels:
+            ax.text(
+                (lo + hi) / 2, 1.0, block_label(block), transform=ax.get_xaxis_transform(),
+                ha="center", va="bottom", fontsize=7, color="0.35",
+            )  # fmt: skip

@@ -51,6 +51,7 @@ class TaskParams(Protocol):
     shear: float
     matrix: Sequence[float]
 
+
 DISTORTIONS = ("rotation", "gain", "mirror", "shear", "matrix")
 """The names ``env.distortion`` allows."""
 
@@ -95,12 +96,15 @@ def rotation_optimum_deg(D: Tensor, directions: int = 360) -> float:
     """The rotation machine's best ``theta`` (degrees) against ``D``: the one with the least mean
     absolute direction error over ``directions`` evenly spread directions (a grid of 0.1 degree).
 
-    ``-bias_deg`` for a rotation; for a distortion no rotation undoes it is the best compromise.
+    ``-bias_deg`` for a rotation; for a distortion no rotation undoes it is the best compromise,
+    and where every ``theta`` is as bad (a mirror: 90 degrees each) it is 0.
     """
     thetas = torch.arange(-1800, 1800, dtype=torch.float64) / 10  # (G,) degrees
     M = rotation_matrix(torch.deg2rad(thetas))  # (G, 2, 2)
     err = direction_error_deg(D, M, torch.zeros(len(thetas), dtype=torch.float64), directions)  # (G,)
-    return float(thetas[int(err.argmin())])
+    # Ties (a mirror: every theta leaves 90 degrees) go to the smallest |theta|.
+    best = (err <= err.min() + 1e-9).nonzero().squeeze(1)
+    return float(thetas[best[thetas[best].abs().argmin()]])
 
 
 def direction_error_deg(D: Tensor, M: Tensor, human_deg: Tensor, directions: int = 36) -> Tensor:
