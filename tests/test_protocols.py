@@ -59,7 +59,9 @@ def test_the_rotation_machines_optimum_per_distortion() -> None:
     thetas = torch.linspace(-180, 180, 37, dtype=torch.float64)
     err = direction_error_deg(mirror, rotation_matrix(torch.deg2rad(thetas)), torch.zeros(37))
     assert torch.allclose(err, torch.full_like(err, 90.0), atol=1e-9)
-    assert distortion_matrix(TaskParams(distortion="mirror")).flatten().tolist() == pytest.approx([-1, 0, 0, 1])
+    assert distortion_matrix(TaskParams(distortion="mirror")).flatten().tolist() == pytest.approx(
+        [-1, 0, 0, 1]
+    )
 
 
 def test_the_humans_compensation_counts_in_the_direction_error() -> None:
@@ -228,3 +230,44 @@ def test_the_cli_refuses_a_disagreeing_length_in_one_line(tmp_path) -> None:
     errors = [line for line in (res.stdout + res.stderr).splitlines() if "ERROR" in line]
     assert len(errors) == 1 and "train.updates=4 is not allowed" in errors[0] and "5 updates" in errors[0]
     assert not run.exists()  # nothing half-written
+
+
+def test_play_counts_blocks_in_trials_records_them_and_analyze_shades_them(monkeypatch, tmp_path) -> None:
+    monkeypatch.setenv("SDL_VIDEODRIVER", "dummy")
+    monkeypatch.setenv("PYGAME_HIDE_SUPPORT_PROMPT", "1")
+    pytest.importorskip("pygame")
+    from session_files import play_cfg
+
+    from torchcoadapt.analyze import analyze, heading_error_deg
+    from torchcoadapt.infra.session import read_session
+    from torchcoadapt.play import play
+
+    blocks = "[{trials:2,bias_deg:0},{trials:1,bias_deg:30,clamp:true},{trials:1,bias_deg:30}]"
+    summary = play(play_cfg("play.input=auto", f"schedule.blocks={blocks}"), tmp_path / "s")
+    s = read_session(tmp_path / "s" / "session.jsonl")
+    assert [tr.block for tr in s.trials] == [0, 0, 1, 2]
+    assert [(tr.distortion["bias_deg"], tr.distortion["clamp"]) for tr in s.trials] == [
+        (0.0, False), (0.0, False), (30.0, True), (30.0, False),
+    ]  # fmt: skip
+    clamped = s.trials[2]
+    assert abs(heading_error_deg(clamped, clamped.steps)) < 1e-9  # straight at the target
+    assert abs(heading_error_deg(s.trials[3], 1)) > 20  # the twist shows once unclamped
+    assert [u["applied"] for u in s.updates] == [True, False]  # no machine step from clamped trials
+    assert [b["start"] for b in summary["blocks"]] == [0, 2, 3]
+    numbers = analyze(s, tmp_path / "a")
+    assert [(b["start"], b["end"], b["clamp"]) for b in numbers["blocks"]] == [
+        (0, 2, False),
+        (2, 3, True),
+        (3, 4, False),
+    ]
+    assert (tmp_path / "a" / "theta.png").stat().st_size > 0
+
+
+def test_play_refuses_a_trial_count_that_disagrees_with_the_blocks(monkeypatch, tmp_path) -> None:
+    pytest.importorskip("pygame")
+    from session_files import play_cfg
+
+    from torchcoadapt.play import play
+
+    with pytest.raises(ConfigError, match=r"play\.trials=4 is not allowed: schedule\.blocks last 3 trials"):
+        play(play_cfg("play.input=auto", "schedule.blocks=[{trials:3}]"), tmp_path / "s")

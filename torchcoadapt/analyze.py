@@ -2,7 +2,8 @@
 
 Writes into ``out`` (default: ``analysis/`` beside the session file):
 
-- ``theta.png``: the machine's ``theta`` over trials (with the optimum ``-bias_deg``) and the
+- ``theta.png``: the machine's ``theta`` over trials (with the optimum ``-bias_deg``; a schedule's
+  blocks shaded, error-clamp blocks hatched) and the
   **heading error** of each trial: the mean signed angle from the direction to the target to the
   object's motion over its first ``heading_steps`` steps (0 when the twist is undone);
 - ``reach_times.png``: wall-clock reach time and steps per trial, with a moving mean over ``block``;
@@ -30,6 +31,7 @@ import torch
 from torch import Tensor
 
 from torchcoadapt.infra.logs import write_json_atomic
+from torchcoadapt.infra.schedule import blocks_of_trials, shade_blocks
 from torchcoadapt.infra.session import Session, SessionError, SessionWarning, Trial, read_session
 from torchcoadapt.model.task import signed_angle
 
@@ -131,6 +133,10 @@ def analyze(
     ax1.axhline(-bias, color="k", ls="--", lw=1, label=f"optimum {-bias:+.1f} deg")
     for u in session.updates:
         ax1.axvline(u["after_trial"] + 1.5, color="0.85", lw=0.8, zorder=0)
+    blocks = blocks_of_trials([tr.block for tr in trials], [tr.distortion for tr in trials])
+    if len(blocks) > 1:  # a schedule: its blocks shaded (clamps hatched), in trials
+        shade_blocks(ax1, blocks)
+        shade_blocks(ax2, blocks, labels=False)
     ax1.set(ylabel="theta (deg)", title=f"machine {'adapting' if adapt else 'frozen'}: theta over trials")
     ax1.legend(loc="best", fontsize=8)
     ax2.plot(index, heading, ".", ms=4, color="0.5", label=f"first {heading_steps} steps")
@@ -210,6 +216,9 @@ def analyze(
         "steps_last": _mean([float(tr.steps) for tr in late]),
         "heading_error_deg_first": _mean([heading_error_deg(tr, heading_steps) for tr in early]),
         "heading_error_deg_last": _mean([heading_error_deg(tr, heading_steps) for tr in late]),
+        "blocks": [
+            {**b, "heading_error_deg": _mean(heading[b["start"] : b["end"]])} for b in blocks
+        ],  # a schedule's blocks (start, end in trials) with their mean heading error
         "success_rate": sum(tr.reached for tr in trials) / len(trials),
         "warnings": session.warnings,
         "figures": ["theta.png", "reach_times.png", "paths.png"],

@@ -50,16 +50,17 @@ from torch import Tensor
 from torchcoadapt import conf_dir
 from torchcoadapt.engines.result import assemble, concat
 from torchcoadapt.factory import make_human, make_learners
-from torchcoadapt.infra.config import ConfigError, PlaySessionConfig, register, to_play_config
+from torchcoadapt.infra.config import ConfigError, PlayConfig, PlaySessionConfig, register, to_play_config
 from torchcoadapt.infra.logs import RunLogger, flatten, write_json_atomic
+from torchcoadapt.infra.schedule import schedule_of, task_record
 from torchcoadapt.infra.session import SessionWriter
 from torchcoadapt.learning import learning_step, needs_step_sums
 from torchcoadapt.model.estimators import StepSums
 from torchcoadapt.model.humans import Human, Observation
-from torchcoadapt.model.policy import standard_normal
+from torchcoadapt.model.policy import machine_angle_deg, standard_normal
 from torchcoadapt.model.scores import per_trial_scores
 from torchcoadapt.model.task import ReachTask, TaskState
-from torchcoadapt.train import update_scalars
+from torchcoadapt.train import schedule_scalars, task_scalars, update_scalars
 
 log = logging.getLogger("torchcoadapt.play")
 
@@ -373,6 +374,14 @@ def play(
     ``on_frame`` is called before every frame's events are read.
     """
     cfg = to_play_config(cfg)
+    schedule = schedule_of(cfg)  # blocks counted in trials; refused, if they are, before any window
+    if schedule.given:
+        if cfg.play.trials not in (PlayConfig().trials, schedule.total):
+            raise ConfigError(
+                f"play.trials={cfg.play.trials} is not allowed: schedule.blocks last {schedule.total} trials"
+                " in all, and that total is the session's length (leave play.trials out or make it equal)"
+            )
+        cfg = dataclasses.replace(cfg, play=dataclasses.replace(cfg.play, trials=schedule.total))
     p = cfg.play
     pygame = _import_pygame()
     run_dir = Path(run_dir)
@@ -420,6 +429,8 @@ class _Session:
         # else a person whose learning is theirs, not the model's.
         person = source.human if isinstance(source, AutoInput) else Human(1, cfg.env.v_max)
         self.learners = make_learners(cfg, population=1, human=person)
+        self.schedule = schedule_of(cfg)  # its blocks count trials
+        self.clamped_in_batch = False
         self.task, self.policy, self.generator = (
             self.learners.task,
             self.learners.policy,
@@ -439,7 +450,7 @@ class _Session:
 
     @property
     def theta_deg(self) -> float:
-        return math.degrees(float(self.policy.theta.detach()[0]))
+        return float(machine_angle_deg(self.policy)[0])
 
     def poll(self, phase: str) -> list[Any]:
         """Handle this frame's events: Escape / close end the session, the overlay key toggles."""
@@ -485,7 +496,7 @@ class _Session:
         _text(s, self.font, [f"{min(self.trial + 1, self.p.trials)} / {self.p.trials}"], (8, 6))
         if self.overlay:
             lines = [
-                f"theta {self.theta_deg:+.2f} deg (optimum {-env.bias_deg:+.1f})",
+                f"theta {self.theta_deg:+.2f} deg (optimum {-self.task.params.bias_deg:+.1f})",
                 f"trial {self.trial + 1}, update {self.updates}, adapt {'on' if self.p.adapt else 'off'}",
                 f"last reach {self.last_reach or '-'}",
             ]
@@ -566,6 +577,10 @@ class _Session:
     def run_trial(self) -> None:
         cfg, p, task, policy = self.cfg, self.p, self.task, self.policy
         k = self.trial
+        block = self.schedule.block_at(k)
+        if self.schedule.given:  # this trial's block (and drift step); its targets are drawn as before
+            task.configure(self.schedule.params_at(k))
+        self.clamped_in_batch |= task.params.clamp
         if k > 0:
             self.state = _new_trial(task, self.generator)
         state = self.state
@@ -595,7 +610,7 @@ class _Session:
             a = policy.sample(x, standard_normal(x.shape, self.generator, x))  # (1, 1, 2)
             scores.append(per_trial_scores(policy, x, a))  # (1, 1, D)
             if t == 0:
-                first_action = a
+                first_action = task.shown(state, a)  # the first screen motion (straight on, if clamped)
             prev = state.pos
             state, r = task.step(state, a)
             self.state = state
@@ -654,6 +669,8 @@ class _Session:
             theta_deg=theta_deg,
             start=start.tolist(),
             target=target.tolist(),
+            block=block.index,
+            distortion=task_record(task.params),
             **{"return": float(ret[0, 0])},
         )
         self.records.append({"steps": steps, "reached": reached, "reach_s": reach_s, "theta_deg": theta_deg})
@@ -680,22 +697,27 @@ class _Session:
         batch = concat(self.batch)  # psi (1, N, D), ret (1, N), ...
         self.batch = []
         before = self.theta_deg
-        upd = learning_step(self.learners, trials=batch, adapt=self.p.adapt)
+        # The machine does not learn from an update that holds error-clamp trials.
+        adapt, self.clamped_in_batch = self.p.adapt and not self.clamped_in_batch, False
+        upd = learning_step(self.learners, trials=batch, adapt=adapt)
         if upd is None:  # until converged: the next chunk of trials is still to be played
             return
         est = upd.est  # grad, baseline (1, D)
         self.writer.update(
             update=self.updates,
             after_trial=self.trial - 1,
-            applied=self.p.adapt,
+            applied=adapt,
             grad=est.grad[0].tolist(),
             baseline=est.baseline[0].tolist(),
             theta_deg_before=before,
             theta_deg=self.theta_deg,
         )
-        theta = torch.rad2deg(self.policy.theta.detach())  # (1,)
+        theta = machine_angle_deg(self.policy)  # (1,)
         human = self.learners.human.compensation_deg.to(theta)
-        values = update_scalars(theta, human, est, upd.batch, self.cfg.env.bias_deg)
+        values = update_scalars(theta, human, est, upd.batch, self.task.params.bias_deg)
+        values |= task_scalars(self.learners, human)
+        if self.schedule.given:
+            values |= schedule_scalars(self.schedule, self.trial - 1)
         self.logger.scalars(values, self.updates)
         self.updates += 1
 
@@ -736,6 +758,7 @@ class _Session:
             "seed": cfg.seed,
             "session": "session.jsonl",
             "session_s": time.perf_counter() - self.t0,
+            **({"blocks": self.schedule.describe()} if self.schedule.given else {}),
             "curves": {
                 "theta_deg": [r["theta_deg"] for r in records],
                 "steps": [r["steps"] for r in records],

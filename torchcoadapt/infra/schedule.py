@@ -97,10 +97,8 @@ class Block:
 
     def describe(self) -> dict[str, Any]:
         """What ``summary.json`` and ``session.jsonl`` record of the block."""
-        p = self.params
         out: dict[str, Any] = {"block": self.index, "start": self.start, "end": self.end}
-        out["distortion"] = p.distortion
-        out |= {key: _plain(getattr(p, key)) for key in (*DISTORTION_KEYS, "clamp")}
+        out |= task_record(self.params)
         if self.drift is not None:
             out["drift"] = dict(vars(self.drift))
         return out
@@ -136,6 +134,13 @@ class Schedule:
 
 def _plain(value: Any) -> Any:
     return list(value) if isinstance(value, (list, tuple)) else value
+
+
+def task_record(p: TaskParams) -> dict[str, Any]:
+    """The distortion of a task as plain values: ``distortion``, its keys and ``clamp``."""
+    return {"distortion": p.distortion} | {
+        key: _plain(getattr(p, key)) for key in (*DISTORTION_KEYS, "clamp")
+    }
 
 
 def _walk(seed: int, index: int, length: int) -> tuple[float, ...]:
@@ -268,6 +273,18 @@ def cli_updates(overrides: Sequence[str]) -> int | None:
             except ValueError:
                 return None  # Hydra refuses a non-integer itself
     return None
+
+
+def blocks_of_trials(blocks: Sequence[int], tasks: Sequence[dict[str, Any] | None]) -> list[dict[str, Any]]:
+    """The blocks of a recorded session, from each trial's ``block`` and ``distortion`` (in order):
+    ``describe()``-like entries with ``start`` and ``end`` counted in trials (none without a schedule)."""
+    out: list[dict[str, Any]] = []
+    for k, (index, task) in enumerate(zip(blocks, tasks, strict=True)):
+        if out and out[-1]["block"] == index:
+            out[-1]["end"] = k + 1
+        else:
+            out.append({"block": index, "start": k, "end": k + 1, **(task or {})})
+    return out if len(out) > 1 or any(t is not None for t in tasks[:1]) else []
 
 
 def block_label(block: dict[str, Any]) -> str:

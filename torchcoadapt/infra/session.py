@@ -13,7 +13,9 @@ One JSON object per line (UTF-8, ``\\n``-terminated):
     object before and after the step, the target and the reward.
 ``trial`` (after the steps of trial k)
     ``{"type": "trial", "trial": k, "steps": T, "reached": bool, "return": R_k, "reach_s": s,
-    "theta_deg": theta during the trial, "start": [2], "target": [2]}``.
+    "theta_deg": theta during the trial, "start": [2], "target": [2], "block": the schedule's block,
+    "distortion": {"distortion", "bias_deg", "gain", "mirror_deg", "shear", "matrix", "clamp"}}``
+    (the trial's task; ``block`` and ``distortion`` are absent from older sessions).
 ``update`` (after the trial that completed a batch)
     ``{"type": "update", "update": j, "after_trial": k, "applied": bool, "grad": [D],
     "baseline": [D], "theta_deg_before": deg, "theta_deg": deg}`` (``applied`` false with
@@ -158,6 +160,10 @@ class Trial:
     a: Tensor  # (T, 2) machine action
     pos: Tensor  # (T + 1, 2) object centre before each step, and after the last
     reward: Tensor  # (T,)
+    block: int = 0
+    """The schedule's block the trial was played in (0 without a schedule)."""
+    distortion: dict[str, Any] | None = None
+    """The trial's task: distortion, its keys and clamp (None in sessions recorded before them)."""
 
 
 @dataclass
@@ -274,6 +280,8 @@ def _trial(record: dict[str, Any], steps: list[dict[str, Any]], where: str) -> T
         a=col("a"),
         pos=pos,
         reward=col("reward")[:, 0] if steps else torch.zeros(0, dtype=torch.float64),
+        block=int(record.get("block", 0)),
+        distortion=record.get("distortion") if isinstance(record.get("distortion"), dict) else None,
     )
 
 
