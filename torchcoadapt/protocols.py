@@ -72,6 +72,8 @@ def abc_numbers(s: dict[str, Any]) -> dict[str, Any]:
         "clamp_human_peak_deg": max(human[clamp["start"] : clamp["end"]]),
         "A1_updates_to_half": first_reaching(total, a1["start"], a1["end"], half),
         "A2_updates_to_half": first_reaching(total, a2["start"], a2["end"], half),
+        "A1_start_deg": total[a1["start"] - 1],
+        "A2_start_deg": total[a2["start"] - 1],
         "A1_after_5_deg": total[a1["start"] + 4],
         "A2_after_5_deg": total[a2["start"] + 4],
     }

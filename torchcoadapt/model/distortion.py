@@ -137,5 +137,5 @@ def rotation_optimum_of(p: TaskParams) -> float:
     """The rotation machine's optimum (degrees) for the task ``p``: ``-bias_deg`` under a rotation,
     else :func:`rotation_optimum_deg` of its matrix."""
     if p.distortion == "rotation":
-        return -p.bias_deg
+        return 0.0 - p.bias_deg  # (no -0.0 for an untwisted task)
     return rotation_optimum_deg(distortion_matrix(p))
