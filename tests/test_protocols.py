@@ -30,6 +30,7 @@ from torchcoadapt.model.humans import IdealHuman
 from torchcoadapt.model.policy import LinearPolicy, linear_score, rotation_angle_deg
 from torchcoadapt.model.scores import per_trial_scores
 from torchcoadapt.model.task import ReachTask, TaskParams
+from torchcoadapt.plots import plot_theta
 from torchcoadapt.train import train
 
 pytestmark = pytest.mark.usefixtures("one_thread")
@@ -141,7 +142,9 @@ def test_the_linear_machine_learns_a_mirror_the_rotation_cannot(make_cfg, tmp_pa
 
 def test_blocks_switch_at_the_right_update_and_the_clamp_freezes_the_machine(make_cfg, tmp_path) -> None:
     blocks = "[{updates:3,bias_deg:30},{updates:2,clamp:true},{updates:3,bias_deg:0,drift:{kind:ramp,to:20}}]"
-    cfg = make_cfg(f"schedule.blocks={blocks}", "optim.lr=0.5", "log.tensorboard=false")
+    cfg = make_cfg(
+        f"schedule.blocks={blocks}", "schedule.max_block=null", "optim.lr=0.5", "log.tensorboard=false"
+    )
     s = train(cfg, tmp_path / "run")
     assert s["updates"] == 8  # the blocks' total, not debug=smoke's 3 updates
     assert s["curves"]["schedule/block"] == [0, 0, 0, 1, 1, 2, 2, 2]
@@ -156,6 +159,16 @@ def test_blocks_switch_at_the_right_update_and_the_clamp_freezes_the_machine(mak
     assert theta[5] != theta[4]
     on_disk = json.loads((tmp_path / "run" / "summary.json").read_text())
     assert on_disk["blocks"] == s["blocks"] and "task/direction_error_deg" in on_disk["tail"]
+    assert plot_theta(on_disk, tmp_path / "theta.png").stat().st_size > 0  # the blocks shaded
+
+
+def test_debug_smoke_cuts_a_protocols_blocks(make_cfg) -> None:
+    full = schedule_of(to_config(make_cfg("experiment=abc_human", smoke=False)))
+    smoke = schedule_of(to_config(make_cfg("experiment=abc_human")))
+    assert full.total == 215 and [b.length for b in full.blocks] == [10, 100, 5, 60, 40]
+    assert smoke.total == 10 and [b.params.clamp for b in smoke.blocks] == [
+        b.params.clamp for b in full.blocks
+    ]
 
 
 def test_drifts_follow_their_formulas_and_a_walk_its_seed() -> None:
@@ -224,7 +237,7 @@ def test_the_cli_refuses_a_disagreeing_length_in_one_line(tmp_path) -> None:
     run = tmp_path / "run"
     res = run_cli(
         "torchcoadapt.train", "debug=smoke", "schedule.blocks=[{updates:2},{updates:3,bias_deg:0}]",
-        "train.updates=4", f"hydra.run.dir={run}",
+        "schedule.max_block=null", "train.updates=4", f"hydra.run.dir={run}",
     )  # fmt: skip
     assert res.returncode == 2
     errors = [line for line in (res.stdout + res.stderr).splitlines() if "ERROR" in line]

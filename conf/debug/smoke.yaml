@@ -7,3 +7,5 @@ train:
 log:
   figure_every: 2
   progress: false
+schedule:
+  max_block: 2  # a protocol's blocks, each cut to 2 updates

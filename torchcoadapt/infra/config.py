@@ -324,6 +324,14 @@ class ScheduleConfig:
 
     blocks: list[Any] = field(default_factory=list)
     """The blocks in order; the run's length is their total."""
+    max_block: int | None = None
+    """Cut every block to at most this many updates (``debug=smoke``: 2); null: as given."""
+
+    def __post_init__(self) -> None:
+        _require(
+            self.max_block is None or self.max_block >= 1, "schedule.max_block", "null or an integer >= 1",
+            self.max_block,
+        )  # fmt: skip
 
 
 @dataclass

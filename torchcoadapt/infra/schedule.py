@@ -190,8 +190,11 @@ def _drift(raw: Any, where: str) -> Drift:
     return Drift(kind=kind, key=key, **values)
 
 
-def parse_blocks(raw: Sequence[Any], env: TaskParams, seed: int = 0) -> Schedule:
-    """The :class:`Schedule` of ``schedule.blocks`` over the task ``env`` (raises :class:`ConfigError`)."""
+def parse_blocks(
+    raw: Sequence[Any], env: TaskParams, seed: int = 0, max_block: int | None = None
+) -> Schedule:
+    """The :class:`Schedule` of ``schedule.blocks`` over the task ``env`` (raises :class:`ConfigError`);
+    ``max_block`` cuts every block to at most that length (a smoke run of a protocol)."""
     if not raw:
         block = Block(index=0, start=0, length=1, params=env)
         return Schedule((block,))
@@ -217,6 +220,8 @@ def parse_blocks(raw: Sequence[Any], env: TaskParams, seed: int = 0) -> Schedule
             raise ConfigError(
                 f"{where}.{lengths[0]}={length!r} is not allowed: a block's length must be an integer >= 1"
             )
+        if max_block is not None:
+            length = min(length, max_block)
         changes = {k: v for k, v in item.items() if k in (*DISTORTION_KEYS, "distortion", "clamp")}
         if "clamp" in changes and not isinstance(changes["clamp"], bool):
             raise ConfigError(
@@ -249,7 +254,7 @@ def schedule_of(cfg: Config, cli_updates: int | None = None) -> Schedule:
     """The run's schedule; with blocks, a ``train.updates`` given on the command line
     (``cli_updates``) must equal their total, or the run is refused."""
     env = TaskParams(**{f: getattr(cfg.env, f) for f in TaskParams.__dataclass_fields__})
-    schedule = parse_blocks(list(cfg.schedule.blocks), env, cfg.seed)
+    schedule = parse_blocks(list(cfg.schedule.blocks), env, cfg.seed, cfg.schedule.max_block)
     if schedule.given and cli_updates is not None and cli_updates != schedule.total:
         raise ConfigError(
             f"train.updates={cli_updates} is not allowed: schedule.blocks last {schedule.total} updates"
