@@ -16,6 +16,7 @@ from torch import Tensor
 from torchcoadapt.factory import make_learners
 from torchcoadapt.infra.config import Config
 from torchcoadapt.learning import learning_step
+from torchcoadapt.model.policy import machine_angle_deg
 
 
 @dataclass
@@ -51,7 +52,7 @@ def learning_curves(cfg: Config) -> Curves:
 
     def residual() -> tuple[Tensor, Tensor]:
         """theta and the twist left, degrees, (P,) each."""
-        theta = torch.rad2deg(policy.theta.detach())  # (P,)
+        theta = machine_angle_deg(policy)  # (P,) theta (the linear machine: its nearest rotation)
         return theta, bias - human.compensation_deg.to(theta) + theta
 
     theta0, res0 = residual()

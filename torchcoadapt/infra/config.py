@@ -536,6 +536,7 @@ class CoadaptConfig(Config):
             "adaptive_single (the single-rate adaptive human) or pg for the map",
             self.human.name + ("" if getattr(self.human, "rates", "one") == "one" else " (two rates)"),
         )
+        _require(self.policy.name == "rotation", "policy", "rotation for the map", self.policy.name.value)
 
 
 def check_device(device: str) -> None:
