@@ -116,7 +116,7 @@ def test_the_linear_policy_runs_every_engine_like_the_generic_loop(engine: str) 
 
 def test_the_gain_rule_keeps_the_norm_and_free_gain_grows(make_cfg) -> None:
     """fixed: |M|_F = sqrt 2 after every step; free: the cosine reward pushes the gain up (a larger
-    mean makes the same noise a smaller angle), so |M|_F rises above its start on every learner."""
+    mean makes the same noise a smaller angle), so |M|_F grows many times over on every learner."""
     norms = {}
     for gain in ("fixed", "free"):
         cfg = to_config(make_cfg("policy=linear", f"policy.gain={gain}", "env.bias_deg=0", "optim.lr=1.0"))
@@ -125,7 +125,7 @@ def test_the_gain_rule_keeps_the_norm_and_free_gain_grows(make_cfg) -> None:
             learning_step(learners)
         norms[gain] = torch.linalg.matrix_norm(learners.policy.M.detach())
     assert torch.allclose(norms["fixed"], torch.full((8,), math.sqrt(2), dtype=torch.float64), rtol=1e-12)
-    assert bool((norms["free"] > math.sqrt(2) * 1.05).all()), norms["free"]
+    assert bool((norms["free"] > math.sqrt(2) * 10).all()), norms["free"]  # seed 1: 69 to 147 times
 
 
 def test_the_linear_machine_learns_a_mirror_the_rotation_cannot(make_cfg, tmp_path) -> None:
