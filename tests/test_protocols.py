@@ -284,3 +284,39 @@ def test_play_refuses_a_trial_count_that_disagrees_with_the_blocks(monkeypatch, 
 
     with pytest.raises(ConfigError, match=r"play\.trials=4 is not allowed: schedule\.blocks last 3 trials"):
         play(play_cfg("play.input=auto", "schedule.blocks=[{trials:3}]"), tmp_path / "s")
+
+
+def test_a_scheduled_run_stopped_mid_block_resumes_to_the_same_result(
+    make_cfg, tmp_path, monkeypatch
+) -> None:
+    """Stopped by SIGINT inside its second block (past train.updates, which a schedule overrides),
+    a scheduled run resumes to exactly the run that never stopped."""
+    import os
+    import signal
+
+    import torchcoadapt.train as train_module
+
+    blocks = "[{updates:3,bias_deg:30},{updates:3,clamp:true},{updates:2,bias_deg:0,drift:{kind:walk,sd:5}}]"
+    overrides = (
+        f"schedule.blocks={blocks}",
+        "schedule.max_block=null",
+        "human=adaptive",
+        "log.tensorboard=false",
+    )
+    reference = train(make_cfg(*overrides), tmp_path / "ref")
+    real, calls = train_module.learning_step, []
+
+    def interrupting(*args, **kwargs):
+        calls.append(1)
+        if len(calls) == 5:  # the second update of the clamp block; debug=smoke's train.updates is 3
+            os.kill(os.getpid(), signal.SIGINT)
+        return real(*args, **kwargs)
+
+    monkeypatch.setattr(train_module, "learning_step", interrupting)
+    run = tmp_path / "run"
+    stopped = train(make_cfg(*overrides), run)
+    assert stopped["interrupted"] and stopped["updates"] == 5
+    monkeypatch.setattr(train_module, "learning_step", real)
+    resumed = train(make_cfg(*overrides, f"resume={run}"), run)
+    for key in ("theta_deg_per_learner", "curves", "updates", "trials", "blocks"):
+        assert resumed[key] == reference[key], key

@@ -69,7 +69,13 @@ def train(cfg: Config | DictConfig, run_dir: Path | str, *, cli_updates: int | N
         learners.generator,
     )
     engines: dict[str, int] = {}  # the engine that ran -> updates it ran
-    ckpt, state = Checkpointer(run_dir, cfg), RunState()
+    # With a schedule the run's length is the blocks' total: the checkpoint knows it as train.updates.
+    run_cfg = (
+        cfg
+        if cfg.train.updates == U
+        else dataclasses.replace(cfg, train=dataclasses.replace(cfg.train, updates=U))
+    )
+    ckpt, state = Checkpointer(run_dir, run_cfg), RunState()
     if cfg.resume is not None:  # refused, if it is, before anything in run_dir changes
         state = ckpt.restore(Path(cfg.resume), policy, human, optimizer, generator)
         log.info("resuming %s after update %d of %d", run_dir, state.update, U)
