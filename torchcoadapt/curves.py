@@ -17,6 +17,7 @@ from torchcoadapt.factory import make_learners
 from torchcoadapt.infra.config import Config
 from torchcoadapt.infra.threads import one_torch_thread
 from torchcoadapt.learning import learning_step
+from torchcoadapt.model.policy import machine_angle_deg
 
 
 @dataclass
@@ -57,7 +58,7 @@ def _learning_curves(cfg: Config) -> Curves:
 
     def residual() -> tuple[Tensor, Tensor]:
         """theta and the twist left, degrees, (P,) each."""
-        theta = torch.rad2deg(policy.theta.detach())  # (P,)
+        theta = machine_angle_deg(policy)  # (P,) theta (the linear machine: its nearest rotation)
         return theta, bias - human.compensation_deg.to(theta) + theta
 
     theta0, res0 = residual()
