@@ -9,6 +9,8 @@ defaults:
   - estimator: reinforce
   - optim: sgd
   - _self_
+  - debug: null  # debug=smoke: a tiny map
+  - override hydra/help: coadapt
 
 train:
   updates: 300
@@ -20,7 +22,7 @@ map:
   divergence_deg: 45.0
   compensated: 0.9
   gain_trials: 16384
-  figures_dir: docs/figures
+  figures_dir: outputs/coadapt/figures  # map.figures_dir=docs/figures redraws the committed ones
   runs_dir: outputs/coadapt
 
 hydra:

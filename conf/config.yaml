@@ -9,6 +9,7 @@ defaults:
   - _self_
   - experiment: null
   - debug: null  # after the experiment, so that debug=smoke shrinks an experiment too
+  - override hydra/help: train
 
 hydra:
   run:

@@ -10,6 +10,8 @@ defaults:
   - estimator: reinforce
   - optim: sgd
   - _self_
+  - debug: null  # debug=smoke: updates of 4 trials
+  - override hydra/help: play
 
 train:
   trials_per_update: 10

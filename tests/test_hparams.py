@@ -6,7 +6,10 @@ from pathlib import Path
 
 import pytest
 from tensorboard.backend.event_processing import event_accumulator
+from tensorboard.plugins.custom_scalar import layout_pb2
 from tensorboard.plugins.hparams import api_pb2, metadata
+
+from torchcoadapt.infra.logs import LEADING
 
 from torchcoadapt.train import train
 
@@ -44,23 +47,67 @@ def test_hyperparameters_are_read_back_with_their_types(run: tuple[Path, dict]) 
     assert end.status == api_pb2.STATUS_SUCCESS
 
 
-def test_no_experiment_summary_so_tensorboard_takes_the_union_of_a_sweeps_keys(
+def test_the_experiment_leads_with_the_keys_a_user_varies_and_holds_every_humans_keys(
     run: tuple[Path, dict],
 ) -> None:
     run_dir, _ = run
-    assert metadata.EXPERIMENT_TAG not in read_run(run_dir).PluginTagToContent(metadata.PLUGIN_NAME)
+    content = read_run(run_dir).PluginTagToContent(metadata.PLUGIN_NAME)
+    experiment = metadata.parse_experiment_plugin_data(content[metadata.EXPERIMENT_TAG])
+    infos = {h.name: h for h in experiment.hparam_infos}
+    # TensorBoard orders the columns by "differs", then by name: the leading keys come first
+    first = sorted(infos.values(), key=lambda h: (not h.differs, h.name))[: len(LEADING)]
+    assert {h.name for h in first} == set(LEADING)
+    assert {"optim.lr", "seed", "train.population", "human.name"} <= set(LEADING)
+    # a sweep over human= shows every human's keys, whichever run's experiment TensorBoard reads
+    assert {"human.b_slow", "human.sigma_deg", "human.path"} <= set(infos)
+    assert infos["seed"].type == api_pb2.DATA_TYPE_FLOAT64
+    assert infos["human.name"].type == api_pb2.DATA_TYPE_STRING
+    assert infos["log.tensorboard"].type == api_pb2.DATA_TYPE_BOOL
+    assert [m.name.tag for m in experiment.metric_infos] == [
+        f"summary/{k}" for k in ("theta_deg", "theta_deg_tail", "error_deg", "success", "return", "train_s")
+    ]
     # and no stray timestamped sub-run: the entry belongs to the run directory itself
     assert [p for p in run_dir.iterdir() if p.is_dir()] == []
+
+
+def test_the_final_metrics_sort_after_the_machine_and_the_layout_opens_on_theta(
+    run: tuple[Path, dict],
+) -> None:
+    run_dir, _ = run
+    acc = read_run(run_dir)
+    groups = sorted({tag.split("/")[0] for tag in acc.Tags()["scalars"]})
+    assert groups.index("summary") > groups.index("machine") > groups.index("human")
+    layout = layout_pb2.Layout()
+    layout.ParseFromString(acc.Tensors("custom_scalars__config__")[0].tensor_proto.string_val[0])
+    first = layout.category[0].chart[0]
+    assert first.margin.series[0].value == "machine/theta_deg"
+    lo, hi = first.margin.series[0].lower, first.margin.series[0].upper
+    theta, lo_v, hi_v = (acc.Scalars(t)[-1].value for t in ("machine/theta_deg", lo, hi))
+    std = acc.Scalars("machine/theta_deg_std")[-1].value
+    assert lo_v == pytest.approx(theta - std) and hi_v == pytest.approx(theta + std)
+    charts = [c.title for cat in layout.category for c in cat.chart]
+    assert any("compensation" in t for t in charts) and any("residual" in t for t in charts)
 
 
 def test_final_metrics_are_the_summarys(run: tuple[Path, dict]) -> None:
     run_dir, summary = run
     acc = read_run(run_dir)
-    last = {tag: acc.Scalars(tag)[-1] for tag in acc.Tags()["scalars"] if tag.startswith("hparam/")}
+    last = {tag: acc.Scalars(tag)[-1] for tag in acc.Tags()["scalars"] if tag.startswith("summary/")}
     assert set(last) == {
-        f"hparam/{k}" for k in ("theta_deg", "theta_deg_tail", "error_deg", "success", "return", "train_s")
+        f"summary/{k}" for k in ("theta_deg", "theta_deg_tail", "error_deg", "success", "return", "train_s")
     }
-    assert last["hparam/theta_deg"].value == pytest.approx(summary["theta_deg"], rel=1e-6)
-    assert last["hparam/error_deg"].value == pytest.approx(abs(summary["theta_deg_tail"] + 10.0), rel=1e-6)
-    assert 0 <= last["hparam/success"].value <= 1
-    assert last["hparam/theta_deg"].step == summary["updates"]
+    assert last["summary/theta_deg"].value == pytest.approx(summary["theta_deg"], rel=1e-6)
+    assert last["summary/error_deg"].value == pytest.approx(abs(summary["theta_deg_tail"] + 10.0), rel=1e-6)
+    assert 0 <= last["summary/success"].value <= 1
+    assert last["summary/theta_deg"].step == summary["updates"]
+
+
+def test_trajectory_figures_have_a_legend_for_start_path_and_target() -> None:
+    import torch
+
+    from torchcoadapt.infra.logs import trajectory_figure
+
+    paths = torch.linspace(0, 30, 11, dtype=torch.float64)[:, None, None].expand(11, 2, 2)  # (T + 1, K, 2)
+    fig = trajectory_figure(paths, torch.tensor([[30.0, 30.0], [30.0, 30.0]]), 70.0, "update 0")
+    legend = fig.axes[0].get_legend()
+    assert legend is not None and [t.get_text() for t in legend.get_texts()] == ["start", "path", "target"]

@@ -61,6 +61,6 @@ def test_same_config_and_seed_give_identical_summary_and_scalars(make_cfg, tmp_p
     tags = acc.Tags()["scalars"]
     assert "machine/theta_deg" in tags and "task/return" in tags
     for tag in tags:
-        if tag == "hparam/train_s":  # a timing, like train_s and wall_s above
+        if tag == "summary/train_s":  # a timing, like train_s and wall_s above
             continue
         assert scalars(tmp_path / "a", tag) == scalars(tmp_path / "b", tag), tag

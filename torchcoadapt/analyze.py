@@ -8,7 +8,8 @@ Writes into ``out`` (default: ``analysis/`` beside the session file):
 - ``reach_times.png``: wall-clock reach time and steps per trial, with a moving mean over ``block``;
 - ``paths.png``: the paths of the first and the last ``block`` trials, on the screen and
   normalised (start at 0, target at (1, 0));
-- ``analysis.json``: the numbers behind the figures.
+- ``analysis.json``: the numbers behind the figures; ``theta_deg_final`` is the session's final
+  ``theta``, after the update that followed the last trial (the value ``play`` reports).
 
 Options (``key=value``): ``session`` (required), ``out``, ``block`` (trials per early / late block,
 default 10), ``heading_steps`` (default 5). Only valid session files are read: a truncated last
@@ -29,10 +30,13 @@ from typing import Any
 import torch
 from torch import Tensor
 
+from torchcoadapt.infra.cli import help_page, wants_help
 from torchcoadapt.infra.logs import write_json_atomic
 from torchcoadapt.infra.session import Session, SessionError, SessionWarning, Trial, read_session
 from torchcoadapt.model.task import signed_angle
 
+DEFAULTS = {"block": 10, "heading_steps": 5}
+"""The defaults of the integer options."""
 USAGE = (
     "usage: python -m torchcoadapt.analyze session=<session.jsonl> [out=<dir>] [block=10] [heading_steps=5]"
 )
@@ -52,6 +56,14 @@ def heading_error_deg(trial: Trial, steps: int = 5) -> float:
     if not bool(moving.any()):
         return math.nan
     return math.degrees(float(signed_angle(moved[moving], seen[moving]).mean()))
+
+
+def final_theta_deg(session: Session) -> float:
+    """The machine's theta at the end of the session: after the update that followed the last
+    trial, when one did (what ``play`` reports), else during the last trial."""
+    last = session.trials[-1]
+    after = [u for u in session.updates if u["after_trial"] >= last.index]
+    return float(after[-1]["theta_deg"]) if after else last.theta_deg
 
 
 def normalised_path(trial: Trial) -> Tensor:
@@ -107,6 +119,7 @@ def analyze(
 
     matplotlib.use("Agg")
     from matplotlib import pyplot as plt
+    from matplotlib.ticker import MaxNLocator
 
     if not isinstance(session, Session):
         session = read_session(session)
@@ -127,7 +140,9 @@ def analyze(
 
     # theta and heading error over trials
     fig, (ax1, ax2) = plt.subplots(2, 1, figsize=(7, 5.5), sharex=True)
-    ax1.step(index, theta, where="post", label="theta (machine)")
+    final = final_theta_deg(session)
+    # theta during each trial, then after the last update (at the next trial's place)
+    ax1.step([*index, index[-1] + 1], [*theta, final], where="post", label="theta (machine)")
     ax1.axhline(-bias, color="k", ls="--", lw=1, label=f"optimum {-bias:+.1f} deg")
     for u in session.updates:
         ax1.axvline(u["after_trial"] + 1.5, color="0.85", lw=0.8, zorder=0)
@@ -142,6 +157,7 @@ def analyze(
         title="screen motion minus target direction (first steps)",
     )
     ax2.legend(loc="best", fontsize=8)
+    ax2.xaxis.set_major_locator(MaxNLocator(integer=True))  # trials are whole numbers
     fig.tight_layout()
     _save(fig, out / "theta.png")
 
@@ -157,6 +173,7 @@ def analyze(
         ax.legend(loc="best", fontsize=8)
     ax1.set(title="reach time per trial")
     ax2.set(xlabel="trial")
+    ax2.xaxis.set_major_locator(MaxNLocator(integer=True))
     fig.tight_layout()
     _save(fig, out / "reach_times.png")
 
@@ -202,7 +219,8 @@ def analyze(
         "ended": session.end["reason"] if session.end else None,
         "optimum_deg": -bias,
         "theta_deg_first": theta[0],
-        "theta_deg_last": theta[-1],
+        "theta_deg_last": theta[-1],  # during the last trial
+        "theta_deg_final": final,  # after the last update: the session's final theta
         "block": len(early),
         "reach_s_first": _mean([tr.reach_s for tr in early]),
         "reach_s_last": _mean([tr.reach_s for tr in late]),
@@ -237,8 +255,21 @@ def parse_args(argv: Sequence[str]) -> dict[str, Any]:
     return args
 
 
+def help_text() -> str:
+    """``python -m torchcoadapt.analyze --help``."""
+    keys = {"session": "(required) a session.jsonl", "out": "<session dir>/analysis", **DEFAULTS}
+    examples = (
+        "python -m torchcoadapt.analyze session=outputs/play/<date>/<time>/session.jsonl",
+        "python -m torchcoadapt.analyze session=<session.jsonl> out=outputs/analysis block=20",
+    )
+    return help_page(f"{USAGE}\n\n{__doc__}", keys, examples)
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     argv = sys.argv[1:] if argv is None else argv
+    if wants_help(argv):
+        print(help_text())
+        return 0
     try:
         args = parse_args(argv)
     except ValueError as err:
@@ -255,7 +286,10 @@ def main(argv: Sequence[str] | None = None) -> int:
         print(f"warning: {w.message}", file=sys.stderr)
     try:
         numbers = analyze(
-            session, args.get("out"), block=args.get("block", 10), heading_steps=args.get("heading_steps", 5)
+            session,
+            args.get("out"),
+            block=args.get("block", DEFAULTS["block"]),
+            heading_steps=args.get("heading_steps", DEFAULTS["heading_steps"]),
         )
     except SessionError as err:
         print(f"error: {err}", file=sys.stderr)
@@ -263,7 +297,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     out = Path(args.get("out") or session.path.parent / "analysis")
     print(
         f"{numbers['trials']} trials, {numbers['updates']} updates; "
-        f"theta {numbers['theta_deg_first']:+.2f} -> {numbers['theta_deg_last']:+.2f} deg "
+        f"theta {numbers['theta_deg_first']:+.2f} -> {numbers['theta_deg_final']:+.2f} deg "
         f"(optimum {numbers['optimum_deg']:+.1f}); figures in {out}"
     )
     return 0

@@ -41,6 +41,7 @@ import torch
 
 from torchcoadapt.engines.native import available as native_available
 from torchcoadapt.factory import make_learners
+from torchcoadapt.infra.cli import ArgumentParser
 from torchcoadapt.infra.config import (
     Config,
     Dtype,
@@ -475,11 +476,24 @@ def _row(r: dict[str, Any]) -> str:
 
 
 def parse(argv: list[str]) -> argparse.Namespace:
-    p = argparse.ArgumentParser(prog="python -m torchcoadapt.bench", description=__doc__.split("\n\n")[0])
+    p = ArgumentParser(
+        prog="python -m torchcoadapt.bench",
+        description=__doc__.split("\n\n")[0],
+        examples=[
+            "python -m torchcoadapt.bench --quick",
+            "python -m torchcoadapt.bench --sizes 1024 --engines native",
+        ],
+    )
     p.add_argument("--sizes", type=int, nargs="+", default=list(SIZES), help="total batch sizes P x N")
-    p.add_argument("--dtypes", nargs="+", default=["float32", "float64"], choices=[d.value for d in Dtype])
     p.add_argument(
-        "--engines", nargs="+", default=[e.value for e in Engine], choices=[e.value for e in Engine]
+        "--dtypes", nargs="+", default=["float32", "float64"], choices=[d.value for d in Dtype], help="dtypes"
+    )
+    p.add_argument(
+        "--engines",
+        nargs="+",
+        default=[e.value for e in Engine],
+        choices=[e.value for e in Engine],
+        help="engines timed",
     )
     p.add_argument(
         "--estimators",
@@ -488,7 +502,7 @@ def parse(argv: list[str]) -> argparse.Namespace:
         choices=[e.value for e in EstimatorName],
         help="estimators timed (reinforce on every engine, the others on the first engine)",
     )
-    p.add_argument("--trials", type=int, default=TRIALS, help="trials per learner N (default %(default)s)")
+    p.add_argument("--trials", type=int, default=TRIALS, help="trials per learner N")
     p.add_argument("--repeats", type=int, default=5, help="timed repeats per method (median)")
     p.add_argument("--min-time", type=float, default=0.5, help="seconds per repeat, at least")
     p.add_argument("--naive-trials", type=int, default=512, help="trials the naive loop runs (0: skip)")
@@ -499,7 +513,7 @@ def parse(argv: list[str]) -> argparse.Namespace:
         default=["human=ideal", "human=ideal estimator=gpomdp", "human=ideal estimator=enac"],
         help="override sets of python -m torchcoadapt.train to time, each one quoted string",
     )
-    p.add_argument("--train-timeout", type=float, default=600)
+    p.add_argument("--train-timeout", type=float, default=600, help="seconds per timed train command")
     p.add_argument("--no-cuda", action="store_true", help="skip CUDA even when a device is present")
     p.add_argument("--quick", action="store_true", help="a reduced run for tests: tiny sizes, one repeat")
     p.add_argument("--out", type=Path, default=Path("outputs/bench.json"), help="where the JSON goes")

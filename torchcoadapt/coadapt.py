@@ -3,7 +3,8 @@
 ``python -m torchcoadapt.coadapt`` (config ``conf/coadapt.yaml``) runs every (machine lr, human
 rate) cell of ``map.*`` with ``map.learners`` pairs each, all in one batched population, and writes
 ``map.json`` (final residual, time to compensation, the human's final share, divergence, per cell)
-and the figures of ``docs/coadaptation.md``.
+and the figures of ``docs/coadaptation.md`` (into ``map.figures_dir``, default
+``outputs/coadapt/figures``; ``map.figures_dir=docs/figures`` redraws the committed ones).
 
 The theory it is compared with (the linearised loop, its fixed points and stability boundary) is in
 :mod:`torchcoadapt.coadapt_theory`.
@@ -29,6 +30,7 @@ from torchcoadapt import conf_dir
 from torchcoadapt.coadapt_figures import make_figures
 from torchcoadapt.coadapt_theory import boundary_machine_lr, loop_gain
 from torchcoadapt.factory import make_learners
+from torchcoadapt.infra.cli import checked
 from torchcoadapt.infra.config import CoadaptConfig, ConfigError, register, to_config
 from torchcoadapt.infra.logs import write_json_atomic
 from torchcoadapt.learning import learning_step
@@ -182,9 +184,17 @@ def _cell_metrics(
     return cells
 
 
+def _check(cfg: DictConfig) -> CoadaptConfig:
+    """The validated map config (raises ConfigError)."""
+    config = to_config(cfg, CoadaptConfig)
+    assert isinstance(config, CoadaptConfig)
+    return config
+
+
 register()
 
 
+@checked("coadapt", _check)
 @hydra.main(version_base="1.3", config_path=str(conf_dir()), config_name="coadapt")
 def main(cfg: DictConfig) -> None:
     run_dir = Path(HydraConfig.get().runtime.output_dir)

@@ -3,7 +3,9 @@
 Reads the experiment runs (``RUNS_DIR/<experiment>/summary.json``, default ``outputs/coadapt``,
 written by ``python -m torchcoadapt.train experiment=<name>``) and the maps
 (``RUNS_DIR/map_*/map.json``, written by ``python -m torchcoadapt.coadapt``) and writes
-``FIGURES_DIR/coadapt_*.png`` (default ``docs/figures``). A missing run is skipped with a note.
+``FIGURES_DIR/coadapt_*.png`` (default ``outputs/coadapt/figures``). A missing run is skipped with a
+note. The committed figures are redrawn by naming docs/:
+``python -m torchcoadapt.coadapt_figures outputs/coadapt docs/figures``.
 """
 
 from __future__ import annotations
@@ -223,7 +225,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         print("usage: python -m torchcoadapt.coadapt_figures [RUNS_DIR] [FIGURES_DIR]", file=sys.stderr)
         return 2
     runs_dir = Path(args[0]) if args else Path("outputs/coadapt")
-    figures_dir = Path(args[1]) if len(args) > 1 else Path("docs/figures")
+    figures_dir = Path(args[1]) if len(args) > 1 else Path("outputs/coadapt/figures")
     if not runs_dir.is_dir():
         print(f"no runs directory {runs_dir}", file=sys.stderr)
         return 2

@@ -40,6 +40,7 @@ from torchcoadapt.curves import learning_curves
 from torchcoadapt.engines.chooser import rollout
 from torchcoadapt.factory import make_generator, make_human, make_policy, make_task
 from torchcoadapt.figures import UsageError, compose_checked, default_out, parse_floats, pyplot, save_png
+from torchcoadapt.infra import cli
 from torchcoadapt.infra.config import Config, ConfigError, EstimatorName
 from torchcoadapt.infra.logs import write_json_atomic
 from torchcoadapt.model.estimators import BASELINES, Baseline, Estimate, enac, gpomdp, reinforce
@@ -296,8 +297,30 @@ def run_study(cfg: Config, a: StudyArgs, out: Path, log: Callable[[str], None] =
     return data
 
 
+def help_text() -> str:
+    """``python -m torchcoadapt.estimator_study --help``."""
+    own = {
+        "part": "all (fixed, converge)",
+        "repeats": 64,
+        "within": 0.5,
+        "estimators": ",".join(ESTIMATORS),
+        "baselines": ",".join(BASELINES),
+        "out": "outputs/estimator_study/<date>/<time>",
+        "threads": 1,
+    }
+    keys = ("train.population", "train.updates", "train.trials_per_update", "estimator.gamma", "optim.lr")
+    examples = (
+        "python -m torchcoadapt.estimator_study",
+        "python -m torchcoadapt.estimator_study part=fixed repeats=16 debug=smoke",
+    )
+    return cli.help_page(__doc__ or "", own | cli.config_defaults(compose_checked([]), keys), examples)
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     argv = sys.argv[1:] if argv is None else list(argv)
+    if cli.wants_help(argv):
+        print(help_text())
+        return 0
     try:
         a = parse_study_args(argv)
         cfg = compose_checked(a.overrides)

@@ -27,14 +27,11 @@ from pathlib import Path
 from typing import Any
 
 import torch
-from hydra import compose, initialize_config_dir
-from hydra.errors import HydraException
-from omegaconf.errors import OmegaConfBaseException
 from torch import Tensor
 
-from torchcoadapt import conf_dir
 from torchcoadapt.curves import Curves, learning_curves
-from torchcoadapt.infra.config import Config, ConfigError, register, to_config
+from torchcoadapt.infra import cli
+from torchcoadapt.infra.config import Config, ConfigError, to_config
 from torchcoadapt.infra.logs import write_json_atomic
 
 GAMMAS: tuple[float, ...] = (0.0, 0.25, 0.5, 0.75, 0.9, 0.99)
@@ -98,14 +95,10 @@ def parse_args(argv: Sequence[str]) -> Args:
 
 
 def compose_checked(overrides: Sequence[str]) -> Config:
-    """The validated config ``torchcoadapt.train <overrides>`` would run (raises ConfigError)."""
-    register()
-    try:
-        with initialize_config_dir(config_dir=str(conf_dir()), version_base="1.3"):
-            return to_config(compose(config_name="config", overrides=list(overrides)))
-    except (HydraException, OmegaConfBaseException) as err:
-        # one line, without Hydra's search-path listing
-        raise ConfigError(" ".join(str(err).split()).split(" Config search path")[0]) from None
+    """The validated config ``torchcoadapt.train <overrides>`` would run (raises ConfigError in one line)."""
+    config = cli.compose_checked("config", overrides, to_config)
+    assert isinstance(config, Config)
+    return config
 
 
 def default_out(kind: str) -> Path:
@@ -299,8 +292,25 @@ def make_figures(cfg: Config, args: Args, out: Path, log: Callable[[str], None] 
     return data
 
 
+def help_text() -> str:
+    """``python -m torchcoadapt.figures --help``."""
+    own = {
+        "fig": "all (4, 5, 6, 7)",
+        "out": "outputs/figures/<date>/<time>",
+        "gammas": ",".join(f"{g:g}" for g in GAMMAS),
+        "sigmas": ",".join(f"{s:g}" for s in SIGMAS),
+        "threads": 1,
+    }
+    keys = ("train.population", "train.updates", "train.trials_per_update", "estimator.gamma", "optim.lr")
+    examples = ("python -m torchcoadapt.figures fig=all", "python -m torchcoadapt.figures fig=6 debug=smoke")
+    return cli.help_page(__doc__ or "", own | cli.config_defaults(compose_checked([]), keys), examples)
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     argv = sys.argv[1:] if argv is None else list(argv)
+    if cli.wants_help(argv):
+        print(help_text())
+        return 0
     try:
         args = parse_args(argv)
         cfg = compose_checked(args.overrides)

@@ -50,9 +50,9 @@ from gymnasium.vector import AutoresetMode, VectorEnv
 from omegaconf import DictConfig
 from torch import Tensor
 
-from torchcoadapt import conf_dir
 from torchcoadapt.factory import make_human, make_task
-from torchcoadapt.infra.config import Config, register, to_config
+from torchcoadapt.infra.cli import compose_checked
+from torchcoadapt.infra.config import Config, to_config
 from torchcoadapt.learning import learn_human
 from torchcoadapt.model.humans import Observation, Outcome
 from torchcoadapt.model.task import TaskState, signed_angle
@@ -65,17 +65,15 @@ def compose(overrides: Sequence[str] = ()) -> Config:
 
     Uses Hydra's compose API, so it cannot run inside another Hydra app: there, pass ``cfg=``.
     """
-    from hydra import compose as hydra_compose
-    from hydra import initialize_config_dir
     from hydra.core.global_hydra import GlobalHydra
 
     if GlobalHydra.instance().is_initialized():
         raise RuntimeError(
             "Hydra is already initialized (inside a Hydra app): build the env with cfg=<the composed config>"
         )
-    register()
-    with initialize_config_dir(config_dir=str(conf_dir()), version_base="1.3"):
-        return to_config(hydra_compose(config_name="config", overrides=list(overrides)))
+    config = compose_checked("config", overrides, to_config)  # a refusal: ConfigError, one line
+    assert isinstance(config, Config)
+    return config
 
 
 def observation_space(cfg: Config, observe_positions: bool, dtype: type = np.float32) -> spaces.Box:

@@ -38,6 +38,7 @@ import torch
 from tqdm import tqdm
 
 from torchcoadapt.factory import make_learners
+from torchcoadapt.infra.cli import ArgumentParser
 from torchcoadapt.infra.config import Config, ConfigError
 from torchcoadapt.infra.logs import write_json_atomic
 from torchcoadapt.learning import learning_step
@@ -214,26 +215,30 @@ def parse_caps(items: Sequence[str]) -> dict[str, int]:
 
 
 def build_parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(
+    p = ArgumentParser(
         prog="python -m torchcoadapt.peers",
+        examples=[
+            "python -m torchcoadapt.peers --seeds 3 human=ideal",
+            "python -m torchcoadapt.peers --agents reinforce ppo --max-steps ppo=20000 env.bias_deg=20",
+        ],
         description=__doc__.split("\n\n")[0] if __doc__ else None,
         epilog="Remaining arguments are Hydra overrides of the task, e.g. human=ideal env.bias_deg=10.",
     )
     p.add_argument("--agents", nargs="+", default=list(AGENTS), choices=AGENTS, help="agents to compare")
-    p.add_argument("--seeds", type=int, default=3, help="seeds 0..N-1 per agent (default 3)")
+    p.add_argument("--seeds", type=int, default=3, help="seeds 0..N-1 per agent")
     p.add_argument(
         "--max-steps",
         nargs="+",
         default=[],
         metavar="[AGENT=]N",
-        help=f"environment-step cap, for all agents or one (default {DEFAULT_MAX_STEPS})",
+        help=f"environment-step cap, for all agents or one (a default per agent: {DEFAULT_MAX_STEPS})",
     )
-    p.add_argument("--tolerance-deg", type=float, default=1.0, help="the criterion (default 1 deg)")
-    p.add_argument("--eval-states", type=int, default=256, help="K fixed evaluation states (default 256)")
+    p.add_argument("--tolerance-deg", type=float, default=1.0, help="the criterion, degrees")
+    p.add_argument("--eval-states", type=int, default=256, help="K fixed evaluation states")
     p.add_argument("--eval-every", type=int, default=1000, help="SB3 agents: steps between checks")
     p.add_argument("--observe-positions", action="store_true", help="SB3 agents also see the positions")
-    p.add_argument("--threads", type=int, default=1, help="torch threads (default 1)")
-    p.add_argument("--out", type=Path, default=None, help="output directory (default outputs/peers/<time>)")
+    p.add_argument("--threads", type=int, default=1, help="torch threads")
+    p.add_argument("--out", type=Path, default=None, help="output directory (default: outputs/peers/<time>)")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     return p
 

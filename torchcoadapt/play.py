@@ -50,6 +50,7 @@ from torch import Tensor
 from torchcoadapt import conf_dir
 from torchcoadapt.engines.result import assemble, concat
 from torchcoadapt.factory import make_human, make_learners
+from torchcoadapt.infra.cli import checked
 from torchcoadapt.infra.config import ConfigError, PlaySessionConfig, register, to_play_config
 from torchcoadapt.infra.logs import RunLogger, flatten, write_json_atomic
 from torchcoadapt.infra.session import SessionWriter
@@ -757,6 +758,7 @@ def _remove_fresh_run_dir(run_dir: Path) -> None:
 register()
 
 
+@checked("play", to_play_config)
 @hydra.main(version_base="1.3", config_path=str(conf_dir()), config_name="play")
 def main(cfg: DictConfig) -> None:
     run_dir = Path(HydraConfig.get().runtime.output_dir)

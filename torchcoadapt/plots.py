@@ -1,16 +1,18 @@
 """Draw theta over updates from a run's ``summary.json``.
 
 ``python -m torchcoadapt.plots <run dir> [--out theta.png]``: the mean over learners and a band of
-one standard deviation across them, with the optimum ``-bias`` as a dashed line.
+one standard deviation across them from update 0 (the start ``theta0``), with the optimum
+``-bias`` as a dashed line.
 """
 
 from __future__ import annotations
 
-import argparse
 import json
 import sys
 from pathlib import Path
 from typing import Any
+
+from torchcoadapt.infra.cli import ArgumentParser
 
 
 def plot_theta(summary: dict[str, Any], out: Path) -> Path:
@@ -20,16 +22,20 @@ def plot_theta(summary: dict[str, Any], out: Path) -> Path:
     matplotlib.use("Agg")
     import numpy as np
     from matplotlib import pyplot as plt
+    from matplotlib.ticker import MaxNLocator
 
-    mean = np.asarray(summary["curves"]["theta_deg_mean"])
+    mean = np.asarray(summary["curves"]["theta_deg_mean"])  # (U,) after updates 1..U
     std = np.asarray(summary["curves"]["theta_deg_std"])
     u = np.arange(1, len(mean) + 1)
+    if "theta0_deg" in summary:  # every learner starts at theta0: update 0, no spread
+        u, mean, std = np.r_[0, u], np.r_[summary["theta0_deg"], mean], np.r_[0.0, std]
     fig, ax = plt.subplots(figsize=(5, 3.2), dpi=100)
     ax.fill_between(u, mean - std, mean + std, alpha=0.3, label="± 1 s.d. across learners")
     ax.plot(u, mean, label=f"mean of {summary['population']} learners")
     ax.axhline(summary["optimum_deg"], ls="--", color="k", lw=1, label="optimum -bias")
     ax.set(xlabel="update", ylabel="theta (deg)", title="theta converges to undo the twist")
     ax.legend(loc="upper right", fontsize=8)
+    ax.xaxis.set_major_locator(MaxNLocator(integer=True))  # updates are whole numbers
     fig.tight_layout()
     out.parent.mkdir(parents=True, exist_ok=True)
     fig.savefig(out)
@@ -38,7 +44,14 @@ def plot_theta(summary: dict[str, Any], out: Path) -> Path:
 
 
 def main(argv: list[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(prog="python -m torchcoadapt.plots", description=__doc__)
+    parser = ArgumentParser(
+        prog="python -m torchcoadapt.plots",
+        description=__doc__,
+        examples=[
+            "python -m torchcoadapt.plots outputs/<date>/<time>",
+            "python -m torchcoadapt.plots outputs/<date>/<time> --out docs/theta.png   # redraw the README's",
+        ],
+    )
     parser.add_argument("run_dir", type=Path, help="a run directory holding summary.json")
     parser.add_argument("--out", type=Path, default=None, help="PNG to write (default: <run dir>/theta.png)")
     args = parser.parse_args(argv)

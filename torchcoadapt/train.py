@@ -29,6 +29,7 @@ from torchcoadapt import STARTED, conf_dir
 from torchcoadapt.engines.result import Rollout
 from torchcoadapt.factory import make_learners
 from torchcoadapt.infra.checkpoint import SPLIT_TAGS, Checkpointer, CheckpointError, RunState
+from torchcoadapt.infra.cli import checked
 from torchcoadapt.infra.config import Config, ConfigError, register, to_config
 from torchcoadapt.infra.guards import NonFiniteError, SignalStop, check_update, exit_code
 from torchcoadapt.infra.logs import RunLogger, flatten, mean_std, trajectory_figure, write_json_atomic
@@ -141,6 +142,7 @@ def train(cfg: Config | DictConfig, run_dir: Path | str) -> dict[str, Any]:
         "theta_deg_tail": float(tail.mean()),
         "theta_deg_per_learner": thetas[-1].tolist(),
         "optimum_deg": -bias,
+        "theta0_deg": cfg.policy.theta0_deg,
         "updates": U,
         "population": P,
         "trials_per_update": N,
@@ -240,6 +242,7 @@ def resume_config(resume: str) -> DictConfig:
 register()
 
 
+@checked("config", to_config)
 @hydra.main(version_base="1.3", config_path=str(conf_dir()), config_name="config")
 def main(cfg: DictConfig) -> None:
     run_dir = Path(HydraConfig.get().runtime.output_dir)

@@ -9,7 +9,9 @@ Each YAML option in ``conf/<group>/`` starts from the schema of its group
 from __future__ import annotations
 
 import dataclasses
+import difflib
 import math
+from collections.abc import Iterable
 from dataclasses import dataclass, field
 from enum import Enum
 from typing import Any
@@ -18,6 +20,7 @@ import torch
 from hydra.core.config_store import ConfigStore
 from omegaconf import MISSING, DictConfig, OmegaConf
 
+from torchcoadapt import conf_dir
 from torchcoadapt.infra.session import SessionError, read_session
 from torchcoadapt.model.estimators import Baseline
 from torchcoadapt.model.task import TaskParams
@@ -420,8 +423,9 @@ class MapConfig:
     """'Time to compensation' is the first update where human + machine >= this fraction of the twist."""
     gain_trials: int = 16384
     """Trials for measuring the loop gain G that the derived boundary uses."""
-    figures_dir: str = "docs/figures"
-    """Where the figures go (coadapt_*.png); empty: no figures."""
+    figures_dir: str = "outputs/coadapt/figures"
+    """Where the figures go (coadapt_*.png); empty: no figures. The committed figures are redrawn
+    only when a command names docs/: ``map.figures_dir=docs/figures``."""
     runs_dir: str = "outputs/coadapt"
     """Where the experiment runs (conf/experiment/) wrote their summary.json, for the figures."""
 
@@ -473,6 +477,24 @@ def check_device(device: str) -> None:
     _require(ok, "device", f"one of {allowed}", device)
 
 
+def did_you_mean(word: str, options: Iterable[str]) -> str:
+    """`` (did you mean <the closest option>?)``, or "" when none is close (difflib's ratio >= 0.6)."""
+    close = difflib.get_close_matches(word, list(options), n=1)
+    return f" (did you mean {close[0]}?)" if close else ""
+
+
+def unknown_key(key: str, known: Iterable[str]) -> str:
+    """The refusal of an unknown dotted ``key``: the closest of the ``known`` dotted keys, and the
+    keys allowed beside it (the keys of its parent, or the top-level keys)."""
+    known = sorted(set(known))
+    parent = key.rpartition(".")[0]
+    siblings = sorted({k[len(parent) + 1 :].split(".")[0] for k in known if k.startswith(parent + ".")})
+    if not (parent and siblings):
+        parent, siblings = "", sorted({k.split(".")[0] for k in known})
+    where = f"the keys of {parent} are" if parent else "the top-level keys are"
+    return f"unknown key {key}{did_you_mean(key, known)}; {where} {', '.join(siblings)}"
+
+
 def _check_known_keys(node: DictConfig, schema: type, prefix: str = "") -> None:
     """Refuse keys the schema does not declare (``+key=...`` adds them past Hydra's struct mode)."""
     allowed = {f.name for f in dataclasses.fields(schema)}
@@ -480,10 +502,7 @@ def _check_known_keys(node: DictConfig, schema: type, prefix: str = "") -> None:
         if key == "hydra" and not prefix:
             continue
         if key not in allowed:
-            raise ConfigError(
-                f"unknown key {prefix}{key}; allowed keys{' of ' + prefix[:-1] if prefix else ''}: "
-                + ", ".join(sorted(allowed))
-            )
+            raise ConfigError(unknown_key(f"{prefix}{key}", (f"{prefix}{a}" for a in allowed)))
         sub = OmegaConf.get_type(node, key)
         child = node._get_node(key)
         if isinstance(child, DictConfig) and sub is not None and dataclasses.is_dataclass(sub):
@@ -514,6 +533,18 @@ SCHEMAS: list[tuple[str, str, type]] = [
 """(group, schema name, dataclass); an option starts ``defaults: [/schema/<group>/<name>@_here_]``."""
 
 
+def _options(group: str) -> list[str]:
+    """The options of a config group: the YAML files of ``conf/<group>/``."""
+    return sorted(p.stem for p in (conf_dir() / group).glob("*.yaml"))
+
+
+def _show(value: Any) -> str:
+    """A config value as a command line writes it: an enum by its value, a bool as true/false."""
+    if isinstance(value, Enum):
+        return str(value.value)
+    return str(value).lower() if isinstance(value, bool) else str(value)
+
+
 def register() -> None:
     """Register the schemas: ``base_config`` and, under ``schema/<group>/``, one per option kind."""
     cs = ConfigStore.instance()
@@ -526,6 +557,10 @@ def register() -> None:
         lambda resume, stamp: f".hydra/resume-{stamp}" if resume else ".hydra",
         replace=True,
     )
+    # the help pages (conf/hydra/help/): a group's options, ${tca.options:human}, and a value as a
+    # command line writes it, ${tca.show:${dtype}}
+    OmegaConf.register_new_resolver("tca.options", lambda group: ", ".join(_options(group)), replace=True)
+    OmegaConf.register_new_resolver("tca.show", _show, replace=True)
     cs.store(name="coadapt_config", node=CoadaptConfig)
     for group, name, node in SCHEMAS:
         cs.store(group=f"schema/{group}", name=name, node=node)

@@ -1,0 +1,24 @@
+# python -m torchcoadapt.play --help (the values shown are the composed config's, overrides included)
+app_name: torchcoadapt.play
+template: |-
+  python -m torchcoadapt.play [key=value ...]
+
+  A person steers to targets with a twisted joystick (a pygame window) while the machine adapts
+  theta online every train.trials_per_update trials, as in training. Escape ends the session.
+  Writes outputs/play/<date>/<time>/ (session.jsonl, summary.json, TensorBoard events);
+  python -m torchcoadapt.analyze session=<that dir>/session.jsonl draws it.
+
+  Main keys (current value):
+    play.input=${tca.show:${play.input}}   one of keyboard, mouse, gamepad, auto (the human model steers)
+    play.adapt=${tca.show:${play.adapt}}  play.trials=${play.trials}  play.step_hz=${play.step_hz} (0: unpaced)
+    play.overlay=${tca.show:${play.overlay}}  play.overlay_key=${play.overlay_key}  play.window_px=${play.window_px}
+    train.trials_per_update=${train.trials_per_update}  env.bias_deg=${env.bias_deg}  optim.lr=${optim.lr}
+    human=${human.name}   one of ${tca.options:human} (steers with play.input=auto)
+    debug=smoke    updates of 4 trials
+  Every key: docs/play.md; the whole config: --cfg job.
+
+  Examples:
+    python -m torchcoadapt.play play.input=keyboard
+    SDL_VIDEODRIVER=dummy python -m torchcoadapt.play play.input=auto play.step_hz=0 play.trials=20
+
+  A bad key or value is refused in one line (exit 2). Hydra's own flags: --hydra-help.

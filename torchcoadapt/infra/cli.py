@@ -1,0 +1,253 @@
+"""One way for every app to refuse a bad command line: one line on stderr, exit status 2.
+
+Hydra reports a typo in a key, a wrong type or an unknown group option in several lines, with
+exit status 1, and advises ``+key=value`` for a typo (which the schema then refuses). Every app
+therefore checks its overrides *before* Hydra runs: :func:`compose_checked` composes the config
+with Hydra's compose API, turns any refusal into one line that names the key, what is allowed and
+the closest valid key, and then runs the app's own range checks. The Hydra apps stack
+:func:`checked` on their ``@hydra.main``; the ``key=value`` apps call :func:`compose_checked`;
+the argparse apps use :class:`ArgumentParser`, whose errors are one line too.
+"""
+
+from __future__ import annotations
+
+import argparse
+import re
+import sys
+from collections.abc import Callable, Iterator, Sequence
+from functools import wraps
+from typing import Any, NoReturn
+
+from hydra import compose, initialize_config_dir
+from hydra._internal.utils import get_args_parser
+from hydra.core.override_parser.overrides_parser import OverridesParser
+from hydra.core.override_parser.types import Override
+from hydra.errors import HydraException
+from omegaconf import DictConfig
+from omegaconf.errors import OmegaConfBaseException
+
+from torchcoadapt import conf_dir
+from torchcoadapt.infra.config import ConfigError, did_you_mean, register, unknown_key
+
+Check = Callable[[DictConfig], Any]
+"""An app's own validation of a composed config (raises :class:`ConfigError`)."""
+
+_TYPES = {"Integer": "an integer", "Float": "a number", "Boolean": "true or false", "String": "a string"}
+
+
+def fail(message: str) -> NoReturn:
+    """Print ``error: <message>`` as one line on stderr and exit with status 2."""
+    print(f"error: {' '.join(str(message).split())}", file=sys.stderr)
+    sys.exit(2)
+
+
+def group_options() -> dict[str, list[str]]:
+    """The config groups of ``conf/`` (not Hydra's own) -> their options."""
+    return {
+        d.name: sorted(p.stem for p in d.glob("*.yaml"))
+        for d in sorted(conf_dir().iterdir())
+        if d.is_dir() and d.name != "hydra"
+    }
+
+
+def _keys(node: DictConfig, prefix: str = "") -> Iterator[str]:
+    """Every dotted key of ``node``, inner nodes included (``train``, ``train.updates``, ...)."""
+    for key in node:
+        full = f"{prefix}{key}"
+        yield full
+        child = node._get_node(key)
+        if isinstance(child, DictConfig) and not child._is_missing() and not child._is_none():
+            yield from _keys(child, full + ".")
+
+
+def _compose(config_name: str, overrides: Sequence[str]) -> DictConfig:
+    register()
+    with initialize_config_dir(config_dir=str(conf_dir()), version_base="1.3"):
+        return compose(config_name=config_name, overrides=list(overrides))
+
+
+def known_keys(config_name: str, overrides: Sequence[Override] = ()) -> list[str]:
+    """The keys a command line may set: the config's keys (with the groups chosen in ``overrides``
+    that exist) and the group names."""
+    groups = group_options()
+    chosen = [
+        o.input_line
+        for o in overrides
+        if o.key_or_group in groups and not o.is_sweep_override() and o.value() in groups[o.key_or_group]
+    ]
+    for attempt in (chosen, []):
+        try:
+            cfg = _compose(config_name, attempt)
+            break
+        except (HydraException, OmegaConfBaseException, ValueError):
+            continue
+    else:
+        return sorted(groups)
+    return sorted({k for k in _keys(cfg) if k != "hydra" and not k.startswith("hydra.")} | set(groups))
+
+
+def _allowed_type(cause: BaseException | None) -> str:
+    """What a value must be, from OmegaConf's validation error."""
+    text = str(cause or "")
+    if m := re.search(r"could not be converted to (\w+)", text):
+        return _TYPES.get(m.group(1), m.group(1))
+    if "is not a valid bool" in text:
+        return "true or false"
+    if m := re.search(r"expected one of \[([^\]]*)\]", text):
+        return f"one of {m.group(1)}"
+    return text.splitlines()[0] if text else "a value of the schema's type"
+
+
+def explain(err: BaseException, config_name: str, overrides: Sequence[Override]) -> str:
+    """One line for a refused composition: the key, what is allowed, the closest valid key."""
+    text = str(err)
+    by_key = {o.key_or_group: o for o in overrides}
+    if m := re.search(r"Could not find '([^']+)'", text):
+        group, _, option = m.group(1).rpartition("/")
+        options = group_options().get(group)
+        if options:
+            return (
+                f"{group}={option} is not allowed: {group} must be one of {', '.join(options)}"
+                + did_you_mean(option, options)
+            )
+    if m := re.search(r"Could not (?:override|delete) '([^']+)'", text):
+        return unknown_key(m.group(1), known_keys(config_name, overrides))
+    if m := re.search(r"An item is already at '([^']+)'", text):
+        key = m.group(1)
+        value = by_key[key].input_line.partition("=")[2] if key in by_key else "..."
+        return f"+{key} is not allowed: {key} is already a key, so set it without the +: {key}={value}"
+    if m := re.search(r"Error merging override (\S+)", text):
+        key, _, value = m.group(1).lstrip("~+").partition("=")
+        return f"{key}={value!r} is not allowed: {key} must be {_allowed_type(err.__cause__)}"
+    first = " ".join(text.split()).split(" Config search path")[0]
+    return first.split(" See https://")[0]
+
+
+def _variants(overrides: Sequence[Override]) -> Iterator[list[str]]:
+    """The override lists to check: every sweep at its first value, then each of its other values."""
+    values = [list(o.sweep_string_iterator()) if o.is_sweep_override() else [None] for o in overrides]
+
+    def line(i: int, v: str | None) -> str:
+        o = overrides[i]
+        return o.input_line if v is None else f"{o.get_key_element()}={v}"
+
+    base = [line(i, vs[0]) for i, vs in enumerate(values)]
+    yield base
+    for i, vs in enumerate(values):
+        for v in vs[1:]:
+            yield [*base[:i], line(i, v), *base[i + 1 :]]
+
+
+def parse_overrides(args: Sequence[str]) -> list[Override]:
+    """Hydra's parse of ``key=value`` arguments (raises :class:`ConfigError` in one line)."""
+    try:
+        return OverridesParser.create().parse_overrides(list(args))
+    except (HydraException, ValueError) as err:
+        bad = next((a for a in args if "=" not in a or a.startswith("=")), None)
+        if bad is not None:
+            key = bad.partition("=")[0].lstrip("+~")
+            hint = f", e.g. {key}=<value>" if key else ""
+            raise ConfigError(f"{bad!r} is not allowed: an argument is key=value{hint}") from None
+        raise ConfigError(" ".join(str(err).split()).split(" See https://")[0]) from None
+
+
+def compose_checked(
+    config_name: str, overrides: Sequence[str], check: Check | None = None, *, sweeps: bool = False
+) -> Any:
+    """The app's validated config for ``overrides`` (``check(cfg)``, or the composed ``cfg``).
+
+    Raises :class:`ConfigError` with one line for every refusal: an unknown key (with or without
+    ``+``), a wrong type, an unknown group option, a value out of range. With ``sweeps`` (Hydra's
+    ``-m``), each value of a sweep is checked; the first combination's result is returned.
+    """
+    parsed = parse_overrides(overrides)
+    if any(o.is_sweep_override() for o in parsed) and not sweeps:
+        bad = next(o for o in parsed if o.is_sweep_override())
+        raise ConfigError(f"{bad.input_line!r} is a sweep: sweeps need -m (--multirun)")
+    result = None
+    for i, variant in enumerate(_variants(parsed)):
+        try:
+            cfg = _compose(config_name, variant)
+        except (HydraException, OmegaConfBaseException, ValueError) as err:
+            raise ConfigError(explain(err, config_name, parsed)) from None
+        checked_cfg = check(cfg) if check is not None else cfg
+        if i == 0:
+            result = checked_cfg
+    return result
+
+
+_SKIP = ("hydra_help", "version", "shell_completion", "info", "experimental_rerun")
+
+
+def checked(config_name: str, check: Check) -> Callable[[Callable[[], None]], Callable[[], None]]:
+    """Stack above ``@hydra.main``: refuse a bad command line in one line (exit 2) before Hydra runs.
+
+    Hydra's own flags pass through; ``--help`` and ``--cfg`` are checked like a run.
+    """
+
+    def wrap(hydra_main: Callable[[], None]) -> Callable[[], None]:
+        @wraps(hydra_main)
+        def main() -> None:
+            args = get_args_parser().parse_args(sys.argv[1:])
+            if not any(getattr(args, flag, None) for flag in _SKIP):
+                keep = [o for o in args.overrides if not o.lstrip("+~").startswith("hydra")]
+                try:
+                    compose_checked(args.config_name or config_name, keep, check, sweeps=args.multirun)
+                except ConfigError as err:
+                    fail(str(err))
+            hydra_main()
+
+        return main
+
+    return wrap
+
+
+class _Formatter(argparse.ArgumentDefaultsHelpFormatter, argparse.RawDescriptionHelpFormatter):
+    """Defaults after each option's help (not a None default); the description and the examples as written."""
+
+    def _get_help_string(self, action: argparse.Action) -> str | None:
+        if action.default is None or isinstance(action.default, bool):
+            return action.help
+        return super()._get_help_string(action)
+
+
+class ArgumentParser(argparse.ArgumentParser):
+    """An ``argparse`` parser for the apps' help pages and refusals: each option's default in
+    ``--help``, ``examples`` after the options, and a refusal in one line (``error: ...``, exit 2)."""
+
+    def __init__(self, *args: Any, examples: Sequence[str] = (), **kwargs: Any) -> None:
+        kwargs.setdefault("formatter_class", _Formatter)
+        if examples:
+            epilog = kwargs.get("epilog") or ""
+            kwargs["epilog"] = (epilog + "\n\nexamples:\n" + "\n".join(f"  {e}" for e in examples)).strip()
+        super().__init__(*args, **kwargs)
+
+    def error(self, message: str) -> NoReturn:
+        fail(f"{message} (see {self.prog} --help)")
+
+
+def wants_help(argv: Sequence[str]) -> bool:
+    """Whether a ``key=value`` app was asked for its help page."""
+    return any(a in ("-h", "--help", "help") for a in argv)
+
+
+def help_page(doc: str, keys: dict[str, Any], examples: Sequence[str]) -> str:
+    """A ``key=value`` app's help page: what it does (its docstring), its main keys with their
+    defaults, and examples."""
+    width = max(len(k) for k in keys) if keys else 0
+    lines = [doc.strip(), "", "Main keys (default):"]
+    lines += [f"  {k.ljust(width)}  {v}" for k, v in keys.items()]
+    lines += ["", "Examples:", *(f"  {e}" for e in examples)]
+    lines += ["", "A bad key or value is refused in one line (exit 2)."]
+    return "\n".join(lines)
+
+
+def config_defaults(cfg: Any, keys: Sequence[str]) -> dict[str, Any]:
+    """``{dotted key: value}`` of a validated config, for a help page."""
+    out = {}
+    for key in keys:
+        value = cfg
+        for part in key.split("."):
+            value = getattr(value, part)
+        out[key] = value.value if hasattr(value, "value") and not isinstance(value, int | float) else value
+    return out
