@@ -10,7 +10,6 @@ from tensorboard.plugins.custom_scalar import layout_pb2
 from tensorboard.plugins.hparams import api_pb2, metadata
 
 from torchcoadapt.infra.logs import LEADING
-
 from torchcoadapt.train import train
 
 
