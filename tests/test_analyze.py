@@ -88,3 +88,25 @@ def test_heading_error_and_normalised_path(tmp_path):
     assert q[0].tolist() == [0.0, 0.0] and torch.allclose(q[:, 1], torch.zeros(4, dtype=torch.float64))
     assert q[-1, 0].item() == pytest.approx(3 / 10)
     assert math.isnan(heading_error_deg(s.trials[0], steps=0))
+
+
+def test_analyze_reports_plays_final_theta_with_the_last_update(recorded, tmp_path, capsys):
+    # 12 trials, an update every 3: the last update follows the last trial
+    played = json.loads((recorded.parent / "summary.json").read_text())
+    session = read_session(recorded)
+    assert session.updates[-1]["after_trial"] == session.trials[-1].index
+    assert main([f"session={recorded}", f"out={tmp_path}"]) == 0
+    numbers = json.loads((tmp_path / "analysis.json").read_text())
+    assert numbers["theta_deg_final"] == pytest.approx(played["theta_deg"], abs=1e-12)
+    assert numbers["theta_deg_final"] != numbers["theta_deg_last"]  # the last update moved theta
+    assert f"-> {played['theta_deg']:+.2f} deg" in capsys.readouterr().out
+
+
+def test_without_an_update_after_the_last_trial_the_final_theta_is_the_last_trials(recorded, tmp_path):
+    from torchcoadapt.analyze import final_theta_deg
+
+    lines = recorded.read_text().splitlines(keepends=True)
+    cut = tmp_path / "session.jsonl"  # the session as it was before its last update
+    cut.write_text("".join(line for line in lines if '"after_trial": 11' not in line))
+    session = read_session(cut)
+    assert final_theta_deg(session) == session.trials[-1].theta_deg

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import logging
 import os
+import shutil
 import subprocess
 import sys
 
@@ -153,3 +154,20 @@ def test_the_cache_key_changes_with_the_flags(monkeypatch, tmp_path) -> None:
 
 def replace_flags(flags: tuple[str, ...]) -> tuple[str, ...]:
     return tuple("-O2" if f == "-O3" else f for f in flags)
+
+
+def test_the_first_build_says_so_in_one_log_line_and_a_cached_kernel_says_nothing(
+    monkeypatch, tmp_path, caplog
+) -> None:
+    built = native.load()._name  # this machine's kernel, built or cached already
+    monkeypatch.setenv("TORCHCOADAPT_CACHE", str(tmp_path))
+    monkeypatch.setattr(native, "_LIB", None)
+    monkeypatch.setattr(native, "_LOAD_FAILED", None)
+    monkeypatch.setattr(native, "_build", lambda cc, flags, target: shutil.copyfile(built, target) and None)
+    with caplog.at_level(logging.INFO, logger="torchcoadapt.engines.native"):
+        native.load()
+        assert caplog.text.count("building the native kernel (once") == 1
+        caplog.clear()
+        monkeypatch.setattr(native, "_LIB", None)
+        native.load()  # from the cache: no build, no message
+    assert "building" not in caplog.text and len(list(tmp_path.glob("rollout-*.so"))) == 1

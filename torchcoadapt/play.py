@@ -749,6 +749,11 @@ class _Session:
         return summary
 
 
+def plural(n: int, noun: str) -> str:
+    """``1 update``, ``2 updates``."""
+    return f"{n} {noun}{'' if n == 1 else 's'}"
+
+
 def _remove_fresh_run_dir(run_dir: Path) -> None:
     """Remove a run directory that holds nothing but Hydra's own records of a refused run."""
     if run_dir.is_dir() and {q.name for q in run_dir.iterdir()} <= {".hydra", "play.log"}:
@@ -771,10 +776,10 @@ def main(cfg: DictConfig) -> None:
         _remove_fresh_run_dir(run_dir)
         sys.exit(2)
     log.info(
-        "%d trials (%s), %d updates, theta %.2f deg (optimum %.1f); session: %s",
-        summary["trials"],
+        "%s (%s), %s, theta %.2f deg (optimum %.1f); session: %s",
+        plural(summary["trials"], "trial"),
         summary["reason"],
-        summary["updates"],
+        plural(summary["updates"], "update"),
         summary["theta_deg"],
         summary["optimum_deg"],
         run_dir / "session.jsonl",

@@ -15,8 +15,8 @@ from typing import Any
 from torchcoadapt.infra.cli import ArgumentParser
 
 
-def plot_theta(summary: dict[str, Any], out: Path) -> Path:
-    """Write the theta-over-updates figure of ``summary`` to ``out`` (PNG)."""
+def theta_figure(summary: dict[str, Any]) -> Any:
+    """The theta-over-updates figure of ``summary``: from update 0 (``theta0``) when it is recorded."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -37,6 +37,14 @@ def plot_theta(summary: dict[str, Any], out: Path) -> Path:
     ax.legend(loc="upper right", fontsize=8)
     ax.xaxis.set_major_locator(MaxNLocator(integer=True))  # updates are whole numbers
     fig.tight_layout()
+    return fig
+
+
+def plot_theta(summary: dict[str, Any], out: Path) -> Path:
+    """Write the theta-over-updates figure of ``summary`` to ``out`` (PNG)."""
+    from matplotlib import pyplot as plt
+
+    fig = theta_figure(summary)
     out.parent.mkdir(parents=True, exist_ok=True)
     fig.savefig(out)
     plt.close(fig)

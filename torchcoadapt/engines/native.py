@@ -155,13 +155,17 @@ def load() -> ctypes.CDLL:
     if _LOAD_FAILED is not None:
         raise NativeUnavailableError(_LOAD_FAILED)
     source = b"".join((SOURCE_DIR / name).read_bytes() for name in SOURCES)
-    complaints = []
+    complaints: list[str] = []
+    announced = False
     compilers = _compilers()
     for compiler in compilers:
         for flags in FLAG_SETS:
             ident = repr((compiler, COMMON_FLAGS, flags, _cpu_signature())).encode()
             target = cache_dir() / f"rollout-{hashlib.sha256(source + ident).hexdigest()[:16]}.so"
             for attempt in range(2):  # a cached file that does not load is rebuilt once
+                if not target.exists() and not announced:  # a first run would otherwise wait silently
+                    log.info("building the native kernel (once, cached in %s) ...", cache_dir())
+                    announced = True
                 if not target.exists() and (why := _build(compiler, flags, target)) is not None:
                     complaints.append(f"{Path(compiler).name} {' '.join(flags[:3])}: {why}")
                     break
