@@ -31,6 +31,7 @@ import torch
 from torch import Tensor
 
 from torchcoadapt.infra.cli import help_page, wants_help
+from torchcoadapt.infra.config import did_you_mean
 from torchcoadapt.infra.logs import write_json_atomic
 from torchcoadapt.infra.session import Session, SessionError, SessionWarning, Trial, read_session
 from torchcoadapt.model.task import signed_angle
@@ -243,7 +244,8 @@ def parse_args(argv: Sequence[str]) -> dict[str, Any]:
     for arg in argv:
         key, sep, value = arg.partition("=")
         if not sep or key not in allowed:
-            raise ValueError(f"unknown argument {arg!r}; allowed keys: {', '.join(allowed)}\n{USAGE}")
+            hint = did_you_mean(key, allowed)
+            raise ValueError(f"unknown argument {arg!r}{hint}; allowed keys: {', '.join(allowed)}")
         try:
             args[key] = allowed[key](value)
         except ValueError:
@@ -251,7 +253,7 @@ def parse_args(argv: Sequence[str]) -> dict[str, Any]:
         if allowed[key] is int and args[key] < 1:
             raise ValueError(f"{key}={value!r} is not allowed: {key} must be an integer >= 1")
     if "session" not in args:
-        raise ValueError(f"session=<path> is required\n{USAGE}")
+        raise ValueError("session=<path> is required (see --help)")
     return args
 
 

@@ -20,6 +20,7 @@ from typing import Any
 
 from torchcoadapt import conf_dir
 from torchcoadapt.coadapt_theory import fixed_point, loop_states
+from torchcoadapt.infra.cli import help_page, wants_help
 from torchcoadapt.infra.config import register, to_config
 
 EXPERIMENTS = ("human_alone", "machine_alone", "both_adaptive", "both_pg", "forgetting_machine")
@@ -221,13 +222,24 @@ def make_figures(runs_dir: Path, figures_dir: Path, maps: Sequence[Path] = ()) -
 
 def main(argv: Sequence[str] | None = None) -> int:
     args = list(sys.argv[1:] if argv is None else argv)
+    if wants_help(args):
+        keys = {"RUNS_DIR": "outputs/coadapt", "FIGURES_DIR": "outputs/coadapt/figures"}
+        examples = (
+            "python -m torchcoadapt.coadapt_figures",
+            "python -m torchcoadapt.coadapt_figures outputs/coadapt docs/figures  # redraws the docs",
+        )
+        print(help_page(__doc__ or "", keys, examples))
+        return 0
     if len(args) > 2 or any(a.startswith("-") for a in args):
-        print("usage: python -m torchcoadapt.coadapt_figures [RUNS_DIR] [FIGURES_DIR]", file=sys.stderr)
+        print(
+            "error: usage: python -m torchcoadapt.coadapt_figures [RUNS_DIR] [FIGURES_DIR] (see --help)",
+            file=sys.stderr,
+        )
         return 2
     runs_dir = Path(args[0]) if args else Path("outputs/coadapt")
     figures_dir = Path(args[1]) if len(args) > 1 else Path("outputs/coadapt/figures")
     if not runs_dir.is_dir():
-        print(f"no runs directory {runs_dir}", file=sys.stderr)
+        print(f"error: no runs directory {runs_dir}", file=sys.stderr)
         return 2
     for path in make_figures(runs_dir, figures_dir):
         print(f"wrote {path}")

@@ -12,10 +12,10 @@ the argparse apps use :class:`ArgumentParser`, whose errors are one line too.
 from __future__ import annotations
 
 import argparse
+import functools
 import re
 import sys
 from collections.abc import Callable, Iterator, Sequence
-from functools import wraps
 from typing import Any, NoReturn
 
 from hydra import compose, initialize_config_dir
@@ -75,15 +75,21 @@ def known_keys(config_name: str, overrides: Sequence[Override] = ()) -> list[str
         for o in overrides
         if o.key_or_group in groups and not o.is_sweep_override() and o.value() in groups[o.key_or_group]
     ]
-    for attempt in (chosen, []):
+    return list(_known_keys(config_name, tuple(chosen)))
+
+
+@functools.lru_cache(maxsize=8)
+def _known_keys(config_name: str, chosen: tuple[str, ...]) -> tuple[str, ...]:
+    groups = group_options()
+    for attempt in (list(chosen), []):
         try:
             cfg = _compose(config_name, attempt)
             break
         except (HydraException, OmegaConfBaseException, ValueError):
             continue
     else:
-        return sorted(groups)
-    return sorted({k for k in _keys(cfg) if k != "hydra" and not k.startswith("hydra.")} | set(groups))
+        return tuple(sorted(groups))
+    return tuple(sorted({k for k in _keys(cfg) if k != "hydra" and not k.startswith("hydra.")} | set(groups)))
 
 
 def _allowed_type(cause: BaseException | None) -> str:
@@ -186,7 +192,7 @@ def checked(config_name: str, check: Check) -> Callable[[Callable[[], None]], Ca
     """
 
     def wrap(hydra_main: Callable[[], None]) -> Callable[[], None]:
-        @wraps(hydra_main)
+        @functools.wraps(hydra_main)
         def main() -> None:
             args = get_args_parser().parse_args(sys.argv[1:])
             if not any(getattr(args, flag, None) for flag in _SKIP):
@@ -223,6 +229,10 @@ class ArgumentParser(argparse.ArgumentParser):
         super().__init__(*args, **kwargs)
 
     def error(self, message: str) -> NoReturn:
+        if message.startswith("unrecognized arguments: "):  # the closest option for a typo
+            options = [o for a in self._actions for o in a.option_strings]
+            unknown = message.split(": ", 1)[1].split()
+            message += "".join(did_you_mean(u.split("=")[0], options) for u in unknown if u.startswith("-"))
         fail(f"{message} (see {self.prog} --help)")
 
 

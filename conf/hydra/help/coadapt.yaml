@@ -8,7 +8,7 @@ template: |-
   and the figures coadapt_*.png into map.figures_dir.
 
   Main keys (current value):
-    human=${hydra:runtime.choices.human}   adaptive_single (the rate is its B) or pg (the rate is its lr)
+    human=${oc.select:hydra.runtime.choices.human,${human.name}}   adaptive_single (the rate is its B) or pg (the rate is its lr)
     map.machine_lr=${map.machine_lr}
     map.human_rate=${map.human_rate}
     map.learners=${map.learners}  map.divergence_deg=${map.divergence_deg}  map.compensated=${map.compensated}
