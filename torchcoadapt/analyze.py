@@ -30,7 +30,7 @@ from typing import Any
 import torch
 from torch import Tensor
 
-from torchcoadapt.infra.cli import help_page, wants_help
+from torchcoadapt.infra.cli import help_page, plural, wants_help
 from torchcoadapt.infra.config import did_you_mean
 from torchcoadapt.infra.logs import write_json_atomic
 from torchcoadapt.infra.session import Session, SessionError, SessionWarning, Trial, read_session
@@ -298,7 +298,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         return 2
     out = Path(args.get("out") or session.path.parent / "analysis")
     print(
-        f"{numbers['trials']} trials, {numbers['updates']} updates; "
+        f"{plural(numbers['trials'], 'trial')}, {plural(numbers['updates'], 'update')}; "
         f"theta {numbers['theta_deg_first']:+.2f} -> {numbers['theta_deg_final']:+.2f} deg "
         f"(optimum {numbers['optimum_deg']:+.1f}); figures in {out}"
     )

@@ -50,7 +50,7 @@ from torch import Tensor
 from torchcoadapt import conf_dir
 from torchcoadapt.engines.result import assemble, concat
 from torchcoadapt.factory import make_human, make_learners
-from torchcoadapt.infra.cli import checked
+from torchcoadapt.infra.cli import checked, plural
 from torchcoadapt.infra.config import ConfigError, PlaySessionConfig, register, to_play_config
 from torchcoadapt.infra.logs import RunLogger, flatten, write_json_atomic
 from torchcoadapt.infra.session import SessionWriter
@@ -747,11 +747,6 @@ class _Session:
         self.logger.close()
         write_json_atomic(self.run_dir / "summary.json", summary)
         return summary
-
-
-def plural(n: int, noun: str) -> str:
-    """``1 update``, ``2 updates``."""
-    return f"{n} {noun}{'' if n == 1 else 's'}"
 
 
 def _remove_fresh_run_dir(run_dir: Path) -> None:

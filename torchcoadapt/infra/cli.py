@@ -35,6 +35,11 @@ Check = Callable[[DictConfig], Any]
 _TYPES = {"Integer": "an integer", "Float": "a number", "Boolean": "true or false", "String": "a string"}
 
 
+def plural(n: int, noun: str) -> str:
+    """``1 update``, ``2 updates``: a count in a message."""
+    return f"{n} {noun}{'' if n == 1 else 's'}"
+
+
 def fail(message: str) -> NoReturn:
     """Print ``error: <message>`` as one line on stderr and exit with status 2."""
     print(f"error: {' '.join(str(message).split())}", file=sys.stderr)
