@@ -185,7 +185,7 @@ def test_one_trial_is_allowed_without_the_optimal_baseline(make_cfg) -> None:
     "override", ["+train.epochs=3", "+policy.mu=1", "+learning_rate=0.1", "+env.wall.bounce=true"]
 )
 def test_an_unknown_key_is_refused_with_the_allowed_ones(make_cfg, override: str) -> None:
-    with pytest.raises(ConfigError, match=r"unknown key .*; allowed keys.*: "):
+    with pytest.raises(ConfigError, match=r"unknown key \S+.*; the (keys of \w+|top-level keys) are "):
         to_config(make_cfg(override))
 
 

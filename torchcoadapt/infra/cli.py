@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import argparse
 import functools
+import itertools
 import re
 import sys
 from collections.abc import Callable, Iterator, Sequence
@@ -162,6 +163,10 @@ def parse_overrides(args: Sequence[str]) -> list[Override]:
         raise ConfigError(" ".join(str(err).split()).split(" See https://")[0]) from None
 
 
+MAX_CHECKS = 16
+"""The most compositions a sweep's check runs (about 0.1 s each)."""
+
+
 def compose_checked(
     config_name: str, overrides: Sequence[str], check: Check | None = None, *, sweeps: bool = False
 ) -> Any:
@@ -169,14 +174,15 @@ def compose_checked(
 
     Raises :class:`ConfigError` with one line for every refusal: an unknown key (with or without
     ``+``), a wrong type, an unknown group option, a value out of range. With ``sweeps`` (Hydra's
-    ``-m``), each value of a sweep is checked; the first combination's result is returned.
+    ``-m``), each value of a sweep is checked (up to :data:`MAX_CHECKS` compositions; a job of a
+    longer sweep still refuses a bad value itself); the first combination's result is returned.
     """
     parsed = parse_overrides(overrides)
     if any(o.is_sweep_override() for o in parsed) and not sweeps:
         bad = next(o for o in parsed if o.is_sweep_override())
         raise ConfigError(f"{bad.input_line!r} is a sweep: sweeps need -m (--multirun)")
     result = None
-    for i, variant in enumerate(_variants(parsed)):
+    for i, variant in enumerate(itertools.islice(_variants(parsed), MAX_CHECKS)):
         try:
             cfg = _compose(config_name, variant)
         except (HydraException, OmegaConfBaseException, ValueError) as err:
@@ -187,7 +193,16 @@ def compose_checked(
     return result
 
 
-_SKIP = ("hydra_help", "version", "shell_completion", "info", "experimental_rerun")
+_SKIP = (
+    "hydra_help",
+    "version",
+    "shell_completion",
+    "info",
+    "experimental_rerun",
+    "config_dir",
+    "config_path",
+)
+"""Hydra flags after which the command line is left to Hydra (its own output, or configs elsewhere)."""
 
 
 def checked(config_name: str, check: Check) -> Callable[[Callable[[], None]], Callable[[], None]]:
