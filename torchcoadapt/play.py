@@ -50,6 +50,7 @@ from torch import Tensor
 from torchcoadapt import conf_dir
 from torchcoadapt.engines.result import assemble, concat
 from torchcoadapt.factory import make_human, make_learners
+from torchcoadapt.infra.cli import checked, plural
 from torchcoadapt.infra.config import ConfigError, PlayConfig, PlaySessionConfig, register, to_play_config
 from torchcoadapt.infra.logs import RunLogger, flatten, write_json_atomic
 from torchcoadapt.infra.schedule import schedule_of, task_record
@@ -780,6 +781,7 @@ def _remove_fresh_run_dir(run_dir: Path) -> None:
 register()
 
 
+@checked("play", to_play_config)
 @hydra.main(version_base="1.3", config_path=str(conf_dir()), config_name="play")
 def main(cfg: DictConfig) -> None:
     run_dir = Path(HydraConfig.get().runtime.output_dir)
@@ -792,10 +794,10 @@ def main(cfg: DictConfig) -> None:
         _remove_fresh_run_dir(run_dir)
         sys.exit(2)
     log.info(
-        "%d trials (%s), %d updates, theta %.2f deg (optimum %.1f); session: %s",
-        summary["trials"],
+        "%s (%s), %s, theta %.2f deg (optimum %.1f); session: %s",
+        plural(summary["trials"], "trial"),
         summary["reason"],
-        summary["updates"],
+        plural(summary["updates"], "update"),
         summary["theta_deg"],
         summary["optimum_deg"],
         run_dir / "session.jsonl",
