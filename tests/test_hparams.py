@@ -101,12 +101,19 @@ def test_final_metrics_are_the_summarys(run: tuple[Path, dict]) -> None:
     assert last["summary/theta_deg"].step == summary["updates"]
 
 
-def test_trajectory_figures_have_a_legend_for_start_path_and_target() -> None:
+def test_trajectory_pictures_draw_each_path_and_a_legend_for_start_path_and_target() -> None:
+    """The picture: each trial's path in its own colour, and under the frame a legend strip (the
+    start's dot, the target's ring, the path's line and their words in dark grey and black)."""
     import torch
 
-    from torchcoadapt.infra.logs import trajectory_figure
+    from torchcoadapt.infra.logs import COLOURS, trajectory_image
 
-    paths = torch.linspace(0, 30, 11, dtype=torch.float64)[:, None, None].expand(11, 2, 2)  # (T + 1, K, 2)
-    fig = trajectory_figure(paths, torch.tensor([[30.0, 30.0], [30.0, 30.0]]), 70.0, "update 0")
-    legend = fig.axes[0].get_legend()
-    assert legend is not None and [t.get_text() for t in legend.get_texts()] == ["start", "path", "target"]
+    x = torch.linspace(5, 60, 11, dtype=torch.float64)  # (T + 1,)
+    paths = torch.stack([torch.stack([x, x], -1), torch.stack([x, 65 - x], -1)], 1)  # (T + 1, K = 2, 2)
+    img = trajectory_image(paths, torch.tensor([[60.0, 60.0], [60.0, 5.0]]), 70.0, "update 0", size=300)
+    assert img.shape == (318, 300, 3) and img.dtype.name == "uint8"
+    frame, legend = img[:300], img[300:]
+    for colour in COLOURS[:2]:  # both paths drawn, each in its colour
+        assert (frame == torch.tensor(colour).numpy()).all(-1).sum() > 50, colour
+    dark = (legend.max(-1) < 100).sum()  # the legend's marks and words
+    assert dark > 100 and (legend.min(-1) == 255).any()
