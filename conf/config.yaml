@@ -19,3 +19,6 @@ hydra:
     subdir: ${hydra.job.num}_${hydra.job.override_dirname}
   job:
     chdir: false
+  callbacks:
+    run_dir:  # claim and lock the run directory before Hydra writes (torchcoadapt.infra.rundir)
+      _target_: torchcoadapt.infra.rundir.ClaimRunDir

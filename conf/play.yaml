@@ -26,8 +26,12 @@ play:
 hydra:
   run:
     dir: outputs/play/${now:%Y-%m-%d}/${now:%H-%M-%S}
+  output_subdir: ${tca.hydra_subdir:null,${now:%Y-%m-%d_%H-%M-%S}}
   sweep:
     dir: outputs/play/multirun/${now:%Y-%m-%d}/${now:%H-%M-%S}
     subdir: ${hydra.job.num}_${hydra.job.override_dirname}
   job:
     chdir: false
+  callbacks:
+    run_dir:  # claim and lock the run directory before Hydra writes (torchcoadapt.infra.rundir)
+      _target_: torchcoadapt.infra.rundir.ClaimRunDir

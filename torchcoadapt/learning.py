@@ -16,6 +16,7 @@ from a config.
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass, field
 
 import torch
@@ -106,6 +107,7 @@ def learning_step(
     record: int = 0,
     adapt: bool = True,
     frozen: Tensor | None = None,
+    stop: Callable[[], bool] | None = None,
 ) -> Update | None:
     """One update of every learner: trials -> estimate -> machine step -> the human learns.
 
@@ -115,6 +117,9 @@ def learning_step(
     until-converged wants another chunk the step returns ``None`` and waits for it.
     ``adapt=False`` leaves the machine as it is (a control condition); ``frozen`` (P,) bool
     keeps those learners' machine and human where they are (diverged pairs of the map).
+    ``stop`` (e.g. "a signal was caught") is asked between until-converged chunks: once true, the
+    update ends with the chunks drawn so far, as if ``estimator.max_trials`` were reached, so that
+    a stop request is honoured within one chunk however large ``max_trials`` is.
     """
     cfg = learners.cfg.estimator
     N = learners.cfg.train.trials_per_update
@@ -126,7 +131,7 @@ def learning_step(
             learners._chunks = UntilConverged(N, cfg.tol, cfg.max_trials) if cfg.until_converged else None
         learners._trial_steps += batch.trial_steps
         chunks = learners._chunks
-        if chunks is None or chunks.add(est):
+        if chunks is None or chunks.add(est) or (stop is not None and stop()):
             break
         if trials is not None:
             return None  # a person plays the next chunk

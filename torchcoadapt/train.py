@@ -10,18 +10,20 @@ from __future__ import annotations
 
 import dataclasses
 import logging
-import shutil
 import sys
 import time
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
 import hydra
 import torch
+import yaml
 from hydra import compose
 from hydra.core.hydra_config import HydraConfig
 from hydra.errors import HydraException
-from omegaconf import DictConfig, OmegaConf
+from omegaconf import DictConfig, ListConfig, OmegaConf
+from omegaconf.errors import OmegaConfBaseException
 from torch import Tensor
 from tqdm import tqdm
 
@@ -32,6 +34,7 @@ from torchcoadapt.infra.checkpoint import SPLIT_TAGS, Checkpointer, CheckpointEr
 from torchcoadapt.infra.config import Config, ConfigError, register, to_config
 from torchcoadapt.infra.guards import NonFiniteError, SignalStop, check_update, exit_code
 from torchcoadapt.infra.logs import RunLogger, flatten, mean_std, trajectory_figure, write_json_atomic
+from torchcoadapt.infra.rundir import RunDirError, commit_records, lock, undo
 from torchcoadapt.learning import learning_step
 from torchcoadapt.model.estimators import Estimate
 
@@ -39,8 +42,13 @@ log = logging.getLogger("torchcoadapt.train")
 FIGURE_TRIALS = 6
 
 
-def train(cfg: Config | DictConfig, run_dir: Path | str) -> dict[str, Any]:
+def train(
+    cfg: Config | DictConfig, run_dir: Path | str, *, ready: Callable[[], None] | None = None
+) -> dict[str, Any]:
     """Run the configured training in ``run_dir``; write and return the summary.
+
+    ``ready`` is called once the config and the checkpoint (or its absence) were accepted, before
+    the first update (the entry point then keeps Hydra's records of the command).
 
     With ``cfg.resume`` (which must be ``run_dir``) the run continues from its checkpoint. A
     SIGINT/SIGTERM ends it after the current update with ``summary["interrupted"] = True``;
@@ -66,6 +74,8 @@ def train(cfg: Config | DictConfig, run_dir: Path | str) -> dict[str, Any]:
         log.info("resuming %s after update %d of %d", run_dir, state.update, U)
     else:
         ckpt.refuse_existing()
+    if ready is not None:
+        ready()
     logger = RunLogger(run_dir, enabled=cfg.log.tensorboard, purge_step=state.update or None)
     bias = cfg.env.bias_deg
 
@@ -94,7 +104,7 @@ def train(cfg: Config | DictConfig, run_dir: Path | str) -> dict[str, Any]:
     for update in bar:
         fig_now = cfg.log.figure_every > 0 and (update % cfg.log.figure_every == 0 or update == U - 1)
         # N trials (or chunks of N until g converged) -> estimate -> machine step -> human learns.
-        upd = learning_step(learners, record=FIGURE_TRIALS if fig_now else 0)
+        upd = learning_step(learners, record=FIGURE_TRIALS if fig_now else 0, stop=lambda: stop.requested)
         assert upd is not None  # simulated trials always complete the update
         batch, est = upd.batch, upd.est  # est: (P, D)
         engines[upd.engine] = engines.get(upd.engine, 0) + 1
@@ -205,22 +215,6 @@ def update_scalars(
     return values
 
 
-def _remove_fresh_run_dir(run_dir: Path) -> None:
-    """Remove a run directory that holds nothing but Hydra's own records of a refused run."""
-    if run_dir.is_dir() and {p.name for p in run_dir.iterdir()} <= {".hydra", "train.log"}:
-        shutil.rmtree(run_dir, ignore_errors=True)
-
-
-def _remove_refused_resume(run_dir: Path) -> None:
-    """Undo what Hydra wrote for a refused ``resume=``: this session's records (and a dir it made)."""
-    shutil.rmtree(run_dir / HydraConfig.get().output_subdir, ignore_errors=True)
-    records = run_dir / ".hydra"
-    if records.is_dir() and not any(records.iterdir()):
-        records.rmdir()
-    if run_dir.is_dir() and {p.name for p in run_dir.iterdir()} <= {"train.log"}:
-        shutil.rmtree(run_dir, ignore_errors=True)  # the directory did not exist before this attempt
-
-
 def _override_key(override: str) -> str:
     return override.split("=", 1)[0].lstrip("+~")
 
@@ -230,11 +224,26 @@ def resume_config(resume: str) -> DictConfig:
 
     So ``resume=<dir>`` alone continues the run as it was started; a changed key other than
     :data:`~torchcoadapt.infra.checkpoint.RESUMABLE_KEYS` is then refused against the checkpoint.
+    A ``.hydra/overrides.yaml`` that is not a YAML list of overrides is refused with a
+    :class:`ConfigError`.
     """
     saved = Path(resume) / ".hydra" / "overrides.yaml"
-    merged = {_override_key(o): o for o in (OmegaConf.load(saved) if saved.is_file() else [])}
+    bad = ConfigError(
+        f"{saved} is not a YAML list of overrides (key=value strings), so the run's own config "
+        f"cannot be rebuilt; repair it, or remove it and give every override on the command line"
+    )
+    try:
+        own = OmegaConf.load(saved) if saved.is_file() else []
+    except (OSError, yaml.YAMLError, OmegaConfBaseException, ValueError):
+        raise bad from None
+    if not isinstance(own, list | ListConfig) or not all(isinstance(o, str) and "=" in o for o in own):
+        raise bad
+    merged = {_override_key(o): o for o in own}
     merged |= {_override_key(o): o for o in HydraConfig.get().overrides.task}
-    return compose(config_name="config", overrides=list(merged.values()))
+    try:
+        return compose(config_name="config", overrides=list(merged.values()))
+    except HydraException as err:
+        raise ConfigError(f"the overrides of {saved} and this command do not compose: {err}") from None
 
 
 register()
@@ -242,18 +251,42 @@ register()
 
 @hydra.main(version_base="1.3", config_path=str(conf_dir()), config_name="config")
 def main(cfg: DictConfig) -> None:
-    run_dir = Path(HydraConfig.get().runtime.output_dir)
+    hydra_cfg = HydraConfig.get()
+    run_dir, records = Path(hydra_cfg.runtime.output_dir), hydra_cfg.output_subdir
+    accepted = False  # once true, the run's files are the user's: nothing is removed any more
+
+    def ready() -> None:  # the config and the checkpoint were accepted: keep Hydra's records
+        nonlocal accepted
+        accepted = True
+        commit_records(run_dir, records)
+
     try:
+        lock(run_dir)  # held since the run started (multirun jobs: taken here)
         config = to_config(resume_config(cfg.resume) if cfg.resume else cfg)
         log.info("run directory: %s", run_dir)
-        summary = train(config, run_dir)
-    except (ConfigError, CheckpointError, HydraException) as err:
+        summary = train(config, run_dir, ready=ready)
+    except (ConfigError, CheckpointError, HydraException, RunDirError) as err:
         log.error("%s", err)
-        (_remove_refused_resume if cfg.resume else _remove_fresh_run_dir)(run_dir)
+        if not accepted:
+            undo(run_dir, records)
         sys.exit(2)
     except NonFiniteError as err:
         log.error("%s", err)
         sys.exit(3)
+    except OSError as err:  # a full disk, a read-only directory: the last checkpoint stays
+        log.error(
+            "cannot write in %s (%s): %s", run_dir, err.strerror or type(err).__name__, err.filename or ""
+        )
+        if not accepted:
+            undo(run_dir, records)
+        sys.exit(2)
+    except KeyboardInterrupt:
+        if (run_dir / "checkpoint.pt").is_file():
+            log.warning("stopped at once by a second signal; the last checkpoint stays: resume=%s", run_dir)
+        else:
+            log.warning("interrupted before the first checkpoint: nothing to resume, the run is not kept")
+            undo(run_dir, records)
+        sys.exit(130)
     log.info(
         "final theta = %.3f deg (tail mean %.3f, optimum %.1f) after %d updates"
         " of %d trials x %d learners, %.1f s",

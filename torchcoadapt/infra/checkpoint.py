@@ -122,8 +122,12 @@ def write_checkpoint(path: Path, payload: dict[str, Any]) -> None:
         f"{FORMAT} {VERSION} update={int(payload['update'])} size={len(body)} "
         f"sha256={hashlib.sha256(body).hexdigest()}\n"
     ).encode()
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
+    try:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        remove_stale_temporaries(path)
+        fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
+    except OSError as err:
+        raise CheckpointError(_cannot_write(path, err)) from None
     try:
         with os.fdopen(fd, "wb") as f:
             f.write(header)
@@ -132,10 +136,30 @@ def write_checkpoint(path: Path, payload: dict[str, Any]) -> None:
             os.fsync(f.fileno())
         os.chmod(tmp, 0o644)
         os.replace(tmp, path)
+    except OSError as err:  # a full disk, a read-only directory: the previous checkpoint stays
+        Path(tmp).unlink(missing_ok=True)
+        raise CheckpointError(_cannot_write(path, err)) from None
     except BaseException:
         Path(tmp).unlink(missing_ok=True)
         raise
     _fsync_dir(path.parent)
+
+
+def _cannot_write(path: Path, err: OSError) -> str:
+    kept = "the previous checkpoint is kept" if path.exists() else "no checkpoint was written"
+    return f"cannot write {path} ({err.strerror or err}); {kept}, and the run stops here"
+
+
+def remove_stale_temporaries(path: Path) -> None:
+    """Remove ``.<name>.*.tmp`` files that a killed write left beside ``path``.
+
+    A checkpoint is written by the one process that holds the run directory's lock
+    (:mod:`torchcoadapt.infra.rundir`), so such a file found before a write belongs to an
+    earlier process that was killed mid-write.
+    """
+    for tmp in path.parent.glob(f".{path.name}.*.tmp"):
+        if tmp.is_file() and not tmp.is_symlink():
+            tmp.unlink(missing_ok=True)
 
 
 def _parse_header(path: Path, line: bytes) -> dict[str, str]:

@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import os
 from dataclasses import dataclass, field
 from enum import Enum
 from typing import Any
@@ -18,6 +19,7 @@ import torch
 from hydra.core.config_store import ConfigStore
 from omegaconf import MISSING, DictConfig, OmegaConf
 
+from torchcoadapt.infra.rundir import pending_subdir
 from torchcoadapt.infra.session import SessionError, read_session
 from torchcoadapt.model.estimators import Baseline
 from torchcoadapt.model.task import TaskParams
@@ -66,6 +68,14 @@ MAX_MAGNITUDE = 1e6
 """Largest screen size, speed, time step or sigma accepted: beyond it float32 sums can overflow."""
 MIN_SIGMA = 1e-6
 """Smallest policy standard deviation accepted (see :class:`PolicyConfig`)."""
+MAX_ANGLE_SD = 360.0
+"""Largest standard deviation of a human's aim noise or exploration, degrees."""
+MAX_SPEED_NOISE = 100.0
+"""Largest k of the signal-dependent speed noise ``v_max (1 + k eps)``."""
+MAX_RATE = 1e3
+"""Largest learning rate or error sensitivity of a human model."""
+MAX_TRIALS = 10**9
+"""Largest ``estimator.max_trials``: chunks of trials per update, each estimate kept until the update ends."""
 
 
 def _in(lo: float, value: float, hi: float) -> bool:
@@ -158,9 +168,15 @@ class NoisyHumanConfig(HumanConfig):
     """k of the signal-dependent noise: the speed is ``v_max (1 + k eps)``, eps ~ N(0, 1) per step."""
 
     def __post_init__(self) -> None:
-        _require(self.planning_deg >= 0, "human.planning_deg", ">= 0", self.planning_deg)
-        _require(self.execution_deg >= 0, "human.execution_deg", ">= 0", self.execution_deg)
-        _require(self.signal_dependent >= 0, "human.signal_dependent", ">= 0", self.signal_dependent)
+        for key in ("planning_deg", "execution_deg"):
+            value = getattr(self, key)
+            _require(_in(0, value, MAX_ANGLE_SD), f"human.{key}", f"in [0, {MAX_ANGLE_SD:g}] degrees", value)
+        _require(
+            _in(0, self.signal_dependent, MAX_SPEED_NOISE),
+            "human.signal_dependent",
+            f"in [0, {MAX_SPEED_NOISE:g}]",
+            self.signal_dependent,
+        )
 
 
 @dataclass
@@ -193,16 +209,17 @@ class AdaptiveHumanConfig(NoisyHumanConfig):
         super().__post_init__()
         for key in ("a_fast", "a_slow"):
             value = getattr(self, key)
-            _require(0 <= value <= 1, f"human.{key}", "in [0, 1]", value)
+            _require(_in(0, value, 1), f"human.{key}", "in [0, 1]", value)
         for key in ("b_fast", "b_slow"):
             value = getattr(self, key)
-            _require(value >= 0, f"human.{key}", ">= 0", value)
+            _require(_in(0, value, MAX_RATE), f"human.{key}", f"in [0, {MAX_RATE:g}]", value)
         _require(
-            self.error_clip_deg is None or self.error_clip_deg > 0,
+            self.error_clip_deg is None or (_in(0, self.error_clip_deg, 360) and self.error_clip_deg > 0),
             "human.error_clip_deg",
-            "null or > 0",
+            "null or in (0, 360]",
             self.error_clip_deg,
         )
+        _require(_in(-360, self.x0_deg, 360), "human.x0_deg", "in [-360, 360]", self.x0_deg)
 
 
 @dataclass
@@ -228,9 +245,15 @@ class PGHumanConfig(NoisyHumanConfig):
 
     def __post_init__(self) -> None:
         super().__post_init__()
-        _require(self.sigma_deg > 0, "human.sigma_deg", "> 0", self.sigma_deg)
-        _require(self.lr >= 0, "human.lr", ">= 0", self.lr)
-        _require(0 <= self.decay <= 1, "human.decay", "in [0, 1]", self.decay)
+        _require(
+            _in(0, self.sigma_deg, MAX_ANGLE_SD) and self.sigma_deg > 0,
+            "human.sigma_deg",
+            f"in (0, {MAX_ANGLE_SD:g}] degrees",
+            self.sigma_deg,
+        )
+        _require(_in(0, self.lr, MAX_RATE), "human.lr", f"in [0, {MAX_RATE:g}]", self.lr)
+        _require(_in(0, self.decay, 1), "human.decay", "in [0, 1]", self.decay)
+        _require(_in(-360, self.phi0_deg, 360), "human.phi0_deg", "in [-360, 360]", self.phi0_deg)
 
 
 @dataclass
@@ -273,8 +296,13 @@ class EstimatorConfig:
 
     def __post_init__(self) -> None:
         _require(_in(0, self.gamma, 1), "estimator.gamma", "in [0, 1]", self.gamma)
-        _require(self.tol >= 0, "estimator.tol", ">= 0", self.tol)
-        _require(self.max_trials >= 2, "estimator.max_trials", "an integer >= 2", self.max_trials)
+        _require(_in(0, self.tol, MAX_MAGNITUDE), "estimator.tol", f"in [0, {MAX_MAGNITUDE:g}]", self.tol)
+        _require(
+            2 <= self.max_trials <= MAX_TRIALS,
+            "estimator.max_trials",
+            f"an integer in [2, {MAX_TRIALS:g}]",
+            self.max_trials,
+        )
 
 
 @dataclass
@@ -387,6 +415,7 @@ class Config:
                 self.estimator.max_trials,
             )
         check_device(self.device)
+        check_memory(self)
 
     @property
     def torch_device(self) -> torch.device:
@@ -456,6 +485,45 @@ class CoadaptConfig(Config):
         )
 
 
+BYTES_PER_TRIAL = 1024
+"""A bound on the memory one trial of one learner takes during an update: the peak RSS of
+``train.updates=1 train.population=32`` grew by about 440 bytes per trial (native engine) and
+720 (generic, ``human=noisy``) from 100 to 20 000 trials (docs/checkpoints.md)."""
+BYTES_PER_CHUNK = 2048
+"""A bound on the memory of one until-converged chunk's kept estimate (three (P, D) tensors and
+their Python objects: about 1200 bytes at P = 2, measured), besides ``24 P`` bytes of values."""
+
+
+def machine_memory(device: torch.device) -> int:
+    """Bytes of memory of ``device``: the GPU's total, or the machine's physical memory."""
+    if device.type == "cuda":
+        return int(torch.cuda.get_device_properties(device).total_memory)
+    try:
+        return int(os.sysconf("SC_PAGE_SIZE") * os.sysconf("SC_PHYS_PAGES"))
+    except (ValueError, OSError, AttributeError):  # not a POSIX system: no check
+        return 2**63
+
+
+def check_memory(cfg: Config) -> None:
+    """Refuse a population x trials (or an until-converged cap) that cannot fit in memory.
+
+    Estimate: ``P N BYTES_PER_TRIAL`` for one chunk of trials, plus
+    ``(max_trials / N) (BYTES_PER_CHUNK + 24 P)`` for the estimates an until-converged update keeps.
+    """
+    P, N = cfg.train.population, cfg.train.trials_per_update
+    need = P * N * BYTES_PER_TRIAL
+    if cfg.estimator.until_converged:
+        need += (cfg.estimator.max_trials // N) * (BYTES_PER_CHUNK + 24 * P)
+    have = machine_memory(cfg.torch_device)
+    if need > have:
+        raise ConfigError(
+            f"train.population={P} x train.trials_per_update={N}"
+            + (f" (estimator.max_trials={cfg.estimator.max_trials})" if cfg.estimator.until_converged else "")
+            + f" needs about {need / 2**30:.1f} GiB, more than this machine's {have / 2**30:.1f} GiB: "
+            "use fewer learners or trials (or a smaller estimator.max_trials)"
+        )
+
+
 def check_device(device: str) -> None:
     """Refuse a device string that does not name a device of this machine."""
     allowed = (
@@ -518,14 +586,11 @@ def register() -> None:
     """Register the schemas: ``base_config`` and, under ``schema/<group>/``, one per option kind."""
     cs = ConfigStore.instance()
     cs.store(name="base_config", node=Config)
-    # conf/config.yaml: a resumed run writes into the resumed directory, Hydra's records of each
-    # resumption into .hydra/resume-<time>/ beside the original ones (docs/checkpoints.md).
+    # conf/config.yaml: a resumed run writes into the resumed directory. Hydra writes its records
+    # into a pending folder that the run moves to .hydra/ (or .hydra/resume-<time>/ beside the
+    # original ones) once accepted, and removes when refused (torchcoadapt.infra.rundir).
     OmegaConf.register_new_resolver("tca.run_dir", lambda resume, new: resume or new, replace=True)
-    OmegaConf.register_new_resolver(
-        "tca.hydra_subdir",
-        lambda resume, stamp: f".hydra/resume-{stamp}" if resume else ".hydra",
-        replace=True,
-    )
+    OmegaConf.register_new_resolver("tca.hydra_subdir", pending_subdir, replace=True)
     cs.store(name="coadapt_config", node=CoadaptConfig)
     for group, name, node in SCHEMAS:
         cs.store(group=f"schema/{group}", name=name, node=node)

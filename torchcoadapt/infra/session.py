@@ -23,19 +23,22 @@ One JSON object per line (UTF-8, ``\\n``-terminated):
 
 The writer keeps a trial's lines in memory and appends them, with the trial line, in one write
 that is flushed and synced when the trial ends: a crash loses at most the trial in progress. The
-reader skips a truncated last line and the steps of an unfinished trial with a warning, and
-refuses a foreign or corrupt file with a :class:`SessionError` that says where and why.
+reader streams the file; it skips a truncated last line, the steps of an unfinished trial and a
+malformed trial (:func:`read_session` says which) with a warning, and refuses a foreign or
+corrupt file with a :class:`SessionError` that says where and why.
 """
 
 from __future__ import annotations
 
 import datetime
 import json
+import math
 import os
 import warnings
+from collections.abc import Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import Any, BinaryIO
 
 import torch
 from torch import Tensor
@@ -208,6 +211,30 @@ _END_KEYS = {"reason": str, "trials": int}
 _ENV_KEYS = ("bias_deg", "screen", "target_radius", "object_radius", "v_max", "dt", "max_steps")
 
 
+MAX_LINE = 1 << 20
+"""Longest line read (bytes): a step line is a few hundred bytes, the header a few kilobytes."""
+MAX_MAGNITUDE = 1e6
+"""Largest magnitude of any recorded number (positions, commands, rewards, times, angles)."""
+MAX_COMMAND = 10.0
+"""Largest recorded command ``|u|``, in units of the header's ``v_max`` (the stick's full
+deflection is 1, or sqrt 2 on a square gate)."""
+
+
+class _SkipTrialError(ValueError):
+    """A malformed trial: its lines are skipped with a warning, the rest of the file is read."""
+
+
+def _number(value: Any, where: str, what: str) -> float:
+    """A finite JSON number of magnitude <= MAX_MAGNITUDE (bools, NaN, inf and huge ints refused)."""
+    if isinstance(value, bool) or not isinstance(value, int | float):
+        raise _SkipTrialError(f"{where}: {what} should be a number, got {value!r}")
+    if isinstance(value, int) and abs(value) > MAX_MAGNITUDE:
+        raise _SkipTrialError(f"{where}: {what}={value} is out of range (|x| <= {MAX_MAGNITUDE:g})")
+    if not math.isfinite(value) or abs(value) > MAX_MAGNITUDE:
+        raise _SkipTrialError(f"{where}: {what}={value!r} is out of range (finite, |x| <= {MAX_MAGNITUDE:g})")
+    return float(value)
+
+
 def _check_keys(record: dict[str, Any], keys: dict[str, type], where: str) -> None:
     for key, kind in keys.items():
         if key not in record:
@@ -226,6 +253,26 @@ def _check_keys(record: dict[str, Any], keys: dict[str, type], where: str) -> No
         ):
             size = "numbers" if key in ("grad", "baseline") else "2 numbers"
             raise SessionError(f"{where}: {record['type']}.{key} should hold {size}, got {value!r}")
+        if kind is int and abs(value) > 2**53:
+            raise SessionError(f"{where}: {record['type']}.{key}={value} is out of range (|x| <= 2**53)")
+        for i, c in enumerate(value if kind is list else [value] if kind is float else []):
+            try:
+                _number(c, where, f"{record['type']}.{key}" + (f"[{i}]" if kind is list else ""))
+            except _SkipTrialError as err:
+                if record["type"] in ("step", "trial"):
+                    raise
+                raise SessionError(str(err)) from None
+
+
+_ENV_RULES: dict[str, tuple[str, Any]] = {
+    "bias_deg": ("a number in [-180, 180]", lambda v: -180 <= v <= 180),
+    "screen": (f"a number in (0, {MAX_MAGNITUDE:g}]", lambda v: 0 < v <= MAX_MAGNITUDE),
+    "target_radius": (f"a number in (0, {MAX_MAGNITUDE:g}]", lambda v: 0 < v <= MAX_MAGNITUDE),
+    "object_radius": (f"a number in (0, {MAX_MAGNITUDE:g}]", lambda v: 0 < v <= MAX_MAGNITUDE),
+    "v_max": (f"a number in (0, {MAX_MAGNITUDE:g}]", lambda v: 0 < v <= MAX_MAGNITUDE),
+    "dt": (f"a number in (0, {MAX_MAGNITUDE:g}]", lambda v: 0 < v <= MAX_MAGNITUDE),
+    "max_steps": ("an integer in [1, 1000000]", lambda v: isinstance(v, int) and 1 <= v <= 1_000_000),
+}
 
 
 def _check_header(header: Any, where: str) -> dict[str, Any]:
@@ -239,25 +286,39 @@ def _check_header(header: Any, where: str) -> dict[str, Any]:
         raise SessionError(f"{where}: the header has no integer format version")
     if version > VERSION:
         raise SessionError(f"{where}: format version {version} is newer than this reader's ({VERSION})")
+    if version < 1:
+        raise SessionError(f"{where}: format version {version} does not exist (versions 1 to {VERSION})")
     env = header.get("config", {}).get("env") if isinstance(header.get("config"), dict) else None
     if not isinstance(env, dict) or any(k not in env for k in _ENV_KEYS):
         raise SessionError(f"{where}: the header's config lacks env ({', '.join(_ENV_KEYS)})")
+    for key, (allowed, ok) in _ENV_RULES.items():
+        value = env[key]
+        number = isinstance(value, int | float) and not isinstance(value, bool) and math.isfinite(value)
+        if not number or not ok(value):
+            raise SessionError(
+                f"{where}: the header's env.{key}={value!r} is not allowed: it must be {allowed}"
+            )
     return header
 
 
-def _trial(record: dict[str, Any], steps: list[dict[str, Any]], where: str) -> Trial:
+def _trial(record: dict[str, Any], steps: list[dict[str, Any]], where: str, v_max: float) -> Trial:
     k = record["trial"]
     if len(steps) != record["steps"] or any(s["trial"] != k or s["t"] != t for t, s in enumerate(steps)):
         raise SessionError(
             f"{where}: trial {k} says {record['steps']} steps, but the step lines before it are "
             f"{[(s['trial'], s['t']) for s in steps][:5]}..."
         )
+    if not steps:
+        raise _SkipTrialError(f"{where}: trial {k} has no step (it started inside its target)")
+    for s in steps:
+        if math.hypot(*s["u"]) > MAX_COMMAND * v_max:
+            raise _SkipTrialError(f"{where}: trial {k}, step {s['t']}: |u| is above {MAX_COMMAND:g} x v_max")
 
     def col(key: str) -> Tensor:
         return torch.tensor([s[key] for s in steps], dtype=torch.float64).reshape(len(steps), -1)
 
     start = torch.tensor(record["start"], dtype=torch.float64)
-    pos = torch.cat([start[None], col("next_pos")]) if steps else start[None]  # (T + 1, 2)
+    pos = torch.cat([start[None], col("next_pos")])  # (T + 1, 2)
     return Trial(
         index=k,
         steps=record["steps"],
@@ -267,77 +328,130 @@ def _trial(record: dict[str, Any], steps: list[dict[str, Any]], where: str) -> T
         theta_deg=float(record["theta_deg"]),
         start=start,
         target=torch.tensor(record["target"], dtype=torch.float64),
-        time=col("time")[:, 0] if steps else torch.zeros(0, dtype=torch.float64),
+        time=col("time")[:, 0],
         raw=col("raw"),
         u=col("u"),
         x=col("x"),
         a=col("a"),
         pos=pos,
-        reward=col("reward")[:, 0] if steps else torch.zeros(0, dtype=torch.float64),
+        reward=col("reward")[:, 0],
     )
 
 
-def read_session(path: Path | str) -> Session:
-    """Read and check a ``session.jsonl``.
+def _refuse_constant(name: str) -> Any:
+    raise ValueError(f"{name} is not a JSON number")
 
-    A truncated last line (no newline, not JSON: the writer was killed mid-write) and the steps of
-    an unfinished trial are skipped with a :class:`SessionWarning`; anything else that does not
-    follow the format raises :class:`SessionError`.
+
+def _lines(f: BinaryIO) -> Iterator[tuple[bytes, bool]]:
+    """The file's lines without their newline, each with whether it ended with one; at most
+    :data:`MAX_LINE` bytes are held at a time."""
+    while True:
+        raw = f.readline(MAX_LINE + 1)
+        if not raw:
+            return
+        if len(raw) > MAX_LINE and not raw.endswith(b"\n"):
+            yield raw, False  # too long: reported by the caller
+            while raw and not raw.endswith(b"\n"):  # skip the rest of the line
+                raw = f.readline(MAX_LINE + 1)
+            continue
+        yield (raw[:-1], True) if raw.endswith(b"\n") else (raw, False)
+
+
+def read_session(path: Path | str) -> Session:
+    """Read and check a ``session.jsonl``, streaming it line by line (memory grows with the
+    trials kept, not with the file's text).
+
+    Skipped with a :class:`SessionWarning`: a truncated last line (no newline, not JSON: the
+    writer was killed mid-write), the steps of an unfinished trial, and a malformed trial (a
+    number that is not finite or is out of range, a trial without a step, a command far beyond
+    ``v_max``). Refused with a :class:`SessionError` naming the line: a foreign file, a bad header
+    (format, version, ``env``), a line that is not JSON (NaN and Infinity are not JSON, nor are
+    nesting too deep or a line over :data:`MAX_LINE` bytes), a record of the wrong shape, and a
+    trial index that repeats or goes back.
     """
     path = Path(path)
     if not path.is_file():
         raise SessionError(f"{path}: no such file")
-    data = path.read_bytes()
-    if not data.strip():
-        raise SessionError(f"{path}: empty file, not a torchcoadapt session")
-    lines = data.split(b"\n")
-    truncated_tail = lines[-1] != b""  # the file does not end with a newline
-    if not truncated_tail:
-        lines = lines[:-1]
     notes: list[str] = []
-    records: list[tuple[int, dict[str, Any]]] = []
-    for i, raw in enumerate(lines, start=1):
-        where = f"{path}, line {i}"
-        try:
-            record = json.loads(raw.decode("utf-8"))
-        except (UnicodeDecodeError, json.JSONDecodeError) as err:
-            if i == 1:
-                raise SessionError(f"{where}: not a torchcoadapt session file (not JSON: {err})") from None
-            if i == len(lines) and truncated_tail:
-                notes.append(f"{path}: skipped a truncated last line (line {i})")
-                continue
-            raise SessionError(f"{where}: corrupt session file, not JSON ({err})") from None
-        if i == 1:
-            header = _check_header(record, where)
-            continue
-        if not isinstance(record, dict) or "type" not in record:
-            raise SessionError(f"{where}: corrupt session file, a record without a type")
-        records.append((i, record))
-
     trials: list[Trial] = []
     updates: list[dict[str, Any]] = []
     end: dict[str, Any] | None = None
     pending: list[dict[str, Any]] = []
-    for i, record in records:
-        where = f"{path}, line {i}"
-        if end is not None:
-            raise SessionError(f"{where}: corrupt session file, a record after the end line")
-        kind = record["type"]
-        if kind == "step":
-            _check_keys(record, _STEP_KEYS, where)
-            pending.append(record)
-        elif kind == "trial":
-            _check_keys(record, _TRIAL_KEYS, where)
-            trials.append(_trial(record, pending, where))
-            pending = []
-        elif kind == "update":
-            _check_keys(record, _UPDATE_KEYS, where)
-            updates.append(record)
-        elif kind == "end":
-            _check_keys(record, _END_KEYS, where)
-            end = record
-        else:
-            raise SessionError(f"{where}: corrupt session file, unknown record type {kind!r}")
+    header: dict[str, Any] | None = None
+    last_trial = -1  # the last trial index read
+    skipping: Any = None  # the index of a malformed trial whose lines are being skipped
+    try:
+        f = open(path, "rb")  # noqa: SIM115 (closed below)
+    except OSError as err:
+        raise SessionError(f"{path}: cannot be read ({err.strerror})") from None
+    with f:
+        lines = _lines(f)
+        nxt = next(lines, None)
+        i = 0
+        while nxt is not None:
+            (raw, complete), nxt = nxt, next(lines, None)
+            i += 1
+            where = f"{path}, line {i}"
+            if i == 1 and not raw.strip() and nxt is None:
+                break
+            try:
+                if len(raw) > MAX_LINE:
+                    raise ValueError(f"the line is longer than {MAX_LINE} bytes")
+                record = json.loads(raw.decode("utf-8"), parse_constant=_refuse_constant)
+            except (UnicodeDecodeError, ValueError, RecursionError) as err:
+                why = "nested too deeply" if isinstance(err, RecursionError) else str(err)[:200]
+                if i == 1:
+                    raise SessionError(
+                        f"{where}: not a torchcoadapt session file (not JSON: {why})"
+                    ) from None
+                if nxt is None and not complete:
+                    notes.append(f"{path}: skipped a truncated last line (line {i})")
+                    continue
+                raise SessionError(f"{where}: corrupt session file, not JSON ({why})") from None
+            if i == 1:
+                header = _check_header(record, where)
+                v_max = float(header["config"]["env"]["v_max"])
+                continue
+            if not isinstance(record, dict) or "type" not in record:
+                raise SessionError(f"{where}: corrupt session file, a record without a type")
+            if end is not None:
+                raise SessionError(f"{where}: corrupt session file, a record after the end line")
+            kind = record["type"]
+            if skipping is not None and kind in ("step", "trial") and record.get("trial") == skipping:
+                if kind == "trial":  # the end of the malformed trial
+                    last_trial, skipping = max(last_trial, skipping), None
+                continue
+            try:
+                if kind in ("step", "trial"):
+                    _check_keys(record, _STEP_KEYS if kind == "step" else _TRIAL_KEYS, where)
+                    if record["trial"] <= last_trial:
+                        raise SessionError(
+                            f"{where}: trial {record['trial']} comes after trial {last_trial} "
+                            "(a repeated or out-of-order trial index)"
+                        )
+                if kind == "step":
+                    pending.append(record)
+                elif kind == "trial":
+                    last_trial = record["trial"]
+                    steps, pending = pending, []
+                    trials.append(_trial(record, steps, where, v_max))
+                elif kind == "update":
+                    _check_keys(record, _UPDATE_KEYS, where)
+                    updates.append(record)
+                elif kind == "end":
+                    _check_keys(record, _END_KEYS, where)
+                    end = record
+                else:
+                    raise SessionError(f"{where}: corrupt session file, unknown record type {kind!r}")
+            except _SkipTrialError as err:
+                notes.append(f"skipped a malformed trial: {err}")
+                pending = []
+                if kind == "step":
+                    skipping = record["trial"]  # its other lines are skipped too
+                else:
+                    last_trial = max(last_trial, record["trial"])
+    if header is None:
+        raise SessionError(f"{path}: empty file, not a torchcoadapt session")
     if pending:
         notes.append(f"{path}: skipped {len(pending)} steps of unfinished trial {pending[0]['trial']}")
     for note in notes:

@@ -73,9 +73,47 @@ class ReplayHuman(Human):
         self._index = torch.zeros(population, 0, dtype=torch.int64)  # (P, N) recorded trial per trial
         self._t = 0
 
-    def begin(self, N: int, generator: torch.Generator) -> None:
-        idx = (self.replayed + torch.arange(N, device=self.aim.device)) % self.recorded_trials  # (N,)
+    # Where the replay stands in the recording is state: a checkpoint keeps it, so a resumed run
+    # goes on with the trial it would have replayed next. The (P, N) index of the trials now
+    # replayed follows from (replayed, N).
+    _POSITION = ("replayed", "batch", "step")
+
+    def _save_to_state_dict(self, destination: dict[str, Any], prefix: str, keep_vars: bool) -> None:
+        super()._save_to_state_dict(destination, prefix, keep_vars)
+        values = (self.replayed, self._index.shape[1], self._t)
+        for key, value in zip(self._POSITION, values, strict=True):
+            destination[prefix + key] = torch.tensor(value, dtype=torch.int64)
+
+    def _load_from_state_dict(
+        self,
+        state_dict: dict[str, Any],
+        prefix: str,
+        local_metadata: dict[str, Any],
+        strict: bool,
+        missing_keys: list[str],
+        unexpected_keys: list[str],
+        error_msgs: list[str],
+    ) -> None:
+        super()._load_from_state_dict(
+            state_dict, prefix, local_metadata, strict, missing_keys, unexpected_keys, error_msgs
+        )
+        keys = [prefix + k for k in self._POSITION]
+        if not all(k in state_dict for k in keys):
+            missing_keys.extend(k for k in keys if k not in state_dict)
+            return
+        replayed, N, t = (int(state_dict[k]) for k in keys)
+        if not (0 <= N <= replayed and t >= 0):
+            error_msgs.append(f"a replay position replayed={replayed}, batch={N}, step={t} is impossible")
+            return
+        self._set_position(replayed - N, N)
+        self.replayed, self._t = replayed, t
+
+    def _set_position(self, first: int, N: int) -> None:
+        idx = (first + torch.arange(N, device=self.aim.device)) % self.recorded_trials  # (N,)
         self._index = idx.expand(self.population, N)  # (P, N)
+
+    def begin(self, N: int, generator: torch.Generator) -> None:
+        self._set_position(self.replayed, N)
         self.replayed += N
         self._t = 0
 
