@@ -253,12 +253,23 @@ def main(argv: Sequence[str] | None = None) -> int:
             return 2
     for w in caught:
         print(f"warning: {w.message}", file=sys.stderr)
+    if (given := args.get("out")) and Path(given).exists() and not Path(given).is_dir():
+        print(
+            f"error: out={given} is a file; out must be a directory (it is created if missing)",
+            file=sys.stderr,
+        )
+        return 2
     try:
         numbers = analyze(
             session, args.get("out"), block=args.get("block", 10), heading_steps=args.get("heading_steps", 5)
         )
     except SessionError as err:
         print(f"error: {err}", file=sys.stderr)
+        return 2
+    except OSError as err:  # out= under a file, a read-only or full disk
+        print(
+            f"error: cannot write the analysis ({err.strerror or err}): {err.filename or ''}", file=sys.stderr
+        )
         return 2
     out = Path(args.get("out") or session.path.parent / "analysis")
     print(

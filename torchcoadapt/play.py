@@ -32,7 +32,6 @@ import dataclasses
 import logging
 import math
 import os
-import shutil
 import sys
 import time
 from collections.abc import Callable
@@ -52,6 +51,7 @@ from torchcoadapt.engines.result import assemble, concat
 from torchcoadapt.factory import make_human, make_learners
 from torchcoadapt.infra.config import ConfigError, PlaySessionConfig, register, to_play_config
 from torchcoadapt.infra.logs import RunLogger, flatten, write_json_atomic
+from torchcoadapt.infra.rundir import RunDirError, commit_records, lock, release, undo
 from torchcoadapt.infra.session import SessionWriter
 from torchcoadapt.learning import learning_step, needs_step_sums
 from torchcoadapt.model.estimators import StepSums
@@ -748,25 +748,34 @@ class _Session:
         return summary
 
 
-def _remove_fresh_run_dir(run_dir: Path) -> None:
-    """Remove a run directory that holds nothing but Hydra's own records of a refused run."""
-    if run_dir.is_dir() and {q.name for q in run_dir.iterdir()} <= {".hydra", "play.log"}:
-        shutil.rmtree(run_dir, ignore_errors=True)
-
-
 register()
 
 
 @hydra.main(version_base="1.3", config_path=str(conf_dir()), config_name="play")
 def main(cfg: DictConfig) -> None:
-    run_dir = Path(HydraConfig.get().runtime.output_dir)
     try:
+        _main(cfg)
+    finally:  # the run directory is free again once the command ends
+        release(Path(HydraConfig.get().runtime.output_dir))
+
+
+def _main(cfg: DictConfig) -> None:
+    hydra_cfg = HydraConfig.get()
+    run_dir, records = Path(hydra_cfg.runtime.output_dir), hydra_cfg.output_subdir
+    try:
+        lock(run_dir)  # held since the session started (multirun jobs: taken here)
         config = to_play_config(cfg)
+        if (run_dir / "session.jsonl").exists():
+            raise PlayError(
+                f"{run_dir} already holds a session (session.jsonl); choose another hydra.run.dir "
+                "(the default, outputs/play/<date>/<time>, is new for every session)"
+            )
+        commit_records(run_dir, records)
         log.info("run directory: %s", run_dir)
         summary = play(config, run_dir)
-    except (ConfigError, PlayError) as err:
+    except (ConfigError, PlayError, RunDirError) as err:
         log.error("%s", err)
-        _remove_fresh_run_dir(run_dir)
+        undo(run_dir, records)
         sys.exit(2)
     log.info(
         "%d trials (%s), %d updates, theta %.2f deg (optimum %.1f); session: %s",

@@ -34,7 +34,7 @@ from torchcoadapt.infra.checkpoint import SPLIT_TAGS, Checkpointer, CheckpointEr
 from torchcoadapt.infra.config import Config, ConfigError, register, to_config
 from torchcoadapt.infra.guards import NonFiniteError, SignalStop, check_update, exit_code
 from torchcoadapt.infra.logs import RunLogger, flatten, mean_std, trajectory_figure, write_json_atomic
-from torchcoadapt.infra.rundir import RunDirError, commit_records, lock, undo
+from torchcoadapt.infra.rundir import RunDirError, commit_records, lock, release, undo
 from torchcoadapt.learning import learning_step
 from torchcoadapt.model.estimators import Estimate
 
@@ -251,6 +251,13 @@ register()
 
 @hydra.main(version_base="1.3", config_path=str(conf_dir()), config_name="config")
 def main(cfg: DictConfig) -> None:
+    try:
+        _main(cfg)
+    finally:  # the run directory is free again once the command ends
+        release(Path(HydraConfig.get().runtime.output_dir))
+
+
+def _main(cfg: DictConfig) -> None:
     hydra_cfg = HydraConfig.get()
     run_dir, records = Path(hydra_cfg.runtime.output_dir), hydra_cfg.output_subdir
     accepted = False  # once true, the run's files are the user's: nothing is removed any more

@@ -17,12 +17,15 @@ in the last place of torch's, which is why the engines agree to a stated toleran
 The kernel is compiled on first use with the machine's C compiler (``$CC``, else ``cc``, ``gcc``,
 ``clang``) into a cache keyed by the source and the flags (``$TORCHCOADAPT_CACHE``, else
 ``~/.cache/torchcoadapt``), written atomically so that concurrent runs can share it, and keyed by
-the CPU too (``-march=native``). Without a compiler the run uses ``engine=eager`` instead, with
+the CPU too (``-march=native``). A cached kernel is loaded only from a directory and a file that
+are the user's own and not group- or world-writable (:func:`kernel_dir`); otherwise it is rebuilt
+in a private directory. Without a compiler the run uses ``engine=eager`` instead, with
 one warning; see :func:`native_or_fallback` for recorded paths and other devices.
 """
 
 from __future__ import annotations
 
+import contextlib
 import ctypes
 import hashlib
 import itertools
@@ -30,6 +33,7 @@ import logging
 import os
 import platform
 import shutil
+import stat
 import subprocess
 import tempfile
 from concurrent.futures import ThreadPoolExecutor
@@ -101,6 +105,45 @@ def cache_dir() -> Path:
     return Path(os.environ.get("XDG_CACHE_HOME") or Path.home() / ".cache") / "torchcoadapt"
 
 
+def _trusted(path: Path) -> bool:
+    """Whether ``path`` is this user's own and no one else can write it: owned by the user, not a
+    symlink, not group- or world-writable. A kernel is only loaded from such a file in such a
+    directory, since loading a shared library runs its code."""
+    try:
+        st = os.lstat(path)
+    except OSError:
+        return False
+    owner_ok = not hasattr(os, "getuid") or st.st_uid == os.getuid()
+    return owner_ok and not stat.S_ISLNK(st.st_mode) and not st.st_mode & (stat.S_IWGRP | stat.S_IWOTH)
+
+
+_PRIVATE: Path | None = None
+
+
+def _private_dir() -> Path:
+    """A directory of this process alone (mode 0700), for kernels when the cache is not trusted."""
+    global _PRIVATE
+    if _PRIVATE is None:
+        _PRIVATE = Path(tempfile.mkdtemp(prefix="torchcoadapt-kernel-"))
+    return _PRIVATE
+
+
+def kernel_dir() -> Path:
+    """:func:`cache_dir` when it is the user's own and not writable by others, else a private
+    directory (the kernel is then rebuilt for this process, with a warning)."""
+    base = cache_dir()
+    with contextlib.suppress(OSError):  # an uncreatable cache is not trusted below
+        base.mkdir(parents=True, exist_ok=True, mode=0o700)
+    if _trusted(base):
+        return base
+    log.warning(
+        "the kernel cache %s is not this user's own or is writable by others; building the "
+        "kernel in a private directory instead",
+        base,
+    )
+    return _private_dir()
+
+
 def _compilers() -> list[str]:
     names = [os.environ["CC"]] if os.environ.get("CC") else ["cc", "gcc", "clang"]
     return [path for name in names if (path := shutil.which(name))]
@@ -119,6 +162,7 @@ def _build(compiler: str, flags: tuple[str, ...], target: Path) -> str | None:
         if done.returncode != 0:
             said = (done.stderr or done.stdout).strip().splitlines()
             return said[-1] if said else f"exit status {done.returncode}"
+        os.chmod(tmp, 0o755)  # whatever the umask: a group-writable kernel would not be trusted
         os.replace(tmp, target)
         return None
     except (OSError, subprocess.SubprocessError) as err:
@@ -157,10 +201,14 @@ def load() -> ctypes.CDLL:
     source = b"".join((SOURCE_DIR / name).read_bytes() for name in SOURCES)
     complaints = []
     compilers = _compilers()
+    directory = kernel_dir() if compilers else cache_dir()
     for compiler in compilers:
         for flags in FLAG_SETS:
             ident = repr((compiler, COMMON_FLAGS, flags, _cpu_signature())).encode()
-            target = cache_dir() / f"rollout-{hashlib.sha256(source + ident).hexdigest()[:16]}.so"
+            target = directory / f"rollout-{hashlib.sha256(source + ident).hexdigest()[:16]}.so"
+            if target.exists() and not _trusted(target):  # someone else's file: never loaded
+                log.warning("%s is not this user's own or is writable by others; rebuilding", target)
+                target = _private_dir() / target.name
             for attempt in range(2):  # a cached file that does not load is rebuilt once
                 if not target.exists() and (why := _build(compiler, flags, target)) is not None:
                     complaints.append(f"{Path(compiler).name} {' '.join(flags[:3])}: {why}")

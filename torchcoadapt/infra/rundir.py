@@ -174,6 +174,7 @@ def undo(run_dir: Path, subdir: Any) -> None:
     itself where this command created it. Nothing that existed before is touched."""
     c = _CLAIMS.get(Path(os.path.abspath(run_dir)))
     if c is not None and c.created:
+        release(run_dir)
         shutil.rmtree(c.path, ignore_errors=True)
         return
     if _is_ours(subdir):
@@ -181,6 +182,13 @@ def undo(run_dir: Path, subdir: Any) -> None:
         records = run_dir / RECORDS
         if c is not None and not c.records_existed and records.is_dir() and not any(records.iterdir()):
             records.rmdir()
+
+
+def release(run_dir: Path) -> None:
+    """Give up this process's hold on ``run_dir`` (when the command ends)."""
+    c = _CLAIMS.pop(Path(os.path.abspath(run_dir)), None)
+    if c is not None and c.fd is not None:
+        os.close(c.fd)
 
 
 def _refuse(err: Exception) -> None:
