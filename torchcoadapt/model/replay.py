@@ -98,6 +98,7 @@ class ReplayHuman(Human):
             state_dict, prefix, local_metadata, strict, missing_keys, unexpected_keys, error_msgs
         )
         keys = [prefix + k for k in self._POSITION]
+        unexpected_keys[:] = [k for k in unexpected_keys if k not in keys]  # they are ours
         if not all(k in state_dict for k in keys):
             missing_keys.extend(k for k in keys if k not in state_dict)
             return
