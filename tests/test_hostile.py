@@ -157,13 +157,17 @@ def kill_and_resume(overrides: tuple[str, ...], tmp_path: Path, rng: random.Rand
         args=((*overrides, "train.updates=100000", "train.checkpoint_every=2"), str(run_dir)),
     )
     child.start()
-    deadline = time.monotonic() + 60
-    while not (run_dir / ck.FILENAME).exists():
-        assert child.is_alive() and time.monotonic() < deadline, "the run ended before its first checkpoint"
-        time.sleep(0.005)
-    time.sleep(rng.uniform(0, 0.15))  # anywhere: between checkpoints or inside a checkpoint write
-    os.kill(child.pid, signal.SIGKILL)  # type: ignore[arg-type]
-    child.join(30)
+    try:
+        deadline = time.monotonic() + 60
+        while not (run_dir / ck.FILENAME).exists():
+            assert child.is_alive() and time.monotonic() < deadline, (
+                "the run ended before its first checkpoint"
+            )
+            time.sleep(0.005)
+        time.sleep(rng.uniform(0, 0.15))  # anywhere: between checkpoints or inside a checkpoint write
+    finally:
+        os.kill(child.pid, signal.SIGKILL)  # type: ignore[arg-type]
+        child.join(30)
     assert child.exitcode == -signal.SIGKILL
     saved = int(ck.read_checkpoint(run_dir / ck.FILENAME)["update"])
     total = saved + 3
@@ -273,6 +277,8 @@ def test_runs_started_in_the_same_second_get_their_own_directories(
         c.start()
     for c in children:
         c.join(120)
+        if c.exitcode is None:
+            c.kill()
     assert [c.exitcode for c in children] == [0, 0]
     dirs = sorted((tmp_path / "outputs" / "same").iterdir())
     assert len(dirs) == 2
@@ -421,6 +427,9 @@ def test_sigterm_ends_an_until_converged_update_within_seconds(tmp_path: Path, o
     t0 = time.monotonic()
     os.kill(child.pid, signal.SIGTERM)  # type: ignore[arg-type]
     child.join(20)
+    if child.exitcode is None:  # it did not stop: do not leave it running
+        child.kill()
+        child.join()
     assert child.exitcode == 0 and time.monotonic() - t0 < 10
     summary = json.loads((tmp_path / "run" / "summary.json").read_text())
     assert summary["interrupted"] and summary["signal"] == "SIGTERM" and summary["updates"] == 1
@@ -553,15 +562,19 @@ def test_the_reader_streams_a_large_session(tmp_path: Path) -> None:
     r, w = os.pipe()
     pid = os.fork()
     if pid == 0:  # the child reads, and reports its growth of peak memory
-        import resource
+        try:
+            import resource
 
-        base = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
-        n = len(read_session(path).trials)
-        os.write(w, f"{n} {resource.getrusage(resource.RUSAGE_SELF).ru_maxrss - base}".encode())
-        os._exit(0)
+            base = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
+            n = len(read_session(path).trials)
+            os.write(w, f"{n} {resource.getrusage(resource.RUSAGE_SELF).ru_maxrss - base}".encode())
+        finally:
+            os._exit(0)
     os.close(w)
-    n, grown_kb = map(int, os.read(r, 64).split())
+    said = os.read(r, 64).split()
     os.waitpid(pid, 0)
+    assert len(said) == 2, "the reader failed in the child"
+    n, grown_kb = map(int, said)
     assert n == 300 and size > 1e7
     # It keeps the trials' numbers (about 0.7 to 1.4 times the file's size, here and at 47 MB);
     # a reader that holds the text and every record grew by about 9 times.
@@ -597,6 +610,12 @@ def test_output_subdir_null_runs(tmp_path: Path, train_app: Any, capsys: pytest.
         train_app, *TINY, f"resume={run_dir}", "train.updates=4", "hydra.output_subdir=null", capsys=capsys
     )
     assert code == 0, text
+    before = snapshot(tmp_path)
+    code, text = cli(
+        train_app, f"resume={run_dir}", "train.updates=2", "hydra.output_subdir=null", capsys=capsys
+    )
+    assert code == 2 and "past train.updates=2" in text  # refused in one line, nothing removed
+    assert_kept(before, snapshot(tmp_path))
 
 
 def test_bad_yaml_in_the_runs_overrides_is_refused(
