@@ -612,7 +612,7 @@ def test_output_subdir_null_runs(tmp_path: Path, train_app: Any, capsys: pytest.
     assert code == 0, text
     before = snapshot(tmp_path)
     code, text = cli(
-        train_app, f"resume={run_dir}", "train.updates=2", "hydra.output_subdir=null", capsys=capsys
+        train_app, *TINY, f"resume={run_dir}", "train.updates=2", "hydra.output_subdir=null", capsys=capsys
     )
     assert code == 2 and "past train.updates=2" in text  # refused in one line, nothing removed
     assert_kept(before, snapshot(tmp_path))
