@@ -57,7 +57,8 @@ def test_a_failed_write_leaves_the_previous_checkpoint_intact(tmp_path: Path, mo
         raise OSError("disk full")
 
     monkeypatch.setattr(os, "replace", crash)
-    with pytest.raises(CheckpointError, match=r"cannot write .*\(disk full\); the previous checkpoint is kept"):
+    kept = r"cannot write .*\(disk full\); the previous checkpoint is kept"
+    with pytest.raises(CheckpointError, match=kept):
         write_checkpoint(path, {"update": 2, "x": torch.zeros(3)})
     assert path.read_bytes() == before
     assert [p.name for p in tmp_path.iterdir()] == [ck.FILENAME]  # no temporary file left behind

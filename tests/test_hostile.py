@@ -368,10 +368,15 @@ def test_a_non_finite_or_absurd_value_on_the_command_line_is_refused(override: s
 
 
 @pytest.mark.parametrize(
-    ("schema", "key"),
-    [(h, k) for h, keys in HUMAN_KEYS.items() for k in keys] + [("estimator", k) for k in ESTIMATOR_KEYS],
+    ("schema", "key", "value"),
+    [
+        (schema, k, v)
+        for schema, keys in [*HUMAN_KEYS.items(), ("estimator", ESTIMATOR_KEYS)]
+        for k in keys
+        for v in (math.nan, math.inf, -math.inf, 1e308)
+        if not (k == "tol" and v == 1e308)  # a huge finite tol is legal: two chunks, then stop
+    ],
 )
-@pytest.mark.parametrize("value", [math.nan, math.inf, -math.inf, 1e308])
 def test_every_human_and_estimator_key_refuses_non_finite_values(schema: str, key: str, value: float) -> None:
     make = EstimatorConfig if schema == "estimator" else SCHEMAS[schema]
     with pytest.raises(ConfigError, match=f"{schema if schema == 'estimator' else 'human'}.{key}="):
@@ -396,8 +401,9 @@ def test_any_config_is_accepted_in_range_or_refused_in_one_line(
     except ConfigError as err:
         assert "\n" not in str(err) and "is not allowed" in str(err)
         return
-    for v in [*(getattr(h, k) for k in values), *(getattr(e, k) for k in est)]:
+    for v in [*(getattr(h, k) for k in values), e.gamma]:
         assert v is None or (math.isfinite(v) and abs(v) <= 1e6)  # whatever is accepted is finite and sane
+    assert math.isfinite(e.tol) and e.tol >= 0
 
 
 def test_a_population_that_cannot_fit_in_memory_is_refused_before_any_work() -> None:

@@ -296,7 +296,7 @@ class EstimatorConfig:
 
     def __post_init__(self) -> None:
         _require(_in(0, self.gamma, 1), "estimator.gamma", "in [0, 1]", self.gamma)
-        _require(_in(0, self.tol, MAX_MAGNITUDE), "estimator.tol", f"in [0, {MAX_MAGNITUDE:g}]", self.tol)
+        _require(_in(0, self.tol, math.inf), "estimator.tol", "finite and >= 0", self.tol)
         _require(
             2 <= self.max_trials <= MAX_TRIALS,
             "estimator.max_trials",
