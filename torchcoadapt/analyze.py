@@ -295,6 +295,12 @@ def main(argv: Sequence[str] | None = None) -> int:
             return 2
     for w in caught:
         print(f"warning: {w.message}", file=sys.stderr)
+    if (given := args.get("out")) and Path(given).exists() and not Path(given).is_dir():
+        print(
+            f"error: out={given} is a file; out must be a directory (it is created if missing)",
+            file=sys.stderr,
+        )
+        return 2
     try:
         numbers = analyze(
             session,
@@ -304,6 +310,11 @@ def main(argv: Sequence[str] | None = None) -> int:
         )
     except SessionError as err:
         print(f"error: {err}", file=sys.stderr)
+        return 2
+    except OSError as err:  # out= under a file, a read-only or full disk
+        print(
+            f"error: cannot write the analysis ({err.strerror or err}): {err.filename or ''}", file=sys.stderr
+        )
         return 2
     out = Path(args.get("out") or session.path.parent / "analysis")
     print(
