@@ -13,9 +13,12 @@ defaults:
 hydra:
   run:
     dir: ${tca.run_dir:${oc.select:resume,null},outputs/${now:%Y-%m-%d}/${now:%H-%M-%S}}
-  output_subdir: ${tca.hydra_subdir:${oc.select:resume,null},${now:%Y-%m-%d_%H-%M-%S}}
+  output_subdir: ${tca.hydra_subdir:${oc.select:resume,null},${now:%Y-%m-%d_%H-%M-%S},${hydra.runtime.output_dir}}
   sweep:
     dir: outputs/multirun/${now:%Y-%m-%d}/${now:%H-%M-%S}
     subdir: ${hydra.job.num}_${hydra.job.override_dirname}
   job:
     chdir: false
+    config:
+      override_dirname:
+        exclude_keys: [resume]  # a sweep's job directories are named by what they compute

@@ -29,7 +29,7 @@ from torchcoadapt import STARTED, conf_dir
 from torchcoadapt.engines.result import Rollout
 from torchcoadapt.factory import make_learners
 from torchcoadapt.infra.checkpoint import SPLIT_TAGS, Checkpointer, CheckpointError, RunState
-from torchcoadapt.infra.config import Config, ConfigError, register, to_config
+from torchcoadapt.infra.config import RESUME_AUTO, Config, ConfigError, register, resume_dir, to_config
 from torchcoadapt.infra.guards import NonFiniteError, SignalStop, check_update, exit_code
 from torchcoadapt.infra.logs import RunLogger, flatten, mean_std, trajectory_figure, write_json_atomic
 from torchcoadapt.learning import learning_step
@@ -42,13 +42,15 @@ FIGURE_TRIALS = 6
 def train(cfg: Config | DictConfig, run_dir: Path | str) -> dict[str, Any]:
     """Run the configured training in ``run_dir``; write and return the summary.
 
-    With ``cfg.resume`` (which must be ``run_dir``) the run continues from its checkpoint. A
+    With ``cfg.resume`` (which must be ``run_dir``) the run continues from its checkpoint; with
+    ``resume=auto`` it does so where ``run_dir`` holds a checkpoint and starts afresh otherwise. A
     SIGINT/SIGTERM ends it after the current update with ``summary["interrupted"] = True``;
     :class:`CheckpointError` and :class:`NonFiniteError` stop it with a message.
     """
     cfg = to_config(cfg)
     run_dir = Path(run_dir)
-    if cfg.resume is None:  # a resumed run's directory must exist already
+    resume = resume_dir(cfg.resume, run_dir)
+    if resume is None:  # a resumed run's directory must exist already
         run_dir.mkdir(parents=True, exist_ok=True)
     P, N, U = cfg.train.population, cfg.train.trials_per_update, cfg.train.updates
 
@@ -61,8 +63,8 @@ def train(cfg: Config | DictConfig, run_dir: Path | str) -> dict[str, Any]:
     )
     engines: dict[str, int] = {}  # the engine that ran -> updates it ran
     ckpt, state = Checkpointer(run_dir, cfg), RunState()
-    if cfg.resume is not None:  # refused, if it is, before anything in run_dir changes
-        state = ckpt.restore(Path(cfg.resume), policy, human, optimizer, generator)
+    if resume is not None:  # refused, if it is, before anything in run_dir changes
+        state = ckpt.restore(resume, policy, human, optimizer, generator)
         log.info("resuming %s after update %d of %d", run_dir, state.update, U)
     else:
         ckpt.refuse_existing()
@@ -179,6 +181,7 @@ def train(cfg: Config | DictConfig, run_dir: Path | str) -> dict[str, Any]:
     logger.close()
     summary["wall_s"] = time.perf_counter() - STARTED
     write_json_atomic(run_dir / "summary.json", summary)
+    stop.forward()  # a job manager's handler (submitit requeues on SIGUSR2), now that all is saved
     return summary
 
 
@@ -243,13 +246,14 @@ register()
 @hydra.main(version_base="1.3", config_path=str(conf_dir()), config_name="config")
 def main(cfg: DictConfig) -> None:
     run_dir = Path(HydraConfig.get().runtime.output_dir)
+    resuming = resume_dir(cfg.resume, run_dir) is not None  # resume=auto: the run's own command again
     try:
-        config = to_config(resume_config(cfg.resume) if cfg.resume else cfg)
+        config = to_config(resume_config(cfg.resume) if resuming and cfg.resume != RESUME_AUTO else cfg)
         log.info("run directory: %s", run_dir)
         summary = train(config, run_dir)
     except (ConfigError, CheckpointError, HydraException) as err:
         log.error("%s", err)
-        (_remove_refused_resume if cfg.resume else _remove_fresh_run_dir)(run_dir)
+        (_remove_refused_resume if resuming else _remove_fresh_run_dir)(run_dir)
         sys.exit(2)
     except NonFiniteError as err:
         log.error("%s", err)

@@ -39,11 +39,11 @@ from typing import Any
 import torch
 from torch import Tensor, nn
 
-from torchcoadapt.infra.config import Config
+from torchcoadapt.infra.config import CHECKPOINT_FILE, Config
 
 FORMAT = "torchcoadapt-checkpoint"
 VERSION = 1
-FILENAME = "checkpoint.pt"
+FILENAME = CHECKPOINT_FILE
 MAX_HEADER = 512
 """Bytes read when looking for the header line; a longer first line is not a checkpoint."""
 RESUMABLE_KEYS = ("resume", "train.updates", "train.checkpoint_every", "log.progress")

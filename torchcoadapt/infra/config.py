@@ -12,6 +12,7 @@ import dataclasses
 import math
 from dataclasses import dataclass, field
 from enum import Enum
+from pathlib import Path
 from typing import Any
 
 import torch
@@ -361,7 +362,9 @@ class Config:
     dtype: Dtype = Dtype.float64
     """Floating-point precision of the simulation and the parameters."""
     resume: str | None = None
-    """A run directory to continue from its checkpoint (docs/checkpoints.md); null: a new run."""
+    """A run directory to continue from its checkpoint (docs/checkpoints.md); null: a new run;
+    ``auto``: continue from this run directory's own checkpoint when it holds one, else start
+    afresh (a requeued cluster job, each job of a multirun in its own directory)."""
 
     def __post_init__(self) -> None:
         _require(0 <= self.seed < 2**63, "seed", "an integer in [0, 2**63)", self.seed)
@@ -514,16 +517,35 @@ SCHEMAS: list[tuple[str, str, type]] = [
 """(group, schema name, dataclass); an option starts ``defaults: [/schema/<group>/<name>@_here_]``."""
 
 
+RESUME_AUTO = "auto"
+"""``resume=auto``: continue from the run directory's own checkpoint if there is one."""
+CHECKPOINT_FILE = "checkpoint.pt"
+"""The checkpoint's name in a run directory (:mod:`torchcoadapt.infra.checkpoint`)."""
+
+
+def resume_dir(resume: str | None, run_dir: Path | str) -> Path | None:
+    """The directory a run continues from: ``resume``, or for ``resume=auto`` ``run_dir`` when it
+    holds a checkpoint; ``None`` for a new run. (A directory named ``auto`` is ``resume=./auto``.)"""
+    if resume is None:
+        return None
+    if resume == RESUME_AUTO:
+        return Path(run_dir) if (Path(run_dir) / CHECKPOINT_FILE).exists() else None
+    return Path(resume)
+
+
 def register() -> None:
     """Register the schemas: ``base_config`` and, under ``schema/<group>/``, one per option kind."""
     cs = ConfigStore.instance()
     cs.store(name="base_config", node=Config)
     # conf/config.yaml: a resumed run writes into the resumed directory, Hydra's records of each
     # resumption into .hydra/resume-<time>/ beside the original ones (docs/checkpoints.md).
-    OmegaConf.register_new_resolver("tca.run_dir", lambda resume, new: resume or new, replace=True)
+    # resume=auto keeps the new (or the sweep's) directory and resumes only where it holds a checkpoint.
+    OmegaConf.register_new_resolver(
+        "tca.run_dir", lambda resume, new: new if resume in (None, RESUME_AUTO) else resume, replace=True
+    )
     OmegaConf.register_new_resolver(
         "tca.hydra_subdir",
-        lambda resume, stamp: f".hydra/resume-{stamp}" if resume else ".hydra",
+        lambda resume, stamp, out: f".hydra/resume-{stamp}" if resume_dir(resume, out) else ".hydra",
         replace=True,
     )
     cs.store(name="coadapt_config", node=CoadaptConfig)

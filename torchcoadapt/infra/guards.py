@@ -1,9 +1,17 @@
 """What stops a run cleanly: SIGINT/SIGTERM, and non-finite values.
 
-:class:`SignalStop` turns the first SIGINT or SIGTERM into a request that the training loop reads
-after each update: it finishes that update, writes a checkpoint, flushes TensorBoard, writes
-``summary.json`` with ``"interrupted": true`` and the entry point exits with ``128 + signal``
-(130 for SIGINT, 143 for SIGTERM). A second signal stops at once (the last checkpoint stays).
+:class:`SignalStop` turns the first SIGINT, SIGTERM or SIGUSR2 into a request that the training
+loop reads after each update: it finishes that update, writes a checkpoint, flushes TensorBoard,
+writes ``summary.json`` with ``"interrupted": true`` and the entry point exits with
+``128 + signal`` (130 for SIGINT, 143 for SIGTERM, 140 for SIGUSR2). A second signal stops at once
+(the last checkpoint stays), except a SIGUSR2 after another signal (SLURM's preemption sends
+SIGTERM, then SIGUSR2): it is remembered and handed on after the checkpoint.
+
+SIGUSR2 is what SLURM sends before a job's time limit (``--signal=USR2@<s>``, set by submitit) and,
+with ``PreemptParameters=send_user_signal``, at preemption. Under submitit the process already has
+a Python handler for it that requeues the job: :meth:`SignalStop.forward` hands each caught signal
+to the handler found at :meth:`SignalStop.install` once the checkpoint is written, so the job is
+requeued and continues from that checkpoint (``resume=auto``).
 
 :func:`check_update` stops a run at the first non-finite reward, gradient or parameter, with a
 message naming the update, the quantity, the learners and the last good checkpoint, before the
@@ -24,7 +32,7 @@ from torch import Tensor, nn
 
 log = logging.getLogger("torchcoadapt.train")
 
-STOP_SIGNALS = (signal.SIGINT, signal.SIGTERM)
+STOP_SIGNALS = (signal.SIGINT, signal.SIGTERM, signal.SIGUSR2)
 
 
 class NonFiniteError(RuntimeError):
@@ -32,7 +40,7 @@ class NonFiniteError(RuntimeError):
 
 
 class SignalStop:
-    """Catch SIGINT and SIGTERM while installed; :attr:`signum` is the first one caught.
+    """Catch SIGINT, SIGTERM and SIGUSR2 while installed; :attr:`signum` is the first one caught.
 
     ``train()`` puts the previous handlers back when it returns or a guard stops it. After any
     other exception they stay installed in that process; a second signal then still stops at once.
@@ -41,6 +49,8 @@ class SignalStop:
     def __init__(self) -> None:
         self.signum: int | None = None
         self._previous: dict[int, Any] = {}
+        self._forward: dict[int, Callable[[int, FrameType | None], Any]] = {}
+        """Caught signal -> the Python handler it displaced (a job manager's), in arrival order."""
 
     def install(self) -> SignalStop:
         """Install the handlers (only the main thread can; elsewhere this does nothing)."""
@@ -55,10 +65,25 @@ class SignalStop:
             signal.signal(s, handler)
         self._previous.clear()
 
+    def forward(self) -> None:
+        """Call, once the run is safe on disk, the Python handlers that the caught signals displaced.
+
+        Under submitit that is its requeue handler for SIGUSR2 (which requeues the job and exits)
+        and its logging one for SIGTERM; in a plain process there are none and this does nothing.
+        """
+        handlers, self._forward = self._forward, {}
+        for signum, handler in handlers.items():
+            handler(signum, None)
+
     def _handle(self, signum: int, frame: FrameType | None) -> None:
-        if self.signum is not None:  # the second signal: give up on a clean stop
-            self.restore()
+        if self.signum is not None and (signum == self.signum or signum != signal.SIGUSR2):
+            self.restore()  # the second signal: give up on a clean stop
             signal.raise_signal(signum)
+            return
+        previous = self._previous.get(signum)
+        if callable(previous) and previous is not signal.default_int_handler:
+            self._forward[signum] = previous  # a job manager's handler, called by forward()
+        if self.signum is not None:  # SIGUSR2 during a stop: only remembered
             return
         self.signum = signum
         log.warning(
