@@ -32,6 +32,9 @@ def test_ready_slurm_config_composes_with_one_thread_jobs() -> None:
     assert launcher._target_.endswith("SlurmLauncher")
     assert launcher.partition == "short" and launcher.cpus_per_task == 1 and launcher.timeout_min == 60
     assert "export OMP_NUM_THREADS=1" in launcher.setup
+    # preempted or timed-out jobs are requeued (submitit's checkpoint(), then resume=auto)
+    assert launcher.max_num_timeout > 0 and launcher.additional_parameters.requeue is True
+    assert launcher.signal_delay_s > 0
 
 
 def test_joblib_launcher_composes() -> None:
