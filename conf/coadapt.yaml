@@ -1,6 +1,8 @@
 # The co-adaptation map: machine learning rate x human rate, every cell batched in one population.
 # python -m torchcoadapt.coadapt                (single-rate adaptive human: the rate is its B)
 # python -m torchcoadapt.coadapt human=pg map.human_rate=[...]   (pg human: the rate is its lr)
+# python -m torchcoadapt.coadapt -m hydra/launcher=slurm map.chunks=4 map.chunk=0,1,2,3   (rows as jobs)
+# python -m torchcoadapt.coadapt map.gather=<the sweep's directory>                      (one map.json)
 defaults:
   - coadapt_config
   - env: paper
@@ -26,5 +28,8 @@ map:
 hydra:
   run:
     dir: outputs/coadapt/map_${human.name}
+  sweep:  # the chunks of a map split into jobs (map.chunks, map.chunk), gathered by map.gather=<dir>
+    dir: outputs/coadapt/chunks_${human.name}/${now:%Y-%m-%d_%H-%M-%S}
+    subdir: ${hydra.job.num}_${hydra.job.override_dirname}
   job:
     chdir: false

@@ -13,7 +13,7 @@ from hydra import compose, initialize_config_dir
 
 from tests.conftest import run_cli
 from torchcoadapt import conf_dir
-from torchcoadapt.coadapt import run_map
+from torchcoadapt.coadapt import gather_maps, run_map
 from torchcoadapt.coadapt_theory import boundary_machine_lr, stability_margin
 from torchcoadapt.infra.config import CoadaptConfig, ConfigError, to_config
 from torchcoadapt.infra.logs import write_json_atomic
@@ -162,6 +162,40 @@ def test_the_map_config_composes_and_refuses_other_humans(make_cfg) -> None:
             small_map(make_cfg, bad)
     with pytest.raises(ConfigError, match=r"map\.learners"):
         small_map(make_cfg, "map.learners=0")
+
+
+def test_map_chunks_gather_into_the_whole_map(make_cfg, tmp_path) -> None:
+    """A map split into chunks of rows (jobs on a cluster) gathers into one map.json in row order;
+    each chunk is exactly the map of its own rows drawn with seed + chunk."""
+    rows = ("map.machine_lr=[0.1,0.3,1.6]", "map.human_rate=[0.3,0.6]", "train.updates=6")
+    sweep = tmp_path / "sweep"
+    chunks = [run_map(small_map(make_cfg, *rows, "map.chunks=2", f"map.chunk={c}")) for c in (0, 1)]
+    for c, chunk in enumerate(chunks):
+        write_json_atomic(sweep / f"{c}_map.chunk={c},map.chunks=2" / "map.json", chunk)
+    assert [chunk["chunk"]["rows"] for chunk in chunks] == [[0, 2], [1]]
+    alone = run_map(small_map(make_cfg, "map.machine_lr=[0.3]", *rows[1:], "seed=1"))  # chunk 1's row
+    assert chunks[1]["cells"] == alone["cells"] and chunks[1]["curves"] == alone["curves"]
+
+    whole = gather_maps(sweep)
+    assert whole["machine_lr"] == [0.1, 0.3, 1.6] and "chunk" not in whole
+    assert whole["cells"] == [chunks[0]["cells"][0], chunks[1]["cells"][0], chunks[0]["cells"][1]]
+    assert [row[1] for row in whole["curves"]["human_deg"][-1]] == [
+        chunks[0]["curves"]["human_deg"][-1][0][1],
+        chunks[1]["curves"]["human_deg"][-1][0][1],
+        chunks[0]["curves"]["human_deg"][-1][1][1],
+    ]
+    assert whole["messages"] and all(m.startswith("machine lr 1.6") for m in whole["messages"])
+    assert whole["loop_gain_G"] == chunks[0]["loop_gain_G"] == chunks[1]["loop_gain_G"]
+
+    (sweep / "1_map.chunk=1,map.chunks=2" / "map.json").unlink()
+    with pytest.raises(ConfigError, match=r"chunks \[0\] found; a map of 2 chunks needs 0 .. 1"):
+        gather_maps(sweep)
+    other = run_map(small_map(make_cfg, *rows[:2], "train.updates=5", "map.chunks=2", "map.chunk=1"))
+    write_json_atomic(sweep / "1_other" / "map.json", other)
+    with pytest.raises(ConfigError, match=r"different maps \(.*updates"):
+        gather_maps(sweep)
+    with pytest.raises(ConfigError, match=r"map\.chunk=2 is not allowed"):
+        small_map(make_cfg, "map.chunks=2", "map.chunk=2")
 
 
 def test_map_cli_writes_the_map_and_its_figure(tmp_path) -> None:

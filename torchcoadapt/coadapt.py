@@ -5,12 +5,21 @@ rate) cell of ``map.*`` with ``map.learners`` pairs each, all in one batched pop
 ``map.json`` (final residual, time to compensation, the human's final share, divergence, per cell)
 and the figures of ``docs/coadaptation.md``.
 
+On a cluster the rows split into jobs and are gathered afterwards (docs/sweeps.md)::
+
+    python -m torchcoadapt.coadapt -m hydra/launcher=slurm map.chunks=4 map.chunk=0,1,2,3
+    python -m torchcoadapt.coadapt map.gather=<that sweep's directory>
+
+Chunk ``c`` of ``n`` runs rows ``c, c + n, ...`` (machine lrs) with pairs drawn from seed
+``seed + c``; the gather checks that the chunks are one map's and writes the whole ``map.json``.
+
 The theory it is compared with (the linearised loop, its fixed points and stability boundary) is in
 :mod:`torchcoadapt.coadapt_theory`.
 """
 
 from __future__ import annotations
 
+import json
 import logging
 import math
 import shutil
@@ -50,9 +59,11 @@ def run_map(cfg: CoadaptConfig, *, progress: bool = False) -> dict[str, Any]:
     """
     m = cfg.map
     device, dtype = cfg.torch_device, cfg.torch_dtype
-    lrs = torch.tensor(m.machine_lr, dtype=dtype, device=device)  # (rows,)
+    rows = list(range(len(m.machine_lr)))[m.chunk :: m.chunks]  # this chunk's rows of the whole map
+    machine_lr = [m.machine_lr[i] for i in rows]
+    lrs = torch.tensor(machine_lr, dtype=dtype, device=device)  # (rows,)
     rates = torch.tensor(m.human_rate, dtype=dtype, device=device)  # (cols,)
-    n_lr, n_rate, L = len(m.machine_lr), len(m.human_rate), m.learners
+    n_lr, n_rate, L = len(machine_lr), len(m.human_rate), m.learners
     P, N, U = n_lr * n_rate * L, cfg.train.trials_per_update, cfg.train.updates
     lr = (
         lrs[:, None, None].expand(n_lr, n_rate, L).reshape(P)
@@ -62,7 +73,8 @@ def run_map(cfg: CoadaptConfig, *, progress: bool = False) -> dict[str, Any]:
     decay = cfg.optim.decay
 
     # Every learner its own machine lr and human rate; the learning step's one update for all.
-    learners = make_learners(cfg, P, machine_lr=lr, **{("lr" if cfg.human.name == "pg" else "b_slow"): rate})
+    per_learner = {("lr" if cfg.human.name == "pg" else "b_slow"): rate}
+    learners = make_learners(cfg, P, cfg.seed + m.chunk, machine_lr=lr, **per_learner)
     human, policy = learners.human, learners.policy
 
     active = torch.ones(P, dtype=torch.bool, device=device)  # (P,)
@@ -96,16 +108,6 @@ def run_map(cfg: CoadaptConfig, *, progress: bool = False) -> dict[str, Any]:
         bias, cfg.estimator.gamma, tuple(cfg.policy.sigma), trials=m.gain_trials, seed=cfg.seed
     )
     cells = _cell_metrics(h_hist, m_hist, diverged_at, n_lr, n_rate, L, bias, m.compensated)
-    messages = []
-    for i in range(n_lr):
-        for j in range(n_rate):
-            c = cells[i][j]
-            if c["diverged"]:
-                messages.append(
-                    f"machine lr {m.machine_lr[i]:g} x human rate {m.human_rate[j]:g}: "
-                    f"{c['diverged_fraction'] * L:.0f} of {L} pairs diverged (|residual| > "
-                    f"{m.divergence_deg:g} deg) from update {c['diverged_update']}; metrics left null"
-                )
     a = float(getattr(cfg.human, "a_slow", 1.0))
     human_decay = float(getattr(cfg.human, "decay", 0.0))
     boundary = boundary_machine_lr(
@@ -113,7 +115,7 @@ def run_map(cfg: CoadaptConfig, *, progress: bool = False) -> dict[str, Any]:
     )
     return {
         "human": cfg.human.name,
-        "machine_lr": list(m.machine_lr),
+        "machine_lr": machine_lr,
         "human_rate": list(m.human_rate),
         "human_rate_means": "lr" if cfg.human.name == "pg" else "B",
         "human_retention_A": a if cfg.human.name != "pg" else 1 - human_decay,
@@ -128,13 +130,80 @@ def run_map(cfg: CoadaptConfig, *, progress: bool = False) -> dict[str, Any]:
         "loop_gain_G_se": G_se,
         "boundary_machine_lr": [_none_if_nan(float(x)) for x in boundary],
         "cells": cells,
-        "messages": messages,
+        "messages": _messages(cells, machine_lr, list(m.human_rate), L, m.divergence_deg),
         "curves": {  # (U, rows, cols) cell means per update, degrees; diverged pairs frozen where they left
             "human_deg": h_hist.reshape(U, n_lr, n_rate, L).mean(-1).cpu().tolist(),
             "machine_deg": m_hist.reshape(U, n_lr, n_rate, L).mean(-1).cpu().tolist(),
         },
         "map_s": elapsed,
         "seed": cfg.seed,
+        **({"chunk": {"index": m.chunk, "of": m.chunks, "rows": rows}} if m.chunks > 1 else {}),
+    }
+
+
+def _messages(
+    cells: list[list[dict[str, Any]]], machine_lr: list[float], human_rate: list[float], L: int, limit: float
+) -> list[str]:
+    """One line per cell with a diverged pair, in row order."""
+    return [
+        f"machine lr {machine_lr[i]:g} x human rate {human_rate[j]:g}: "
+        f"{c['diverged_fraction'] * L:.0f} of {L} pairs diverged (|residual| > "
+        f"{limit:g} deg) from update {c['diverged_update']}; metrics left null"
+        for i, row in enumerate(cells)
+        for j, c in enumerate(row)
+        if c["diverged"]
+    ]
+
+
+PER_CHUNK = ("machine_lr", "cells", "messages", "curves", "map_s", "seed", "chunk")
+"""The keys of a chunk's map.json that hold its own rows or run; every other key is the map's."""
+
+
+def gather_maps(sweep_dir: Path) -> dict[str, Any]:
+    """Merge the chunks' ``map.json`` under ``sweep_dir`` (one per job directory) into the whole map.
+
+    Raises :class:`ConfigError` naming what is wrong: no chunks, a chunk missing or twice, or
+    chunks of different maps (any setting other than :data:`PER_CHUNK` differs).
+    """
+    found = sorted(sweep_dir.glob("*/map.json"))
+    parts = [json.loads(p.read_text()) for p in found]
+    parts = [p for p in parts if "chunk" in p]
+    if not parts:
+        raise ConfigError(f"map.gather={sweep_dir}: no chunk's map.json in its job directories")
+    n = parts[0]["chunk"]["of"]
+    index = sorted(p["chunk"]["index"] for p in parts)
+    if index != list(range(n)) or any(p["chunk"]["of"] != n for p in parts):
+        raise ConfigError(
+            f"map.gather={sweep_dir}: chunks {index} found; a map of {n} chunks needs 0 .. {n - 1}"
+        )
+    shared = {k: v for k, v in parts[0].items() if k not in PER_CHUNK}
+    for p in parts[1:]:
+        other = {k: v for k, v in p.items() if k not in PER_CHUNK}
+        if other != shared:
+            keys = sorted(k for k in shared.keys() | other.keys() if shared.get(k) != other.get(k))
+            raise ConfigError(f"map.gather={sweep_dir}: its chunks are of different maps ({', '.join(keys)})")
+    by_row = {}  # row of the whole map -> (its chunk's summary, its index there)
+    for p in parts:
+        for k, row in enumerate(p["chunk"]["rows"]):
+            by_row[row] = (p, k)
+    order = [by_row[r] for r in range(len(by_row))]
+    machine_lr = [p["machine_lr"][k] for p, k in order]
+    cells = [p["cells"][k] for p, k in order]
+    curves = {  # (U, rows, cols)
+        name: [[p["curves"][name][u][k] for p, k in order] for u in range(shared["updates"])]
+        for name in parts[0]["curves"]
+    }
+    L, limit = shared["learners_per_cell"], shared["divergence_deg"]
+    return {
+        **shared,
+        "machine_lr": machine_lr,
+        "cells": cells,
+        "messages": _messages(cells, machine_lr, shared["human_rate"], L, limit),
+        "curves": curves,
+        "map_s": max(p["map_s"] for p in parts),
+        "chunks_map_s": [p["map_s"] for p in sorted(parts, key=lambda p: p["chunk"]["index"])],
+        "seed": parts[0]["seed"],
+        "gathered_from": [str(f.parent) for f in found],
     }
 
 
@@ -190,37 +259,41 @@ def main(cfg: DictConfig) -> None:
     run_dir = Path(HydraConfig.get().runtime.output_dir)
     try:
         config = to_config(cfg, CoadaptConfig)
+        assert isinstance(config, CoadaptConfig)
+        gathered = gather_maps(Path(config.map.gather)) if config.map.gather else None
     except ConfigError as err:
         log.error("%s", err)
         if run_dir.is_dir() and {p.name for p in run_dir.iterdir()} <= {".hydra", "coadapt.log"}:
             shutil.rmtree(run_dir, ignore_errors=True)  # nothing but Hydra's records of a refused run
         sys.exit(2)
-    assert isinstance(config, CoadaptConfig)
-    # The map's per-step tensors are small: one thread avoids the oversubscription that slows
-    # them several-fold on a shared machine.
-    torch.set_num_threads(1)
     m = config.map
-    log.info(
-        "map: %d machine lr x %d human rates x %d pairs, %d updates of %d trials (human=%s)",
-        len(m.machine_lr),
-        len(m.human_rate),
-        m.learners,
-        config.train.updates,
-        config.train.trials_per_update,
-        config.human.name,
-    )
-    summary = run_map(config, progress=True)
+    if gathered is None:
+        # The map's per-step tensors are small: one thread avoids the oversubscription that slows
+        # them several-fold on a shared machine.
+        torch.set_num_threads(1)
+        log.info(
+            "map: %d machine lr x %d human rates x %d pairs, %d updates of %d trials (human=%s)%s",
+            len(range(len(m.machine_lr))[m.chunk :: m.chunks]),
+            len(m.human_rate),
+            m.learners,
+            config.train.updates,
+            config.train.trials_per_update,
+            config.human.name,
+            f", chunk {m.chunk} of {m.chunks}" if m.chunks > 1 else "",
+        )
+    summary = run_map(config, progress=True) if gathered is None else gathered
     write_json_atomic(run_dir / "map.json", summary)
     for msg in summary["messages"]:
         log.warning("diverged: %s", msg)
     log.info(
-        "wrote %s (%.0f s; G = %.3f +- %.3f)",
+        "wrote %s (%.0f s%s; G = %.3f +- %.3f)",
         run_dir / "map.json",
         summary["map_s"],
+        f", the longest of {len(summary['chunks_map_s'])} chunks" if gathered else "",
         summary["loop_gain_G"],
         summary["loop_gain_G_se"],
     )
-    if m.figures_dir:
+    if m.figures_dir and m.chunks == 1:  # a chunk's rows are drawn with the whole map, after the gather
         for path in make_figures(Path(m.runs_dir), Path(m.figures_dir), maps=[run_dir / "map.json"]):
             log.info("figure: %s", path)
 

@@ -427,6 +427,12 @@ class MapConfig:
     """Where the figures go (coadapt_*.png); empty: no figures."""
     runs_dir: str = "outputs/coadapt"
     """Where the experiment runs (conf/experiment/) wrote their summary.json, for the figures."""
+    chunks: int = 1
+    """Split the map's rows (machine lrs) into this many jobs; chunk c runs rows c, c + chunks, ..."""
+    chunk: int = 0
+    """Which of the ``chunks`` to run, 0 .. chunks - 1 (its pairs drawn with seed ``seed + chunk``)."""
+    gather: str = ""
+    """A sweep directory whose jobs ran the chunks of one map: merge their map.json, run nothing."""
 
     def __post_init__(self) -> None:
         for key in ("machine_lr", "human_rate"):
@@ -441,6 +447,14 @@ class MapConfig:
         _require(self.gain_trials >= 2, "map.gain_trials", "an integer >= 2", self.gain_trials)
         _require(self.divergence_deg > 0, "map.divergence_deg", "> 0", self.divergence_deg)
         _require(0 < self.compensated <= 1, "map.compensated", "in (0, 1]", self.compensated)
+        _require(self.chunks >= 1, "map.chunks", "an integer >= 1", self.chunks)
+        _require(0 <= self.chunk < self.chunks, "map.chunk", f"in 0 .. {self.chunks - 1}", self.chunk)
+        _require(
+            self.chunks <= len(self.machine_lr),
+            "map.chunks",
+            f"at most the {len(self.machine_lr)} rows of map.machine_lr",
+            self.chunks,
+        )
 
 
 @dataclass
