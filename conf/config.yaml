@@ -13,7 +13,7 @@ defaults:
 hydra:
   run:
     dir: ${tca.run_dir:${oc.select:resume,null},outputs/${now:%Y-%m-%d}/${now:%H-%M-%S}}
-  output_subdir: ${tca.hydra_subdir:${oc.select:resume,null},${now:%Y-%m-%d_%H-%M-%S},${hydra.runtime.output_dir}}
+  output_subdir: ${tca.hydra_subdir:${oc.select:resume,null},${now:%Y-%m-%d_%H-%M-%S},${oc.select:hydra.runtime.output_dir,null}}
   sweep:
     dir: outputs/multirun/${now:%Y-%m-%d}/${now:%H-%M-%S}
     subdir: ${hydra.job.num}_${hydra.job.override_dirname}

@@ -547,6 +547,11 @@ def resume_dir(resume: str | None, run_dir: Path | str) -> Path | None:
     return Path(resume)
 
 
+def _resumes(resume: str | None, run_dir: str | None) -> bool:
+    """Whether a run continues; before Hydra knows the run directory (``--cfg``), only ``resume=<dir>``."""
+    return resume_dir(resume, run_dir) is not None if run_dir else resume not in (None, RESUME_AUTO)
+
+
 def register() -> None:
     """Register the schemas: ``base_config`` and, under ``schema/<group>/``, one per option kind."""
     cs = ConfigStore.instance()
@@ -559,7 +564,7 @@ def register() -> None:
     )
     OmegaConf.register_new_resolver(
         "tca.hydra_subdir",
-        lambda resume, stamp, out: f".hydra/resume-{stamp}" if resume_dir(resume, out) else ".hydra",
+        lambda resume, stamp, out: f".hydra/resume-{stamp}" if _resumes(resume, out) else ".hydra",
         replace=True,
     )
     cs.store(name="coadapt_config", node=CoadaptConfig)
