@@ -48,7 +48,9 @@ JOB = ("train.population=1", "log.figure_every=0", "train.checkpoint_every=10")
 
 def sweep(sweep_dir: Path, *overrides: str) -> subprocess.Popen[str]:
     """``python -m torchcoadapt.train -m hydra/launcher=slurm <overrides>`` in the background."""
-    cmd = [sys.executable, "-m", "torchcoadapt.train", "-m", "hydra/launcher=slurm", *JOB, *overrides]
+    # 1 GB a job (the ready config asks 4) so that two fit on a small machine's one-node cluster
+    launcher = ("hydra/launcher=slurm", "hydra.launcher.mem_gb=1")
+    cmd = [sys.executable, "-m", "torchcoadapt.train", "-m", *launcher, *JOB, *overrides]
     return subprocess.Popen(
         [*cmd, f"hydra.sweep.dir={sweep_dir}"],
         cwd=ROOT,
@@ -57,6 +59,18 @@ def sweep(sweep_dir: Path, *overrides: str) -> subprocess.Popen[str]:
         stderr=subprocess.STDOUT,
         text=True,
     )
+
+
+def finish(proc: subprocess.Popen[str], timeout: float = 120) -> str:
+    """Wait for the sweep to end (killing it after ``timeout`` s); its output; it must succeed."""
+    try:
+        out = proc.communicate(timeout=timeout)[0]
+    except subprocess.TimeoutExpired:
+        proc.kill()
+        out = proc.communicate()[0]
+        raise AssertionError(f"the sweep did not end within {timeout} s:\n{out[-3000:]}") from None
+    assert proc.returncode == 0, out[-3000:]
+    return out
 
 
 def job_dirs(sweep_dir: Path) -> list[Path]:
@@ -106,15 +120,15 @@ def wait_until(ready, proc: subprocess.Popen[str], deadline: float) -> None:
 
 def test_two_job_sweep_on_slurm(tmp_path: Path) -> None:
     proc = sweep(tmp_path / "sweep", "seed=0,1", "train.updates=10")
-    out = proc.communicate(timeout=120)[0]
-    assert proc.returncode == 0, out[-3000:]
+    refs = [reference(tmp_path, seed, 10) for seed in (0, 1)]  # meanwhile, the same jobs here
+    finish(proc)
     jobs = job_dirs(tmp_path / "sweep")
     assert [p.name.split("_", 1)[0] for p in jobs] == ["0", "1"]
     for seed, (job, job_id) in enumerate(zip(jobs, job_ids(tmp_path / "sweep", 2), strict=True)):
         summary = json.loads((job / "summary.json").read_text())
         assert summary["seed"] == seed and summary["updates"] == 10 and not summary["interrupted"]
         # a job is a pure function of its config: the cluster's result is this process's, exactly
-        assert summary["theta_deg_per_learner"] == reference(tmp_path, seed, 10)["theta_deg_per_learner"]
+        assert summary["theta_deg_per_learner"] == refs[seed]["theta_deg_per_learner"]
         assert (job / "checkpoint.pt").is_file() and "final theta" in (job / "train.log").read_text()
         rec = final_record(job_id)
         assert rec["JobState"] == "COMPLETED" and rec["ExitCode"] == "0:0", rec
@@ -124,15 +138,17 @@ def test_two_job_sweep_on_slurm(tmp_path: Path) -> None:
 def test_requeued_jobs_continue_bit_for_bit(tmp_path: Path) -> None:
     """Job 0 is requeued by SLURM (``scontrol requeue``: SIGTERM), job 1 by submitit after SIGUSR2 (a
     time limit or a preemption); each writes its checkpoint, runs again and resumes its own directory."""
-    updates = 300
+    updates = 400  # about 4 s of training: the signals come early in it, after the first checkpoint
     proc = sweep(tmp_path / "sweep", "seed=0,1", f"train.updates={updates}", "resume=auto")
     deadline, sweep_dir = time.monotonic() + 90, tmp_path / "sweep"
-    # both jobs running, past their first checkpoint
-    wait_until(lambda: sum((d / "checkpoint.pt").exists() for d in job_dirs(sweep_dir)) == 2, proc, deadline)
+    wait_until(lambda: len(job_dirs(sweep_dir)) == 2, proc, deadline)
     ids = job_ids(sweep_dir, 2)
-    subprocess.run(["scontrol", "requeue", ids[0]], env=ENV, check=True)
-    subprocess.run(["scancel", "--signal=USR2", ids[1]], env=ENV, check=True)
-    refs = [reference(tmp_path, seed, updates) for seed in (0, 1)]  # meanwhile, never interrupted
+    interrupt = (["scontrol", "requeue", ids[0]], ["scancel", "--signal=USR2", ids[1]])
+    for job, command in zip(job_dirs(sweep_dir), interrupt, strict=True):
+        wait_until(
+            lambda job=job: (job / "checkpoint.pt").exists(), proc, deadline
+        )  # running, past update 10
+        subprocess.run(command, env=ENV, check=True)
     # SLURM holds a requeued job back for a while (its BeginTime); let each start at once.
     for job_id in ids:
         wait_until(
@@ -141,8 +157,8 @@ def test_requeued_jobs_continue_bit_for_bit(tmp_path: Path) -> None:
             deadline,
         )
         subprocess.run(["scontrol", "update", f"JobId={job_id}", "StartTime=now"], env=ENV, check=True)
-    out = proc.communicate(timeout=120)[0]
-    assert proc.returncode == 0, out[-3000:]
+    refs = [reference(tmp_path, seed, updates) for seed in (0, 1)]  # meanwhile, never interrupted
+    finish(proc)
     for job, job_id, ref, signal in zip(job_dirs(sweep_dir), ids, refs, ("SIGTERM", "SIGUSR2"), strict=True):
         log = (job / "train.log").read_text()
         assert f"{signal} received" in log and f"resuming {job} after update" in log, log
