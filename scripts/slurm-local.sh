@@ -148,7 +148,7 @@ stop() {
     for name in slurmd slurmctld munged; do
         if running "$dir/$name.pid"; then
             pid=$(cat "$dir/$name.pid")
-            kill "$pid"
+            kill "$pid" 2>/dev/null || true
             for _ in $(seq 100); do
                 kill -0 "$pid" 2>/dev/null || break
                 sleep 0.1
