@@ -14,12 +14,15 @@ defaults:
 hydra:
   run:
     dir: ${tca.run_dir:${oc.select:resume,null},outputs/${now:%Y-%m-%d}/${now:%H-%M-%S}}
-  output_subdir: ${tca.hydra_subdir:${oc.select:resume,null},${now:%Y-%m-%d_%H-%M-%S}}
+  output_subdir: ${tca.hydra_subdir:${oc.select:resume,null},${now:%Y-%m-%d_%H-%M-%S},${oc.select:hydra.runtime.output_dir,null}}
   sweep:
     dir: outputs/multirun/${now:%Y-%m-%d}/${now:%H-%M-%S}
     subdir: ${hydra.job.num}_${hydra.job.override_dirname}
   job:
     chdir: false
+    config:
+      override_dirname:
+        exclude_keys: [resume]  # a sweep's job directories are named by what they compute
   callbacks:
     run_dir:  # claim and lock the run directory before Hydra writes (torchcoadapt.infra.rundir)
       _target_: torchcoadapt.infra.rundir.ClaimRunDir

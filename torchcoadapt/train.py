@@ -38,7 +38,15 @@ from torchcoadapt.infra.cli import checked
 from torchcoadapt.infra.config import Config, ConfigError, register, to_config
 from torchcoadapt.infra.guards import NonFiniteError, SignalStop, check_update, exit_code
 from torchcoadapt.infra.logs import RunLogger, flatten, mean_std, trajectory_image, write_json_atomic
-from torchcoadapt.infra.rundir import RunDirError, commit_records, lock, release, undo
+from torchcoadapt.infra.rundir import (
+    RESUME_AUTO,
+    RunDirError,
+    commit_records,
+    lock,
+    release,
+    resume_dir,
+    undo,
+)
 from torchcoadapt.infra.schedule import Schedule, cli_updates, run_length, schedule_of
 from torchcoadapt.infra.threads import one_torch_thread
 from torchcoadapt.learning import Learners, learning_step
@@ -66,7 +74,8 @@ def train(
     called once the config and the checkpoint (or its absence) were accepted, before the first
     update (the entry point then keeps Hydra's records of the command).
 
-    With ``cfg.resume`` (which must be ``run_dir``) the run continues from its checkpoint. A
+    With ``cfg.resume`` (which must be ``run_dir``) the run continues from its checkpoint; with
+    ``resume=auto`` it does so where ``run_dir`` holds a checkpoint and starts afresh otherwise. A
     SIGINT/SIGTERM ends it after the current update with ``summary["interrupted"] = True``;
     :class:`CheckpointError` and :class:`NonFiniteError` stop it with a message. torch runs on
     one thread meanwhile (:mod:`torchcoadapt.infra.threads`).
@@ -81,7 +90,8 @@ def _train(
     cfg: Config, run_dir: Path, schedule: Schedule, ready: Callable[[], None] | None
 ) -> dict[str, Any]:
     run_dir = Path(run_dir)
-    if cfg.resume is None:  # a resumed run's directory must exist already
+    resume = resume_dir(cfg.resume, run_dir)
+    if resume is None:  # a resumed run's directory must exist already
         run_dir.mkdir(parents=True, exist_ok=True)
     P, N, U = cfg.train.population, cfg.train.trials_per_update, run_length(cfg, schedule)
 
@@ -100,8 +110,8 @@ def _train(
         else dataclasses.replace(cfg, train=dataclasses.replace(cfg.train, updates=U))
     )
     ckpt, state = Checkpointer(run_dir, run_cfg), RunState()
-    if cfg.resume is not None:  # refused, if it is, before anything in run_dir changes
-        state = ckpt.restore(Path(cfg.resume), policy, human, optimizer, generator)
+    if resume is not None:  # refused, if it is, before anything in run_dir changes
+        state = ckpt.restore(resume, policy, human, optimizer, generator)
         log.info("resuming %s after update %d of %d", run_dir, state.update, U)
     else:
         ckpt.refuse_existing()
@@ -270,6 +280,7 @@ def _train(
     logger.close()
     summary["wall_s"] = time.perf_counter() - STARTED
     write_json_atomic(run_dir / "summary.json", summary)
+    stop.forward()  # a job manager's handler (submitit requeues on SIGUSR2), now that all is saved
     return summary
 
 
@@ -386,7 +397,8 @@ def _main(cfg: DictConfig) -> None:
 
     try:
         lock(run_dir)  # held since the run started (multirun jobs: taken here)
-        config = to_config(resume_config(cfg.resume) if cfg.resume else cfg)
+        resuming = resume_dir(cfg.resume, run_dir) is not None  # resume=auto: the run's own command again
+        config = to_config(resume_config(cfg.resume) if resuming and cfg.resume != RESUME_AUTO else cfg)
         log.info("run directory: %s", run_dir)
         updates = cli_updates(HydraConfig.get().overrides.task)
         summary = train(config, run_dir, cli_updates=updates, ready=ready)

@@ -22,7 +22,7 @@ from hydra.core.config_store import ConfigStore
 from omegaconf import MISSING, DictConfig, OmegaConf
 
 from torchcoadapt import conf_dir
-from torchcoadapt.infra.rundir import pending_subdir
+from torchcoadapt.infra.rundir import RESUME_AUTO, pending_subdir
 from torchcoadapt.infra.session import SessionError, read_session
 from torchcoadapt.model.distortion import DISTORTIONS
 from torchcoadapt.model.estimators import Baseline
@@ -474,7 +474,9 @@ class Config:
     dtype: Dtype = Dtype.float64
     """Floating-point precision of the simulation and the parameters."""
     resume: str | None = None
-    """A run directory to continue from its checkpoint (docs/checkpoints.md); null: a new run."""
+    """A run directory to continue from its checkpoint (docs/checkpoints.md); null: a new run;
+    ``auto``: continue from this run directory's own checkpoint when it holds one, else start
+    afresh (a requeued cluster job, each job of a multirun in its own directory)."""
 
     def __post_init__(self) -> None:
         _require(0 <= self.seed < 2**63, "seed", "an integer in [0, 2**63)", self.seed)
@@ -539,6 +541,12 @@ class MapConfig:
     only when a command names docs/: ``map.figures_dir=docs/figures``."""
     runs_dir: str = "outputs/coadapt"
     """Where the experiment runs (conf/experiment/) wrote their summary.json, for the figures."""
+    chunks: int = 1
+    """Split the map's rows (machine lrs) into this many jobs; chunk c runs rows c, c + chunks, ..."""
+    chunk: int = 0
+    """Which of the ``chunks`` to run, 0 .. chunks - 1 (its pairs drawn with seed ``seed + chunk``)."""
+    gather: str = ""
+    """A sweep directory whose jobs ran the chunks of one map: merge their map.json, run nothing."""
 
     def __post_init__(self) -> None:
         for key in ("machine_lr", "human_rate"):
@@ -553,6 +561,14 @@ class MapConfig:
         _require(self.gain_trials >= 2, "map.gain_trials", "an integer >= 2", self.gain_trials)
         _require(self.divergence_deg > 0, "map.divergence_deg", "> 0", self.divergence_deg)
         _require(0 < self.compensated <= 1, "map.compensated", "in (0, 1]", self.compensated)
+        _require(self.chunks >= 1, "map.chunks", "an integer >= 1", self.chunks)
+        _require(0 <= self.chunk < self.chunks, "map.chunk", f"in 0 .. {self.chunks - 1}", self.chunk)
+        _require(
+            self.chunks <= len(self.machine_lr),
+            "map.chunks",
+            f"at most the {len(self.machine_lr)} rows of map.machine_lr",
+            self.chunks,
+        )
 
 
 @dataclass
@@ -700,10 +716,13 @@ def register() -> None:
     """Register the schemas: ``base_config`` and, under ``schema/<group>/``, one per option kind."""
     cs = ConfigStore.instance()
     cs.store(name="base_config", node=Config)
-    # conf/config.yaml: a resumed run writes into the resumed directory. Hydra writes its records
-    # into a pending folder that the run moves to .hydra/ (or .hydra/resume-<time>/ beside the
-    # original ones) once accepted, and removes when refused (torchcoadapt.infra.rundir).
-    OmegaConf.register_new_resolver("tca.run_dir", lambda resume, new: resume or new, replace=True)
+    # conf/config.yaml: a resumed run writes into the resumed directory (resume=auto keeps the new,
+    # or the sweep's, directory and resumes only where it holds a checkpoint). Hydra writes its
+    # records into a pending folder that the run moves to .hydra/ (or .hydra/resume-<time>/ beside
+    # the original ones) once accepted, and removes when refused (torchcoadapt.infra.rundir).
+    OmegaConf.register_new_resolver(
+        "tca.run_dir", lambda resume, new: new if resume in (None, RESUME_AUTO) else resume, replace=True
+    )
     OmegaConf.register_new_resolver("tca.hydra_subdir", pending_subdir, replace=True)
     # the help pages (conf/hydra/help/): a group's options, ${tca.options:human}, and a value as a
     # command line writes it, ${tca.show:${dtype}}

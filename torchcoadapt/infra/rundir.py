@@ -62,10 +62,33 @@ class Claim:
 _CLAIMS: dict[Path, Claim] = {}
 
 
-def pending_subdir(resume: Any, stamp: str) -> str:
+RESUME_AUTO = "auto"
+"""``resume=auto``: continue from the run directory's own checkpoint if there is one."""
+CHECKPOINT_FILE = "checkpoint.pt"
+"""The checkpoint's name in a run directory (:mod:`torchcoadapt.infra.checkpoint`)."""
+
+
+def resume_dir(resume: str | None, run_dir: Path | str) -> Path | None:
+    """The directory a run continues from: ``resume``, or for ``resume=auto`` ``run_dir`` when it
+    holds a checkpoint; ``None`` for a new run. (A directory named ``auto`` is ``resume=./auto``.)"""
+    if resume is None:
+        return None
+    if resume == RESUME_AUTO:
+        return Path(run_dir) if (Path(run_dir) / CHECKPOINT_FILE).exists() else None
+    return Path(resume)
+
+
+def resumes(resume: str | None, run_dir: str | None) -> bool:
+    """Whether a run continues; before Hydra knows the run directory (``--cfg``), only ``resume=<dir>``."""
+    return resume_dir(resume, run_dir) is not None if run_dir else resume not in (None, RESUME_AUTO)
+
+
+def pending_subdir(resume: Any, stamp: str, run_dir: Any = None) -> str:
     """Where Hydra writes this command's records, relative to the run directory (the
-    ``tca.hydra_subdir`` resolver): ``.hydra/.pending-[resume-]<stamp>-<pid>``."""
-    return f"{RECORDS}/{PENDING}{'resume-' if resume else ''}{stamp}-{os.getpid()}"
+    ``tca.hydra_subdir`` resolver): ``.hydra/.pending-[resume-]<stamp>-<pid>``, ``resume-`` for a
+    run that continues (``resume=<dir>``, or ``resume=auto`` where the directory holds a checkpoint)."""
+    again = resumes(None if resume is None else str(resume), None if run_dir is None else str(run_dir))
+    return f"{RECORDS}/{PENDING}{'resume-' if again else ''}{stamp}-{os.getpid()}"
 
 
 def _is_ours(subdir: Any) -> bool:
@@ -202,12 +225,14 @@ class ClaimRunDir(Callback):
     def on_run_start(self, config: DictConfig, **kwargs: Any) -> None:
         try:
             resume = OmegaConf.select(config, "resume", default=None)
+            run_dir = Path(str(config.hydra.run.dir))
+            if resume == RESUME_AUTO:  # continue where the directory holds a checkpoint, else a new run
+                resume = str(run_dir) if resume_dir(RESUME_AUTO, run_dir) is not None else None
             if resume:
                 check_resume(str(resume))
             # Only a name made from the time (the default) is made unique; a directory named on
             # the command line or by an experiment is used as named (a checkpoint there is refused).
             default = str(OmegaConf.to_container(config.hydra.run, resolve=False)["dir"])  # type: ignore[index]
-            run_dir = Path(str(config.hydra.run.dir))
             chosen = claim(run_dir, resume=bool(resume), unique="${now:" in default and not resume)
         except RunDirError as err:
             _refuse(err)
