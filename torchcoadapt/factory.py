@@ -52,6 +52,7 @@ HUMANS: dict[str, Callable[..., Human]] = {
             "sigma_deg": cfg.sigma_deg,
             "lr": cfg.lr,
             "decay": cfg.decay,
+            "baseline_rate": cfg.baseline_rate,
             "phi0_deg": cfg.phi0_deg,
             "planning_deg": cfg.planning_deg,
             "execution_deg": cfg.execution_deg,

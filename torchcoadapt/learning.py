@@ -10,6 +10,10 @@ curves, the co-adaptation map, the peer comparison, the benchmark and a person's
     machine     theta <- (1 - decay) (theta + lr direction)      direction: g, or eNAC's step
     human       human.learn(outcome of the first chunk)
 
+On a person's clock (``train.timeline=person``) the human learns after every trial instead, while
+the trials are played (:func:`learn_trial`; simulated by
+:func:`~torchcoadapt.engines.timeline.person_rollout`), and the step leaves it be.
+
 :class:`Learners` holds what one run trains; :func:`~torchcoadapt.factory.make_learners` builds it
 from a config.
 """
@@ -24,7 +28,8 @@ from torch import Tensor
 
 from torchcoadapt.engines.chooser import rollout
 from torchcoadapt.engines.result import Rollout
-from torchcoadapt.infra.config import Config, EstimatorConfig
+from torchcoadapt.engines.timeline import person_rollout
+from torchcoadapt.infra.config import Config, EstimatorConfig, Timeline
 from torchcoadapt.model.estimators import Estimate, UntilConverged, enac, gpomdp, reinforce
 from torchcoadapt.model.humans import Human, Outcome
 from torchcoadapt.model.task import ReachTask
@@ -113,10 +118,17 @@ class Learners:
     def population(self) -> int:
         return self.policy.population  # type: ignore[no-any-return]
 
+    @property
+    def person_clock(self) -> bool:
+        """``train.timeline=person``: the human learns after every trial, not in the step."""
+        return self.cfg.train.timeline == Timeline.person
+
     def simulate(self, record: int = 0) -> Rollout:
-        """One chunk of ``train.trials_per_update`` trials per learner, on the configured engine."""
+        """One chunk of ``train.trials_per_update`` trials per learner, on the configured engine
+        (on a person's clock: each pair's trials in turn, the human learning after every one)."""
         c = self.cfg
-        return rollout(
+        run = person_rollout if self.person_clock else rollout
+        return run(
             self.task,
             self.human,
             self.policy,
@@ -157,9 +169,13 @@ def learning_step(
     until-converged wants another chunk the step returns ``None`` and waits for it.
     ``adapt=False`` leaves the machine as it is (a control condition); ``frozen`` (P,) bool
     keeps those learners' machine and human where they are (diverged pairs of the map).
+    On ``train.timeline=person`` the human learned during the trials (:func:`learn_trial`) and
+    the step does not teach it again.
     """
     cfg = learners.cfg.estimator
     N = learners.cfg.train.trials_per_update
+    # Before the trials: on a person's clock the human moves while they are simulated.
+    saved = _snapshot(learners) if frozen is not None and bool(frozen.any()) else None
     while True:
         batch = learners.simulate(record if learners._first is None else 0) if trials is None else trials
         est = estimate(cfg, batch)
@@ -182,10 +198,10 @@ def learning_step(
     else:
         est, used = chunks.result()
 
-    saved = _snapshot(learners) if frozen is not None and bool(frozen.any()) else None
     if adapt:
         step_machine(learners, est.direction)
-    learners.human.learn(first.outcome())
+    if not learners.person_clock:
+        learners.human.learn(first.outcome())
     if saved is not None and frozen is not None:
         _restore(learners, saved, frozen)
     return Update(batch=first, est=est, trials=used, trial_steps=trial_steps, engine=first.engine)
@@ -194,6 +210,14 @@ def learning_step(
 def step_machine(learners: Learners, direction: Tensor) -> None:
     """``theta <- (1 - decay) (theta + lr direction)`` for every learner (``direction`` (P, D))."""
     learners.optimizer.step(direction, learners.lr_scale)
+
+
+def learn_trial(learners: Learners, trial: Rollout) -> None:
+    """On a person's clock, the human learns from the one trial per learner just played (P, 1)
+    (a session in ``play``; training's trials do this inside
+    :func:`~torchcoadapt.engines.timeline.person_rollout`). On ``batch`` it waits for the step."""
+    if learners.person_clock:
+        learners.human.learn_trial(trial.outcome())
 
 
 def learn_human(human: Human, outcome: Outcome) -> None:

@@ -51,8 +51,8 @@ from torchcoadapt.model.task import ReachTask
 log = logging.getLogger("torchcoadapt.engines.native")
 
 SOURCE_DIR = Path(__file__).with_name("native_src")
-SOURCES = ("rollout.c", "kernel.h")
-ABI_VERSION = 5
+SOURCES = ("rollout.c", "kernel.h", "person.h")
+ABI_VERSION = 6
 OUTPUTS = (
     "ret", "reward_sum", "path_length", "see_x", "see_y", "sex_xx", "sex_xy", "sex_yx",
     "sex_yy", "sxx_xx", "sxx_xy", "sxx_yx", "sxx_yy", "a0x", "a0y", "d0", "dist",
@@ -60,6 +60,13 @@ OUTPUTS = (
 """The kernel's per-trial results, the rows of its ``(len(OUTPUTS), B)`` output: the sums of
 :data:`torchcoadapt.engines.fused.CARRY` (``sxx`` written out in full, so that the statistics are views
 of the rows), the first action, and the distance to the target at the start and the end."""
+
+HUMAN_FIELDS = (
+    "a_fast", "b_fast", "a_slow", "b_slow", "error_clip", "planning_sd", "execution_sd", "signal_k",
+    "sigma", "lr", "decay", "baseline_rate", "x_fast", "x_slow", "phi", "ret_baseline", "baseline_seen",
+)  # fmt: skip
+"""A pair's human in the person's-clock kernel (native_src/person.h): the columns of its
+``(P, len(HUMAN_FIELDS))`` table, the parameters and then the state it updates."""
 
 PARALLEL_MIN = 4096
 """Batches smaller than this run in the calling thread: below it, starting threads costs more
@@ -136,7 +143,21 @@ def _open(path: Path) -> ctypes.CDLL:
         + [ctypes.c_void_p] * 2
         + [ctypes.c_int64, ctypes.c_void_p]
     )
+    if lib.tca_human_fields() != len(HUMAN_FIELDS):
+        raise NativeUnavailableError(f"{path} is a kernel of another version")
+    person = (
+        [ctypes.c_void_p] * 6
+        + [ctypes.c_int64] * 3
+        + [ctypes.c_void_p] * 3
+        + [ctypes.c_int64]
+        + [ctypes.c_void_p] * 2
+        + [ctypes.c_int64, ctypes.c_void_p]
+    )
     for dtype in ("f64", "f32"):
+        fn = getattr(lib, f"tca_person_{dtype}")
+        fn.restype, fn.argtypes = ctypes.c_int, [ctypes.c_int64] * 4 + person
+        fn = getattr(lib, f"tca_person_all_{dtype}")
+        fn.restype, fn.argtypes = ctypes.c_int, [ctypes.c_int64, ctypes.c_int64, ctypes.c_int, *person]
         fn = getattr(lib, f"tca_rollout_{dtype}")
         fn.restype, fn.argtypes = ctypes.c_int, [ctypes.c_int64] * 4 + tail
         fn = getattr(lib, f"tca_rollout_all_{dtype}")
@@ -305,6 +326,80 @@ def run_kernel(
     return out, steps, table, paths
 
 
+def run_person_kernel(
+    pos0: Tensor,
+    target: Tensor,
+    seeds: Tensor,
+    hseeds: Tensor | None,
+    M0: Tensor,
+    params: Tensor,
+    human: Tensor,
+    kind: int,
+    noise: int,
+    N: int,
+    max_steps: int,
+    coef: Tensor | None = None,
+    record: int = 0,
+) -> tuple[Tensor, Tensor, Tensor | None, Tensor | None]:
+    """The person's-clock kernel (native_src/person.h): each pair's ``N`` trials in turn, its human
+    learning after every one. ``pos0, target`` (B, 2) pair-major (``i = p N + k``), ``seeds`` and
+    ``hseeds`` (2, B) int64 (the policy's and the human's noise; ``hseeds`` None when ``noise`` is
+    0), ``M0`` (P, 4), ``params`` (13,) as :func:`run_kernel`; ``human`` (P, len(HUMAN_FIELDS)) in
+    the kernel's dtype, its state columns updated in place; ``kind`` 0 (no learning), 1 (adaptive),
+    2 (pg); ``noise`` bits 1 planning, 2 execution, 4 speed, 8 exploration.
+
+    Returns what :func:`run_kernel` returns, for these trials.
+    """
+    lib = load()
+    dtype = pos0.dtype
+    suffix = {torch.float64: "f64", torch.float32: "f32"}[dtype]
+    args = [t.detach().to("cpu").contiguous() for t in (pos0, target)]
+    seeds = seeds.to("cpu", torch.int64).contiguous()
+    hs = (hseeds if hseeds is not None else torch.zeros(2, 1, dtype=torch.int64)).to("cpu", torch.int64)
+    hs = hs.contiguous()
+    M0, params = (t.detach().to("cpu", dtype).contiguous() for t in (M0, params))
+    if human.dtype != dtype or not human.is_contiguous() or human.device.type != "cpu":
+        raise ValueError("the human's table must be a contiguous CPU tensor of the trials' dtype")
+    B, P = args[0].shape[0], M0.shape[0]
+    out = torch.empty(len(OUTPUTS), B, dtype=dtype)
+    steps = torch.empty(B, dtype=torch.int64)
+    D = 0 if coef is None else coef.shape[1]
+    if lib.tca_max_params() < D:
+        raise NativeUnavailableError(
+            f"the kernel keeps step sums for at most {lib.tca_max_params()} parameters"
+        )
+    coef_c = (coef if coef is not None else torch.zeros(1)).detach().to("cpu", dtype).contiguous()
+    table = torch.zeros(P, max_steps, 1 + 6 * D, dtype=dtype) if D else None
+    paths = torch.zeros(record, max_steps + 1, 2, dtype=dtype) if record else None
+    ptrs = [t.data_ptr() for t in (*args, seeds, hs, M0, params)]
+    rest = (
+        max_steps,
+        kind,
+        noise,
+        human.data_ptr(),
+        out.data_ptr(),
+        steps.data_ptr(),
+        D,
+        coef_c.data_ptr(),
+        0 if table is None else table.data_ptr(),
+        record,
+        0 if paths is None else paths.data_ptr(),
+    )
+    threads = max(1, min(kernel_threads(), B // PARALLEL_MIN, P))
+    if lib.tca_openmp():
+        code = getattr(lib, f"tca_person_all_{suffix}")(P, N, threads, *ptrs, *rest)
+    else:
+        code = getattr(lib, f"tca_person_{suffix}")(P, N, 0, P, *ptrs, *rest)
+    if code:
+        raise RuntimeError(f"the native person kernel failed (code {code})")
+    if paths is not None:  # a trial stays where it ended
+        T1 = max_steps + 1
+        last = steps[:record].clamp_max(max_steps)
+        after = torch.arange(T1)[None] > last[:, None]  # (record, T + 1)
+        paths = torch.where(after[..., None], paths[torch.arange(record), last][:, None], paths)
+    return out, steps, table, paths
+
+
 def native_rollout(
     task: ReachTask,
     human: Human,
@@ -354,6 +449,27 @@ def native_rollout(
         coef,
         record,
     )
+    return kernel_batch(policy, task, pos0, target, M0, coef, out, steps, table, paths, record)
+
+
+def kernel_batch(
+    policy: RotationPolicy,
+    task: ReachTask,
+    pos0: Tensor,
+    target: Tensor,
+    M0: Tensor,
+    coef: Tensor | None,
+    out: Tensor,
+    steps: Tensor,
+    table: Tensor | None,
+    paths: Tensor | None,
+    record: int,
+) -> Rollout:
+    """The :class:`Rollout` of a kernel's results (:func:`run_kernel`, or the person's clock's
+    :func:`run_person_kernel`): ``pos0``, ``target`` (P, N, 2), ``M0`` (P, 1, 2, 2); the scores
+    by autograd from the per-trial sums."""
+    P, N = pos0.shape[:2]
+    p = task.params
     out, steps = out.to(pos0.device), steps.to(pos0.device)
     c = {name: row.reshape(P, N) for name, row in zip(OUTPUTS, out, strict=True)}
     steps = steps.reshape(P, N)

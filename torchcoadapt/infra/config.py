@@ -126,6 +126,17 @@ class IdealHumanConfig(HumanConfig):
     name: str = "ideal"
 
 
+class Timeline(str, Enum):
+    """Whose clock the trials of an update run on (docs/coadaptation.md)."""
+
+    batch = "batch"
+    """All ``N`` trials of an update at once, with the human's state of the update's start; the
+    human learns once per update (``human.trial_mapping``)."""
+    person = "person"
+    """A person's clock: each pair's ``N`` trials one after another, the human learning after
+    every trial from that trial's error or return, the machine after every ``N`` trials."""
+
+
 class TrialMapping(str, Enum):
     """How the ``N`` parallel trials of an update drive a trial-by-trial human model."""
 
@@ -222,7 +233,11 @@ class PGHumanConfig(NoisyHumanConfig):
     lr: float = 0.05
     """Its learning rate."""
     decay: float = 0.0
-    """Its forgetting: phi is pulled toward 0 by this fraction each update."""
+    """Its forgetting: phi is pulled toward 0 by this fraction each update (each trial on
+    train.timeline=person)."""
+    baseline_rate: float = 0.1
+    """train.timeline=person only: its per-trial baseline, a running mean of its returns,
+    b <- b + baseline_rate (R - b) (the first trial's return starts it)."""
     phi0_deg: float = 0.0
     """Initial aim offset, degrees."""
 
@@ -231,6 +246,7 @@ class PGHumanConfig(NoisyHumanConfig):
         _require(self.sigma_deg > 0, "human.sigma_deg", "> 0", self.sigma_deg)
         _require(self.lr >= 0, "human.lr", ">= 0", self.lr)
         _require(0 <= self.decay <= 1, "human.decay", "in [0, 1]", self.decay)
+        _require(0 < self.baseline_rate <= 1, "human.baseline_rate", "in (0, 1]", self.baseline_rate)
 
 
 @dataclass
@@ -314,6 +330,11 @@ class TrainConfig:
     compiled: the same steps fused by torch.compile (eager fallback when it cannot compile);
     generic: per-step autograd scores, for any human and policy. The ideal human and the rotation
     policy only: any other pair runs generic whatever the engine."""
+    timeline: Timeline = Timeline.batch
+    """batch: an update's N trials run at once, the human learns once per update; person: each
+    pair's trials one after another, the human learning after every trial and the machine after
+    every N, as in play (engine=native: one C call per update for the ideal, noisy, adaptive and
+    pg humans; other engines and humans: one rollout call per trial)."""
 
     def __post_init__(self) -> None:
         _require(self.updates >= 1, "train.updates", "an integer >= 1", self.updates)

@@ -18,6 +18,21 @@ twist is under-compensated, so ``e = gamma_bias - c - (-theta)`` plus noise: the
 
 Every parameter may be a float (all learners alike) or a tensor (P,) (one value per learner, as
 the co-adaptation map needs); every state is (P,). Learners never share state.
+
+The noise is counter-based, as the policy's (:mod:`torchcoadapt.model.noise`): a human that draws
+any noise takes two seed words per trial from the generator in :meth:`NoisyHuman.begin` (one
+draw, :meth:`NoisyHuman.noise_seeds`), and every draw is then a function of the trial's seeds
+and a counter::
+
+    counter 0       (eta, xi)    = N(0, I) pair: planning noise eta, the pg human's exploration xi
+    counter t + 1   (eps, zeta)  = N(0, I) pair: step t's execution noise eps and speed noise zeta
+
+so an engine that simulates a trial to its end, or a person's trials one at a time, draws the
+same noise as the generic loop.
+
+Two clocks (``train.timeline``): on ``batch`` an update's ``N`` trials run at once and the human
+learns once per update (:meth:`learn`); on ``person`` the trials run one after another and the
+human learns after every trial (:meth:`learn_trial`, on that trial's (P, 1) outcome).
 """
 
 from __future__ import annotations
@@ -29,6 +44,7 @@ from torch import Tensor
 
 from torchcoadapt.model.estimators import reinforce
 from torchcoadapt.model.humans import Human, Observation, Outcome
+from torchcoadapt.model.noise import gaussian, trial_seeds
 from torchcoadapt.model.task import unit
 
 Rate = float | Tensor
@@ -81,35 +97,55 @@ class NoisyHuman(Human):
         self._noisy_exec = bool((self.execution_sd > 0).any())
         self._noisy_speed = bool((self.signal_k > 0).any())
         self._plan: Tensor | None = None  # (P, N) this update's per-trial aim offsets, radians
+        self._seeds: Tensor | None = None  # (2, P, N) the trials' noise seeds (None: no noise drawn)
+        self._t = 0  # the step within the trials, the counter of the execution noise
+
+    @property
+    def draws_noise(self) -> bool:
+        """Whether the human draws noise seeds in :meth:`begin` (a noise-free one draws nothing)."""
+        return self._noisy_plan or self._noisy_exec or self._noisy_speed
 
     def offset(self) -> Tensor:
         """The compensation ``c`` (P,), radians: how far the human re-aims against the twist."""
         return torch.zeros_like(self.planning_sd)
 
-    def plan(self, N: int, generator: torch.Generator) -> Tensor:
-        """The per-trial part of the aim, ``c + eta`` (P, N), radians."""
+    def noise_seeds(self, N: int, generator: torch.Generator) -> Tensor | None:
+        """The seed words (2, P, N) of the ``N`` trials' noise, one draw (None: it draws none)."""
+        if not self.draws_noise:
+            return None
+        return trial_seeds(generator, (self.population, N), self.planning_sd.device)
+
+    def trial_noise(self, seeds: Tensor) -> tuple[Tensor, Tensor]:
+        """The per-trial pair ``(eta, xi)`` (P, N) each, N(0, 1), of counter 0."""
+        return gaussian(seeds[0], seeds[1], 0, self.planning_sd.dtype)
+
+    def plan(self, N: int, seeds: Tensor | None) -> Tensor:
+        """The per-trial part of the aim, ``c + planning_sd eta`` (P, N), radians."""
         c = self.offset()[:, None].expand(-1, N)  # (P, N)
-        if not self._noisy_plan:
+        if not self._noisy_plan or seeds is None:
             return c.clone()
-        eta = torch.randn(c.shape, generator=generator, device=c.device, dtype=c.dtype)  # (P, N)
+        eta, _ = self.trial_noise(seeds)  # (P, N)
         return c + self.planning_sd[:, None] * eta
 
     def begin(self, N: int, generator: torch.Generator) -> None:
-        self._plan = self.plan(N, generator)  # (P, N)
+        self._seeds = self.noise_seeds(N, generator)  # (2, P, N) or None
+        self._t = 0
+        self._plan = self.plan(N, self._seeds)  # (P, N)
 
     def forward(self, obs: Observation, generator: torch.Generator) -> Tensor:
         if self._plan is None or self._plan.shape != obs.live.shape:
             raise RuntimeError("begin(N, generator) must be called before the trials of an update")
         direction = unit(obs.target - obs.pos)  # (P, N, 2)
         aim = self._plan  # (P, N)
-        dtype, device = direction.dtype, direction.device
-        if self._noisy_exec:
-            eps = torch.randn(aim.shape, generator=generator, device=device, dtype=dtype)  # (P, N)
-            aim = aim + self.execution_sd[:, None] * eps
+        dtype = direction.dtype
         speed = torch.full_like(aim, self.v_max)  # (P, N)
-        if self._noisy_speed:
-            zeta = torch.randn(aim.shape, generator=generator, device=device, dtype=dtype)  # (P, N)
-            speed = speed * (1 + self.signal_k[:, None] * zeta)
+        if self._seeds is not None and (self._noisy_exec or self._noisy_speed):
+            eps, zeta = gaussian(self._seeds[0], self._seeds[1], self._t + 1, dtype)  # (P, N) each
+            if self._noisy_exec:
+                aim = aim + self.execution_sd[:, None] * eps
+            if self._noisy_speed:
+                speed = speed * (1 + self.signal_k[:, None] * zeta)
+        self._t += 1
         c, s = torch.cos(aim), torch.sin(aim)  # rotate the target direction by +aim
         dx, dy = direction[..., 0], direction[..., 1]
         return speed[..., None] * torch.stack([c * dx - s * dy, s * dx + c * dy], -1)  # (P, N, 2)
@@ -196,26 +232,45 @@ class AdaptiveHuman(NoisyHuman):
             S = S + torch.where(b > 0, b / (1 - a).clamp_min(1e-300), 0.0)
         return torch.where(torch.isinf(S), torch.full_like(S, bias_deg), bias_deg * S / (1 + S))
 
-    def learn(self, outcome: Outcome) -> None:
+    def _errors(self, outcome: Outcome) -> tuple[Tensor, Tensor]:
+        """The clipped errors (P, N), radians (0 where no error was seen), and which were seen (P, N)."""
         e, valid = screen_error(outcome)  # (P, N) rad, (P, N) bool
         clip = self.error_clip[:, None]
-        e = torch.maximum(torch.minimum(e, clip), -clip) * valid  # (P, N)
+        return torch.maximum(torch.minimum(e, clip), -clip) * valid, valid
+
+    def learn(self, outcome: Outcome) -> None:
+        e, valid = self._errors(outcome)  # (P, N)
         with torch.no_grad():
             if self.trial_mapping == "mean":
                 e_bar = e.sum(1) / valid.sum(1).clamp_min(1)  # (P,)  no valid trial: no error seen
                 self.x_fast = self.a_fast * self.x_fast + self.b_fast * e_bar
                 self.x_slow = self.a_slow * self.x_slow + self.b_slow * e_bar
             else:
-                v = valid.to(e.dtype)  # (P, N)
-                n = v.sum(1)  # (P,) model trials this update
-                after = v.flip(1).cumsum(1).flip(1) - v  # (P, N) valid trials after trial k
-                for name, a, b in (
-                    ("x_fast", self.a_fast, self.b_fast),
-                    ("x_slow", self.a_slow, self.b_slow),
-                ):
-                    x = getattr(self, name)
-                    w = a[:, None] ** after  # (P, N) A^(trials after k)
-                    setattr(self, name, a**n * x + b * (w * e).sum(1))
+                self._sequential(e, valid)
+
+    def learn_trial(self, outcome: Outcome) -> None:
+        """One model trial per trial played, in order (``train.timeline=person``; the outcome of
+        one trial, (P, 1))::
+
+            x_f <- A_f x_f + B_f e,   x_s <- A_s x_s + B_s e
+
+        A trial that showed no error (it began inside its target) is no model trial: the state
+        stays as it was. ``trial_mapping`` does not apply: each error was made with the state it
+        updates.
+        """
+        e, valid = self._errors(outcome)  # (P, 1)
+        with torch.no_grad():
+            self._sequential(e, valid)
+
+    def _sequential(self, e: Tensor, valid: Tensor) -> None:
+        """``x <- A^n x + B sum_k A^(valid trials after k) e_k`` over the trials of (P, N) in order."""
+        v = valid.to(e.dtype)  # (P, N)
+        n = v.sum(1)  # (P,) model trials
+        after = v.flip(1).cumsum(1).flip(1) - v  # (P, N) valid trials after trial k
+        for name, a, b in (("x_fast", self.a_fast, self.b_fast), ("x_slow", self.a_slow, self.b_slow)):
+            x = getattr(self, name)
+            w = a[:, None] ** after  # (P, N) A^(trials after k)
+            setattr(self, name, a**n * x + b * (w * e).sum(1))
 
 
 class PGHuman(NoisyHuman):
@@ -228,6 +283,15 @@ class PGHuman(NoisyHuman):
 
         b = <psi^2 R> / <psi^2>,  g = <psi (R - b)>,  phi <- (1 - decay) phi + lr g
 
+    On a person's clock (:meth:`learn_trial`, after every trial ``k``) one trial has no batch to
+    take Table 1's baseline from; its baseline is a running mean of its past returns::
+
+        g_k = psi_k (R_k - b_k),  phi <- (1 - decay) phi + lr g_k,  b_{k+1} = b_k + beta (R_k - b_k)
+
+    with ``b_0 = R_0`` (the first trial moves nothing) and ``beta = baseline_rate``; ``lr`` and
+    ``decay`` are then per trial. ``b_k`` depends on trials before ``k`` only, so ``g_k`` stays
+    unbiased.
+
     Planning and execution noise (not learned from) may be added on top; both default to 0.
     """
 
@@ -235,6 +299,9 @@ class PGHuman(NoisyHuman):
     sigma: Tensor
     lr: Tensor
     decay: Tensor
+    baseline_rate: Tensor
+    ret_baseline: Tensor
+    baseline_seen: Tensor
 
     def __init__(
         self,
@@ -244,6 +311,7 @@ class PGHuman(NoisyHuman):
         sigma_deg: Rate = 2.0,
         lr: Rate = 0.05,
         decay: Rate = 0.0,
+        baseline_rate: Rate = 0.1,
         phi0_deg: Rate = 0.0,
         planning_deg: Rate = 0.0,
         execution_deg: Rate = 0.0,
@@ -255,6 +323,10 @@ class PGHuman(NoisyHuman):
         self.register_buffer("sigma", _per_learner(sigma_deg, P, degrees=True))  # (P,) rad
         self.register_buffer("lr", _per_learner(lr, P))  # (P,)
         self.register_buffer("decay", _per_learner(decay, P))  # (P,)
+        self.register_buffer("baseline_rate", _per_learner(baseline_rate, P))  # (P,)
+        # learn_trial's running baseline of the returns, and whether a trial has started it
+        self.register_buffer("ret_baseline", torch.zeros(P, dtype=torch.float64))  # (P,)
+        self.register_buffer("baseline_seen", torch.zeros(P, dtype=torch.bool))  # (P,)
         if not bool((self.sigma > 0).all()):
             raise ValueError("sigma_deg must be > 0 for every learner")
         self._explore: Tensor | None = None  # (P, N) this update's exploration eps, radians
@@ -262,10 +334,15 @@ class PGHuman(NoisyHuman):
     def offset(self) -> Tensor:
         return self.phi
 
-    def plan(self, N: int, generator: torch.Generator) -> Tensor:
-        c = super().plan(N, generator)  # (P, N) phi (+ planning noise)
-        eps = torch.randn(c.shape, generator=generator, device=c.device, dtype=c.dtype)  # (P, N)
-        self._explore = self.sigma[:, None] * eps
+    @property
+    def draws_noise(self) -> bool:
+        return True  # its exploration, every trial
+
+    def plan(self, N: int, seeds: Tensor | None) -> Tensor:
+        c = super().plan(N, seeds)  # (P, N) phi (+ planning noise)
+        assert seeds is not None  # draws_noise: begin always draws them
+        _, xi = self.trial_noise(seeds)  # (P, N)
+        self._explore = self.sigma[:, None] * xi
         return c + self._explore
 
     def learn(self, outcome: Outcome) -> None:
@@ -276,3 +353,18 @@ class PGHuman(NoisyHuman):
         g = reinforce(psi[..., None], outcome.ret, "optimal").grad[:, 0]  # (P,)
         with torch.no_grad():
             self.phi = (1 - self.decay) * self.phi + self.lr * g
+
+    def learn_trial(self, outcome: Outcome) -> None:
+        """One step after one trial (P, 1), with the running baseline of the class docstring; a
+        trial of no step (it began inside its target) moves nothing."""
+        if self._explore is None:
+            raise RuntimeError("learn_trial() before any trial: begin(1, generator) was never called")
+        valid = outcome.steps[:, 0] > 0  # (P,)
+        R = outcome.ret[:, 0]  # (P,)
+        with torch.no_grad():
+            b = torch.where(self.baseline_seen, self.ret_baseline, R)  # (P,) b_k
+            g = self._explore[:, 0] / self.sigma**2 * (R - b)  # (P,) psi_k (R_k - b_k)
+            phi = (1 - self.decay) * self.phi + self.lr * g
+            self.phi = torch.where(valid, phi, self.phi)
+            self.ret_baseline = torch.where(valid, b + self.baseline_rate * (R - b), self.ret_baseline)
+            self.baseline_seen = self.baseline_seen | valid

@@ -56,6 +56,10 @@ class Human(nn.Module):
     def learn(self, outcome: Outcome) -> None:
         """Adapt after the trials of an update. The scripted humans do not learn."""
 
+    def learn_trial(self, outcome: Outcome) -> None:
+        """Adapt after one trial (``outcome`` of shape (P, 1)), on a person's clock
+        (``train.timeline=person``). The scripted humans do not learn."""
+
     @property
     def compensation_deg(self) -> Tensor:
         """How far the human re-aims against the twist, degrees, (P,)."""

@@ -1,6 +1,7 @@
 /* The native engine (train.engine=native): the fused rollout as a C kernel, loaded by
  * torchcoadapt/engines/native.py through ctypes. Built on first use with the machine's C compiler; a
- * machine without one runs the eager engine instead. kernel.h holds the loop, once per dtype. */
+ * machine without one runs the eager engine instead. kernel.h holds the loop, once per dtype;
+ * person.h the person's-clock loop (each pair's trials in turn, its human learning between them). */
 
 #include <stdint.h>
 #ifdef _OPENMP
@@ -28,6 +29,8 @@ TCA_SIMD extern double cos(double);
 TCA_SIMD extern float logf(float);
 TCA_SIMD extern float sinf(float);
 TCA_SIMD extern float cosf(float);
+extern double atan2(double, double);
+extern float atan2f(float, float);
 
 /* The 32-bit hash of noise.py (hash32). */
 static inline uint32_t h32(uint32_t x) {
@@ -38,7 +41,7 @@ static inline uint32_t h32(uint32_t x) {
     return x ^ (x >> 15);
 }
 
-int tca_abi_version(void) { return 5; }
+int tca_abi_version(void) { return 6; }
 
 /* Trials per chunk a thread takes at a time (tca_rollout_all_*). */
 #define CHUNK 2048
@@ -61,6 +64,11 @@ enum { O_RET, O_REWARD, O_PATH, O_SEE_X, O_SEE_Y, O_SEX_XX, O_SEX_XY, O_SEX_YX,
        O_SEX_YY, O_SXX_XX, O_SXX_XY, O_SXX_YX, O_SXX_YY, O_A0X, O_A0Y, O_D0, O_DIST, NOUT_ };
 int tca_outputs(void) { return NOUT_; }
 
+/* Indices into a pair's row of hum (P, HUM_) in tca_person_* (person.h): parameters, then state. */
+enum { H_AF, H_BF, H_AS, H_BS, H_CLIP, H_PLAN, H_EXEC, H_SIGNAL, H_SIGMA, H_LR, H_DECAY, H_RATE,
+       H_XF, H_XS, H_PHI, H_BASE, H_SEEN, HUM_ };
+int tca_human_fields(void) { return HUM_; }
+
 
 #define REAL double
 #define W WF64 /* lanes: trials stepped together */
@@ -69,7 +77,9 @@ int tca_outputs(void) { return NOUT_; }
 #define SIN sin
 #define COS cos
 #define SQRT __builtin_sqrt
+#define ATAN2 atan2
 #include "kernel.h"
+#include "person.h"
 #undef REAL
 #undef W
 #undef SUFFIX
@@ -77,6 +87,7 @@ int tca_outputs(void) { return NOUT_; }
 #undef SIN
 #undef COS
 #undef SQRT
+#undef ATAN2
 
 #define REAL float
 #define W WF32
@@ -85,4 +96,6 @@ int tca_outputs(void) { return NOUT_; }
 #define SIN sinf
 #define COS cosf
 #define SQRT __builtin_sqrtf
+#define ATAN2 atan2f
 #include "kernel.h"
+#include "person.h"
