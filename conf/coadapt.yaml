@@ -11,6 +11,7 @@ defaults:
   - _self_
 
 train:
+  timeline: batch  # train.timeline=person: the human learns after every trial (a person's clock)
   updates: 300
   trials_per_update: 20
 map:
@@ -20,11 +21,11 @@ map:
   divergence_deg: 45.0
   compensated: 0.9
   gain_trials: 16384
-  figures_dir: docs/figures
-  runs_dir: outputs/coadapt
+  figures_dir: ""  # none; map.figures_dir=docs/figures writes the figure there
+  runs_dir: outputs/coadapt/${train.timeline}
 
 hydra:
   run:
-    dir: outputs/coadapt/map_${human.name}
+    dir: outputs/coadapt/${train.timeline}/map_${human.name}
   job:
     chdir: false

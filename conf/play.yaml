@@ -1,6 +1,6 @@
 # python -m torchcoadapt.play: a person steers, the machine adapts online.
 # The groups mean what they mean in training (env.bias_deg, policy.*, estimator.*, optim.lr);
-# of train only trials_per_update is used; human steers only with play.input=auto.
+# of train only trials_per_update and timeline are used; human steers only with play.input=auto.
 # Every key of play is documented in torchcoadapt/infra/config.py (PlayConfig) and docs/play.md.
 defaults:
   - play_config
@@ -13,6 +13,7 @@ defaults:
 
 train:
   trials_per_update: 10
+  timeline: person  # a person learns after every trial; the machine after every trials_per_update
 
 play:
   input: keyboard

@@ -3,7 +3,8 @@
 ``python -m torchcoadapt.coadapt`` (config ``conf/coadapt.yaml``) runs every (machine lr, human
 rate) cell of ``map.*`` with ``map.learners`` pairs each, all in one batched population, and writes
 ``map.json`` (final residual, time to compensation, the human's final share, divergence, per cell)
-and the figures of ``docs/coadaptation.md``.
+and, with ``map.figures_dir=DIR``, its figure. ``train.timeline=person`` runs the map on a
+person's clock (the human learning after every trial) and compares it with that clock's boundary.
 
 The theory it is compared with (the linearised loop, its fixed points and stability boundary) is in
 :mod:`torchcoadapt.coadapt_theory`.
@@ -27,9 +28,9 @@ from torch import Tensor
 
 from torchcoadapt import conf_dir
 from torchcoadapt.coadapt_figures import make_figures
-from torchcoadapt.coadapt_theory import boundary_machine_lr, loop_gain
+from torchcoadapt.coadapt_theory import boundary_machine_lr, loop_gain, person_boundary_machine_lr
 from torchcoadapt.factory import make_learners
-from torchcoadapt.infra.config import CoadaptConfig, ConfigError, register, to_config
+from torchcoadapt.infra.config import CoadaptConfig, ConfigError, Timeline, register, to_config
 from torchcoadapt.infra.logs import write_json_atomic
 from torchcoadapt.learning import learning_step
 
@@ -108,11 +109,23 @@ def run_map(cfg: CoadaptConfig, *, progress: bool = False) -> dict[str, Any]:
                 )
     a = float(getattr(cfg.human, "a_slow", 1.0))
     human_decay = float(getattr(cfg.human, "decay", 0.0))
-    boundary = boundary_machine_lr(
-        rates.cpu().double(), cfg.human.name, G, a=a, human_decay=human_decay, decay=decay
-    )
+    person = cfg.train.timeline == Timeline.person
+
+    def boundary_of(r: Tensor) -> Tensor:
+        """The derived boundary's machine lr at human rates ``r``, on the map's timeline."""
+        if person:  # the delayed machine step: the block map's spectral radius (coadapt_theory)
+            return person_boundary_machine_lr(
+                r, G, N, human=cfg.human.name, a=a, human_decay=human_decay, decay=decay
+            )
+        return boundary_machine_lr(r, cfg.human.name, G, a=a, human_decay=human_decay, decay=decay)
+
+    boundary = boundary_of(rates.cpu().double())
+    lo, hi = math.log10(min(m.human_rate)) - 0.2, math.log10(max(m.human_rate)) + 0.2
+    curve_rates = torch.logspace(lo, hi, 60, dtype=torch.float64)  # (60,) for the figure's line
+    curve = boundary_of(curve_rates)
     return {
         "human": cfg.human.name,
+        "timeline": cfg.train.timeline.value,
         "machine_lr": list(m.machine_lr),
         "human_rate": list(m.human_rate),
         "human_rate_means": "lr" if cfg.human.name == "pg" else "B",
@@ -127,6 +140,10 @@ def run_map(cfg: CoadaptConfig, *, progress: bool = False) -> dict[str, Any]:
         "loop_gain_G": G,
         "loop_gain_G_se": G_se,
         "boundary_machine_lr": [_none_if_nan(float(x)) for x in boundary],
+        "boundary_curve": {
+            "human_rate": curve_rates.tolist(),
+            "machine_lr": [_none_if_nan(float(x)) for x in curve],
+        },
         "cells": cells,
         "messages": messages,
         "curves": {  # (U, rows, cols) cell means per update, degrees; diverged pairs frozen where they left

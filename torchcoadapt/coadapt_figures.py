@@ -1,9 +1,11 @@
 """The co-adaptation figures: ``python -m torchcoadapt.coadapt_figures [RUNS_DIR] [FIGURES_DIR]``.
 
-Reads the experiment runs (``RUNS_DIR/<experiment>/summary.json``, default ``outputs/coadapt``,
-written by ``python -m torchcoadapt.train experiment=<name>``) and the maps
-(``RUNS_DIR/map_*/map.json``, written by ``python -m torchcoadapt.coadapt``) and writes
-``FIGURES_DIR/coadapt_*.png`` (default ``docs/figures``). A missing run is skipped with a note.
+Reads the experiment runs (``RUNS_DIR/<experiment>/summary.json``, default ``outputs/coadapt/batch``,
+written by ``python -m torchcoadapt.train experiment=<name>``; ``outputs/coadapt/person`` with
+``train.timeline=person``) and the maps (``RUNS_DIR/map_*/map.json``, written by
+``python -m torchcoadapt.coadapt``) and writes ``FIGURES_DIR/coadapt_*.png`` (default
+``outputs/coadapt/figures``; the figures of docs/coadaptation.md: ``docs/figures``), with the suffix
+``_person`` for runs on a person's clock. A missing run is skipped with a note.
 """
 
 from __future__ import annotations
@@ -53,6 +55,20 @@ def steady_state_deg(run_dir: Path) -> float | None:
     return r if math.isinf(S) else r * S / (1 + S)
 
 
+def timeline_of(run_dir: Path) -> str:
+    """The ``train.timeline`` a run was made on, from its Hydra config (``batch`` when not recorded)."""
+    cfg_path = run_dir / ".hydra" / "config.yaml"
+    if not cfg_path.is_file():
+        return "batch"
+    from omegaconf import OmegaConf
+
+    return str(OmegaConf.load(cfg_path).train.get("timeline", "batch"))
+
+
+def _suffix(timeline: str) -> str:
+    return "" if timeline == "batch" else f"_{timeline}"
+
+
 def split_figure(runs: dict[str, tuple[dict[str, Any], Path]], path: Path) -> Path:
     """Human, machine and residual compensation per update, one panel per experiment."""
     plt = _plt()
@@ -81,6 +97,8 @@ def split_figure(runs: dict[str, tuple[dict[str, Any], Path]], path: Path) -> Pa
         ax.legend(fontsize=7, loc="center right")
     for row in axes:
         row[0].set_ylabel("degrees (mean over learners)")
+    first = next(iter(runs.values()))[1]
+    fig.suptitle(f"train.timeline={timeline_of(first)}", fontsize=9)
     fig.tight_layout()
     fig.savefig(path, dpi=110)
     plt.close(fig)
@@ -129,20 +147,26 @@ def map_figure(m: dict[str, Any], path: Path) -> Path:
                     fmt = "{:.0f}" if key == "time_to_compensated" else "{:.2f}"
                     ax.text(rate, lr, fmt.format(z[i, j]), ha="center", va="center", fontsize=6, color="w")
         G = m["loop_gain_G"]
-        if m["human"] == "pg":
-            h = bx * G / (2 - (1 - m["human_retention_A"]))
+        if "boundary_curve" in m:  # the map's own timeline's boundary (coadapt_theory)
+            bx = np.array(m["boundary_curve"]["human_rate"], dtype=float)
+            values = m["boundary_curve"]["machine_lr"]
+            alpha = np.array([np.nan if v is None else v for v in values], dtype=float)
         else:
-            h = bx / (1 + m["human_retention_A"])
-        d = m["machine_decay"]
-        alpha = (1 - h) * (2 - d) / (G * (1 - d))
-        ok = alpha > 0
+            if m["human"] == "pg":
+                h = bx * G / (2 - (1 - m["human_retention_A"]))
+            else:
+                h = bx / (1 + m["human_retention_A"])
+            d = m["machine_decay"]
+            alpha = (1 - h) * (2 - d) / (G * (1 - d))
+        ok = np.isfinite(alpha) & (alpha > 0)
         ax.plot(bx[ok], alpha[ok], color="red", lw=1.5, label="derived boundary")
         ax.set(xscale="log", yscale="log", xlim=(xe[0], xe[-1]), ylim=(ye[0], ye[-1]), title=title)
         ax.set_xlabel(f"human rate ({m['human_rate_means']})")
         ax.set_ylabel("machine learning rate alpha")
         ax.legend(fontsize=7, loc="lower left")
     fig.suptitle(
-        f"human={m['human']}: {m['learners_per_cell']} pairs per cell, {m['updates']} updates of "
+        f"human={m['human']}, timeline={m.get('timeline', 'batch')}: {m['learners_per_cell']} pairs "
+        f"per cell, {m['updates']} updates of "
         f"{m['trials_per_update']} trials; x: diverged (|residual| > {m['divergence_deg']:g} deg); "
         f"G = {G:.2f}",
         fontsize=9,
@@ -207,11 +231,13 @@ def make_figures(runs_dir: Path, figures_dir: Path, maps: Sequence[Path] = ()) -
         else:
             print(f"skipped {name}: no {summary} (run: python -m torchcoadapt.train experiment={name})")
     if runs:
-        written.append(split_figure(runs, figures_dir / "coadapt_split.png"))
+        suffix = _suffix(timeline_of(next(iter(runs.values()))[1]))
+        written.append(split_figure(runs, figures_dir / f"coadapt_split{suffix}.png"))
     found = sorted({Path(p).resolve() for p in [*maps, *runs_dir.glob("map_*/map.json")]})
     for path in found:
         m = json.loads(Path(path).read_text())
-        written.append(map_figure(m, figures_dir / f"coadapt_{Path(path).parent.name}.png"))
+        name = f"coadapt_{Path(path).parent.name}{_suffix(m.get('timeline', 'batch'))}.png"
+        written.append(map_figure(m, figures_dir / name))
     if not found:
         print(f"skipped the map: no {runs_dir}/map_*/map.json (run: python -m torchcoadapt.coadapt)")
     return written
@@ -222,8 +248,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     if len(args) > 2 or any(a.startswith("-") for a in args):
         print("usage: python -m torchcoadapt.coadapt_figures [RUNS_DIR] [FIGURES_DIR]", file=sys.stderr)
         return 2
-    runs_dir = Path(args[0]) if args else Path("outputs/coadapt")
-    figures_dir = Path(args[1]) if len(args) > 1 else Path("docs/figures")
+    runs_dir = Path(args[0]) if args else Path("outputs/coadapt/batch")
+    figures_dir = Path(args[1]) if len(args) > 1 else Path("outputs/coadapt/figures")
     if not runs_dir.is_dir():
         print(f"no runs directory {runs_dir}", file=sys.stderr)
         return 2

@@ -17,6 +17,13 @@ turns the batch ``psi (1, N, D)``, ``R (1, N)`` into ``g`` and the configured op
 ``theta <- theta + lr g``, exactly as in training; ``play.adapt=false`` logs ``g`` but keeps
 ``theta`` frozen (the control condition).
 
+A session runs on a person's clock (``train.timeline=person``, conf/play.yaml): with
+``play.input=auto`` the human model learns after every trial (``learn_trial``), as training on that
+timeline simulates it. The policy's noise is the counter-based noise of training
+(:mod:`torchcoadapt.model.noise`, two seed words per trial) and the model draws from the session's
+generator, so that a session steered by a model and training on the person's timeline with
+``train.population=1`` and the same seed follow the same trajectory (tests/test_timeline.py).
+
 Everything is recorded in ``session.jsonl`` (:mod:`torchcoadapt.infra.session`) in the run directory,
 with TensorBoard scalars and ``summary.json`` as in training. Keys: Escape ends the session,
 ``play.overlay_key`` (F1) toggles the experimenter's overlay, F12 saves a screenshot.
@@ -53,10 +60,10 @@ from torchcoadapt.factory import make_human, make_learners
 from torchcoadapt.infra.config import ConfigError, PlaySessionConfig, register, to_play_config
 from torchcoadapt.infra.logs import RunLogger, flatten, write_json_atomic
 from torchcoadapt.infra.session import SessionWriter
-from torchcoadapt.learning import learning_step, needs_step_sums
+from torchcoadapt.learning import learn_trial, learning_step, needs_step_sums
 from torchcoadapt.model.estimators import StepSums
 from torchcoadapt.model.humans import Human, Observation
-from torchcoadapt.model.policy import standard_normal
+from torchcoadapt.model.noise import gaussian_pairs, trial_seeds
 from torchcoadapt.model.scores import per_trial_scores
 from torchcoadapt.model.task import ReachTask, TaskState
 from torchcoadapt.train import update_scalars
@@ -425,6 +432,8 @@ class _Session:
             self.learners.policy,
             self.learners.generator,
         )
+        if isinstance(source, AutoInput):  # the model draws as training's person's clock draws
+            source.generator = self.generator
         self.view = View(cfg.env.screen, self.p.window_px)
         self.surface = pygame.display.set_mode((self.p.window_px, self.p.window_px))
         pygame.display.set_caption("torchcoadapt")
@@ -571,6 +580,7 @@ class _Session:
         state = self.state
         self.source.begin_trial()
         dtype, device = state.pos.dtype, state.pos.device
+        seeds = trial_seeds(self.generator, (1, 1), device)  # (2, 1, 1): the policy's noise this trial
         scores: list[Tensor] = []  # per step: (1, 1, D) grad log pi(a_t | x_t)
         rewards: list[Tensor] = []  # per step: (1, 1) r_t
         ret = torch.zeros(1, 1, dtype=dtype, device=device)  # (1, 1)
@@ -592,7 +602,7 @@ class _Session:
                 u_xy = command(raw, cfg.env.v_max, p.deadzone, p.full_speed)
             u = torch.tensor(u_xy, dtype=dtype, device=device).reshape(1, 1, 2)  # (1, 1, 2)
             x = task.joystick(u)  # (1, 1, 2)
-            a = policy.sample(x, standard_normal(x.shape, self.generator, x))  # (1, 1, 2)
+            a = policy.sample(x, gaussian_pairs(seeds, t, dtype))  # (1, 1, 2)
             scores.append(per_trial_scores(policy, x, a))  # (1, 1, D)
             if t == 0:
                 first_action = a
@@ -656,7 +666,10 @@ class _Session:
             target=target.tolist(),
             **{"return": float(ret[0, 0])},
         )
-        self.records.append({"steps": steps, "reached": reached, "reach_s": reach_s, "theta_deg": theta_deg})
+        human_deg = float(self.learners.human.compensation_deg[0])  # at the trial's start
+        learn_trial(self.learners, trial)  # a person's clock: the model learns from this trial
+        record = {"steps": steps, "reached": reached, "reach_s": reach_s, "theta_deg": theta_deg}
+        self.records.append({**record, "human_deg": human_deg})
         self.last_reach = f"{reach_s:.2f} s ({steps} steps{'' if reached else ', missed'})"
         self.logger.scalars(
             {
@@ -738,6 +751,7 @@ class _Session:
             "session_s": time.perf_counter() - self.t0,
             "curves": {
                 "theta_deg": [r["theta_deg"] for r in records],
+                "human_deg": [r["human_deg"] for r in records],
                 "steps": [r["steps"] for r in records],
                 "reach_s": [r["reach_s"] for r in records],
             },

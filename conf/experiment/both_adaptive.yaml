@@ -7,6 +7,7 @@ defaults:
 optim:
   lr: 0.1
 train:
+  timeline: batch  # or person: each pair's trials in turn, the human learning after every trial
   updates: 400
   trials_per_update: 20
   population: 32
@@ -14,4 +15,4 @@ log:
   figure_every: 0
 hydra:
   run:
-    dir: outputs/coadapt/both_adaptive
+    dir: outputs/coadapt/${train.timeline}/both_adaptive

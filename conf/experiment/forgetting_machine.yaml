@@ -8,6 +8,7 @@ optim:
   lr: 0.1
   decay: 0.01
 train:
+  timeline: batch  # or person: each pair's trials in turn, the human learning after every trial
   updates: 400
   trials_per_update: 20
   population: 32
@@ -15,4 +16,4 @@ log:
   figure_every: 0
 hydra:
   run:
-    dir: outputs/coadapt/forgetting_machine
+    dir: outputs/coadapt/${train.timeline}/forgetting_machine

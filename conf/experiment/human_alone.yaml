@@ -8,6 +8,7 @@ defaults:
 optim:
   lr: 0.0
 train:
+  timeline: batch  # or person: each pair's trials in turn, the human learning after every trial
   updates: 300
   trials_per_update: 20
   population: 32
@@ -15,4 +16,4 @@ log:
   figure_every: 0
 hydra:
   run:
-    dir: outputs/coadapt/human_alone
+    dir: outputs/coadapt/${train.timeline}/human_alone

@@ -5,9 +5,10 @@ defaults:
   - override /human: ideal
 
 train:
+  timeline: batch  # or person: each pair's trials in turn, the human learning after every trial
   updates: 100
   trials_per_update: 100
   population: 32
 hydra:
   run:
-    dir: outputs/coadapt/machine_alone
+    dir: outputs/coadapt/${train.timeline}/machine_alone

@@ -441,9 +441,9 @@ class MapConfig:
     """'Time to compensation' is the first update where human + machine >= this fraction of the twist."""
     gain_trials: int = 16384
     """Trials for measuring the loop gain G that the derived boundary uses."""
-    figures_dir: str = "docs/figures"
-    """Where the figures go (coadapt_*.png); empty: no figures."""
-    runs_dir: str = "outputs/coadapt"
+    figures_dir: str = ""
+    """Where the figures go (coadapt_*.png); empty (the default): no figures."""
+    runs_dir: str = "outputs/coadapt/batch"
     """Where the experiment runs (conf/experiment/) wrote their summary.json, for the figures."""
 
     def __post_init__(self) -> None:
@@ -653,7 +653,8 @@ class PlayConfig:
 class PlaySessionConfig(Config):
     """Everything ``python -m torchcoadapt.play`` needs: the training config plus ``play``.
 
-    Of ``train`` only ``trials_per_update`` is used; ``human`` steers only with ``play.input=auto``.
+    Of ``train`` only ``trials_per_update`` and ``timeline`` are used; ``human`` steers only with
+    ``play.input=auto``.
     """
 
     play: PlayConfig = field(default_factory=PlayConfig)
