@@ -385,7 +385,8 @@ def run_person_kernel(
         record,
         0 if paths is None else paths.data_ptr(),
     )
-    threads = max(1, min(kernel_threads(), B // PARALLEL_MIN, P))
+    # A pair's trials are sequential: threads take 8 pairs at a time (native_src/person.h).
+    threads = max(1, min(kernel_threads(), B // PARALLEL_MIN, P // 8))
     if lib.tca_openmp():
         code = getattr(lib, f"tca_person_all_{suffix}")(P, N, threads, *ptrs, *rest)
     else:

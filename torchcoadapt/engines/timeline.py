@@ -143,16 +143,15 @@ def _native(
     record: int,
 ) -> Rollout:
     P, device = policy.population, task.twist.device
-    starts, targets, seeds, hseeds = [], [], [], []
+    uniforms, seeds, hseeds = [], [], []
     for _ in range(N):  # the generator's draws of the one-trial loop, in its order
-        state = task.reset(P, 1, generator)
-        starts.append(state.pos)
-        targets.append(state.target)
+        uniforms.append(task.draw(P, 1, generator))  # (2, P, 1, 2): task.reset's draw
         h = human.noise_seeds(1, generator) if isinstance(human, NoisyHuman) else None
         if h is not None:
             hseeds.append(h)
         seeds.append(trial_seeds(generator, (P, 1), device))
-    pos0, target = torch.cat(starts, 1), torch.cat(targets, 1)  # (P, N, 2)
+    state = task.place(torch.cat(uniforms, 2))  # all N trials' starts and targets at once
+    pos0, target = state.pos, state.target  # (P, N, 2)
     dtype, B = pos0.dtype, P * N
     weights = {name: p.detach() for name, p in policy.named_parameters()}
     M0 = mean_matrix(policy, weights, (P, 1))  # (P, 1, 2, 2)

@@ -136,6 +136,9 @@ class Timeline(str, Enum):
     """A person's clock: each pair's ``N`` trials one after another, the human learning after
     every trial from that trial's error or return, the machine after every ``N`` trials."""
 
+    def __str__(self) -> str:  # its value in interpolations (run directories: ${train.timeline})
+        return self.value
+
 
 class TrialMapping(str, Enum):
     """How the ``N`` parallel trials of an update drive a trial-by-trial human model."""

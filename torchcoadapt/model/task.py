@@ -106,10 +106,19 @@ class ReachTask(nn.Module):
 
     def reset(self, P: int, N: int, generator: torch.Generator) -> TaskState:
         """New trials: start and target uniform on the screen, drawn from ``generator``."""
+        return self.place(self.draw(P, N, generator))
+
+    def draw(self, P: int, N: int, generator: torch.Generator) -> Tensor:
+        """The uniforms (2, P, N, 2) of :meth:`reset`'s draw; :meth:`place` turns them into trials."""
+        # drawn in float64 whatever the dtype: float32 and float64 runs share their trials.
+        return torch.rand(2, P, N, 2, generator=generator, device=self.twist.device, dtype=torch.float64)
+
+    def place(self, u: Tensor) -> TaskState:
+        """The trials of the uniforms ``u`` (2, P, N, 2) of :meth:`draw`: starts and targets."""
         p = self.params
         device, dtype = self.twist.device, self.twist.dtype
-        # (2, P, N, 2), drawn in float64 whatever the dtype: float32 and float64 runs share their trials.
-        u = torch.rand(2, P, N, 2, generator=generator, device=device, dtype=torch.float64).to(dtype)
+        u = u.to(dtype)
+        P, N = u.shape[1:3]
         pos = p.object_radius + u[0] * (p.screen - 2 * p.object_radius)  # (P, N, 2)
         target = p.target_radius + u[1] * (p.screen - 2 * p.target_radius)  # (P, N, 2)
         done = self.reached(pos, target)  # (P, N)
