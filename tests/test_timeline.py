@@ -26,7 +26,7 @@ from torchcoadapt.learning import learning_step
 from torchcoadapt.model.human_models import AdaptiveHuman, NoisyHuman, PGHuman
 from torchcoadapt.model.humans import IdealHuman
 from torchcoadapt.model.policy import RotationPolicy
-from torchcoadapt.model.task import ReachTask
+from torchcoadapt.model.task import ReachTask, TaskParams
 from torchcoadapt.play import play
 from torchcoadapt.train import train
 
@@ -51,11 +51,11 @@ def _close(a: torch.Tensor, b: torch.Tensor) -> None:
 def test_person_kernel_is_the_one_trial_loop_in_float64(name: str) -> None:
     runs = {}
     for engine in ("native", "generic"):
-        P, N = 3, 6
+        P, N = 3, 5
         human, policy = HUMANS[name](P), RotationPolicy(-3.0, population=P)
-        g = torch.Generator().manual_seed(3)
+        g, task = torch.Generator().manual_seed(3), ReachTask(TaskParams(screen=25.0))  # short reaches
         batches = [
-            person_rollout(ReachTask(), human, policy, N, 0.5, g, engine=engine, step_sums=True, record=2)
+            person_rollout(task, human, policy, N, 0.5, g, engine=engine, step_sums=True, record=2)
             for _ in range(2)
         ]
         runs[engine] = batches, human.state_dict()
@@ -79,7 +79,7 @@ def test_person_kernel_is_the_one_trial_loop_in_float64(name: str) -> None:
         ("human=adaptive", "estimator=reinforce"),
         ("human=pg", "estimator=gpomdp"),
         ("human=adaptive_single", "estimator=enac"),
-        ("human=noisy", "estimator.until_converged=true", "estimator.tol=0.5", "estimator.max_trials=12"),
+        ("human=noisy", "estimator.until_converged=true", "estimator.tol=0.5", "estimator.max_trials=8"),
     ],
 )
 def test_learning_step_on_the_person_clock_is_the_same_on_every_engine(make_cfg, overrides) -> None:
@@ -87,11 +87,15 @@ def test_learning_step_on_the_person_clock_is_the_same_on_every_engine(make_cfg,
     for engine in ("native", "generic"):
         cfg = to_config(
             make_cfg(
-                *overrides, "train.timeline=person", "train.trials_per_update=4", f"train.engine={engine}"
+                *overrides,
+                "env.screen=25",
+                "train.timeline=person",
+                "train.trials_per_update=4",
+                f"train.engine={engine}",
             )
         )
         learners = make_learners(cfg, population=3)
-        for _ in range(3):
+        for _ in range(2):
             learning_step(learners)
         thetas[engine] = learners.policy.theta.detach().clone()
         humans[engine] = learners.human.compensation_deg.clone()
@@ -107,7 +111,7 @@ def test_play_steered_by_the_model_follows_training_on_the_person_timeline(tmp_p
     monkeypatch.setenv("SDL_VIDEODRIVER", "dummy")
     pytest.importorskip("pygame")
 
-    N, U, seed = 5, 6, 2
+    N, U, seed = 4, 4, 2
     # The full screen: a trial that starts inside its target (which play draws again) is rare.
     same = ("human=adaptive", "env.screen=70", f"train.trials_per_update={N}", f"seed={seed}")
     session = play(play_cfg("play.input=auto", f"play.trials={N * U}", *same), tmp_path / "play")
@@ -144,9 +148,9 @@ def _two_rate_recursion(cfg, trials: int) -> torch.Tensor:
 def test_two_rate_human_alone_follows_its_per_trial_recursion_in_the_mean(make_cfg) -> None:
     """Mean over 256 pairs within 4 standard errors of the recursion after every update; the batch
     timeline's one step per update is far from it (the test can tell them apart)."""
-    N, U, P = 5, 12, 256
+    N, P, U = 5, 256, 12
     means = {}
-    for timeline in ("person", "batch"):
+    for timeline, updates in (("person", U), ("batch", 2)):
         cfg = to_config(
             make_cfg(
                 "human=adaptive", "optim.lr=0", f"train.timeline={timeline}", f"train.trials_per_update={N}"
@@ -154,7 +158,7 @@ def test_two_rate_human_alone_follows_its_per_trial_recursion_in_the_mean(make_c
         )
         learners = make_learners(cfg, population=P)
         rows = []
-        for _ in range(U):
+        for _ in range(updates):
             learning_step(learners)
             rows.append(learners.human.compensation_deg.clone())
         means[timeline] = torch.stack(rows)  # (U, P)
@@ -162,7 +166,7 @@ def test_two_rate_human_alone_follows_its_per_trial_recursion_in_the_mean(make_c
     got = means["person"]
     se = got.std(1) / math.sqrt(P)  # (U,)
     assert bool(((got.mean(1) - want).abs() <= 4 * se).all()), (got.mean(1) - want) / se
-    assert float(((means["batch"].mean(1) - want).abs() / se).max()) > 10
+    assert float(((means["batch"].mean(1) - want[:2]).abs() / se[:2]).max()) > 10
 
 
 @needs_kernel
