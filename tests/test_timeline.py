@@ -16,7 +16,14 @@ from conftest import compose_config
 from omegaconf import DictConfig
 from session_files import play_cfg
 
-from torchcoadapt.coadapt_theory import fixed_point, loop_states
+from torchcoadapt.coadapt_theory import (
+    boundary_machine_lr,
+    fixed_point,
+    loop_states,
+    person_block,
+    person_boundary_machine_lr,
+    person_fixed_point,
+)
 from torchcoadapt.engines import native
 from torchcoadapt.engines.timeline import person_rollout
 from torchcoadapt.factory import make_learners
@@ -211,3 +218,30 @@ def test_sigkill_then_resume_is_exact_on_the_person_timeline(make_cfg, tmp_path:
         assert torch.equal(state["human"][key], want["human"][key])
     summary = json.loads((run_dir / "summary.json").read_text())
     assert summary["curves"] == reference["curves"]
+
+
+def test_person_block_map_reduces_to_the_batch_loop_and_keeps_its_fixed_point() -> None:
+    """N = 1 is the batch loop's M (boundary included); the single-rate closed form of the module
+    docstring is the composed block map; the block map rests at fixed_point's shares."""
+    G, rates = 2.06, torch.tensor([0.01, 0.1, 0.6, 1.8], dtype=torch.float64)
+    torch.testing.assert_close(
+        person_boundary_machine_lr(rates, G, 1), boundary_machine_lr(rates, "adaptive", G), rtol=1e-6, atol=0
+    )
+    A, B, N, kappa = 0.99, 0.15, 20, 3.0
+    h = A - B
+    beta, sigma = B / (1 - h), (1 - h**N) / (1 - h)
+    closed = torch.tensor(
+        [[h**N, -(1 - h**N) * beta], [-kappa * sigma / N, 1 - kappa + kappa * beta * (1 - sigma / N)]],
+        dtype=torch.float64,
+    )
+    M, _ = person_block([("human", A, B), ("machine", 1.0, kappa)], N)
+    torch.testing.assert_close(M, closed)
+    states = [("human", 0.92, 0.10), ("human", 0.99, 0.035), ("machine", 0.99, 0.99 * 0.1 * G)]
+    want = fixed_point(states, 10.0)
+    got = person_fixed_point(states, 20, 10.0)
+    for key in ("human", "machine", "residual"):
+        assert got[key] == pytest.approx(want[key], abs=1e-9)
+    # a fast human lets the machine take larger steps on a person's clock than on the batch clock
+    assert float(person_boundary_machine_lr(rates, G, 20)[-1]) > 10 * float(
+        boundary_machine_lr(rates, "adaptive", G)[-1]
+    )

@@ -95,6 +95,10 @@ def split_figure(runs: dict[str, tuple[dict[str, Any], Path]], path: Path) -> Pa
         )
         ax.set_xlabel("update")
         ax.legend(fontsize=7, loc="center right")
+        if max(abs(v) for v in c["task/residual_deg"]) > 3 * abs(s.get("optimum_deg", -10.0)):
+            ax.text(0.5, 0.05, "diverged: off the scale", transform=ax.transAxes, ha="center", fontsize=8)
+    bias = abs(next(iter(runs.values()))[0].get("optimum_deg", -10.0))
+    axes.flat[0].set_ylim(-0.6 * bias, 1.4 * bias)  # shared: a diverged run leaves the frame
     for row in axes:
         row[0].set_ylabel("degrees (mean over learners)")
     first = next(iter(runs.values()))[1]
