@@ -496,7 +496,12 @@ def parse(argv: list[str]) -> argparse.Namespace:
     p.add_argument(
         "--train",
         nargs="*",
-        default=["human=ideal", "human=ideal estimator=gpomdp", "human=ideal estimator=enac"],
+        default=[
+            "human=ideal",
+            "human=ideal estimator=gpomdp",
+            "human=ideal estimator=enac",
+            "experiment=both_adaptive train.timeline=person",  # a person's clock: trials in turn
+        ],
         help="override sets of python -m torchcoadapt.train to time, each one quoted string",
     )
     p.add_argument("--train-timeout", type=float, default=600)
