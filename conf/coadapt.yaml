@@ -15,6 +15,7 @@ defaults:
   - override hydra/help: coadapt
 
 train:
+  timeline: batch  # train.timeline=person: the human learns after every trial (a person's clock)
   updates: 300
   trials_per_update: 20
 map:
@@ -25,13 +26,13 @@ map:
   compensated: 0.9
   gain_trials: 16384
   figures_dir: outputs/coadapt/figures  # map.figures_dir=docs/figures redraws the committed ones
-  runs_dir: outputs/coadapt
+  runs_dir: outputs/coadapt/${train.timeline}
 
 hydra:
   run:
-    dir: outputs/coadapt/map_${human.name}
+    dir: outputs/coadapt/${train.timeline}/map_${human.name}
   sweep:  # the chunks of a map split into jobs (map.chunks, map.chunk), gathered by map.gather=<dir>
-    dir: outputs/coadapt/chunks_${human.name}/${now:%Y-%m-%d_%H-%M-%S}
+    dir: outputs/coadapt/${train.timeline}/chunks_${human.name}/${now:%Y-%m-%d_%H-%M-%S}
     subdir: ${hydra.job.num}_${hydra.job.override_dirname}
   job:
     chdir: false

@@ -14,6 +14,9 @@ On a cluster the rows split into jobs and are gathered afterwards (docs/sweeps.m
 Chunk ``c`` of ``n`` runs rows ``c, c + n, ...`` (machine lrs) with pairs drawn from seed
 ``seed + c``; the gather checks that the chunks are one map's and writes the whole ``map.json``.
 
+``train.timeline=person`` runs the map on a person's clock (the human learning after every trial)
+and compares it with that clock's boundary.
+
 The theory it is compared with (the linearised loop, its fixed points and stability boundary) is in
 :mod:`torchcoadapt.coadapt_theory`.
 """
@@ -37,10 +40,10 @@ from torch import Tensor
 
 from torchcoadapt import conf_dir
 from torchcoadapt.coadapt_figures import make_figures
-from torchcoadapt.coadapt_theory import boundary_machine_lr, loop_gain
+from torchcoadapt.coadapt_theory import boundary_machine_lr, loop_gain, person_boundary_machine_lr
 from torchcoadapt.factory import make_learners
 from torchcoadapt.infra.cli import checked
-from torchcoadapt.infra.config import CoadaptConfig, ConfigError, register, to_config
+from torchcoadapt.infra.config import CoadaptConfig, ConfigError, Timeline, register, to_config
 from torchcoadapt.infra.logs import write_json_atomic
 from torchcoadapt.learning import learning_step
 
@@ -112,11 +115,23 @@ def run_map(cfg: CoadaptConfig, *, progress: bool = False) -> dict[str, Any]:
     cells = _cell_metrics(h_hist, m_hist, diverged_at, n_lr, n_rate, L, bias, m.compensated)
     a = float(getattr(cfg.human, "a_slow", 1.0))
     human_decay = float(getattr(cfg.human, "decay", 0.0))
-    boundary = boundary_machine_lr(
-        rates.cpu().double(), cfg.human.name, G, a=a, human_decay=human_decay, decay=decay
-    )
+    person = cfg.train.timeline == Timeline.person
+
+    def boundary_of(r: Tensor) -> Tensor:
+        """The derived boundary's machine lr at human rates ``r``, on the map's timeline."""
+        if person:  # the delayed machine step: the block map's spectral radius (coadapt_theory)
+            return person_boundary_machine_lr(
+                r, G, N, human=cfg.human.name, a=a, human_decay=human_decay, decay=decay
+            )
+        return boundary_machine_lr(r, cfg.human.name, G, a=a, human_decay=human_decay, decay=decay)
+
+    boundary = boundary_of(rates.cpu().double())
+    lo, hi = math.log10(min(m.human_rate)) - 0.2, math.log10(max(m.human_rate)) + 0.2
+    curve_rates = torch.logspace(lo, hi, 60, dtype=torch.float64)  # (60,) for the figure's line
+    curve = boundary_of(curve_rates)
     return {
         "human": cfg.human.name,
+        "timeline": cfg.train.timeline.value,
         "machine_lr": machine_lr,
         "human_rate": list(m.human_rate),
         "human_rate_means": "lr" if cfg.human.name == "pg" else "B",
@@ -131,6 +146,10 @@ def run_map(cfg: CoadaptConfig, *, progress: bool = False) -> dict[str, Any]:
         "loop_gain_G": G,
         "loop_gain_G_se": G_se,
         "boundary_machine_lr": [_none_if_nan(float(x)) for x in boundary],
+        "boundary_curve": {
+            "human_rate": curve_rates.tolist(),
+            "machine_lr": [_none_if_nan(float(x)) for x in curve],
+        },
         "cells": cells,
         "messages": _messages(cells, machine_lr, list(m.human_rate), L, m.divergence_deg),
         "curves": {  # (U, rows, cols) cell means per update, degrees; diverged pairs frozen where they left

@@ -11,6 +11,10 @@ curves, the co-adaptation map, the peer comparison, the benchmark and a person's
                 then the policy's own constraint, if it has one (LinearPolicy.project: its gain)
     human       human.learn(outcome of the first chunk)
 
+On a person's clock (``train.timeline=person``) the human learns after every trial instead, while
+the trials are played (:func:`learn_trial`; simulated by
+:func:`~torchcoadapt.engines.timeline.person_rollout`), and the step leaves it be.
+
 :class:`Learners` holds what one run trains; :func:`~torchcoadapt.factory.make_learners` builds it
 from a config.
 """
@@ -26,7 +30,8 @@ from torch import Tensor
 
 from torchcoadapt.engines.chooser import rollout
 from torchcoadapt.engines.result import Rollout
-from torchcoadapt.infra.config import Config, EstimatorConfig
+from torchcoadapt.engines.timeline import person_rollout
+from torchcoadapt.infra.config import Config, EstimatorConfig, Timeline
 from torchcoadapt.model.estimators import Estimate, UntilConverged, enac, gpomdp, reinforce
 from torchcoadapt.model.humans import Human, Outcome
 from torchcoadapt.model.task import ReachTask
@@ -115,10 +120,17 @@ class Learners:
     def population(self) -> int:
         return self.policy.population  # type: ignore[no-any-return]
 
+    @property
+    def person_clock(self) -> bool:
+        """``train.timeline=person``: the human learns after every trial, not in the step."""
+        return self.cfg.train.timeline == Timeline.person
+
     def simulate(self, record: int = 0) -> Rollout:
-        """One chunk of ``train.trials_per_update`` trials per learner, on the configured engine."""
+        """One chunk of ``train.trials_per_update`` trials per learner, on the configured engine
+        (on a person's clock: each pair's trials in turn, the human learning after every one)."""
         c = self.cfg
-        return rollout(
+        run = person_rollout if self.person_clock else rollout
+        return run(
             self.task,
             self.human,
             self.policy,
@@ -163,9 +175,13 @@ def learning_step(
     ``stop`` (e.g. "a signal was caught") is asked between until-converged chunks: once true, the
     update ends with the chunks drawn so far, as if ``estimator.max_trials`` were reached, so that
     a stop request is honoured within one chunk however large ``max_trials`` is.
+    On ``train.timeline=person`` the human learned during the trials (:func:`learn_trial`) and
+    the step does not teach it again.
     """
     cfg = learners.cfg.estimator
     N = learners.cfg.train.trials_per_update
+    # Before the trials: on a person's clock the human moves while they are simulated.
+    saved = _snapshot(learners) if frozen is not None and bool(frozen.any()) else None
     while True:
         batch = learners.simulate(record if learners._first is None else 0) if trials is None else trials
         est = estimate(cfg, batch)
@@ -188,10 +204,10 @@ def learning_step(
     else:
         est, used = chunks.result()
 
-    saved = _snapshot(learners) if frozen is not None and bool(frozen.any()) else None
     if adapt:
         step_machine(learners, est.direction)
-    learners.human.learn(first.outcome())
+    if not learners.person_clock:
+        learners.human.learn(first.outcome())
     if saved is not None and frozen is not None:
         _restore(learners, saved, frozen)
     return Update(batch=first, est=est, trials=used, trial_steps=trial_steps, engine=first.engine)
@@ -204,6 +220,14 @@ def step_machine(learners: Learners, direction: Tensor) -> None:
     project = getattr(learners.policy, "project", None)
     if project is not None:  # a policy's constraint after the step (the linear machine's gain rule)
         project()
+
+
+def learn_trial(learners: Learners, trial: Rollout) -> None:
+    """On a person's clock, the human learns from the one trial per learner just played (P, 1)
+    (a session in ``play``; training's trials do this inside
+    :func:`~torchcoadapt.engines.timeline.person_rollout`). On ``batch`` it waits for the step."""
+    if learners.person_clock:
+        learners.human.learn_trial(trial.outcome())
 
 
 def learn_human(human: Human, outcome: Outcome) -> None:

@@ -168,6 +168,20 @@ class IdealHumanConfig(HumanConfig):
     name: str = "ideal"
 
 
+class Timeline(str, Enum):
+    """Whose clock the trials of an update run on (docs/coadaptation.md)."""
+
+    batch = "batch"
+    """All ``N`` trials of an update at once, with the human's state of the update's start; the
+    human learns once per update (``human.trial_mapping``)."""
+    person = "person"
+    """A person's clock: each pair's ``N`` trials one after another, the human learning after
+    every trial from that trial's error or return, the machine after every ``N`` trials."""
+
+    def __str__(self) -> str:  # its value in interpolations (run directories: ${train.timeline})
+        return self.value
+
+
 class TrialMapping(str, Enum):
     """How the ``N`` parallel trials of an update drive a trial-by-trial human model."""
 
@@ -271,7 +285,11 @@ class PGHumanConfig(NoisyHumanConfig):
     lr: float = 0.05
     """Its learning rate."""
     decay: float = 0.0
-    """Its forgetting: phi is pulled toward 0 by this fraction each update."""
+    """Its forgetting: phi is pulled toward 0 by this fraction each update (each trial on
+    train.timeline=person)."""
+    baseline_rate: float = 0.1
+    """train.timeline=person only: its per-trial baseline, a running mean of its returns,
+    b <- b + baseline_rate (R - b) (the first trial's return starts it)."""
     phi0_deg: float = 0.0
     """Initial aim offset, degrees."""
 
@@ -286,6 +304,12 @@ class PGHumanConfig(NoisyHumanConfig):
         _require(_in(0, self.lr, MAX_RATE), "human.lr", f"in [0, {MAX_RATE:g}]", self.lr)
         _require(_in(0, self.decay, 1), "human.decay", "in [0, 1]", self.decay)
         _require(_in(-360, self.phi0_deg, 360), "human.phi0_deg", "in [-360, 360]", self.phi0_deg)
+        _require(
+            _in(0, self.baseline_rate, 1) and self.baseline_rate > 0,
+            "human.baseline_rate",
+            "in (0, 1]",
+            self.baseline_rate,
+        )
 
 
 class PolicyName(str, Enum):
@@ -426,6 +450,11 @@ class TrainConfig:
     compiled: the same steps fused by torch.compile (eager fallback when it cannot compile);
     generic: per-step autograd scores, for any human and policy. The ideal human and the rotation
     policy only: any other pair runs generic whatever the engine."""
+    timeline: Timeline = Timeline.batch
+    """batch: an update's N trials run at once, the human learns once per update; person: each
+    pair's trials one after another, the human learning after every trial and the machine after
+    every N, as in play (engine=native: one C call per update for the ideal, noisy, adaptive and
+    pg humans; other engines and humans: one rollout call per trial)."""
 
     def __post_init__(self) -> None:
         _require(self.updates >= 1, "train.updates", "an integer >= 1", self.updates)
@@ -539,7 +568,7 @@ class MapConfig:
     figures_dir: str = "outputs/coadapt/figures"
     """Where the figures go (coadapt_*.png); empty: no figures. The committed figures are redrawn
     only when a command names docs/: ``map.figures_dir=docs/figures``."""
-    runs_dir: str = "outputs/coadapt"
+    runs_dir: str = "outputs/coadapt/batch"
     """Where the experiment runs (conf/experiment/) wrote their summary.json, for the figures."""
     chunks: int = 1
     """Split the map's rows (machine lrs) into this many jobs; chunk c runs rows c, c + chunks, ..."""
@@ -834,7 +863,8 @@ class PlayConfig:
 class PlaySessionConfig(Config):
     """Everything ``python -m torchcoadapt.play`` needs: the training config plus ``play``.
 
-    Of ``train`` only ``trials_per_update`` is used; ``human`` steers only with ``play.input=auto``.
+    Of ``train`` only ``trials_per_update`` and ``timeline`` are used; ``human`` steers only with
+    ``play.input=auto``.
     """
 
     play: PlayConfig = field(default_factory=PlayConfig)
