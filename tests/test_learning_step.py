@@ -68,7 +68,7 @@ def test_every_app_runs_every_estimator(app: str, name: str, until: bool, tmp_pa
             composed = compose(
                 config_name="coadapt",
                 overrides=[
-                    "+debug=smoke",
+                    "debug=smoke",
                     f"estimator={name}",
                     "env.max_steps=30",
                     "map.machine_lr=[0.1]",

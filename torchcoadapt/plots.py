@@ -35,8 +35,8 @@ def theta_figure(summary: dict[str, Any]) -> Any:
     ax.plot(u, mean, label=f"mean of {summary['population']} learners")
     if "schedule/bias_deg" in summary["curves"]:  # a schedule: the optimum of each update's twist
         shade_blocks(ax, summary.get("blocks", []))
-        optimum = -np.asarray(summary["curves"]["schedule/bias_deg"])
-        ax.plot(u, optimum, ls="--", color="k", lw=1, label="optimum -bias")
+        optimum = -np.asarray(summary["curves"]["schedule/bias_deg"])  # (U,) during updates 1..U
+        ax.plot(np.arange(1, len(optimum) + 1), optimum, ls="--", color="k", lw=1, label="optimum -bias")
     else:
         ax.axhline(summary["optimum_deg"], ls="--", color="k", lw=1, label="optimum -bias")
     ax.set(xlabel="update", ylabel="theta (deg)", title="theta converges to undo the twist")
