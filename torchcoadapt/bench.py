@@ -330,16 +330,17 @@ def methods_for(
     out = [
         Method(f"torch-{e}{suffix}", torch_updater(P, N, dtype, e, device), batch, device) for e in engines
     ]
-    # One row per other estimator, on the first engine asked for (the default: native).
+    # One row per other estimator, on the default engine (native) where it runs, else the first asked.
+    main = "native" if "native" in engines else engines[0] if engines else None
     out += [
         Method(
-            f"torch-{engines[0]}/{name}{suffix}",
-            torch_updater(P, N, dtype, engines[0], device, estimator=name),
+            f"torch-{main}/{name}{suffix}",
+            torch_updater(P, N, dtype, main, device, estimator=name),
             batch,
             device,
         )
         for name in args.estimators
-        if name != "reinforce" and engines
+        if name != "reinforce" and main is not None
     ]
     if device != "cpu":
         return out
@@ -632,7 +633,7 @@ def parse(argv: list[str]) -> argparse.Namespace:
         nargs="+",
         default=[e.value for e in EstimatorName],
         choices=[e.value for e in EstimatorName],
-        help="estimators timed (reinforce on every engine, the others on the first engine)",
+        help="estimators timed (reinforce on every engine, the others on native, or on the first engine asked for without it)",
     )
     p.add_argument("--trials", type=int, default=TRIALS, help="trials per learner N")
     p.add_argument("--repeats", type=int, default=5, help="timed repeats per method (median)")

@@ -59,7 +59,8 @@ int CAT(tca_rollout_, SUFFIX)(int64_t B, int64_t N, int64_t begin, int64_t end,
     uint32_t sa[W], sb[W];
     int64_t t[W], idx[W];
     int32_t act[W];
-    REAL c[DMAX][W], kq[4 * DMAX][W], rho[W]; /* G(PO)MDP: cumulated scores, coefficients, gamma^t r_t */
+    REAL c[DMAX][W], kq[4 * DMAX][W], rho[W], jx[W], jy[W]; /* G(PO)MDP: cumulated scores, coefficients,
+                                                             gamma^t r_t, the step's joystick */
     int32_t was[W]; /* the lane's trial was live at the step just taken */
     int64_t next = begin;
     for (int l = 0; l < W; l++) { idx[l] = -1; act[l] = 0; t[l] = 0; }
@@ -134,11 +135,7 @@ int CAT(tca_rollout_, SUFFIX)(int64_t B, int64_t N, int64_t begin, int64_t end,
             int32_t first = t[l] == 0;
             was[l] = on;
             rho[l] = on ? disc[l] * r : 0;
-            for (int64_t h = 0; h < D; h++) {
-                REAL inc = kq[4 * h][l] * e_x * xx + kq[4 * h + 1][l] * e_x * xy + kq[4 * h + 2][l] * e_y * xx +
-                           kq[4 * h + 3][l] * e_y * xy;
-                c[h][l] = on ? c[h][l] + inc : c[h][l];
-            }
+            jx[l] = xx; jy[l] = xy; /* the joystick of this step, for the cumulated scores below */
             a0x[l] = first ? ax : a0x[l]; a0y[l] = first ? ay : a0y[l];
             ret[l] = on ? ret[l] + disc[l] * r : ret[l];
             rsum[l] = on ? rsum[l] + r : rsum[l];
@@ -157,6 +154,15 @@ int CAT(tca_rollout_, SUFFIX)(int64_t B, int64_t N, int64_t begin, int64_t end,
             int64_t tn = on ? t[l] + 1 : t[l];
             t[l] = tn;
             act[l] = on & (dn > rad) & (tn < max_steps);
+        }
+        for (int64_t h = 0; h < D; h++) { /* G(PO)MDP: c_h += sum_q K_hq (e x^T)_q, lanes in SIMD */
+#pragma omp simd
+            for (int l = 0; l < W; l++) {
+                REAL e_x = s0 * ex[l], e_y = s1 * ey[l], xx = jx[l], xy = jy[l];
+                REAL inc = kq[4 * h][l] * e_x * xx + kq[4 * h + 1][l] * e_x * xy + kq[4 * h + 2][l] * e_y * xx +
+                           kq[4 * h + 3][l] * e_y * xy;
+                c[h][l] = was[l] ? c[h][l] + inc : c[h][l];
+            }
         }
         for (int l = 0; l < W && record > 0; l++) { /* the recorded trials' new positions */
             if (!was[l] || idx[l] >= record) continue;
