@@ -633,7 +633,7 @@ def parse(argv: list[str]) -> argparse.Namespace:
         nargs="+",
         default=[e.value for e in EstimatorName],
         choices=[e.value for e in EstimatorName],
-        help="estimators timed (reinforce on every engine, the others on native, or on the first engine asked for without it)",
+        help="estimators timed (reinforce on every engine, the others on native, else the first engine)",
     )
     p.add_argument("--trials", type=int, default=TRIALS, help="trials per learner N")
     p.add_argument("--repeats", type=int, default=5, help="timed repeats per method (median)")
