@@ -582,9 +582,10 @@ def test_the_reader_streams_a_large_session(tmp_path: Path) -> None:
     assert len(said) == 2, "the reader failed in the child"
     n, grown_kb = map(int, said)
     assert n == 300 and size > 1e7
-    # It keeps the trials' numbers (about 0.7 to 1.4 times the file's size, here and at 47 MB);
-    # a reader that holds the text and every record grew by about 9 times.
-    assert grown_kb * 1024 < 3 * size
+    # It keeps the trials' numbers (about 0.7 to 1.4 times the file's size, here and at 47 MB; up
+    # to 3.5 times in a long pytest process, whose heap the child inherits); a reader that holds the
+    # text and every record grew by about 9 times.
+    assert grown_kb * 1024 < 5 * size
 
 
 # --- 7. one line, never a traceback ---------------------------------------------------------------

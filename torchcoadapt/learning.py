@@ -28,7 +28,7 @@ from dataclasses import dataclass, field
 import torch
 from torch import Tensor
 
-from torchcoadapt.engines.chooser import rollout
+from torchcoadapt.engines.chooser import prepare, rollout
 from torchcoadapt.engines.result import Rollout
 from torchcoadapt.engines.timeline import person_rollout
 from torchcoadapt.infra.config import Config, EstimatorConfig, Timeline
@@ -124,6 +124,10 @@ class Learners:
     def person_clock(self) -> bool:
         """``train.timeline=person``: the human learns after every trial, not in the step."""
         return self.cfg.train.timeline == Timeline.person
+
+    def prepare(self) -> None:
+        """Load the engine the run uses (the native kernel) before its first update."""
+        prepare(self.cfg.train.engine.value, self.task.twist.device)
 
     def simulate(self, record: int = 0) -> Rollout:
         """One chunk of ``train.trials_per_update`` trials per learner, on the configured engine

@@ -163,6 +163,7 @@ def _train(
         initial=state.update,
         total=U,
     )
+    learners.prepare()  # the engine is loaded (built once) before the clock starts
     start, t0 = state.update, time.perf_counter()
     for update in bar:
         fig_now = cfg.log.figure_every > 0 and (update % cfg.log.figure_every == 0 or update == U - 1)

@@ -24,6 +24,7 @@ from torch import nn
 
 from torchcoadapt.engines.fused import fusable, fused_rollout
 from torchcoadapt.engines.generic import StepHook, generic_rollout
+from torchcoadapt.engines.native import available as native_available
 from torchcoadapt.engines.native import native_or_fallback, native_rollout
 from torchcoadapt.engines.result import Rollout
 from torchcoadapt.model.humans import Human
@@ -48,6 +49,13 @@ def choose(
     if engine == "native":
         return native_or_fallback(task.twist.device)
     return engine, None
+
+
+def prepare(engine: str, device: torch.device) -> None:
+    """Load (or build, once) what ``engine`` runs on before the first update, so that a run's
+    training time does not include it: the native kernel on the CPU."""
+    if engine == "native" and device.type == "cpu":
+        native_available()
 
 
 def rollout(

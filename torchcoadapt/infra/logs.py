@@ -209,9 +209,9 @@ class RunLogger:
         self.writer.summary(Summary(value=[Summary.Value(tag=tag, image=png)]), step)
 
     def flush(self) -> None:
-        """Put every event so far on disk (the run calls it at each checkpoint)."""
+        """Put every event written so far on disk (the run calls it at each checkpoint); a picture
+        still being drawn is written when it is done (:meth:`close` waits for it)."""
         if self.writer is not None:
-            self._wait()
             self.writer.flush()
 
     def hparams(self, hparams: dict[str, Any], metrics: dict[str, float], step: int = 0) -> None:
