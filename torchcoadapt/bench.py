@@ -407,14 +407,18 @@ class BusyCore:
         self.proc.wait()
 
 
-def numpy_rate(P: int, N: int, updates: int, dtype: type = np.float64) -> float:
-    """The numpy reference's trial-steps/s over ``updates`` updates of ``P`` learners x ``N`` trials."""
-    theta, rng, steps = np.zeros(P, dtype=dtype), np.random.default_rng(0), 0
-    t0 = time.perf_counter()
-    for _ in range(updates):
-        theta, n = numpy_update(theta, N, rng, Paper())
-        steps += n
-    return steps / (time.perf_counter() - t0)
+def numpy_rate(P: int, N: int, updates: int, dtype: type = np.float64, repeats: int = 5) -> float:
+    """The numpy reference's trial-steps/s over ``updates`` updates of ``P`` learners x ``N`` trials,
+    the median of ``repeats`` (a 20-update run of 16 trials lasts some 50 ms: one is noise)."""
+    rates = []
+    for seed in range(repeats):
+        theta, rng, steps = np.zeros(P, dtype=dtype), np.random.default_rng(seed), 0
+        t0 = time.perf_counter()
+        for _ in range(updates):
+            theta, n = numpy_update(theta, N, rng, Paper())
+            steps += n
+        rates.append(steps / (time.perf_counter() - t0))
+    return statistics.median(rates)
 
 
 def headline(
