@@ -38,6 +38,7 @@ import stat
 import subprocess
 import tempfile
 from concurrent.futures import ThreadPoolExecutor
+from dataclasses import dataclass
 from pathlib import Path
 
 import torch
@@ -306,6 +307,66 @@ def _pool(threads: int) -> ThreadPoolExecutor:
     return _POOL
 
 
+@dataclass
+class _Buffers:
+    """What both kernels write: ``out``, ``steps``, and optionally G(PO)MDP's step table and the
+    recorded paths, with the coefficients they read (see :func:`run_kernel`)."""
+
+    out: Tensor
+    steps: Tensor
+    D: int
+    coef: Tensor
+    table: Tensor | None
+    paths: Tensor | None
+
+    @classmethod
+    def make(
+        cls,
+        lib: ctypes.CDLL,
+        B: int,
+        P: int,
+        dtype: torch.dtype,
+        max_steps: int,
+        coef: Tensor | None,
+        record: int,
+    ) -> _Buffers:
+        D = 0 if coef is None else coef.shape[1]
+        if lib.tca_max_params() < D:
+            raise NativeUnavailableError(
+                f"the kernel keeps step sums for at most {lib.tca_max_params()} parameters"
+            )
+        return cls(
+            out=torch.empty(len(OUTPUTS), B, dtype=dtype),
+            steps=torch.empty(B, dtype=torch.int64),
+            D=D,
+            coef=(coef if coef is not None else torch.zeros(1)).detach().to("cpu", dtype).contiguous(),
+            table=torch.zeros(P, max_steps, 1 + 6 * D, dtype=dtype) if D else None,
+            paths=torch.zeros(record, max_steps + 1, 2, dtype=dtype) if record else None,
+        )
+
+    def pointers(self, record: int) -> tuple[int, ...]:
+        """The results' arguments of the kernels, after ``max_steps`` (and the human's, for the person's)."""
+        table = 0 if self.table is None else self.table.data_ptr()
+        paths = 0 if self.paths is None else self.paths.data_ptr()
+        return (
+            self.out.data_ptr(),
+            self.steps.data_ptr(),
+            self.D,
+            self.coef.data_ptr(),
+            table,
+            record,
+            paths,
+        )
+
+    def held_paths(self, record: int, max_steps: int) -> Tensor | None:
+        """The recorded paths, each trial held at its last position after its end."""
+        if self.paths is None:
+            return None
+        last = self.steps[:record].clamp_max(max_steps)  # (record,) the index of each trial's last position
+        after = torch.arange(max_steps + 1)[None] > last[:, None]  # (record, T + 1)
+        return torch.where(after[..., None], self.paths[torch.arange(record), last][:, None], self.paths)
+
+
 def run_kernel(
     pos0: Tensor,
     target: Tensor,
@@ -335,27 +396,10 @@ def run_kernel(
     M0, params = (t.detach().to("cpu", dtype).contiguous() for t in (M0, params))
     B = args[0].shape[0]
     P = M0.shape[0]
-    out = torch.empty(len(OUTPUTS), B, dtype=dtype)
-    steps = torch.empty(B, dtype=torch.int64)
-    D = 0 if coef is None else coef.shape[1]
-    if lib.tca_max_params() < D:
-        raise NativeUnavailableError(
-            f"the kernel keeps step sums for at most {lib.tca_max_params()} parameters"
-        )
-    coef_c = (coef if coef is not None else torch.zeros(1)).detach().to("cpu", dtype).contiguous()
-    table = torch.zeros(P, max_steps, 1 + 6 * D, dtype=dtype) if D else None
-    paths = torch.zeros(record, max_steps + 1, 2, dtype=dtype) if record else None
+    buf = _Buffers.make(lib, B, P, dtype, max_steps, coef, record)
+    D = buf.D
     ptrs = [t.data_ptr() for t in (*args, seeds, M0, params)]
-    results = (
-        max_steps,
-        out.data_ptr(),
-        steps.data_ptr(),
-        D,
-        coef_c.data_ptr(),
-        0 if table is None else table.data_ptr(),
-        record,
-        0 if paths is None else paths.data_ptr(),
-    )
+    results = (max_steps, *buf.pointers(record))
     # With step sums a thread takes whole learners (its rows are its own): no more threads than learners.
     threads = max(1, min(kernel_threads(), B // PARALLEL_MIN, P if D else B))
     if lib.tca_openmp():  # the threads of the OpenMP runtime torch uses
@@ -370,12 +414,7 @@ def run_kernel(
             codes = list(_pool(threads).map(lambda c: fn(B, N, *c, *ptrs, *results), chunks))
     if any(codes):
         raise RuntimeError(f"the native kernel failed (codes {codes})")
-    if paths is not None:  # a trial stays where it ended
-        T1 = max_steps + 1
-        last = steps[:record].clamp_max(max_steps)  # (record,) the index of each trial's last position
-        after = torch.arange(T1)[None] > last[:, None]  # (record, T + 1)
-        paths = torch.where(after[..., None], paths[torch.arange(record), last][:, None], paths)
-    return out, steps, table, paths
+    return buf.out, buf.steps, buf.table, buf.held_paths(record, max_steps)
 
 
 def run_person_kernel(
@@ -413,30 +452,9 @@ def run_person_kernel(
     if human.dtype != dtype or not human.is_contiguous() or human.device.type != "cpu":
         raise ValueError("the human's table must be a contiguous CPU tensor of the trials' dtype")
     B, P = args[0].shape[0], M0.shape[0]
-    out = torch.empty(len(OUTPUTS), B, dtype=dtype)
-    steps = torch.empty(B, dtype=torch.int64)
-    D = 0 if coef is None else coef.shape[1]
-    if lib.tca_max_params() < D:
-        raise NativeUnavailableError(
-            f"the kernel keeps step sums for at most {lib.tca_max_params()} parameters"
-        )
-    coef_c = (coef if coef is not None else torch.zeros(1)).detach().to("cpu", dtype).contiguous()
-    table = torch.zeros(P, max_steps, 1 + 6 * D, dtype=dtype) if D else None
-    paths = torch.zeros(record, max_steps + 1, 2, dtype=dtype) if record else None
+    buf = _Buffers.make(lib, B, P, dtype, max_steps, coef, record)
     ptrs = [t.data_ptr() for t in (*args, seeds, hs, M0, params)]
-    rest = (
-        max_steps,
-        kind,
-        noise,
-        human.data_ptr(),
-        out.data_ptr(),
-        steps.data_ptr(),
-        D,
-        coef_c.data_ptr(),
-        0 if table is None else table.data_ptr(),
-        record,
-        0 if paths is None else paths.data_ptr(),
-    )
+    rest = (max_steps, kind, noise, human.data_ptr(), *buf.pointers(record))
     # A pair's trials are sequential: threads take 8 pairs at a time (native_src/person.h).
     threads = max(1, min(kernel_threads(), B // PARALLEL_MIN, P // 8))
     if lib.tca_openmp():
@@ -445,12 +463,7 @@ def run_person_kernel(
         code = getattr(lib, f"tca_person_{suffix}")(P, N, 0, P, *ptrs, *rest)
     if code:
         raise RuntimeError(f"the native person kernel failed (code {code})")
-    if paths is not None:  # a trial stays where it ended
-        T1 = max_steps + 1
-        last = steps[:record].clamp_max(max_steps)
-        after = torch.arange(T1)[None] > last[:, None]  # (record, T + 1)
-        paths = torch.where(after[..., None], paths[torch.arange(record), last][:, None], paths)
-    return out, steps, table, paths
+    return buf.out, buf.steps, buf.table, buf.held_paths(record, max_steps)
 
 
 def native_rollout(
