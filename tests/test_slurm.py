@@ -12,6 +12,7 @@ import re
 import subprocess
 import sys
 import time
+from datetime import datetime
 from pathlib import Path
 
 import pytest
@@ -149,16 +150,14 @@ def test_requeued_jobs_continue_bit_for_bit(tmp_path: Path) -> None:
             lambda job=job: (job / "checkpoint.pt").exists(), proc, deadline
         )  # running, past update 10
         subprocess.run(command, env=ENV, check=True)
-    # SLURM holds a requeued job back for a while (its BeginTime); let each start at once.
+    # SLURM holds a requeued job back until the old job's credential has expired (its EligibleTime,
+    # cred_expire + 1 s later; slurm-local.sh sets 10 s). Forced to start sooner, slurmd kills it.
+    begins = []
     for job_id in ids:
-        wait_until(
-            lambda job_id=job_id: (r := record(job_id))["JobState"] == "PENDING" and r["Restarts"] == "1",
-            proc,
-            deadline,
-        )
-        subprocess.run(["scontrol", "update", f"JobId={job_id}", "StartTime=now"], env=ENV, check=True)
+        wait_until(lambda job_id=job_id: record(job_id)["Restarts"] == "1", proc, deadline)
+        begins.append(datetime.fromisoformat(record(job_id)["EligibleTime"]).timestamp())
     refs = [reference(tmp_path, seed, updates) for seed in (0, 1)]  # meanwhile, never interrupted
-    finish(proc)
+    finish(proc, timeout=max(begins) - time.time() + 90)
     for job, job_id, ref, signal in zip(job_dirs(sweep_dir), ids, refs, ("SIGTERM", "SIGUSR2"), strict=True):
         log = (job / "train.log").read_text()
         assert f"{signal} received" in log and f"resuming {job} after update" in log, log
