@@ -143,3 +143,53 @@ def test_the_argparse_apps_have_help_pages_with_defaults_and_examples(app, capsy
 def test_debug_smoke_works_without_a_plus_in_every_app(config, check) -> None:
     cfg = cli.compose_checked(config, ["debug=smoke"], check)
     assert cfg.train.trials_per_update == 4 and cfg.log.progress is False
+
+
+def test_a_plain_run_is_composed_once_and_as_hydra_composes_it(monkeypatch) -> None:
+    """The run's config through :func:`cli.composed_once` is the one Hydra composes itself, and
+    Hydra's second request (``hydra.mode=RUN`` added) is served without composing again."""
+    from hydra._internal.config_loader_impl import ConfigLoaderImpl
+    from hydra._internal.hydra import Hydra
+    from hydra._internal.utils import create_automatic_config_search_path
+    from hydra.core.global_hydra import GlobalHydra
+    from hydra.types import RunMode
+    from omegaconf import OmegaConf
+
+    from torchcoadapt import conf_dir
+
+    loader = Hydra.create_main_hydra2(
+        task_name="train", config_search_path=create_automatic_config_search_path(None, None, str(conf_dir()))
+    ).config_loader
+    try:
+        args = ["debug=smoke", "train.updates=7", "hydra.run.dir=/nowhere"]
+        ref = loader.load_configuration("config", [*args, "hydra.mode=RUN"], run_mode=RunMode.RUN)
+        composed = []
+        load = ConfigLoaderImpl.load_configuration
+        monkeypatch.setattr(
+            ConfigLoaderImpl,
+            "load_configuration",
+            lambda self, *a, **k: composed.append(a) or load(self, *a, **k),
+        )
+        with cli.composed_once("config", args[:2], to_config):
+            mode = loader.load_configuration(
+                "config", args, run_mode=RunMode.MULTIRUN, validate_sweep_overrides=False
+            )
+            run = loader.load_configuration("config", [*args, "hydra.mode=RUN"], run_mode=RunMode.RUN)
+        assert mode.hydra.mode is None and run.hydra.mode == RunMode.RUN
+        assert OmegaConf.to_yaml(run) == OmegaConf.to_yaml(ref)
+        assert len(composed) == 1, composed
+    finally:
+        GlobalHydra.instance().clear()
+
+
+def test_a_refusal_inside_hydras_composition_is_one_line(monkeypatch, capsys) -> None:
+    """A bad value, refused in Hydra's own composition (the plain-run path), names the key; a bad
+    ``hydra.*`` key is left to Hydra's report."""
+    from torchcoadapt import train
+
+    monkeypatch.setattr(sys, "argv", ["train", "train.updates=abc", "hydra.run.dir=/nowhere"])
+    with pytest.raises(SystemExit) as stop:
+        train.main()
+    assert stop.value.code == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert err == ["error: train.updates='abc' is not allowed: train.updates must be an integer"], err

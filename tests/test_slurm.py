@@ -47,12 +47,31 @@ pytestmark = pytest.mark.skipif(
 JOB = ("train.population=1", "log.figure_every=0", "train.checkpoint_every=10")
 
 
+STARTED: list[tuple[subprocess.Popen[str], Path]] = []
+"""The sweeps this module started, and their directories."""
+
+
+@pytest.fixture(autouse=True)
+def _stop_sweeps():
+    """A failed test leaves no sweep waiting and no job on the cluster."""
+    yield
+    while STARTED:
+        proc, sweep_dir = STARTED.pop()
+        if proc.poll() is None:
+            proc.kill()
+            proc.communicate()
+        arrays = sweep_dir / ".submitit"
+        ids = [p.name.split("_")[0] for p in arrays.iterdir() if p.is_dir()] if arrays.is_dir() else []
+        if ids:
+            subprocess.run(["scancel", *sorted(set(ids))], env=ENV, capture_output=True)
+
+
 def sweep(sweep_dir: Path, *overrides: str) -> subprocess.Popen[str]:
     """``python -m torchcoadapt.train -m hydra/launcher=slurm <overrides>`` in the background."""
     # 1 GB a job (the ready config asks 4) so that two fit on a small machine's one-node cluster
     launcher = ("hydra/launcher=slurm", "hydra.launcher.mem_gb=1")
     cmd = [sys.executable, "-m", "torchcoadapt.train", "-m", *launcher, *JOB, *overrides]
-    return subprocess.Popen(
+    proc = subprocess.Popen(
         [*cmd, f"hydra.sweep.dir={sweep_dir}"],
         cwd=ROOT,
         env=ENV,
@@ -60,6 +79,8 @@ def sweep(sweep_dir: Path, *overrides: str) -> subprocess.Popen[str]:
         stderr=subprocess.STDOUT,
         text=True,
     )
+    STARTED.append((proc, sweep_dir))
+    return proc
 
 
 def finish(proc: subprocess.Popen[str], timeout: float = 120) -> str:

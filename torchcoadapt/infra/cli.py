@@ -12,7 +12,10 @@ the argparse apps use :class:`ArgumentParser`, whose errors are one line too.
 from __future__ import annotations
 
 import argparse
+import contextlib
+import copy
 import functools
+import gc
 import itertools
 import re
 import sys
@@ -20,11 +23,14 @@ from collections.abc import Callable, Iterator, Sequence
 from typing import Any, NoReturn
 
 from hydra import compose, initialize_config_dir
+from hydra._internal.config_loader_impl import ConfigLoaderImpl
 from hydra._internal.utils import get_args_parser
+from hydra.core.global_hydra import GlobalHydra
 from hydra.core.override_parser.overrides_parser import OverridesParser
 from hydra.core.override_parser.types import Override
 from hydra.errors import HydraException
-from omegaconf import DictConfig
+from hydra.types import RunMode
+from omegaconf import DictConfig, open_dict, read_write
 from omegaconf.errors import OmegaConfBaseException
 
 from torchcoadapt import conf_dir
@@ -67,9 +73,18 @@ def _keys(node: DictConfig, prefix: str = "") -> Iterator[str]:
 
 
 def _compose(config_name: str, overrides: Sequence[str]) -> DictConfig:
+    """The app's config through Hydra's compose API (no ``hydra`` node), also while Hydra runs."""
     register()
-    with initialize_config_dir(config_dir=str(conf_dir()), version_base="1.3"):
-        return compose(config_name=config_name, overrides=list(overrides))
+    hydra = GlobalHydra.instance()
+    outer = hydra.hydra if hydra.is_initialized() else None  # inside @hydra.main: set aside
+    hydra.clear()
+    try:
+        with initialize_config_dir(config_dir=str(conf_dir()), version_base="1.3"):
+            return compose(config_name=config_name, overrides=list(overrides))
+    finally:
+        if outer is not None:
+            GlobalHydra.instance().clear()
+            GlobalHydra.instance().initialize(outer)
 
 
 def known_keys(config_name: str, overrides: Sequence[Override] = ()) -> list[str]:
@@ -208,24 +223,102 @@ _SKIP = (
 def checked(config_name: str, check: Check) -> Callable[[Callable[[], None]], Callable[[], None]]:
     """Stack above ``@hydra.main``: refuse a bad command line in one line (exit 2) before Hydra runs.
 
-    Hydra's own flags pass through; ``--help`` and ``--cfg`` are checked like a run.
+    Hydra's own flags pass through; ``--help`` and ``--cfg`` are checked like a run. A plain run
+    (no ``-m``, no Hydra flag) is checked inside Hydra's first composition, before Hydra makes the
+    run's directory, and that composition is the run's (:func:`composed_once`): one composition
+    instead of three (some 0.4 s of the command's start).
     """
 
     def wrap(hydra_main: Callable[[], None]) -> Callable[[], None]:
         @functools.wraps(hydra_main)
         def main() -> None:
+            freeze_imports()
             args = get_args_parser().parse_args(sys.argv[1:])
-            if not any(getattr(args, flag, None) for flag in _SKIP):
-                keep = [o for o in args.overrides if not o.lstrip("+~").startswith("hydra")]
-                try:
-                    compose_checked(args.config_name or config_name, keep, check, sweeps=args.multirun)
-                except ConfigError as err:
-                    fail(str(err))
-            hydra_main()
+            flags = any(getattr(args, flag, None) for flag in _SKIP)
+            keep = [o for o in args.overrides if not o.lstrip("+~").startswith("hydra")]
+            if flags or args.multirun or args.help or args.cfg is not None:
+                if not flags:
+                    try:
+                        compose_checked(args.config_name or config_name, keep, check, sweeps=args.multirun)
+                    except ConfigError as err:
+                        fail(str(err))
+                hydra_main()
+                return
+            with composed_once(args.config_name or config_name, keep, check):
+                hydra_main()
 
         return main
 
     return wrap
+
+
+_RUN_MODE = "hydra.mode=RUN"
+"""The override Hydra adds to a run's command line once it knows the run is not a sweep."""
+
+
+@contextlib.contextmanager
+def composed_once(config_name: str, overrides: Sequence[str], check: Check) -> Iterator[None]:
+    """Within the block, Hydra composes a run's config once, checked as :func:`compose_checked`
+    does.
+
+    Hydra composes a plain run's config twice (once to read ``hydra.mode``, once to run), with the
+    same overrides. Here the first composition is checked (a refusal is one line, exit 2, before
+    any directory exists) and kept; Hydra's later requests for the same config name and overrides
+    get a copy. A composition Hydra refuses only for its own ``hydra.*`` keys is left to Hydra to
+    report, as before. Other compositions (a resumed run's saved overrides) are untouched.
+    """
+    try:
+        parsed = parse_overrides(overrides)
+    except ConfigError as err:
+        fail(str(err))
+    if any(o.is_sweep_override() for o in parsed):
+        bad = next(o for o in parsed if o.is_sweep_override())
+        fail(f"{bad.input_line!r} is a sweep: sweeps need -m (--multirun)")
+    load = ConfigLoaderImpl.load_configuration
+    kept: dict[tuple[str | None, tuple[str, ...]], DictConfig] = {}
+
+    def load_once(self: ConfigLoaderImpl, config_name: str | None, overrides: list[str], **kwargs: Any):
+        key = (config_name, tuple(overrides))
+        if key in kept:
+            return copy.deepcopy(kept[key])
+        if key[1][-1:] == (_RUN_MODE,) and (key[0], key[1][:-1]) in kept:  # Hydra's run, once it knows
+            cfg = copy.deepcopy(kept[key[0], key[1][:-1]])  # the mode: as if composed with the override
+            cfg.hydra.mode = RunMode.RUN
+            cfg.hydra.overrides.hydra.append(_RUN_MODE)
+            return cfg
+        if kept:  # not the run's config: composed as Hydra would
+            return load(self, config_name, overrides, **kwargs)
+        try:
+            cfg = load(self, config_name, overrides, **{**kwargs, "run_mode": RunMode.RUN})
+        except (HydraException, OmegaConfBaseException, ValueError) as err:
+            app = [o.input_line for o in parsed]
+            try:  # the app's keys alone compose: the refusal is about Hydra's own keys
+                load(self, config_name, app, **{**kwargs, "run_mode": RunMode.RUN})
+            except (HydraException, OmegaConfBaseException, ValueError) as app_err:
+                fail(explain(app_err, config_name or "", parsed))
+            raise err
+        app_cfg = copy.deepcopy(cfg)
+        with read_write(app_cfg), open_dict(app_cfg):
+            del app_cfg["hydra"]
+        try:
+            check(app_cfg)
+        except ConfigError as err:
+            fail(str(err))
+        kept[key] = cfg
+        return copy.deepcopy(cfg)
+
+    ConfigLoaderImpl.load_configuration = load_once  # type: ignore[method-assign]
+    try:
+        yield
+    finally:
+        ConfigLoaderImpl.load_configuration = load  # type: ignore[method-assign]
+
+
+def freeze_imports() -> None:
+    """Move every object alive now (the imported modules: torch's are some 10^6) to the garbage
+    collector's permanent generation, so that neither the later collections nor the one at exit
+    walk them again: the exit of a process that imported torch is 0.7 s shorter."""
+    gc.freeze()
 
 
 class _Formatter(argparse.ArgumentDefaultsHelpFormatter, argparse.RawDescriptionHelpFormatter):
