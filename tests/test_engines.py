@@ -15,11 +15,14 @@ from torchcoadapt.engines.chooser import rollout
 from torchcoadapt.factory import make_task
 from torchcoadapt.infra.config import ConfigError, Engine, EnvConfig, to_config
 from torchcoadapt.model.humans import IdealHuman
-from torchcoadapt.model.policy import RotationPolicy
+from torchcoadapt.model.policy import LinearPolicy, RotationPolicy
 from torchcoadapt.model.scores import (
     GaussianStats,
+    coefficient_scores,
+    mean_jacobian,
     mean_matrix,
     per_trial_scores,
+    score_coefficients,
     stats_scores,
     trial_log_prob,
 )
@@ -40,7 +43,7 @@ def _stats_by_hand(
 ) -> GaussianStats:
     """The statistics of steps ``x, a`` (T, P, N, 2), summed where ``live`` (T, P, N)."""
     P = x.shape[1]
-    M0 = mean_matrix(policy, {"theta": policy.theta.detach()}, (P, 1))  # (P, 1, 2, 2)
+    M0 = mean_matrix(policy, {n: p.detach() for n, p in policy.named_parameters()}, (P, 1))  # (P, 1, 2, 2)
     w = live.to(x.dtype)[..., None]
     e = (a - (M0 @ x[..., None])[..., 0]) * w  # (T, P, N, 2)
     return GaussianStats(
@@ -77,6 +80,43 @@ def test_scores_from_statistics_equal_the_per_step_autograd_scores() -> None:
     live = torch.rand(T, P, N, generator=g) < 0.8
     expected = sum(per_trial_scores(policy, x[t], a[t]) * live[t, ..., None] for t in range(T))
     got = stats_scores(policy, _stats_by_hand(policy, x, a, live))
+    torch.testing.assert_close(got, expected, rtol=1e-12, atol=1e-10)
+
+
+def test_the_mean_jacobian_by_forward_mode_is_the_closed_form() -> None:
+    """``dR/dtheta`` of the rotation ``(cos, sin, -sin, cos)`` is ``(-sin, cos, -cos, -sin)``; the
+    linear machine's entries are its parameters (the identity)."""
+    theta = torch.tensor([0.3, -1.2], dtype=torch.float64)
+    policy = RotationPolicy(population=2).double()
+    with torch.no_grad():
+        policy.theta.copy_(theta)
+    expected = torch.stack([-theta.sin(), theta.cos(), -theta.cos(), -theta.sin()], -1)[:, None]  # (P, 1, 4)
+    torch.testing.assert_close(mean_jacobian(policy), expected, rtol=0, atol=1e-15)
+    eye = torch.eye(4, dtype=torch.float64).expand(3, 4, 4)
+    torch.testing.assert_close(mean_jacobian(LinearPolicy(population=3).double()), eye, rtol=0, atol=0)
+
+
+@pytest.mark.parametrize("kind", ["rotation", "linear"])
+def test_scores_from_the_coefficients_equal_the_log_likelihoods_gradient(kind: str) -> None:
+    """At the parameters the actions were drawn with, ``K sex`` is :func:`stats_scores`' autograd
+    gradient of every trial's log-likelihood (and the per-step autograd scores' sum)."""
+    g = torch.Generator().manual_seed(5)
+    T, P, N = 7, 3, 5
+    policy = (
+        RotationPolicy(theta0_deg=-7.0, sigma=(0.2, 0.1), population=P)
+        if kind == "rotation"
+        else LinearPolicy(sigma=(0.2, 0.1), population=P)
+    ).double()
+    with torch.no_grad():  # learners apart, away from the identity
+        for p in policy.parameters():
+            p.add_(0.3 * torch.randn(p.shape, generator=g, dtype=torch.float64))
+    x = torch.randn(T, P, N, 2, generator=g, dtype=torch.float64)
+    a = torch.randn(T, P, N, 2, generator=g, dtype=torch.float64)
+    live = torch.rand(T, P, N, generator=g) < 0.8
+    stats = _stats_by_hand(policy, x, a, live)
+    got = coefficient_scores(score_coefficients(policy), stats)
+    torch.testing.assert_close(got, stats_scores(policy, stats), rtol=1e-12, atol=1e-10)
+    expected = sum(per_trial_scores(policy, x[t], a[t]) * live[t, ..., None] for t in range(T))
     torch.testing.assert_close(got, expected, rtol=1e-12, atol=1e-10)
 
 

@@ -31,7 +31,7 @@ from typing import Any
 import torch
 from torch import Tensor
 
-from torchcoadapt.infra.cli import help_page, plural, wants_help
+from torchcoadapt.infra.cli import freeze_imports, help_page, plural, wants_help
 from torchcoadapt.infra.config import did_you_mean
 from torchcoadapt.infra.logs import write_json_atomic
 from torchcoadapt.infra.schedule import blocks_of_trials, shade_blocks
@@ -326,4 +326,5 @@ def main(argv: Sequence[str] | None = None) -> int:
 
 
 if __name__ == "__main__":
+    freeze_imports()
     sys.exit(main())

@@ -41,7 +41,7 @@ import torch
 
 from torchcoadapt.engines.native import available as native_available
 from torchcoadapt.factory import make_learners
-from torchcoadapt.infra.cli import ArgumentParser
+from torchcoadapt.infra.cli import ArgumentParser, freeze_imports
 from torchcoadapt.infra.config import (
     Config,
     Dtype,
@@ -698,4 +698,5 @@ def main(argv: list[str] | None = None) -> None:
 
 
 if __name__ == "__main__":
+    freeze_imports()
     main()

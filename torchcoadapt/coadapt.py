@@ -42,7 +42,7 @@ from torchcoadapt import conf_dir
 from torchcoadapt.coadapt_figures import make_figures
 from torchcoadapt.coadapt_theory import boundary_machine_lr, loop_gain, person_boundary_machine_lr
 from torchcoadapt.factory import make_learners
-from torchcoadapt.infra.cli import checked
+from torchcoadapt.infra.cli import checked, freeze_imports
 from torchcoadapt.infra.config import CoadaptConfig, ConfigError, Timeline, register, to_config
 from torchcoadapt.infra.logs import write_json_atomic
 from torchcoadapt.learning import learning_step
@@ -328,4 +328,5 @@ def main(cfg: DictConfig) -> None:
 
 
 if __name__ == "__main__":
+    freeze_imports()
     main()

@@ -20,7 +20,7 @@ from typing import Any
 
 from torchcoadapt import conf_dir
 from torchcoadapt.coadapt_theory import fixed_point, loop_states
-from torchcoadapt.infra.cli import help_page, wants_help
+from torchcoadapt.infra.cli import freeze_imports, help_page, wants_help
 from torchcoadapt.infra.config import register, to_config
 
 EXPERIMENTS = ("human_alone", "machine_alone", "both_adaptive", "both_pg", "forgetting_machine")
@@ -276,4 +276,5 @@ def main(argv: Sequence[str] | None = None) -> int:
 
 
 if __name__ == "__main__":
+    freeze_imports()
     sys.exit(main())

@@ -41,6 +41,7 @@ from torchcoadapt.engines.chooser import rollout
 from torchcoadapt.factory import make_generator, make_human, make_policy, make_task
 from torchcoadapt.figures import UsageError, compose_checked, default_out, parse_floats, pyplot, save_png
 from torchcoadapt.infra import cli
+from torchcoadapt.infra.cli import freeze_imports
 from torchcoadapt.infra.config import Config, ConfigError, EstimatorName
 from torchcoadapt.infra.logs import write_json_atomic
 from torchcoadapt.model.estimators import BASELINES, Baseline, Estimate, enac, gpomdp, reinforce
@@ -337,4 +338,5 @@ def main(argv: Sequence[str] | None = None) -> int:
 
 
 if __name__ == "__main__":
+    freeze_imports()
     sys.exit(main())

@@ -31,6 +31,7 @@ from torch import Tensor
 
 from torchcoadapt.curves import Curves, learning_curves
 from torchcoadapt.infra import cli
+from torchcoadapt.infra.cli import freeze_imports
 from torchcoadapt.infra.config import Config, ConfigError, to_config
 from torchcoadapt.infra.logs import write_json_atomic
 
@@ -330,4 +331,5 @@ def main(argv: Sequence[str] | None = None) -> int:
 
 
 if __name__ == "__main__":
+    freeze_imports()
     sys.exit(main())

@@ -38,7 +38,7 @@ import torch
 from tqdm import tqdm
 
 from torchcoadapt.factory import make_learners
-from torchcoadapt.infra.cli import ArgumentParser
+from torchcoadapt.infra.cli import ArgumentParser, freeze_imports
 from torchcoadapt.infra.config import Config, ConfigError
 from torchcoadapt.infra.logs import write_json_atomic
 from torchcoadapt.learning import learning_step
@@ -326,4 +326,5 @@ def main(argv: Sequence[str] | None = None) -> int:
 
 
 if __name__ == "__main__":
+    freeze_imports()
     sys.exit(main())

@@ -56,7 +56,7 @@ from torch import Tensor
 from torchcoadapt import conf_dir
 from torchcoadapt.engines.result import assemble, concat
 from torchcoadapt.factory import make_human, make_learners
-from torchcoadapt.infra.cli import checked, plural
+from torchcoadapt.infra.cli import checked, freeze_imports, plural
 from torchcoadapt.infra.config import ConfigError, PlayConfig, PlaySessionConfig, register, to_play_config
 from torchcoadapt.infra.logs import RunLogger, flatten, write_json_atomic
 from torchcoadapt.infra.rundir import RunDirError, commit_records, lock, release, undo
@@ -829,4 +829,5 @@ def _main(cfg: DictConfig) -> None:
 
 
 if __name__ == "__main__":
+    freeze_imports()
     main()

@@ -12,7 +12,7 @@ import sys
 from pathlib import Path
 from typing import Any
 
-from torchcoadapt.infra.cli import ArgumentParser
+from torchcoadapt.infra.cli import ArgumentParser, freeze_imports
 from torchcoadapt.infra.schedule import shade_blocks
 
 
@@ -81,4 +81,5 @@ def main(argv: list[str] | None = None) -> int:
 
 
 if __name__ == "__main__":
+    freeze_imports()
     sys.exit(main())

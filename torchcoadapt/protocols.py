@@ -19,6 +19,7 @@ import sys
 from pathlib import Path
 from typing import Any
 
+from torchcoadapt.infra.cli import freeze_imports
 from torchcoadapt.infra.logs import write_json_atomic
 from torchcoadapt.infra.schedule import shade_blocks
 
@@ -218,4 +219,5 @@ def main(argv: list[str] | None = None) -> int:
 
 
 if __name__ == "__main__":
+    freeze_imports()
     sys.exit(main())

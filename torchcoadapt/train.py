@@ -34,7 +34,7 @@ from torchcoadapt import STARTED, conf_dir
 from torchcoadapt.engines.result import Rollout
 from torchcoadapt.factory import make_learners
 from torchcoadapt.infra.checkpoint import SPLIT_TAGS, Checkpointer, CheckpointError, RunState
-from torchcoadapt.infra.cli import checked
+from torchcoadapt.infra.cli import checked, freeze_imports
 from torchcoadapt.infra.config import Config, ConfigError, register, to_config
 from torchcoadapt.infra.guards import NonFiniteError, SignalStop, check_update, exit_code
 from torchcoadapt.infra.logs import RunLogger, flatten, mean_std, trajectory_image, write_json_atomic
@@ -442,4 +442,5 @@ def _main(cfg: DictConfig) -> None:
 
 
 if __name__ == "__main__":
+    freeze_imports()
     main()

@@ -2,11 +2,14 @@
 
 What changes against the generic loop (the per-step sums of ``rollout.py``):
 
-- **Scores from one autograd call per update.** A step accumulates each trial's sufficient
-  statistics (:class:`torchcoadapt.model.scores.GaussianStats`: ``sum e x^T``, ``sum x x^T``,
-  ``sum e * e``, the step count) instead of running a backward. After the last step
-  :func:`torchcoadapt.model.scores.stats_scores` differentiates each trial's log-likelihood, written in
-  those statistics, once for all trials: the exact ``psi_k = sum_t grad log pi(a_t | x_t)``.
+- **Scores from the statistics.** A step accumulates each trial's sufficient statistics
+  (:class:`torchcoadapt.model.scores.GaussianStats`: ``sum e x^T``, ``sum x x^T``, ``sum e * e``,
+  the step count) instead of running a backward. After the last step
+  :func:`torchcoadapt.model.scores.coefficient_scores` gives the exact
+  ``psi_k = sum_t grad log pi(a_t | x_t) = K sum_t e_t x_t^T``, with the coefficients ``K`` of the
+  mean's matrix by autograd (:func:`~torchcoadapt.model.scores.score_coefficients`): the gradient
+  of each trial's log-likelihood in those statistics
+  (:func:`~torchcoadapt.model.scores.stats_scores`), without a backward through it.
 - **No trigonometry per step.** The mean's matrix ``M(theta)`` is formed once per update; the
   human aims along the normalised vector to the target and the twist is a fixed 2 x 2 matrix.
 - **Steps in blocks.** The ``check_every`` steps between two host checks for "all trials ended"
@@ -18,8 +21,7 @@ What changes against the generic loop (the per-step sums of ``rollout.py``):
 - **Ended trials leave the batch.** Once at most half of the batch is live at a block's start,
   the live trials are gathered into a smaller batch (in their order) and the ended ones' results
   written back to the full-size (P x N) results; in a compiled run the smaller batches share one
-  graph with a dynamic trial count. With ``engine=compiled`` the scores' log-likelihood is
-  compiled too (autograd differentiates it as it does the eager one).
+  graph with a dynamic trial count.
 - **Noise made where it is used.** ``eps_t`` is the counter-based noise of
   :mod:`torchcoadapt.model.noise`, a function of each trial's two seed words (drawn once per update,
   as the generic loop draws them) and of ``t``: the block computes it inside its loop, with no
@@ -48,11 +50,10 @@ from torchcoadapt.model.noise import gaussian, step_words_of, trial_seeds
 from torchcoadapt.model.policy import LinearPolicy, RotationPolicy
 from torchcoadapt.model.scores import (
     GaussianStats,
+    coefficient_scores,
     mean_matrix,
     parameter_size,
     score_coefficients,
-    stats_scores,
-    trial_log_prob,
 )
 from torchcoadapt.model.task import ReachTask
 
@@ -211,27 +212,6 @@ def _compiled_block() -> Callable[..., Any]:
     return _COMPILED
 
 
-_COMPILED_LOG_PROB: Callable[..., Any] | None = None
-
-
-def scores(policy: RotationPolicy, stats: GaussianStats, compiled: bool) -> Tensor:
-    """:func:`~torchcoadapt.model.scores.stats_scores`, its log-likelihood compiled when asked and possible.
-
-    Autograd differentiates the compiled forward as it does the eager one (one call for all
-    trials); at 65 536 trials the compiled pair took half the time of the eager one.
-    """
-    global _COMPILED_LOG_PROB, _COMPILE_FAILED
-    if compiled and not _COMPILE_FAILED:
-        if _COMPILED_LOG_PROB is None:
-            _COMPILED_LOG_PROB = torch.compile(trial_log_prob, dynamic=False)
-        try:
-            return stats_scores(policy, stats, _COMPILED_LOG_PROB)
-        except Exception as err:  # as run_block: no compiler, unsupported platform, ...
-            _COMPILE_FAILED = True
-            log.warning("torch.compile failed (%s: %s); running eager instead", type(err).__name__, err)
-    return stats_scores(policy, stats)
-
-
 def run_block(compiled: bool, *args: Any) -> tuple[tuple[Tensor, ...], tuple[Tensor, Tensor], Tensor, Any]:
     """One block, compiled when asked and possible; a failed compile falls back to eager, once."""
     global _COMPILE_FAILED
@@ -374,7 +354,7 @@ def fused_rollout(
         sxx=torch.stack([c["sxx_xx"], c["sxx_xy"], c["sxx_xy"], c["sxx_yy"]], -1).reshape(P, N, 2, 2),
         M0=M0,
     )
-    psi = scores(policy, stats, compiled)  # (P, N, D): one autograd call for all trials
+    psi = coefficient_scores(score_coefficients(policy), stats)  # (P, N, D)
     step_table = None
     if step_sums:
         T = p.max_steps

@@ -7,8 +7,8 @@ checks nothing; the noise is the counter-based noise of :mod:`torchcoadapt.model
 the loop. The batch is split into chunks of trials that :func:`kernel_threads` threads take in
 turn (OpenMP's dynamic schedule; without OpenMP, one range per Python thread: ctypes releases
 the GIL). The kernel returns the sums of
-:data:`torchcoadapt.engines.fused.CARRY`; the scores are then differentiated by autograd from them, as in
-the other fused engines (:func:`torchcoadapt.model.scores.stats_scores`).
+:data:`torchcoadapt.engines.fused.CARRY`; the scores follow from them as in the fused engines
+(:func:`torchcoadapt.model.scores.coefficient_scores`, coefficients by autograd).
 
 Same trials as every other engine: the same seeds, the same integer noise; its ``log``, ``sin``
 and ``cos`` come from the C library (glibc's vector variants where present), within a few units
@@ -44,13 +44,13 @@ from pathlib import Path
 import torch
 from torch import Tensor
 
-from torchcoadapt.engines.fused import scores, step_constants
+from torchcoadapt.engines.fused import step_constants
 from torchcoadapt.engines.result import Rollout, assemble
 from torchcoadapt.model.estimators import StepSums
 from torchcoadapt.model.humans import Human
 from torchcoadapt.model.noise import trial_seeds
 from torchcoadapt.model.policy import RotationPolicy
-from torchcoadapt.model.scores import GaussianStats, mean_matrix, score_coefficients
+from torchcoadapt.model.scores import GaussianStats, coefficient_scores, mean_matrix, score_coefficients
 from torchcoadapt.model.task import ReachTask
 
 log = logging.getLogger("torchcoadapt.engines.native")
@@ -502,7 +502,8 @@ def native_rollout(
         ],
         dtype=dtype,
     )
-    coef = score_coefficients(policy).to(dtype) if step_sums else None  # (P, D, 4)
+    K = score_coefficients(policy)  # (P, D, 4): the scores' coefficients (the step sums' too)
+    coef = K.to(dtype) if step_sums else None
     record = min(record, N)  # learner 0's trials are the flat batch's first N
     out, steps, table, paths = run_kernel(
         pos0.reshape(B, 2),
@@ -515,16 +516,15 @@ def native_rollout(
         coef,
         record,
     )
-    return kernel_batch(policy, task, pos0, target, M0, coef, out, steps, table, paths, record)
+    return kernel_batch(task, pos0, target, M0, K, out, steps, table, paths, record)
 
 
 def kernel_batch(
-    policy: RotationPolicy,
     task: ReachTask,
     pos0: Tensor,
     target: Tensor,
     M0: Tensor,
-    coef: Tensor | None,
+    K: Tensor,
     out: Tensor,
     steps: Tensor,
     table: Tensor | None,
@@ -533,7 +533,8 @@ def kernel_batch(
 ) -> Rollout:
     """The :class:`Rollout` of a kernel's results (:func:`run_kernel`, or the person's clock's
     :func:`run_person_kernel`): ``pos0``, ``target`` (P, N, 2), ``M0`` (P, 1, 2, 2); the scores
-    by autograd from the per-trial sums."""
+    from the per-trial sums and ``K`` (P, D, 4), the policy's score coefficients
+    (:func:`~torchcoadapt.model.scores.coefficient_scores`)."""
     P, N = pos0.shape[:2]
     p = task.params
     out, steps = out.to(pos0.device), steps.to(pos0.device)
@@ -553,10 +554,10 @@ def kernel_batch(
         sxx=rows("sxx_xx", 4, (2, 2)),
         M0=M0,
     )
-    psi = scores(policy, stats, compiled=False)  # eager: compiling costs seconds, saves milliseconds
+    psi = coefficient_scores(K, stats)  # (P, N, D)
     sums = None
     if table is not None:
-        D = coef.shape[1]  # type: ignore[union-attr]
+        D = K.shape[1]
         table = table.to(pos0.device)
         # An ended trial's last c^2 and c count from its step count on: the tails, summed up over t.
         table[..., 1 + 2 * D : 1 + 4 * D] += table[..., 1 + 4 * D :].cumsum(1)

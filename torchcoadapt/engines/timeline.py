@@ -164,7 +164,8 @@ def _native(
         ],
         dtype=dtype,
     )
-    coef = score_coefficients(policy).to(dtype) if step_sums else None  # (P, D, 4)
+    K = score_coefficients(policy)  # (P, D, 4): the scores' coefficients (the step sums' too)
+    coef = K.to(dtype) if step_sums else None
     table, kind, noise = human_table(human, dtype)
     record = min(record, N)
     out, steps, sums, paths = run_person_kernel(
@@ -186,4 +187,4 @@ def _native(
         for name in STATE.get(type(human), ()):  # type: ignore[call-overload]
             buffer = human.get_buffer(name)
             setattr(human, name, table[:, HUMAN_FIELDS.index(name)].to(buffer.device, buffer.dtype))
-    return kernel_batch(policy, task, pos0, target, M0, coef, out, steps, sums, paths, record)
+    return kernel_batch(task, pos0, target, M0, K, out, steps, sums, paths, record)

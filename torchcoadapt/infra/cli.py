@@ -232,7 +232,6 @@ def checked(config_name: str, check: Check) -> Callable[[Callable[[], None]], Ca
     def wrap(hydra_main: Callable[[], None]) -> Callable[[], None]:
         @functools.wraps(hydra_main)
         def main() -> None:
-            freeze_imports()
             args = get_args_parser().parse_args(sys.argv[1:])
             flags = any(getattr(args, flag, None) for flag in _SKIP)
             keep = [o for o in args.overrides if not o.lstrip("+~").startswith("hydra")]
@@ -317,7 +316,8 @@ def composed_once(config_name: str, overrides: Sequence[str], check: Check) -> I
 def freeze_imports() -> None:
     """Move every object alive now (the imported modules: torch's are some 10^6) to the garbage
     collector's permanent generation, so that neither the later collections nor the one at exit
-    walk them again: the exit of a process that imported torch is 0.7 s shorter."""
+    walk them again: the exit of a process that imported torch is 0.7 s shorter. Each app calls
+    it as a program starts (``python -m torchcoadapt.<app>``), once its imports are done."""
     gc.freeze()
 
 

@@ -14,6 +14,7 @@ from dataclasses import dataclass
 
 import torch
 from torch import Tensor, nn
+from torch.autograd import forward_ad
 from torch.func import functional_call
 
 
@@ -152,26 +153,22 @@ def stats_scores(
 
 def mean_jacobian(policy: nn.Module) -> Tensor:
     """``d m_q / d theta_h`` (P, D, 4): the mean's four entries (``11, 12, 21, 22``) by every
-    parameter element, per learner, by autograd."""
-    P = next(policy.parameters()).shape[0]
-    params = {name: p.detach().clone().requires_grad_(True) for name, p in policy.named_parameters()}
-    with torch.enable_grad():
-        M = mean_matrix(policy, params, (P, 1)).reshape(P, 4)  # (P, 4) the entries m_11 .. m_22
-        rows = []
-        for q in range(4):  # learners are independent: the gradient of the sum is each learner's own
-            grads = torch.autograd.grad(
-                M[:, q].sum(), list(params.values()), retain_graph=q < 3, allow_unused=True
-            )
-            rows.append(
-                torch.cat(
-                    [
-                        (torch.zeros_like(p) if g is None else g).reshape(P, -1)
-                        for g, p in zip(grads, params.values(), strict=True)
-                    ],
-                    -1,
-                )
-            )  # (P, D)
-    return torch.stack(rows, -1)  # (P, D, 4)
+    parameter element, per learner, by forward-mode autograd: one Jacobian-vector product per
+    parameter element (``D`` of them: one for the rotation), each tangent a one-hot ``e_h`` in
+    every learner at once (learners are independent)."""
+    params = {name: p.detach() for name, p in policy.named_parameters()}
+    P = next(iter(params.values())).shape[0]
+    columns = []  # per h: (P, 4)
+    with forward_ad.dual_level():
+        for name, p in params.items():
+            for h in range(p[0].numel()):
+                tangent = torch.zeros_like(p).reshape(P, -1)
+                tangent[:, h] = 1
+                dual = {**params, name: forward_ad.make_dual(p, tangent.reshape(p.shape))}
+                M = mean_matrix(policy, dual, (P, 1)).reshape(P, 4)
+                dM = forward_ad.unpack_dual(M).tangent  # None: the mean does not depend on this element
+                columns.append(torch.zeros_like(M) if dM is None else dM)
+    return torch.stack(columns, 1)  # (P, D, 4)
 
 
 def score_coefficients(policy: nn.Module) -> Tensor:
@@ -189,3 +186,18 @@ def score_coefficients(policy: nn.Module) -> Tensor:
     J = mean_jacobian(policy)  # (P, D, 4)
     sigma = policy.get_buffer("sigma").to(J)  # (2,)
     return J / sigma.square().repeat_interleave(2)  # (P, D, 4): entry q = (ij) over sigma_i^2
+
+
+def coefficient_scores(K: Tensor, stats: GaussianStats) -> Tensor:
+    """``psi_k`` (P, N, D) of every trial from its statistics, at the parameters the actions were
+    drawn with (``M = M0``): summed over the trial's steps, :func:`score_coefficients`' per-step
+    score is ``K`` times the residuals' cross sums::
+
+        psi_kh = sum_t sum_q K_hq (e_t x_t^T)_q = sum_q K_hq sex_q
+
+    the gradient of :func:`trial_log_prob` at ``Delta = 0`` (its quadratic term's gradient vanishes
+    there): :func:`stats_scores`' numbers, from one product instead of a backward through the
+    log-likelihood of every trial. ``K`` (P, D, 4) from :func:`score_coefficients`; ``psi`` in its dtype.
+    """
+    P, N = stats.n.shape
+    return stats.sex.reshape(P, N, 4).to(K) @ K.mT  # (P, N, 4) @ (P, 4, D)
