@@ -37,7 +37,7 @@ from torchcoadapt.infra.checkpoint import SPLIT_TAGS, Checkpointer, CheckpointEr
 from torchcoadapt.infra.cli import checked, freeze_imports
 from torchcoadapt.infra.config import Config, ConfigError, register, to_config
 from torchcoadapt.infra.guards import NonFiniteError, SignalStop, check_update, exit_code
-from torchcoadapt.infra.logs import RunLogger, flatten, mean_std, trajectory_image, write_json_atomic
+from torchcoadapt.infra.logs import RunLogger, flatten, mean_std, trajectory_picture, write_json_atomic
 from torchcoadapt.infra.rundir import (
     RESUME_AUTO,
     RunDirError,
@@ -203,7 +203,7 @@ def _train(
         if fig_now and batch.paths is not None:
             title = f"update {update}: theta = {float(theta_deg[0]):.2f} deg"
             draw = functools.partial(
-                trajectory_image, batch.paths.cpu(), batch.path_targets.cpu(), cfg.env.screen, title
+                trajectory_picture, batch.paths.cpu(), batch.path_targets.cpu(), cfg.env.screen, title
             )
             logger.picture("task/trajectories", draw, update)  # drawn in a worker thread
         bar.set_postfix(theta_deg=f"{values['machine/theta_deg']:.2f}")

@@ -108,20 +108,27 @@ COLOURS = [(31, 119, 180), (255, 127, 14), (44, 160, 44), (214, 39, 40), (148, 1
 
 
 def trajectory_image(paths: Tensor, targets: Tensor, screen: float, title: str, size: int = 400) -> Any:
-    """A picture of a few trials, (H, W, 3) uint8: ``paths`` (T + 1, K, 2), ``targets`` (K, 2).
+    """:func:`trajectory_picture` as an (H, W, 3) uint8 array."""
+    import numpy as np
+
+    return np.asarray(trajectory_picture(paths, targets, screen, title, size).convert("RGB"))
+
+
+def trajectory_picture(paths: Tensor, targets: Tensor, screen: float, title: str, size: int = 400) -> Any:
+    """A picture of a few trials (a Pillow image): ``paths`` (T + 1, K, 2), ``targets`` (K, 2).
 
     Each trial's path in its colour, a dot where it started, a ring of the target's radius 1 where
     its target was, the screen's frame, a title and a legend. Drawn with Pillow (a dependency of
     matplotlib) in a few milliseconds: matplotlib would cost the run a second to import and a tenth
-    of a second a figure.
+    of a second a figure. A palette image (its dozen colours): its PNG is encoded in a fifth of the
+    time of an RGB one, at half the size.
     """
-    import numpy as np
     from PIL import ImageDraw
 
     top, margin = 22, 8  # the title's band, the frame's margin
     side = size - top - margin
     scale = side / screen
-    img = Image.new("RGB", (size, size + 18), "white")
+    img = Image.new("P", (size, size + 18), "white")
     draw = ImageDraw.Draw(img)
 
     def px(x: float, y: float) -> tuple[float, float]:  # screen units -> pixels (y up)
@@ -147,7 +154,7 @@ def trajectory_image(paths: Tensor, targets: Tensor, screen: float, title: str, 
     draw.text((margin + 66, y), "target (radius 1)", fill="black")
     draw.line([(margin + 180, y + 6), (margin + 200, y + 6)], fill=(60, 60, 60), width=2)
     draw.text((margin + 204, y), "path of one trial", fill="black")
-    return np.asarray(img)
+    return img
 
 
 class RunLogger:
@@ -196,15 +203,15 @@ class RunLogger:
             self._pending.pop(0).result()
 
     def image(self, tag: str, image: Any, step: int) -> None:
-        """An (H, W, 3) uint8 picture, e.g. :func:`trajectory_image`, as a PNG (fastest compression)."""
+        """A picture as a PNG (fastest compression): a Pillow image (:func:`trajectory_picture`)
+        or an (H, W, 3) uint8 array."""
         if self.writer is None:
             return
-
+        picture = image if isinstance(image, Image.Image) else Image.fromarray(image)
         buffer = io.BytesIO()
-        Image.fromarray(image).save(buffer, format="PNG", compress_level=1)
-        height, width, channels = image.shape
+        picture.save(buffer, format="PNG", compress_level=1)
         png = Summary.Image(
-            height=height, width=width, colorspace=channels, encoded_image_string=buffer.getvalue()
+            height=picture.height, width=picture.width, colorspace=3, encoded_image_string=buffer.getvalue()
         )
         self.writer.summary(Summary(value=[Summary.Value(tag=tag, image=png)]), step)
 

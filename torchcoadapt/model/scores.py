@@ -14,7 +14,6 @@ from dataclasses import dataclass
 
 import torch
 from torch import Tensor, nn
-from torch.autograd import forward_ad
 from torch.func import functional_call
 
 
@@ -153,22 +152,26 @@ def stats_scores(
 
 def mean_jacobian(policy: nn.Module) -> Tensor:
     """``d m_q / d theta_h`` (P, D, 4): the mean's four entries (``11, 12, 21, 22``) by every
-    parameter element, per learner, by forward-mode autograd: one Jacobian-vector product per
-    parameter element (``D`` of them: one for the rotation), each tangent a one-hot ``e_h`` in
-    every learner at once (learners are independent)."""
+    parameter element, per learner, in **one** autograd call: the mean's matrix of four copies of
+    the parameters (P, 4, ...), entry ``q`` taken from copy ``q``, so that the gradient of their
+    sum with respect to copy ``q`` is row ``q`` of the Jacobian (learners are independent too).
+    (Forward mode would take one pass per element, but its first use imports 0.2 s of torch.)"""
     params = {name: p.detach() for name, p in policy.named_parameters()}
     P = next(iter(params.values())).shape[0]
-    columns = []  # per h: (P, 4)
-    with forward_ad.dual_level():
-        for name, p in params.items():
-            for h in range(p[0].numel()):
-                tangent = torch.zeros_like(p).reshape(P, -1)
-                tangent[:, h] = 1
-                dual = {**params, name: forward_ad.make_dual(p, tangent.reshape(p.shape))}
-                M = mean_matrix(policy, dual, (P, 1)).reshape(P, 4)
-                dM = forward_ad.unpack_dual(M).tangent  # None: the mean does not depend on this element
-                columns.append(torch.zeros_like(M) if dM is None else dM)
-    return torch.stack(columns, 1)  # (P, D, 4)
+    copies = {
+        name: p.unsqueeze(1).expand(P, 4, *p.shape[1:]).clone().requires_grad_(True)
+        for name, p in params.items()
+    }  # name -> (P, 4, ...): copy q for entry q
+    with torch.enable_grad():
+        M = mean_matrix(policy, copies, (P, 4)).reshape(P, 4, 4)  # (P, copy, entry)
+        grads = torch.autograd.grad(
+            M.diagonal(dim1=1, dim2=2).sum(), list(copies.values()), allow_unused=True
+        )
+    rows = [
+        (torch.zeros_like(c) if g is None else g).reshape(P, 4, -1)
+        for g, c in zip(grads, copies.values(), strict=True)
+    ]  # (P, 4, D_name) each
+    return torch.cat(rows, -1).mT  # (P, D, 4)
 
 
 def score_coefficients(policy: nn.Module) -> Tensor:
