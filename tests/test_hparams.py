@@ -117,3 +117,23 @@ def test_trajectory_pictures_draw_each_path_and_a_legend_for_start_path_and_targ
         assert (frame == torch.tensor(colour).numpy()).all(-1).sum() > 50, colour
     dark = (legend.max(-1) < 100).sum()  # the legend's marks and words
     assert dark > 100 and (legend.min(-1) == 255).any()
+
+
+def test_the_pictures_png_decodes_to_the_picture_itself() -> None:
+    """:func:`png_bytes` (written without Pillow's PNG plugin) decodes, by Pillow, to the very
+    pixels drawn: the palette picture of a run and an RGB one."""
+    import io
+
+    import numpy as np
+    import torch
+    from PIL import Image
+
+    from torchcoadapt.infra.logs import png_bytes, trajectory_picture
+
+    x = torch.linspace(5, 60, 11, dtype=torch.float64)
+    paths = torch.stack([torch.stack([x, x], -1), torch.stack([x, 65 - x], -1)], 1)
+    picture = trajectory_picture(paths, torch.tensor([[60.0, 60.0], [60.0, 5.0]]), 70.0, "update 0")
+    for image in (picture, picture.convert("RGB")):
+        back = Image.open(io.BytesIO(png_bytes(image)))
+        assert back.format == "PNG" and back.size == image.size and back.mode == image.mode
+        assert (np.asarray(back.convert("RGB")) == np.asarray(image.convert("RGB"))).all()

@@ -12,12 +12,14 @@ after ``human/`` and ``machine/`` in the scalars tab.
 from __future__ import annotations
 
 import dataclasses
-import io
+import functools
 import json
 import math
 import os
+import struct
 import tempfile
 import time
+import zlib
 from collections.abc import Callable
 from concurrent.futures import Future, ThreadPoolExecutor
 from enum import Enum
@@ -107,6 +109,36 @@ COLOURS = [(31, 119, 180), (255, 127, 14), (44, 160, 44), (214, 39, 40), (148, 1
 """The trajectories' colours (matplotlib's first six), one per trial."""
 
 
+def png_bytes(picture: Image.Image) -> bytes:
+    """A palette (``P``) or RGB picture as PNG bytes, written here (8 bits, no interlace, filter 0
+    on every row, zlib level 1, which releases the GIL while it compresses) rather than by
+    Pillow's PNG plugin, whose import and first image cost a run 25 ms."""
+    if picture.mode not in ("P", "RGB"):
+        picture = picture.convert("RGB")
+    width, height = picture.size
+    stride = width * (1 if picture.mode == "P" else 3)
+    raw = picture.tobytes()
+    rows = b"".join(b"\x00" + raw[i * stride : (i + 1) * stride] for i in range(height))
+
+    def chunk(kind: bytes, data: bytes) -> bytes:
+        return struct.pack(">I", len(data)) + kind + data + struct.pack(">I", zlib.crc32(kind + data))
+
+    colour = 3 if picture.mode == "P" else 2  # indexed, or truecolour
+    parts = [b"\x89PNG\r\n\x1a\n", chunk(b"IHDR", struct.pack(">IIBBBBB", width, height, 8, colour, 0, 0, 0))]
+    if picture.mode == "P":
+        parts.append(chunk(b"PLTE", bytes(picture.getpalette() or [0, 0, 0])))
+    parts += [chunk(b"IDAT", zlib.compress(rows, 1)), chunk(b"IEND", b"")]
+    return b"".join(parts)
+
+
+@functools.cache
+def _font() -> Any:
+    """Pillow's default font, loaded once (each drawing would load it again)."""
+    from PIL import ImageFont
+
+    return ImageFont.load_default()
+
+
 def trajectory_image(paths: Tensor, targets: Tensor, screen: float, title: str, size: int = 400) -> Any:
     """:func:`trajectory_picture` as an (H, W, 3) uint8 array."""
     import numpy as np
@@ -130,6 +162,7 @@ def trajectory_picture(paths: Tensor, targets: Tensor, screen: float, title: str
     scale = side / screen
     img = Image.new("P", (size, size + 18), "white")
     draw = ImageDraw.Draw(img)
+    draw.font = _font()
 
     def px(x: float, y: float) -> tuple[float, float]:  # screen units -> pixels (y up)
         return margin + x * scale, top + side - y * scale
@@ -203,15 +236,13 @@ class RunLogger:
             self._pending.pop(0).result()
 
     def image(self, tag: str, image: Any, step: int) -> None:
-        """A picture as a PNG (fastest compression): a Pillow image (:func:`trajectory_picture`)
-        or an (H, W, 3) uint8 array."""
+        """A picture as a PNG (:func:`png_bytes`): a Pillow image (:func:`trajectory_picture`) or
+        an (H, W, 3) uint8 array."""
         if self.writer is None:
             return
         picture = image if isinstance(image, Image.Image) else Image.fromarray(image)
-        buffer = io.BytesIO()
-        picture.save(buffer, format="PNG", compress_level=1)
         png = Summary.Image(
-            height=picture.height, width=picture.width, colorspace=3, encoded_image_string=buffer.getvalue()
+            height=picture.height, width=picture.width, colorspace=3, encoded_image_string=png_bytes(picture)
         )
         self.writer.summary(Summary(value=[Summary.Value(tag=tag, image=png)]), step)
 
