@@ -8,7 +8,6 @@ at once, estimates ``g`` with the configured estimator and steps ``theta <- thet
 
 from __future__ import annotations
 
-import copy
 import dataclasses
 import functools
 import logging
@@ -134,20 +133,13 @@ def _train(
             pending.pop().result()
 
     def save() -> None:
-        """A checkpoint of the run as it is now, written in the background: the run goes on while
-        the file is written and synced (atomically; the previous one stays until it is replaced)."""
+        """A checkpoint of the run as it is now: serialised here, written and synced in the
+        background (atomically; the previous one stays until it is replaced) while the run goes
+        on. The writer thread only waits on the disk, so it does not hold the run back."""
         wait_saved()
-        frozen = torch.Generator(device=generator.device)
-        frozen.set_state(generator.get_state())
-        snapshot = (
-            dataclasses.replace(state, history={k: list(v) for k, v in state.history.items()}),
-            copy.deepcopy(policy),
-            copy.deepcopy(human),
-            copy.deepcopy(optimizer),
-            frozen,
-        )
         logger.flush()  # the events on disk reach the checkpoint
-        pending.append(writer.submit(ckpt.save, *snapshot))
+        data = ckpt.encode(state, policy, human, optimizer, generator)
+        pending.append(writer.submit(ckpt.write, data, state.update))
 
     def cleanup() -> None:
         wait_saved()

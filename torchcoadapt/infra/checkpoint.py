@@ -117,6 +117,11 @@ def _fsync_dir(path: Path) -> None:
 
 def write_checkpoint(path: Path, payload: dict[str, Any]) -> None:
     """Write ``payload`` to ``path`` atomically: temporary file, flush, fsync, ``os.replace``."""
+    write_encoded(path, encode_checkpoint(payload))
+
+
+def encode_checkpoint(payload: dict[str, Any]) -> bytes:
+    """The file's bytes for ``payload``: its header line, then ``torch.save(payload)``."""
     buf = io.BytesIO()
     torch.save(payload, buf)
     body = buf.getvalue()
@@ -124,6 +129,11 @@ def write_checkpoint(path: Path, payload: dict[str, Any]) -> None:
         f"{FORMAT} {VERSION} update={int(payload['update'])} size={len(body)} "
         f"sha256={hashlib.sha256(body).hexdigest()}\n"
     ).encode()
+    return header + body
+
+
+def write_encoded(path: Path, data: bytes) -> None:
+    """Write a checkpoint's bytes (:func:`encode_checkpoint`) to ``path`` atomically."""
     try:
         path.parent.mkdir(parents=True, exist_ok=True)
         remove_stale_temporaries(path)
@@ -132,8 +142,7 @@ def write_checkpoint(path: Path, payload: dict[str, Any]) -> None:
         raise CheckpointError(_cannot_write(path, err)) from None
     try:
         with os.fdopen(fd, "wb") as f:
-            f.write(header)
-            f.write(body)
+            f.write(data)
             f.flush()
             os.fsync(f.fileno())
         os.chmod(tmp, 0o644)
@@ -259,6 +268,19 @@ class Checkpointer:
         optimizer: torch.optim.Optimizer,
         generator: torch.Generator,
     ) -> None:
+        """Write the checkpoint of the run as it is now."""
+        self.write(self.encode(state, policy, human, optimizer, generator), state.update)
+
+    def encode(
+        self,
+        state: RunState,
+        policy: nn.Module,
+        human: nn.Module,
+        optimizer: torch.optim.Optimizer,
+        generator: torch.Generator,
+    ) -> bytes:
+        """The checkpoint's bytes of the run as it is now (a snapshot: the run may go on while
+        :meth:`write` puts them on disk)."""
         payload = {
             "format": FORMAT,
             "version": VERSION,
@@ -276,8 +298,12 @@ class Checkpointer:
             "trials": state.trials,
             "train_s": state.train_s,
         }
-        write_checkpoint(self.path, payload)
-        self.last_update = state.update
+        return encode_checkpoint(payload)
+
+    def write(self, data: bytes, update: int) -> None:
+        """Put the checkpoint of ``update`` (:meth:`encode`) on disk, atomically."""
+        write_encoded(self.path, data)
+        self.last_update = update
 
     def restore(
         self,

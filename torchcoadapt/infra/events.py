@@ -16,7 +16,6 @@ from __future__ import annotations
 import os
 import socket
 import struct
-import threading
 import time
 from pathlib import Path
 
@@ -47,7 +46,6 @@ class EventFile:
         name = f"events.out.tfevents.{int(time.time()):010d}.{socket.gethostname()}.{os.getpid()}.0"
         self.path = log_dir / name
         self._file = open(self.path, "wb")  # noqa: SIM115 (held for the run's life, closed by close())
-        self._lock = threading.Lock()  # images are encoded and written from a worker thread
         self._write(Event(wall_time=time.time(), file_version="brain.Event:2"))
         if purge_step is not None:
             self._write(
@@ -60,20 +58,17 @@ class EventFile:
         header = struct.pack("<Q", len(data))
         crcs = struct.pack("<I", masked_crc32c(header)), struct.pack("<I", masked_crc32c(data))
         record = header + crcs[0] + data + crcs[1]
-        with self._lock:
-            self._file.write(record)
+        self._file.write(record)
 
     def summary(self, summary: Summary, step: int) -> None:
         """Append ``summary`` as the event of ``step``."""
         self._write(Event(wall_time=time.time(), step=step, summary=summary))
 
     def flush(self) -> None:
-        with self._lock:
-            self._file.flush()
+        self._file.flush()
 
     def close(self) -> None:
-        with self._lock:
-            if not self._file.closed:
-                self._file.flush()
-                os.fsync(self._file.fileno())
-                self._file.close()
+        if not self._file.closed:
+            self._file.flush()
+            os.fsync(self._file.fileno())
+            self._file.close()

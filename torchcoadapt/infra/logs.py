@@ -21,7 +21,6 @@ import tempfile
 import time
 import zlib
 from collections.abc import Callable
-from concurrent.futures import Future, ThreadPoolExecutor
 from enum import Enum
 from pathlib import Path
 from typing import Any
@@ -198,8 +197,6 @@ class RunLogger:
         self.run_dir = run_dir
         self.started = time.time()
         self.writer = EventFile(run_dir, purge_step) if enabled else None
-        self._pictures: ThreadPoolExecutor | None = None  # draws and encodes images off the run's path
-        self._pending: list[Future[None]] = []
         if self.writer is not None:
             self.writer.summary(custom_scalars(LAYOUT), 0)
 
@@ -223,17 +220,12 @@ class RunLogger:
         self.writer.summary(summary, step)
 
     def picture(self, tag: str, draw: Callable[[], Any], step: int) -> None:
-        """The picture ``draw()`` returns ((H, W, 3) uint8), drawn and written in a worker thread
-        while the run goes on (:meth:`flush` and :meth:`close` wait for it)."""
+        """The picture ``draw()`` returns (:meth:`image`), drawn here and now (a few ms). A worker
+        thread drew them once: holding the GIL in Pillow's drawing, it kept the run waiting for
+        longer than the drawing takes (an update of 1 ms took 13-36 ms beside it)."""
         if self.writer is None:
             return
-        if self._pictures is None:
-            self._pictures = ThreadPoolExecutor(max_workers=1, thread_name_prefix="torchcoadapt-pictures")
-        self._pending.append(self._pictures.submit(lambda: self.image(tag, draw(), step)))
-
-    def _wait(self) -> None:
-        while self._pending:
-            self._pending.pop(0).result()
+        self.image(tag, draw(), step)
 
     def image(self, tag: str, image: Any, step: int) -> None:
         """A picture as a PNG (:func:`png_bytes`): a Pillow image (:func:`trajectory_picture`) or
@@ -247,8 +239,7 @@ class RunLogger:
         self.writer.summary(Summary(value=[Summary.Value(tag=tag, image=png)]), step)
 
     def flush(self) -> None:
-        """Put every event written so far on disk (the run calls it at each checkpoint); a picture
-        still being drawn is written when it is done (:meth:`close` waits for it)."""
+        """Put every event written so far on disk (the run calls it at each checkpoint)."""
         if self.writer is not None:
             self.writer.flush()
 
@@ -300,12 +291,7 @@ class RunLogger:
 
     def close(self) -> None:
         if self.writer is not None:
-            try:
-                self._wait()
-            finally:
-                if self._pictures is not None:
-                    self._pictures.shutdown()
-                self.writer.close()
+            self.writer.close()
 
 
 def _data_type(value: Any) -> int:
