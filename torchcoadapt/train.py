@@ -277,24 +277,27 @@ def _train(
     return summary
 
 
+TRIAL_TAGS = ("task/return", "task/reward", "task/steps", "task/success", "task/path_efficiency")
+"""The per-trial quantities logged as each learner's mean over its trials, in this order."""
+
+
 def update_scalars(
     theta_deg: Tensor, human_deg: Tensor, est: Estimate, batch: Rollout, bias_deg: float
 ) -> dict[str, float]:
     """The TensorBoard scalars of one update: each tag's mean over learners, and ``<tag>_std``."""
+    f64 = torch.float64
+    per_trial = (batch.ret, batch.reward, batch.steps, batch.success, batch.path_efficiency)
+    trial_means = torch.stack([x.to(f64) for x in per_trial]).mean(2)  # (5, P): over each learner's trials
     per_learner = {  # tag -> (P,)
-        "machine/theta_deg": theta_deg,
-        "machine/compensation_deg": -theta_deg,
-        "machine/grad": est.grad[:, 0],
-        "machine/baseline": est.baseline[:, 0],
-        "human/compensation_deg": human_deg,
-        "task/residual_deg": bias_deg - human_deg + theta_deg,
-        "task/return": batch.ret.mean(1),
-        "task/reward": batch.reward.mean(1),
-        "task/steps": batch.steps.double().mean(1),
-        "task/success": batch.success.double().mean(1),
-        "task/path_efficiency": batch.path_efficiency.mean(1),
+        "machine/theta_deg": theta_deg.to(f64),
+        "machine/compensation_deg": -theta_deg.to(f64),
+        "machine/grad": est.grad[:, 0].to(f64),
+        "machine/baseline": est.baseline[:, 0].to(f64),
+        "human/compensation_deg": human_deg.to(f64),
+        "task/residual_deg": (bias_deg - human_deg + theta_deg).to(f64),
+        **dict(zip(TRIAL_TAGS, trial_means, strict=True)),
     }
-    table = torch.stack([x.detach().to(torch.float64).reshape(-1) for x in per_learner.values()])  # (tags, P)
+    table = torch.stack(list(per_learner.values())).detach()  # (tags, P)
     means = table.mean(1).tolist()
     stds = table.std(1).tolist() if table.shape[1] > 1 else [0.0] * len(per_learner)
     values: dict[str, float] = {}

@@ -538,7 +538,7 @@ def kernel_batch(
     P, N = pos0.shape[:2]
     p = task.params
     out, steps = out.to(pos0.device), steps.to(pos0.device)
-    c = {name: row.reshape(P, N) for name, row in zip(OUTPUTS, out, strict=True)}
+    c = dict(zip(OUTPUTS, out.reshape(len(OUTPUTS), P, N).unbind(0), strict=True))  # name -> (P, N)
     steps = steps.reshape(P, N)
     at = OUTPUTS.index
 

@@ -140,7 +140,9 @@ def check_update(
     """
     tensors = [*rewards.values(), grad]
     tensors += [t for m in modules.values() for t in (*m.parameters(), *m.buffers()) if t.is_floating_point()]
-    if bool(torch.cat([t.detach().reshape(-1).to(torch.float64) for t in tensors]).isfinite().all()):
+    with torch.no_grad():  # one check of all (cat promotes to a common float type)
+        finite = bool(torch.cat([t.reshape(-1) for t in tensors]).isfinite().all())
+    if finite:
         return  # one check of everything (one host sync an update); the named checks find what is not
     cleanup()  # something is not finite: the run stops here
     if callable(last_checkpoint):

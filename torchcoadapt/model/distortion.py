@@ -33,6 +33,7 @@ axis (:func:`direction_error_deg`).
 
 from __future__ import annotations
 
+import functools
 import math
 from collections.abc import Sequence
 from typing import Protocol
@@ -107,6 +108,13 @@ def rotation_optimum_deg(D: Tensor, directions: int = 360) -> float:
     return float(thetas[best[thetas[best].abs().argmin()]])
 
 
+@functools.lru_cache(maxsize=16)
+def _directions(directions: int, dtype: torch.dtype, device: torch.device) -> tuple[Tensor, Tensor]:
+    """``g_k = 2 pi k / K`` (K,) and ``[cos g_k, sin g_k]`` (K, 2): the same for every update."""
+    g = torch.arange(directions, dtype=dtype, device=device) * (2 * math.pi / directions)
+    return g, torch.stack([torch.cos(g), torch.sin(g)], -1)
+
+
 def direction_error_deg(D: Tensor, M: Tensor, human_deg: Tensor, directions: int = 36) -> Tensor:
     """Mean absolute angle (degrees) between intended and screen motion, over ``directions``
     evenly spread directions, per learner (P,)::
@@ -119,8 +127,7 @@ def direction_error_deg(D: Tensor, M: Tensor, human_deg: Tensor, directions: int
     human's compensation (``R_+`` rotates by ``+c``, as the learning humans re-aim). A screen
     motion of zero (a singular ``M D``) counts as 90 degrees.
     """
-    g = torch.arange(directions, dtype=M.dtype, device=M.device) * (2 * math.pi / directions)  # (K,)
-    intended = torch.stack([torch.cos(g), torch.sin(g)], -1)  # (K, 2)
+    g, intended = _directions(directions, M.dtype, M.device)  # (K,), (K, 2)
     c = torch.deg2rad(human_deg.to(M))[:, None]  # (P, 1)
     gk = g[None, :] + c  # (P, K)
     u = torch.stack([torch.cos(gk), torch.sin(gk)], -1)  # (P, K, 2)
