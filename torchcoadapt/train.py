@@ -36,7 +36,14 @@ from torchcoadapt.infra.checkpoint import SPLIT_TAGS, Checkpointer, CheckpointEr
 from torchcoadapt.infra.cli import checked, freeze_imports
 from torchcoadapt.infra.config import Config, ConfigError, register, to_config
 from torchcoadapt.infra.guards import NonFiniteError, SignalStop, check_update, exit_code
-from torchcoadapt.infra.logs import RunLogger, flatten, mean_std, trajectory_picture, write_json_atomic
+from torchcoadapt.infra.logs import (
+    RunLogger,
+    flatten,
+    mean_std,
+    trajectory_background,
+    trajectory_picture,
+    write_json_atomic,
+)
 from torchcoadapt.infra.rundir import (
     RESUME_AUTO,
     RunDirError,
@@ -156,6 +163,8 @@ def _train(
         total=U,
     )
     learners.prepare()  # the engine is loaded (built once) before the clock starts
+    if cfg.log.figure_every > 0 and cfg.log.tensorboard:
+        trajectory_background(cfg.env.screen)  # and what every picture shares is drawn
     start, t0 = state.update, time.perf_counter()
     for update in bar:
         fig_now = cfg.log.figure_every > 0 and (update % cfg.log.figure_every == 0 or update == U - 1)

@@ -145,28 +145,54 @@ def trajectory_image(paths: Tensor, targets: Tensor, screen: float, title: str, 
     return np.asarray(trajectory_picture(paths, targets, screen, title, size).convert("RGB"))
 
 
+def _layout(screen: float, size: int) -> tuple[int, int, int, float]:
+    """The pictures' title band, margin, frame side (pixels) and pixels per screen unit."""
+    top, margin = 22, 8
+    side = size - top - margin
+    return top, margin, side, side / screen
+
+
+@functools.lru_cache(maxsize=4)
+def trajectory_background(screen: float, size: int = 400) -> Any:
+    """What every :func:`trajectory_picture` shares, drawn once: the screen's frame and the legend
+    under it (a dot is a start, a ring a target, a line the path moved). A run with pictures draws
+    it before its first update (with Pillow's drawing module and font loaded)."""
+    from PIL import ImageDraw
+
+    top, margin, side, _ = _layout(screen, size)
+    img = Image.new("P", (size, size + 18), "white")
+    draw = ImageDraw.Draw(img)
+    draw.font = _font()
+    draw.rectangle([(margin, top), (margin + side, top + side)], outline=(120, 120, 120))
+    y = size + 2
+    draw.ellipse([margin, y + 3, margin + 6, y + 9], fill=(60, 60, 60))
+    draw.text((margin + 10, y), "start", fill="black")
+    draw.ellipse([margin + 52, y + 1, margin + 62, y + 11], outline=(60, 60, 60), width=2)
+    draw.text((margin + 66, y), "target (radius 1)", fill="black")
+    draw.line([(margin + 180, y + 6), (margin + 200, y + 6)], fill=(60, 60, 60), width=2)
+    draw.text((margin + 204, y), "path of one trial", fill="black")
+    return img
+
+
 def trajectory_picture(paths: Tensor, targets: Tensor, screen: float, title: str, size: int = 400) -> Any:
     """A picture of a few trials (a Pillow image): ``paths`` (T + 1, K, 2), ``targets`` (K, 2).
 
     Each trial's path in its colour, a dot where it started, a ring of the target's radius 1 where
-    its target was, the screen's frame, a title and a legend. Drawn with Pillow (a dependency of
-    matplotlib) in a few milliseconds: matplotlib would cost the run a second to import and a tenth
-    of a second a figure. A palette image (its dozen colours): its PNG is encoded in a fifth of the
-    time of an RGB one, at half the size.
+    its target was, on :func:`trajectory_background` (the screen's frame, a legend), and a title.
+    Drawn with Pillow (a dependency of matplotlib) in a few milliseconds: matplotlib would cost the
+    run a second to import and a tenth of a second a figure. A palette image (its dozen colours):
+    its PNG is encoded in a fifth of the time of an RGB one, at half the size.
     """
     from PIL import ImageDraw
 
-    top, margin = 22, 8  # the title's band, the frame's margin
-    side = size - top - margin
-    scale = side / screen
-    img = Image.new("P", (size, size + 18), "white")
+    top, margin, side, scale = _layout(screen, size)
+    img = trajectory_background(screen, size).copy()
     draw = ImageDraw.Draw(img)
     draw.font = _font()
 
     def px(x: float, y: float) -> tuple[float, float]:  # screen units -> pixels (y up)
         return margin + x * scale, top + side - y * scale
 
-    draw.rectangle([px(0, screen), px(screen, 0)], outline=(120, 120, 120))
     paths, targets = paths.detach().cpu().double(), targets.detach().cpu().double()
     r_target = max(2.0, 1.0 * scale)
     for k in range(paths.shape[1]):
@@ -178,14 +204,6 @@ def trajectory_picture(paths: Tensor, targets: Tensor, screen: float, title: str
         tx, ty = px(*targets[k].tolist())
         draw.ellipse([tx - r_target, ty - r_target, tx + r_target, ty + r_target], outline=colour, width=2)
     draw.text((margin, 4), title, fill="black")
-    # The legend, under the frame: a dot is a start, a ring a target, a line the path moved.
-    y = size + 2
-    draw.ellipse([margin, y + 3, margin + 6, y + 9], fill=(60, 60, 60))
-    draw.text((margin + 10, y), "start", fill="black")
-    draw.ellipse([margin + 52, y + 1, margin + 62, y + 11], outline=(60, 60, 60), width=2)
-    draw.text((margin + 66, y), "target (radius 1)", fill="black")
-    draw.line([(margin + 180, y + 6), (margin + 200, y + 6)], fill=(60, 60, 60), width=2)
-    draw.text((margin + 204, y), "path of one trial", fill="black")
     return img
 
 
