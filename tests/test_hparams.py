@@ -137,3 +137,32 @@ def test_the_pictures_png_decodes_to_the_picture_itself() -> None:
         back = Image.open(io.BytesIO(png_bytes(image)))
         assert back.format == "PNG" and back.size == image.size and back.mode == image.mode
         assert (np.asarray(back.convert("RGB")) == np.asarray(image.convert("RGB"))).all()
+
+
+@pytest.mark.parametrize("step", [0, 1, 127, 128, 300, 10**9])
+def test_a_steps_scalars_are_the_bytes_protobuf_writes(tmp_path, step: int) -> None:
+    """:meth:`EventFile.scalars` encodes the event by hand: byte for byte what protobuf serialises
+    (a step of 0 omitted, -0.0 and a long or non-ASCII tag kept), and TensorBoard reads it back."""
+    from tensorboard.backend.event_processing.event_file_loader import RawEventFileLoader
+    from tensorboard.compat.proto.event_pb2 import Event
+    from tensorboard.compat.proto.summary_pb2 import Summary
+
+    from torchcoadapt.infra.events import EventFile
+
+    values = {"machine/theta_deg": -3.25, "task/success": 0.0, "x" * 200: -0.0, "é/y": 1e30}
+    ref = Event(
+        wall_time=1234.5,
+        step=step,
+        summary=Summary(value=[Summary.Value(tag=t, simple_value=v) for t, v in values.items()]),
+    )
+    events = EventFile(tmp_path)
+    got: list[bytes] = []
+    record, events._record = events._record, got.append
+    events.scalars(values, step, wall_time=1234.5)
+    assert got == [ref.SerializeToString()]
+    record(got[0])
+    events.close()
+    read = [Event.FromString(r) for r in RawEventFileLoader(str(events.path)).Load()]  # the TFRecord frames
+    read = [e for e in read if e.HasField("summary")]
+    assert len(read) == 1 and read[0].step == step
+    assert {v.tag: v.simple_value for v in read[0].summary.value} == pytest.approx(values)

@@ -237,6 +237,7 @@ class Checkpointer:
         self.run_dir = run_dir
         self.path = run_dir / FILENAME
         self.cfg = cfg
+        self.config_json = json.dumps(config_dict(cfg))  # the run's config, as every checkpoint stores it
         self.every = cfg.train.checkpoint_every
         self.last_update: int | None = None
         """The update index of the last checkpoint written or read in this process."""
@@ -285,7 +286,7 @@ class Checkpointer:
             "format": FORMAT,
             "version": VERSION,
             "torch_version": str(torch.__version__),
-            "config": json.dumps(config_dict(self.cfg)),
+            "config": self.config_json,
             "update": state.update,
             "tensorboard_step": state.update,  # the next step logged; purge_step on resume
             "policy": policy.state_dict(),

@@ -13,6 +13,7 @@ Python (20 ms for a 50 kB image).
 
 from __future__ import annotations
 
+import functools
 import os
 import socket
 import struct
@@ -54,7 +55,9 @@ class EventFile:
         self.flush()
 
     def _write(self, event: Event) -> None:
-        data = event.SerializeToString()
+        self._record(event.SerializeToString())
+
+    def _record(self, data: bytes) -> None:
         header = struct.pack("<Q", len(data))
         crcs = struct.pack("<I", masked_crc32c(header)), struct.pack("<I", masked_crc32c(data))
         record = header + crcs[0] + data + crcs[1]
@@ -64,6 +67,17 @@ class EventFile:
         """Append ``summary`` as the event of ``step``."""
         self._write(Event(wall_time=time.time(), step=step, summary=summary))
 
+    def scalars(self, values: dict[str, float], step: int, wall_time: float | None = None) -> None:
+        """Append the event of ``step`` whose summary holds one ``simple_value`` per tag: the bytes
+        ``Event(wall_time, step, summary=Summary(value=[Value(tag, simple_value), ...]))`` serialises
+        to, encoded here from each tag's cached prefix (a run's 40 tags a step took protobuf 0.1 ms)."""
+        summary = b"".join(_scalar_value(tag, value) for tag, value in values.items())
+        wall = time.time() if wall_time is None else wall_time
+        step_field = b"\x10" + _varint(step) if step else b""  # proto3: a step of 0 is not written
+        self._record(
+            b"\x09" + struct.pack("<d", wall) + step_field + b"\x2a" + _varint(len(summary)) + summary
+        )
+
     def flush(self) -> None:
         self._file.flush()
 
@@ -72,3 +86,28 @@ class EventFile:
             self._file.flush()
             os.fsync(self._file.fileno())
             self._file.close()
+
+
+def _varint(n: int) -> bytes:
+    """``n >= 0`` as a protobuf varint."""
+    out = bytearray()
+    while True:
+        low, n = n & 0x7F, n >> 7
+        if n:
+            out.append(low | 0x80)
+        else:
+            out.append(low)
+            return bytes(out)
+
+
+@functools.lru_cache(maxsize=4096)
+def _tag_field(tag: str) -> bytes:
+    """``Summary.Value``'s field 1 (``tag``), then the key of field 2 (``simple_value``, 32-bit)."""
+    name = tag.encode()
+    return b"\x0a" + _varint(len(name)) + name + b"\x15"
+
+
+def _scalar_value(tag: str, value: float) -> bytes:
+    """One ``Summary.value`` entry (field 1 of ``Summary``) holding ``simple_value``."""
+    entry = _tag_field(tag) + struct.pack("<f", value)
+    return b"\x0a" + _varint(len(entry)) + entry

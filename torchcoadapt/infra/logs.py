@@ -25,6 +25,7 @@ from enum import Enum
 from pathlib import Path
 from typing import Any
 
+import numpy as np
 from PIL import Image
 from tensorboard.compat.proto.summary_pb2 import Summary
 from torch import Tensor
@@ -116,8 +117,8 @@ def png_bytes(picture: Image.Image) -> bytes:
         picture = picture.convert("RGB")
     width, height = picture.size
     stride = width * (1 if picture.mode == "P" else 3)
-    raw = picture.tobytes()
-    rows = b"".join(b"\x00" + raw[i * stride : (i + 1) * stride] for i in range(height))
+    rows = np.zeros((height, 1 + stride), dtype=np.uint8)  # each row: its filter byte (0), its pixels
+    rows[:, 1:] = np.frombuffer(picture.tobytes(), dtype=np.uint8).reshape(height, stride)
 
     def chunk(kind: bytes, data: bytes) -> bytes:
         return struct.pack(">I", len(data)) + kind + data + struct.pack(">I", zlib.crc32(kind + data))
@@ -126,7 +127,7 @@ def png_bytes(picture: Image.Image) -> bytes:
     parts = [b"\x89PNG\r\n\x1a\n", chunk(b"IHDR", struct.pack(">IIBBBBB", width, height, 8, colour, 0, 0, 0))]
     if picture.mode == "P":
         parts.append(chunk(b"PLTE", bytes(picture.getpalette() or [0, 0, 0])))
-    parts += [chunk(b"IDAT", zlib.compress(rows, 1)), chunk(b"IEND", b"")]
+    parts += [chunk(b"IDAT", zlib.compress(rows.tobytes(), 1)), chunk(b"IEND", b"")]
     return b"".join(parts)
 
 
@@ -228,14 +229,8 @@ class RunLogger:
             if tag in values and f"{tag}_std" in values:
                 values[f"{tag}_lo"] = values[tag] - values[f"{tag}_std"]
                 values[f"{tag}_hi"] = values[tag] + values[f"{tag}_std"]
-        summary = Summary(
-            value=[
-                Summary.Value(tag=tag, simple_value=float(value))
-                for tag, value in values.items()
-                if math.isfinite(value)  # a non-finite value is reported by the guards, never logged
-            ]
-        )
-        self.writer.summary(summary, step)
+        # a non-finite value is reported by the guards, never logged
+        self.writer.scalars({tag: float(v) for tag, v in values.items() if math.isfinite(v)}, step)
 
     def picture(self, tag: str, draw: Callable[[], Any], step: int) -> None:
         """The picture ``draw()`` returns (:meth:`image`), drawn here and now (a few ms). A worker
