@@ -2,8 +2,8 @@
 
 The benchmark's update (``torchcoadapt.bench.torch_updater``: trials, scores, estimate, step) at
 ``--batch`` trials (default 65 536 = 1 024 learners x 64), with its parts timed by wrapping them:
-the starts and targets (``ReachTask.reset``), the noise seeds, the kernel, the scores' autograd
-call, and the rest. Medians over ``--updates`` updates after three warm-up updates.
+the starts and targets (``ReachTask.reset``), the noise seeds, the kernel, the scores (the
+coefficients ``K`` by one autograd call, then ``K sex``), and the rest. Medians over ``--updates`` updates after three warm-up updates.
 """
 
 from __future__ import annotations
@@ -48,7 +48,8 @@ def main() -> None:
     task.ReachTask.reset = timed("starts and targets", task.ReachTask.reset)
     native.trial_seeds = timed("noise seeds", native.trial_seeds)
     native.run_kernel = timed("kernel", native.run_kernel)
-    native.scores = timed("scores (autograd)", native.scores)
+    native.score_coefficients = timed("scores", native.score_coefficients)
+    native.coefficient_scores = timed("scores ", native.coefficient_scores)
     chooser.native_rollout = timed("rollout", chooser.native_rollout)
     P = args.batch // args.trials
     update = timed("update", torch_updater(P, args.trials, args.dtype, "native", "cpu"))
@@ -57,7 +58,8 @@ def main() -> None:
     PARTS.clear()
     steps = sum(update() for _ in range(args.updates)) / args.updates
     med = {name: statistics.median(ts) * 1e3 for name, ts in PARTS.items()}
-    parts = ("starts and targets", "noise seeds", "kernel", "scores (autograd)")
+    med["scores"] += med.pop("scores ")  # the coefficients, then their product with the sums
+    parts = ("starts and targets", "noise seeds", "kernel", "scores")
     med["rest"] = med["update"] - sum(med[p] for p in parts)
     print(f"batch {args.batch} {args.dtype}: {steps:.0f} live trial-steps per update")
     for name in (*parts, "rest", "update"):

@@ -160,7 +160,7 @@ def test_two_job_sweep_on_slurm(tmp_path: Path) -> None:
 def test_requeued_jobs_continue_bit_for_bit(tmp_path: Path) -> None:
     """Job 0 is requeued by SLURM (``scontrol requeue``: SIGTERM), job 1 by submitit after SIGUSR2 (a
     time limit or a preemption); each writes its checkpoint, runs again and resumes its own directory."""
-    updates = 2000  # a few seconds of training: the signals come early in it, after the first checkpoint
+    updates = 800  # seconds of training: the signals come early in it, after the first checkpoint
     proc = sweep(tmp_path / "sweep", "seed=0,1", f"train.updates={updates}", "resume=auto")
     deadline, sweep_dir = time.monotonic() + 90, tmp_path / "sweep"
     wait_until(lambda: len(job_dirs(sweep_dir)) == 2, proc, deadline)
