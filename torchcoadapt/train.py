@@ -199,14 +199,15 @@ def _train(
             values |= schedule_scalars(schedule, update)
         values["machine/trials"], values["machine/trials_std"] = mean_std(upd.trials.double())
         logger.scalars(values, update)
-        for tag in SPLIT_TAGS:
-            split_hist[tag].append(torch.tensor([values[tag]], dtype=torch.float64))
+        row = torch.tensor([values[tag] for tag in SPLIT_TAGS], dtype=torch.float64).reshape(-1, 1)
+        for tag, value in zip(SPLIT_TAGS, row.unbind(0), strict=True):  # (1,) each
+            split_hist[tag].append(value)
         if fig_now and batch.paths is not None:
             title = f"update {update}: theta = {float(theta_deg[0]):.2f} deg"
             draw = functools.partial(
                 trajectory_picture, batch.paths.cpu(), batch.path_targets.cpu(), cfg.env.screen, title
             )
-            logger.picture("task/trajectories", draw, update)  # drawn in a worker thread
+            logger.picture("task/trajectories", draw, update)
         bar.set_postfix(theta_deg=f"{values['machine/theta_deg']:.2f}")
         state.update = update + 1
         if ckpt.due(state.update) or stop.requested:

@@ -446,7 +446,7 @@ class TrainConfig:
     engine: Engine = Engine.native
     """native: each trial simulated to its end in a C kernel built on first use (CPU; eager when
     no C compiler, compiled on other devices, eager for updates that record paths); eager: fused
-    steps, scores by one autograd call per update from per-trial sufficient statistics;
+    steps, scores from per-trial sufficient statistics (their coefficients by one autograd call);
     compiled: the same steps fused by torch.compile (eager fallback when it cannot compile);
     generic: per-step autograd scores, for any human and policy. The ideal human and the rotation
     policy only: any other pair runs generic whatever the engine."""

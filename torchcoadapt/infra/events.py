@@ -101,13 +101,14 @@ def _varint(n: int) -> bytes:
 
 
 @functools.lru_cache(maxsize=4096)
-def _tag_field(tag: str) -> bytes:
-    """``Summary.Value``'s field 1 (``tag``), then the key of field 2 (``simple_value``, 32-bit)."""
+def _value_prefix(tag: str) -> bytes:
+    """A ``Summary.value`` entry (field 1 of ``Summary``, its length: the tag's and 5 bytes) up to
+    its ``simple_value``'s 4 bytes: ``Value``'s field 1 (``tag``), then field 2's key (32-bit)."""
     name = tag.encode()
-    return b"\x0a" + _varint(len(name)) + name + b"\x15"
+    field = b"\x0a" + _varint(len(name)) + name + b"\x15"
+    return b"\x0a" + _varint(len(field) + 4) + field
 
 
 def _scalar_value(tag: str, value: float) -> bytes:
-    """One ``Summary.value`` entry (field 1 of ``Summary``) holding ``simple_value``."""
-    entry = _tag_field(tag) + struct.pack("<f", value)
-    return b"\x0a" + _varint(len(entry)) + entry
+    """One ``Summary.value`` entry holding ``simple_value``."""
+    return _value_prefix(tag) + struct.pack("<f", value)
