@@ -389,6 +389,20 @@ def time_train(overrides: list[str], timeout: float, env: dict[str, str] | None 
     }
 
 
+def time_train_median(
+    overrides: list[str], timeout: float, runs: int, env: dict[str, str] | None = None
+) -> dict[str, Any]:
+    """:func:`time_train` ``runs`` times: each figure (wall, train_s, startup) is its median, the
+    rate that of the median ``train_s`` (one run of some 50 ms of training is noise)."""
+    got = [time_train(overrides, timeout, env) for _ in range(runs)]
+    out = dict(got[0])
+    for key in ("wall_s", "train_s", "startup_s"):
+        out[key] = statistics.median(r[key] for r in got)
+    out["trial_steps_per_s"] = out["trial_steps"] / out["train_s"]
+    out["runs"] = runs
+    return out
+
+
 HEADLINE_SIZES = (16, 1024, 65536)
 """Trials per update of the headline: one learner (``train.population=1``), the command's defaults."""
 HEADLINE_UPDATES = 20
@@ -422,7 +436,7 @@ def numpy_rate(P: int, N: int, updates: int, dtype: type = np.float64, repeats: 
 
 
 def headline(
-    timeout: float, updates: int = HEADLINE_UPDATES, sizes: tuple[int, ...] = HEADLINE_SIZES
+    timeout: float, updates: int = HEADLINE_UPDATES, sizes: tuple[int, ...] = HEADLINE_SIZES, runs: int = 3
 ) -> dict[str, Any]:
     """The training command as users run it, with default logging, checkpoints and figures.
 
@@ -431,7 +445,8 @@ def headline(
     against the numpy reference's rate on the same trials per update, measured right after, and
     the same with another process keeping one core busy. Then the default run and
     ``estimator=gpomdp``'s (idle and busy), ``debug=smoke``, and logging's share of ``train_s`` at
-    16 trials (the same run with TensorBoard, figures and checkpoints off).
+    16 trials (the same run with TensorBoard, figures and checkpoints off). Each command runs
+    ``runs`` times, its figures the medians (:func:`time_train_median`).
     """
     rows = []
     for N in sizes:
@@ -441,25 +456,25 @@ def headline(
             f"train.trials_per_update={N}",
             f"train.updates={updates}",
         ]
-        idle = time_train(overrides, timeout)
+        idle = time_train_median(overrides, timeout, runs)
         ref = numpy_rate(1, N, updates)
         with BusyCore():
-            busy = time_train(overrides, timeout)
+            busy = time_train_median(overrides, timeout, runs)
             ref_busy = numpy_rate(1, N, updates)
         rows.append(
             {"trials_per_update": N, "idle": idle, "numpy": ref, "busy": busy, "numpy_busy": ref_busy}
         )
-    quiet = time_train(
+    quiet = time_train_median(
         ["human=ideal", "train.population=1", "train.trials_per_update=16", f"train.updates={updates}",
          "log.tensorboard=false", "log.figure_every=0", "train.checkpoint_every=0"],
-        timeout,
+        timeout, runs,
     )  # fmt: skip
-    runs = {}
+    commands: dict[str, dict[str, Any]] = {}
     for name, overrides in (("default", ["human=ideal"]), ("gpomdp", ["human=ideal", "estimator=gpomdp"])):
-        runs[name] = {"idle": time_train(overrides, timeout)}
+        commands[name] = {"idle": time_train_median(overrides, timeout, runs)}
         with BusyCore():
-            runs[name]["busy"] = time_train(overrides, timeout)
-    smoke = time_train(["debug=smoke"], timeout)
+            commands[name]["busy"] = time_train_median(overrides, timeout, runs)
+    smoke = time_train_median(["debug=smoke"], timeout, runs)
     # Without a C compiler: the native engine's fallback (eager), from an empty kernel cache.
     no_compiler = []
     with tempfile.TemporaryDirectory() as cache:
@@ -471,14 +486,15 @@ def headline(
                 f"train.trials_per_update={N}",
                 f"train.updates={updates}",
             ]
-            run = time_train(overrides, timeout, env)
+            run = time_train_median(overrides, timeout, runs, env)
             no_compiler.append({"trials_per_update": N, "run": run, "numpy": numpy_rate(1, N, updates)})
     logged = rows[0]["idle"]["train_s"] if rows and rows[0]["trials_per_update"] == 16 else None
     return {
         "updates": updates,
+        "runs": runs,
         "sizes": rows,
-        "default": runs["default"],
-        "gpomdp": runs["gpomdp"],
+        "default": commands["default"],
+        "gpomdp": commands["gpomdp"],
         "smoke": smoke,
         "no_compiler": no_compiler,
         "logging_share_16": None if logged is None else max(0.0, 1 - quiet["train_s"] / logged),
@@ -488,7 +504,10 @@ def headline(
 
 def print_headline(h: dict[str, Any]) -> None:
     head = f"{'train':>10} {'numpy':>10} {'x numpy':>8} {'wall s':>7}"
-    print(f"\nThe training command ({h['updates']} updates, one learner, default logging):")
+    print(
+        f"\nThe training command ({h['updates']} updates, one learner, default logging;"
+        f" medians of {h['runs']} runs):"
+    )
     print(f"{'trials':>7} {head} | {head} (one core busy)")
 
     def cells(run: dict[str, Any], ref: float) -> str:
@@ -567,7 +586,7 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
                 }
             )
             print(_row(results[-1]), flush=True)
-    head = headline(args.train_timeout) if args.headline else None
+    head = headline(args.train_timeout, runs=args.headline_runs) if args.headline else None
     if head is not None:
         print_headline(head)
     train = [time_train(list(o.split()), args.train_timeout) for o in args.train] if args.train else []
@@ -662,6 +681,9 @@ def parse(argv: list[str]) -> argparse.Namespace:
         default=True,
         help="time the training command itself at 16, 1024, 65536 trials, idle and with a busy core",
     )
+    p.add_argument(
+        "--headline-runs", type=int, default=3, help="runs of each headline command (their medians)"
+    )
     p.add_argument("--headline-only", action="store_true", help="the headline alone (no engine table)")
     p.add_argument("--no-cuda", action="store_true", help="skip CUDA even when a device is present")
     p.add_argument("--quick", action="store_true", help="a reduced run for tests: tiny sizes, one repeat")
@@ -675,6 +697,7 @@ def parse(argv: list[str]) -> argparse.Namespace:
         ("--sizes", args.sizes, all(b >= 2 for b in args.sizes), "integers >= 2"),
         ("--trials", args.trials, args.trials >= 2, "an integer >= 2"),
         ("--repeats", args.repeats, args.repeats >= 1, "an integer >= 1"),
+        ("--headline-runs", args.headline_runs, args.headline_runs >= 1, "an integer >= 1"),
         ("--min-time", args.min_time, args.min_time >= 0, ">= 0"),
         ("--naive-trials", args.naive_trials, args.naive_trials >= 0, "an integer >= 0"),
         ("--threads", args.threads, args.threads >= 0, "an integer >= 0"),
