@@ -210,7 +210,9 @@ def _train(
             logger.picture("task/trajectories", draw, update)
         bar.set_postfix(theta_deg=f"{values['machine/theta_deg']:.2f}")
         state.update = update + 1
-        if ckpt.due(state.update) or stop.requested:
+        # The run's last checkpoint is written after the loop, outside the training clock, as a
+        # run with checkpoint_every=0 writes its only one.
+        if (ckpt.due(state.update) and state.update < U) or stop.requested:
             state.train_s += time.perf_counter() - t0
             t0 = time.perf_counter()
             save()
