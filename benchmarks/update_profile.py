@@ -3,7 +3,8 @@
 The benchmark's update (``torchcoadapt.bench.torch_updater``: trials, scores, estimate, step) at
 ``--batch`` trials (default 65 536 = 1 024 learners x 64), with its parts timed by wrapping them:
 the starts and targets (``ReachTask.reset``), the noise seeds, the kernel, the scores (the
-coefficients ``K`` by one autograd call, then ``K sex``), and the rest. Medians over ``--updates`` updates after three warm-up updates.
+coefficients ``K`` by one autograd call, then ``K sex``), and the rest. Medians over
+``--updates`` updates after three warm-up updates.
 """
 
 from __future__ import annotations
