@@ -183,8 +183,8 @@ def test_a_plain_run_is_composed_once_and_as_hydra_composes_it(monkeypatch) -> N
 
 
 def test_a_refusal_inside_hydras_composition_is_one_line(monkeypatch, capsys) -> None:
-    """A bad value, refused in Hydra's own composition (the plain-run path), names the key; a bad
-    ``hydra.*`` key is left to Hydra's report."""
+    """A bad value, refused in Hydra's own composition (the plain-run path), names the key in one
+    line, exit 2, as the pre-check of a sweep does."""
     from torchcoadapt import train
 
     monkeypatch.setattr(sys, "argv", ["train", "train.updates=abc", "hydra.run.dir=/nowhere"])

@@ -104,13 +104,15 @@ def test_final_metrics_are_the_summarys(run: tuple[Path, dict]) -> None:
 def test_trajectory_pictures_draw_each_path_and_a_legend_for_start_path_and_target() -> None:
     """The picture: each trial's path in its own colour, and under the frame a legend strip (the
     start's dot, the target's ring, the path's line and their words in dark grey and black)."""
+    import numpy as np
     import torch
 
-    from torchcoadapt.infra.logs import COLOURS, trajectory_image
+    from torchcoadapt.infra.logs import COLOURS, trajectory_picture
 
     x = torch.linspace(5, 60, 11, dtype=torch.float64)  # (T + 1,)
     paths = torch.stack([torch.stack([x, x], -1), torch.stack([x, 65 - x], -1)], 1)  # (T + 1, K = 2, 2)
-    img = trajectory_image(paths, torch.tensor([[60.0, 60.0], [60.0, 5.0]]), 70.0, "update 0", size=300)
+    picture = trajectory_picture(paths, torch.tensor([[60.0, 60.0], [60.0, 5.0]]), 70.0, "update 0", size=300)
+    img = np.asarray(picture.convert("RGB"))
     assert img.shape == (318, 300, 3) and img.dtype.name == "uint8"
     frame, legend = img[:300], img[300:]
     for colour in COLOURS[:2]:  # both paths drawn, each in its colour

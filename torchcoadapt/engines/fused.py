@@ -285,11 +285,11 @@ def fused_rollout(
     first_action = torch.zeros(B, 2, dtype=dtype, device=device)  # (B, 2)
     paths = [pos0[0, :record].clone()] if record else []
     D = parameter_size(policy)
+    coefficients = score_coefficients(policy)  # (P, D, 4): the scores' (and the step sums')
     coef = (
         tuple(
             c.contiguous()
-            for c in score_coefficients(policy)
-            .to(dtype)
+            for c in coefficients.to(dtype)
             .reshape(P, 1, 4 * D)
             .expand(P, N, 4 * D)
             .reshape(B, 4 * D)
@@ -354,7 +354,7 @@ def fused_rollout(
         sxx=torch.stack([c["sxx_xx"], c["sxx_xy"], c["sxx_xy"], c["sxx_yy"]], -1).reshape(P, N, 2, 2),
         M0=M0,
     )
-    psi = coefficient_scores(score_coefficients(policy), stats)  # (P, N, D)
+    psi = coefficient_scores(coefficients, stats)  # (P, N, D)
     step_table = None
     if step_sums:
         T = p.max_steps

@@ -139,13 +139,6 @@ def _font() -> Any:
     return ImageFont.load_default()
 
 
-def trajectory_image(paths: Tensor, targets: Tensor, screen: float, title: str, size: int = 400) -> Any:
-    """:func:`trajectory_picture` as an (H, W, 3) uint8 array."""
-    import numpy as np
-
-    return np.asarray(trajectory_picture(paths, targets, screen, title, size).convert("RGB"))
-
-
 def _layout(screen: float, size: int) -> tuple[int, int, int, float]:
     """The pictures' title band, margin, frame side (pixels) and pixels per screen unit."""
     top, margin = 22, 8
