@@ -49,7 +49,7 @@ def main() -> None:
     task.ReachTask.reset = timed("starts and targets", task.ReachTask.reset)
     native.trial_seeds = timed("noise seeds", native.trial_seeds)
     native.run_kernel = timed("kernel", native.run_kernel)
-    native.score_coefficients = timed("scores", native.score_coefficients)
+    native.mean_and_coefficients = timed("scores", native.mean_and_coefficients)
     native.coefficient_scores = timed("scores ", native.coefficient_scores)
     chooser.native_rollout = timed("rollout", chooser.native_rollout)
     P = args.batch // args.trials

@@ -83,17 +83,25 @@ def test_scores_from_statistics_equal_the_per_step_autograd_scores() -> None:
     torch.testing.assert_close(got, expected, rtol=1e-12, atol=1e-10)
 
 
-def test_the_mean_jacobian_by_forward_mode_is_the_closed_form() -> None:
+def test_the_mean_jacobian_by_autograd_is_the_closed_form() -> None:
     """``dR/dtheta`` of the rotation ``(cos, sin, -sin, cos)`` is ``(-sin, cos, -cos, -sin)``; the
-    linear machine's entries are its parameters (the identity)."""
+    linear machine's entries are its parameters (the identity). The matrix given with the Jacobian
+    is the policy's own, bit for bit (the kernels draw the actions with it)."""
     theta = torch.tensor([0.3, -1.2], dtype=torch.float64)
     policy = RotationPolicy(population=2).double()
     with torch.no_grad():
         policy.theta.copy_(theta)
     expected = torch.stack([-theta.sin(), theta.cos(), -theta.cos(), -theta.sin()], -1)[:, None]  # (P, 1, 4)
-    torch.testing.assert_close(mean_jacobian(policy), expected, rtol=0, atol=1e-15)
-    eye = torch.eye(4, dtype=torch.float64).expand(3, 4, 4)
-    torch.testing.assert_close(mean_jacobian(LinearPolicy(population=3).double()), eye, rtol=0, atol=0)
+    M, J = mean_jacobian(policy)
+    torch.testing.assert_close(J, expected, rtol=0, atol=1e-15)
+    assert torch.equal(M, mean_matrix(policy, {"theta": theta}, (2, 1)))
+    linear = LinearPolicy(population=3).double()
+    with torch.no_grad():
+        linear.M.add_(torch.arange(12, dtype=torch.float64).reshape(3, 2, 2) / 10)
+    M, J = mean_jacobian(linear)
+    torch.testing.assert_close(J, torch.eye(4, dtype=torch.float64).expand(3, 4, 4), rtol=0, atol=0)
+    assert torch.equal(M, mean_matrix(linear, {"M": linear.M.detach()}, (3, 1)))
+    assert not M.requires_grad and not J.requires_grad
 
 
 @pytest.mark.parametrize("kind", ["rotation", "linear"])

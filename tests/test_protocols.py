@@ -72,6 +72,27 @@ def test_the_humans_compensation_counts_in_the_direction_error() -> None:
     assert err.tolist() == pytest.approx([10.0, 0.0], abs=1e-9)
 
 
+def test_the_direction_error_is_the_mean_angle_direction_by_direction() -> None:
+    """The error's one product with a fixed basis is the angle between each intended direction
+    and its screen motion, taken one direction at a time from the two vectors' own angles."""
+    g = torch.Generator().manual_seed(3)
+    D = torch.randn(2, 2, generator=g, dtype=torch.float64)
+    M = torch.randn(4, 2, 2, generator=g, dtype=torch.float64)
+    human = 30 * torch.randn(4, generator=g, dtype=torch.float64)
+    K = 12
+    expected = []
+    for p in range(4):
+        total = 0.0
+        for k in range(K):
+            gk, c = 2 * math.pi * k / K, math.radians(float(human[p]))
+            s = (M[p] @ D @ torch.tensor([math.cos(gk + c), math.sin(gk + c)], dtype=torch.float64)).tolist()
+            diff = math.atan2(s[1], s[0]) - gk  # the screen motion's angle minus the intended one
+            total += abs(math.remainder(diff, 2 * math.pi))  # wrapped into [-pi, pi]
+        expected.append(math.degrees(total / K))
+    got = direction_error_deg(D, M, human, directions=K)
+    assert got.tolist() == pytest.approx(expected, abs=1e-10)
+
+
 def test_linear_scores_match_the_closed_form_and_gradcheck() -> None:
     g = torch.Generator().manual_seed(0)
     P, N = 3, 5

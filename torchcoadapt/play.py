@@ -69,7 +69,7 @@ from torchcoadapt.model.noise import gaussian_pairs, trial_seeds
 from torchcoadapt.model.policy import machine_angle_deg
 from torchcoadapt.model.scores import per_trial_scores
 from torchcoadapt.model.task import ReachTask, TaskState
-from torchcoadapt.train import schedule_scalars, task_scalars, update_scalars
+from torchcoadapt.train import schedule_scalars, update_scalars
 
 log = logging.getLogger("torchcoadapt.play")
 
@@ -729,8 +729,7 @@ class _Session:
         )
         theta = machine_angle_deg(self.policy)  # (1,)
         human = self.learners.human.compensation_deg.to(theta)
-        values = update_scalars(theta, human, est, upd.batch, self.task.params.bias_deg)
-        values |= task_scalars(self.learners, human)
+        values = update_scalars(self.learners, upd, theta, human, self.task.params.bias_deg)
         if self.schedule.given:
             values |= schedule_scalars(self.schedule, self.trial - 1)
         self.logger.scalars(values, self.updates)

@@ -30,7 +30,6 @@ from torch import Tensor
 from tqdm import tqdm
 
 from torchcoadapt import STARTED, conf_dir
-from torchcoadapt.engines.result import Rollout
 from torchcoadapt.factory import make_learners
 from torchcoadapt.infra.checkpoint import SPLIT_TAGS, Checkpointer, CheckpointError, RunState
 from torchcoadapt.infra.cli import checked, freeze_imports
@@ -39,7 +38,6 @@ from torchcoadapt.infra.guards import NonFiniteError, SignalStop, check_update, 
 from torchcoadapt.infra.logs import (
     RunLogger,
     flatten,
-    mean_std,
     trajectory_background,
     trajectory_picture,
     write_json_atomic,
@@ -55,9 +53,8 @@ from torchcoadapt.infra.rundir import (
 )
 from torchcoadapt.infra.schedule import Schedule, cli_updates, run_length, schedule_of
 from torchcoadapt.infra.threads import one_torch_thread
-from torchcoadapt.learning import Learners, learning_step
+from torchcoadapt.learning import Learners, Update, learning_step
 from torchcoadapt.model.distortion import direction_error_deg, linear_optimum, rotation_optimum_of
-from torchcoadapt.model.estimators import Estimate
 from torchcoadapt.model.policy import LinearPolicy, machine_angle_deg
 from torchcoadapt.model.scores import mean_matrix
 
@@ -193,11 +190,9 @@ def _train(
         theta_hist.append(theta_deg.cpu())
         grad_hist.append(est.grad[:, 0].detach().cpu())
         human_deg = human.compensation_deg.to(theta_deg)
-        values = update_scalars(theta_deg, human_deg, est, batch, params.bias_deg)
-        values |= task_scalars(learners, human_deg)
+        values = update_scalars(learners, upd, theta_deg, human_deg, params.bias_deg)
         if schedule.given:
             values |= schedule_scalars(schedule, update)
-        values["machine/trials"], values["machine/trials_std"] = mean_std(upd.trials.double())
         logger.scalars(values, update)
         row = torch.tensor([values[tag] for tag in SPLIT_TAGS], dtype=torch.float64).reshape(-1, 1)
         for tag, value in zip(SPLIT_TAGS, row.unbind(0), strict=True):  # (1,) each
@@ -294,41 +289,45 @@ TRIAL_TAGS = ("task/return", "task/reward", "task/steps", "task/success", "task/
 
 
 def update_scalars(
-    theta_deg: Tensor, human_deg: Tensor, est: Estimate, batch: Rollout, bias_deg: float
+    learners: Learners, upd: Update, theta_deg: Tensor, human_deg: Tensor, bias_deg: float
 ) -> dict[str, float]:
-    """The TensorBoard scalars of one update: each tag's mean over learners, and ``<tag>_std``."""
+    """The TensorBoard scalars of one update: each tag's mean over learners, and ``<tag>_std``.
+
+    One (tags, P) table in float64 and one host sync for all of them: the machine's ``theta``
+    (``machine/compensation_deg`` is its negation), the estimate's first element and its
+    baseline, the human's compensation and what neither undoes (``task/residual_deg``), the
+    per-trial means of :data:`TRIAL_TAGS`, the trials the estimate used, and
+    ``task/direction_error_deg``: the mean absolute angle between intended and screen motion over
+    evenly spread directions for the current human, distortion and machine
+    (:func:`~torchcoadapt.model.distortion.direction_error_deg`; in a clamp block, of the mapping
+    the clamp hides).
+    """
     f64 = torch.float64
+    batch, est, policy = upd.batch, upd.est, learners.policy
+    weights = {name: p.detach() for name, p in policy.named_parameters()}
+    M = mean_matrix(policy, weights, (learners.population, 1))[:, 0]  # (P, 2, 2)
+    theta, human = theta_deg.to(f64), human_deg.to(f64)
     per_trial = (batch.ret, batch.reward, batch.steps, batch.success, batch.path_efficiency)
-    trial_means = torch.stack([x.to(f64) for x in per_trial]).mean(2)  # (5, P): over each learner's trials
+    trial_means = torch.stack(per_trial).to(f64).mean(2)  # (5, P): over each learner's trials
     per_learner = {  # tag -> (P,)
-        "machine/theta_deg": theta_deg.to(f64),
-        "machine/compensation_deg": -theta_deg.to(f64),
-        "machine/grad": est.grad[:, 0].to(f64),
-        "machine/baseline": est.baseline[:, 0].to(f64),
-        "human/compensation_deg": human_deg.to(f64),
-        "task/residual_deg": (bias_deg - human_deg + theta_deg).to(f64),
+        "machine/theta_deg": theta,
+        "machine/grad": est.grad[:, 0],
+        "machine/baseline": est.baseline[:, 0],
+        "human/compensation_deg": human,
+        "task/residual_deg": bias_deg - human + theta,
         **dict(zip(TRIAL_TAGS, trial_means, strict=True)),
+        "task/direction_error_deg": direction_error_deg(learners.task.twist, M, human),
+        "machine/trials": upd.trials,
     }
-    table = torch.stack(list(per_learner.values())).detach()  # (tags, P)
+    table = torch.stack(list(per_learner.values())).detach().to(f64)  # (tags, P)
     means = table.mean(1).tolist()
     stds = table.std(1).tolist() if table.shape[1] > 1 else [0.0] * len(per_learner)
     values: dict[str, float] = {}
     for tag, m, sd in zip(per_learner, means, stds, strict=True):  # one host sync for all tags
         values[tag], values[f"{tag}_std"] = m, sd
-    return values
-
-
-def task_scalars(learners: Learners, human_deg: Tensor) -> dict[str, float]:
-    """``task/direction_error_deg`` (and its ``_std``): the mean absolute angle between intended and
-    screen motion over evenly spread directions, for the current human, distortion and machine
-    (:func:`~torchcoadapt.model.distortion.direction_error_deg`; in a clamp block, of the mapping
-    the clamp hides)."""
-    policy = learners.policy
-    weights = {name: p.detach() for name, p in policy.named_parameters()}
-    M = mean_matrix(policy, weights, (learners.population, 1))[:, 0]  # (P, 2, 2)
-    err = direction_error_deg(learners.task.twist, M, human_deg)  # (P,)
-    values: dict[str, float] = {}
-    values["task/direction_error_deg"], values["task/direction_error_deg_std"] = mean_std(err)
+    # -theta's mean and spread, exactly: a negation rounds nothing
+    values["machine/compensation_deg"] = -values["machine/theta_deg"]
+    values["machine/compensation_deg_std"] = values["machine/theta_deg_std"]
     return values
 
 

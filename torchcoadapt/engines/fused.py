@@ -7,7 +7,7 @@ What changes against the generic loop (the per-step sums of ``rollout.py``):
   the step count) instead of running a backward. After the last step
   :func:`torchcoadapt.model.scores.coefficient_scores` gives the exact
   ``psi_k = sum_t grad log pi(a_t | x_t) = K sum_t e_t x_t^T``, with the coefficients ``K`` of the
-  mean's matrix by autograd (:func:`~torchcoadapt.model.scores.score_coefficients`): the gradient
+  mean's matrix by autograd (:func:`~torchcoadapt.model.scores.mean_and_coefficients`): the gradient
   of each trial's log-likelihood in those statistics
   (:func:`~torchcoadapt.model.scores.stats_scores`), without a backward through it.
 - **No trigonometry per step.** The mean's matrix ``M(theta)`` is formed once per update; the
@@ -51,9 +51,8 @@ from torchcoadapt.model.policy import LinearPolicy, RotationPolicy
 from torchcoadapt.model.scores import (
     GaussianStats,
     coefficient_scores,
-    mean_matrix,
+    mean_and_coefficients,
     parameter_size,
-    score_coefficients,
 )
 from torchcoadapt.model.task import ReachTask
 
@@ -104,7 +103,8 @@ def steps_block(
     and, with ``sums = (K coefficients (4 D of (n,)), c (D of (n,)), P)`` for G(PO)MDP on the
     uncompacted batch, the new cumulated scores ``c_h += sum_q K_hq (e x^T)_q`` and the block's
     per-step sums over each learner's trials (K, P, 1 + 4 D): rho, c rho, c^2 rho, c^2, c
-    (:func:`~torchcoadapt.model.scores.score_coefficients`, :class:`~torchcoadapt.model.estimators.StepSums`).
+    (:func:`~torchcoadapt.model.scores.mean_and_coefficients`,
+    :class:`~torchcoadapt.model.estimators.StepSums`).
     Per step, with ``d = target - pos``::
 
         u = v_max d / |d|                          the ideal human (IdealHuman)
@@ -260,8 +260,8 @@ def fused_rollout(
     pos0, target = state.pos, state.target  # (P, N, 2)
     dtype, device = pos0.dtype, pos0.device
     seeds = tuple(trial_seeds(generator, (B,), device).unbind(0))  # (B,) each: as the generic loop draws them
-    weights = {name: p.detach() for name, p in policy.named_parameters()}
-    M0 = mean_matrix(policy, weights, (P, 1))  # (P, 1, 2, 2)
+    # M0 (P, 1, 2, 2) the actions' mean matrix; the scores' (and the step sums') coefficients (P, D, 4)
+    M0, coefficients = mean_and_coefficients(policy)
     p = task.params
     scalars = (*step_constants(task, human, gamma), p.max_steps)
     # Per-trial copies of M0's entries, flat (B,): with every operand of one shape the compiled
@@ -285,7 +285,6 @@ def fused_rollout(
     first_action = torch.zeros(B, 2, dtype=dtype, device=device)  # (B, 2)
     paths = [pos0[0, :record].clone()] if record else []
     D = parameter_size(policy)
-    coefficients = score_coefficients(policy)  # (P, D, 4): the scores' (and the step sums')
     coef = (
         tuple(
             c.contiguous()

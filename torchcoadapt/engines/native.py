@@ -28,6 +28,7 @@ from __future__ import annotations
 
 import contextlib
 import ctypes
+import functools
 import hashlib
 import itertools
 import logging
@@ -50,7 +51,7 @@ from torchcoadapt.model.estimators import StepSums
 from torchcoadapt.model.humans import Human
 from torchcoadapt.model.noise import trial_seeds
 from torchcoadapt.model.policy import RotationPolicy
-from torchcoadapt.model.scores import GaussianStats, coefficient_scores, mean_matrix, score_coefficients
+from torchcoadapt.model.scores import GaussianStats, coefficient_scores, mean_and_coefficients
 from torchcoadapt.model.task import ReachTask
 
 log = logging.getLogger("torchcoadapt.engines.native")
@@ -307,6 +308,36 @@ def _pool(threads: int) -> ThreadPoolExecutor:
     return _POOL
 
 
+def _cpu(t: Tensor, dtype: torch.dtype) -> Tensor:
+    """``t`` as the kernels read it: a contiguous CPU tensor of ``dtype``, without a gradient (``t``
+    itself when it is one already: a tensor call costs microseconds, and an update makes dozens)."""
+    if t.device.type == "cpu" and t.dtype == dtype and not t.requires_grad and t.is_contiguous():
+        return t
+    return t.detach().to("cpu", dtype).contiguous()
+
+
+@functools.cache
+def _no_coefficients(dtype: torch.dtype) -> Tensor:
+    """What the kernels read as the coefficients when no step sums are kept (never written)."""
+    return torch.zeros(1, dtype=dtype)
+
+
+def kernel_params(
+    task: ReachTask, human: Human, policy: torch.nn.Module, gamma: float, dtype: torch.dtype
+) -> Tensor:
+    """The kernels' ``params`` (13,) in ``dtype``: the twist (4), the policy's sigma (2), the step's
+    constants (v_max, dt, lo, hi, target_radius, gamma) and the dtype's smallest normal number."""
+    return torch.tensor(
+        [
+            *task.twist.reshape(4).tolist(),
+            *policy.get_buffer("sigma").tolist(),
+            *step_constants(task, human, gamma),  # v_max, dt, lo, hi, target_radius, gamma
+            torch.finfo(dtype).tiny,
+        ],
+        dtype=dtype,
+    )
+
+
 @dataclass
 class _Buffers:
     """What both kernels write: ``out``, ``steps``, and optionally G(PO)MDP's step table and the
@@ -339,7 +370,7 @@ class _Buffers:
             out=torch.empty(len(OUTPUTS), B, dtype=dtype),
             steps=torch.empty(B, dtype=torch.int64),
             D=D,
-            coef=(coef if coef is not None else torch.zeros(1)).detach().to("cpu", dtype).contiguous(),
+            coef=_cpu(coef, dtype) if coef is not None else _no_coefficients(dtype),
             table=torch.zeros(P, max_steps, 1 + 6 * D, dtype=dtype) if D else None,
             paths=torch.zeros(record, max_steps + 1, 2, dtype=dtype) if record else None,
         )
@@ -391,9 +422,9 @@ def run_kernel(
     lib = load()
     dtype = pos0.dtype
     suffix = {torch.float64: "f64", torch.float32: "f32"}[dtype]
-    args = [t.detach().to("cpu").contiguous() for t in (pos0, target)]
-    seeds = seeds.to("cpu", torch.int64).contiguous()
-    M0, params = (t.detach().to("cpu", dtype).contiguous() for t in (M0, params))
+    args = [_cpu(t, dtype) for t in (pos0, target)]
+    seeds = _cpu(seeds, torch.int64)
+    M0, params = _cpu(M0, dtype), _cpu(params, dtype)
     B = args[0].shape[0]
     P = M0.shape[0]
     buf = _Buffers.make(lib, B, P, dtype, max_steps, coef, record)
@@ -444,11 +475,10 @@ def run_person_kernel(
     lib = load()
     dtype = pos0.dtype
     suffix = {torch.float64: "f64", torch.float32: "f32"}[dtype]
-    args = [t.detach().to("cpu").contiguous() for t in (pos0, target)]
-    seeds = seeds.to("cpu", torch.int64).contiguous()
-    hs = (hseeds if hseeds is not None else torch.zeros(2, 1, dtype=torch.int64)).to("cpu", torch.int64)
-    hs = hs.contiguous()
-    M0, params = (t.detach().to("cpu", dtype).contiguous() for t in (M0, params))
+    args = [_cpu(t, dtype) for t in (pos0, target)]
+    seeds = _cpu(seeds, torch.int64)
+    hs = _cpu(hseeds if hseeds is not None else torch.zeros(2, 1, dtype=torch.int64), torch.int64)
+    M0, params = _cpu(M0, dtype), _cpu(params, dtype)
     if human.dtype != dtype or not human.is_contiguous() or human.device.type != "cpu":
         raise ValueError("the human's table must be a contiguous CPU tensor of the trials' dtype")
     B, P = args[0].shape[0], M0.shape[0]
@@ -485,24 +515,14 @@ def native_rollout(
     """
     P = policy.population
     B = P * N
-    state = task.reset(P, N, generator)
+    pos0, target = task.points(task.draw(P, N, generator))  # (P, N, 2): task.reset's trials
     human.begin(N, generator)
-    pos0, target = state.pos, state.target  # (P, N, 2)
     dtype = pos0.dtype
     seeds = trial_seeds(generator, (B,), pos0.device)  # (2, B): as the generic loop draws them
-    weights = {name: p.detach() for name, p in policy.named_parameters()}
-    M0 = mean_matrix(policy, weights, (P, 1))  # (P, 1, 2, 2)
+    # M0 (P, 1, 2, 2) the actions' mean matrix; K (P, D, 4) the scores' coefficients (the step sums' too)
+    M0, K = mean_and_coefficients(policy)
     p = task.params
-    params = torch.tensor(
-        [
-            *task.twist.reshape(4).tolist(),
-            *policy.get_buffer("sigma").tolist(),
-            *step_constants(task, human, gamma),  # v_max, dt, lo, hi, target_radius, gamma
-            torch.finfo(dtype).tiny,
-        ],
-        dtype=dtype,
-    )
-    K = score_coefficients(policy)  # (P, D, 4): the scores' coefficients (the step sums' too)
+    params = kernel_params(task, human, policy, gamma, dtype)
     coef = K.to(dtype) if step_sums else None
     record = min(record, N)  # learner 0's trials are the flat batch's first N
     out, steps, table, paths = run_kernel(

@@ -29,10 +29,10 @@ import torch
 from torch import Tensor, nn
 
 from torchcoadapt.engines.chooser import rollout
-from torchcoadapt.engines.fused import step_constants
 from torchcoadapt.engines.native import (
     HUMAN_FIELDS,
     kernel_batch,
+    kernel_params,
     native_or_fallback,
     run_person_kernel,
 )
@@ -41,7 +41,7 @@ from torchcoadapt.model.human_models import AdaptiveHuman, NoisyHuman, PGHuman
 from torchcoadapt.model.humans import Human, IdealHuman
 from torchcoadapt.model.noise import trial_seeds
 from torchcoadapt.model.policy import RotationPolicy
-from torchcoadapt.model.scores import mean_matrix, score_coefficients
+from torchcoadapt.model.scores import mean_and_coefficients
 from torchcoadapt.model.task import ReachTask
 
 KERNEL_HUMANS = (IdealHuman, NoisyHuman, AdaptiveHuman, PGHuman)
@@ -153,18 +153,9 @@ def _native(
     state = task.place(torch.cat(uniforms, 2))  # all N trials' starts and targets at once
     pos0, target = state.pos, state.target  # (P, N, 2)
     dtype, B = pos0.dtype, P * N
-    weights = {name: p.detach() for name, p in policy.named_parameters()}
-    M0 = mean_matrix(policy, weights, (P, 1))  # (P, 1, 2, 2)
-    params = torch.tensor(
-        [
-            *task.twist.reshape(4).tolist(),
-            *policy.get_buffer("sigma").tolist(),
-            *step_constants(task, human, gamma),  # v_max, dt, lo, hi, target_radius, gamma
-            torch.finfo(dtype).tiny,
-        ],
-        dtype=dtype,
-    )
-    K = score_coefficients(policy)  # (P, D, 4): the scores' coefficients (the step sums' too)
+    # M0 (P, 1, 2, 2) the actions' mean matrix; K (P, D, 4) the scores' coefficients (the step sums' too)
+    M0, K = mean_and_coefficients(policy)
+    params = kernel_params(task, human, policy, gamma, dtype)
     coef = K.to(dtype) if step_sums else None
     table, kind, noise = human_table(human, dtype)
     record = min(record, N)

@@ -332,9 +332,3 @@ def flatten(d: dict[str, Any], prefix: str = "") -> dict[str, Any]:
         else:
             out[key] = v
     return out
-
-
-def mean_std(x: Tensor) -> tuple[float, float]:
-    """Mean and standard deviation (0 for one value) of a tensor, as floats."""
-    x = x.detach().double()
-    return float(x.mean()), float(x.std()) if x.numel() > 1 else 0.0

@@ -109,35 +109,38 @@ def rotation_optimum_deg(D: Tensor, directions: int = 360) -> float:
 
 
 @functools.lru_cache(maxsize=16)
-def _directions(directions: int, dtype: torch.dtype, device: torch.device) -> tuple[Tensor, Tensor]:
-    """``g_k = 2 pi k / K`` (K,) and ``[cos g_k, sin g_k]`` (K, 2): the same for every update."""
-    g = torch.arange(directions, dtype=dtype, device=device) * (2 * math.pi / directions)
-    return g, torch.stack([torch.cos(g), torch.sin(g)], -1)
+def _direction_basis(directions: int, dtype: torch.dtype, device: torch.device) -> Tensor:
+    """``H`` (4, 2K) with ``vec(B) H = [i_k . B i_k | i_k x B i_k]`` for ``i_k = [cos g_k, sin g_k]``,
+    ``g_k = 2 pi k / K`` and ``vec(B) = (b11, b12, b21, b22)``: the same for every update."""
+    g = torch.arange(directions, dtype=torch.float64) * (2 * math.pi / directions)
+    c, s = torch.cos(g), torch.sin(g)
+    dot = torch.stack([c * c, c * s, s * c, s * s])  # i . B i = b11 c^2 + (b12 + b21) c s + b22 s^2
+    cross = torch.stack([-c * s, -s * s, c * c, c * s])  # c (B i)_2 - s (B i)_1
+    return torch.cat([dot, cross], 1).to(dtype=dtype, device=device)
 
 
 def direction_error_deg(D: Tensor, M: Tensor, human_deg: Tensor, directions: int = 36) -> Tensor:
     """Mean absolute angle (degrees) between intended and screen motion, over ``directions``
     evenly spread directions, per learner (P,)::
 
-        u_k = R_+(c) [cos g_k, sin g_k]       the human's command, re-aimed by its compensation c
-        s_k = M D u_k                         the screen motion (noise-free)
-        error = mean_k |angle(s_k, [cos g_k, sin g_k])|
+        u_k = R_+(c) i_k,   i_k = [cos g_k, sin g_k]     the human's command, re-aimed by its compensation c
+        s_k = M D u_k = B i_k,   B = M D R_+(c)          the screen motion (noise-free)
+        error = mean_k |angle(s_k, i_k)| = mean_k |atan2(i_k x s_k, i_k . s_k)|
 
     ``D`` (2, 2) the distortion, ``M`` (P, 2, 2) the machine's mean matrix, ``human_deg`` (P,) the
-    human's compensation (``R_+`` rotates by ``+c``, as the learning humans re-aim). A screen
-    motion of zero (a singular ``M D``) counts as 90 degrees.
+    human's compensation (``R_+`` rotates by ``+c``, as the learning humans re-aim). The dot and
+    cross products of all directions are one product of ``B``'s entries with a fixed basis
+    (:func:`_direction_basis`). A screen motion of zero (a singular ``M D``) counts as 90 degrees.
     """
-    g, intended = _directions(directions, M.dtype, M.device)  # (K,), (K, 2)
-    c = torch.deg2rad(human_deg.to(M))[:, None]  # (P, 1)
-    gk = g[None, :] + c  # (P, K)
-    u = torch.stack([torch.cos(gk), torch.sin(gk)], -1)  # (P, K, 2)
-    s = u @ (M @ D.to(M)).mT  # (P, K, 2)
-    cross = intended[..., 0] * s[..., 1] - intended[..., 1] * s[..., 0]  # (P, K)
-    dot = (intended * s).sum(-1)  # (P, K)
-    angle = torch.where(
-        (cross == 0) & (dot == 0), torch.full_like(dot, math.pi / 2), torch.atan2(cross, dot).abs()
-    )
-    return torch.rad2deg(angle.mean(-1))  # (P,)
+    P, K = M.shape[0], directions
+    c = torch.deg2rad(human_deg.to(M))  # (P,)
+    cos, sin = torch.cos(c), torch.sin(c)
+    R = torch.stack([cos, -sin, sin, cos], -1).reshape(P, 2, 2)  # R_+(c)
+    B = M @ D.to(M) @ R  # (P, 2, 2)
+    dot, cross = (B.reshape(P, 4) @ _direction_basis(K, M.dtype, M.device)).reshape(P, 2, K).unbind(1)
+    angle = torch.atan2(cross, dot).abs()  # (P, K); |s_k| = hypot(cross, dot) since |i_k| = 1
+    angle = torch.where(torch.hypot(cross, dot) == 0, math.pi / 2, angle)
+    return angle.mean(-1) * (180 / math.pi)  # (P,)
 
 
 def rotation_optimum_of(p: TaskParams) -> float:

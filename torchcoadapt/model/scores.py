@@ -150,17 +150,18 @@ def stats_scores(
     return torch.cat([g.reshape(P, N, -1) for g in grads], dim=-1)  # (P, N, D)
 
 
-def mean_jacobian(policy: nn.Module) -> Tensor:
-    """``d m_q / d theta_h`` (P, D, 4): the mean's four entries (``11, 12, 21, 22``) by every
-    parameter element, per learner, in **one** autograd call: the mean's matrix of four copies of
-    the parameters (P, 4, ...), entry ``q`` taken from copy ``q``, so that the gradient of their
-    sum with respect to copy ``q`` is row ``q`` of the Jacobian (learners are independent too).
-    (Forward mode would take one pass per element, but its first use imports 0.2 s of torch.)"""
-    params = {name: p.detach() for name, p in policy.named_parameters()}
-    P = next(iter(params.values())).shape[0]
+def mean_jacobian(policy: nn.Module) -> tuple[Tensor, Tensor]:
+    """The mean's matrix ``M(theta)`` (P, 1, 2, 2) and its Jacobian ``d m_q / d theta_h``
+    (P, D, 4), the four entries (``11, 12, 21, 22``) by every parameter element, per learner, from
+    **one** forward and one autograd call: the mean's matrix of four copies of the parameters
+    (P, 4, ...), entry ``q`` taken from copy ``q``, so that the gradient of their sum with respect
+    to copy ``q`` is row ``q`` of the Jacobian (learners are independent too); every copy holds the
+    same values, so copy 0's matrix is ``M(theta)`` itself. (Forward mode would take one pass per
+    element, but its first use imports 0.2 s of torch.)"""
+    named = [(name, p.detach()) for name, p in policy.named_parameters()]
+    P = named[0][1].shape[0]
     copies = {
-        name: p.unsqueeze(1).expand(P, 4, *p.shape[1:]).clone().requires_grad_(True)
-        for name, p in params.items()
+        name: p.unsqueeze(1).repeat(1, 4, *([1] * (p.dim() - 1))).requires_grad_(True) for name, p in named
     }  # name -> (P, 4, ...): copy q for entry q
     with torch.enable_grad():
         M = mean_matrix(policy, copies, (P, 4)).reshape(P, 4, 4)  # (P, copy, entry)
@@ -171,12 +172,15 @@ def mean_jacobian(policy: nn.Module) -> Tensor:
         (torch.zeros_like(c) if g is None else g).reshape(P, 4, -1)
         for g, c in zip(grads, copies.values(), strict=True)
     ]  # (P, 4, D_name) each
-    return torch.cat(rows, -1).mT  # (P, D, 4)
+    J = rows[0] if len(rows) == 1 else torch.cat(rows, -1)  # (P, 4, D)
+    return M[:, :1].detach().reshape(P, 1, 2, 2), J.mT
 
 
-def score_coefficients(policy: nn.Module) -> Tensor:
-    """``K`` (P, D, 4): the per-step score of a Gaussian policy with a mean linear in ``x`` as a
-    linear function of the step's residual and state, by autograd from the mean's matrix::
+def mean_and_coefficients(policy: nn.Module) -> tuple[Tensor, Tensor]:
+    """``M0`` (P, 1, 2, 2), the mean's matrix at the current parameters (what the trials' actions
+    are drawn with), and ``K`` (P, D, 4): the per-step score of a Gaussian policy with a mean
+    linear in ``x`` as a linear function of the step's residual and state, by autograd from the
+    mean's matrix (:func:`mean_jacobian`, one call for both)::
 
         grad_h log pi(a_t | x_t) = sum_ij (e_ti / sigma_i^2) x_tj dM_ij / dtheta_h
                                  = sum_q K_hq (e_t x_t^T)_q,   K_h,(ij) = (dM_ij / dtheta_h) / sigma_i^2
@@ -186,9 +190,14 @@ def score_coefficients(policy: nn.Module) -> Tensor:
     running sums instead of per-step gradients gives G(PO)MDP
     (:class:`~torchcoadapt.model.estimators.StepSums`).
     """
-    J = mean_jacobian(policy)  # (P, D, 4)
+    M0, J = mean_jacobian(policy)  # (P, 1, 2, 2), (P, D, 4)
     sigma = policy.get_buffer("sigma").to(J)  # (2,)
-    return J / sigma.square().repeat_interleave(2)  # (P, D, 4): entry q = (ij) over sigma_i^2
+    return M0, J / sigma.square().repeat_interleave(2)  # (P, D, 4): entry q = (ij) over sigma_i^2
+
+
+def score_coefficients(policy: nn.Module) -> Tensor:
+    """``K`` (P, D, 4) of :func:`mean_and_coefficients`, the scores' coefficients alone."""
+    return mean_and_coefficients(policy)[1]
 
 
 def coefficient_scores(K: Tensor, stats: GaussianStats) -> Tensor:
@@ -200,7 +209,7 @@ def coefficient_scores(K: Tensor, stats: GaussianStats) -> Tensor:
 
     the gradient of :func:`trial_log_prob` at ``Delta = 0`` (its quadratic term's gradient vanishes
     there): :func:`stats_scores`' numbers, from one product instead of a backward through the
-    log-likelihood of every trial. ``K`` (P, D, 4) from :func:`score_coefficients`; ``psi`` in its dtype.
+    log-likelihood of every trial. ``K`` (P, D, 4) from :func:`mean_and_coefficients`; ``psi`` in its dtype.
     """
     P, N = stats.n.shape
     return stats.sex.reshape(P, N, 4).to(K) @ K.mT  # (P, N, 4) @ (P, 4, D)

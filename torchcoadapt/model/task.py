@@ -100,6 +100,8 @@ class ReachTask(nn.Module):
     """The batched, device-agnostic task. Move it with ``.to(device, dtype)`` like any module."""
 
     twist: Tensor
+    offset: Tensor
+    span: Tensor
 
     def __init__(self, params: TaskParams | None = None) -> None:
         super().__init__()
@@ -112,6 +114,13 @@ class ReachTask(nn.Module):
         # The joystick reports angle gamma - gamma_bias: that is the paper's R(gamma_bias);
         # in general x = D u with the distortion's matrix D.
         self.register_buffer("twist", distortion_matrix(p), persistent=False)  # (2, 2)
+        # Where a start (row 0) and a target (row 1) may lie: offset + u span (:meth:`points`).
+        offset = [p.object_radius, p.target_radius]
+        span = [p.screen - 2 * p.object_radius, p.screen - 2 * p.target_radius]
+        for name, value in (("offset", offset), ("span", span)):
+            self.register_buffer(
+                name, torch.tensor(value, dtype=torch.float64).reshape(2, 1, 1, 1), persistent=False
+            )
 
     def configure(self, params: TaskParams) -> None:
         """Switch to ``params`` (a schedule's next block or drift step): the twist is rebuilt in place,
@@ -134,15 +143,21 @@ class ReachTask(nn.Module):
 
     def place(self, u: Tensor) -> TaskState:
         """The trials of the uniforms ``u`` (2, P, N, 2) of :meth:`draw`: starts and targets."""
-        p = self.params
-        device, dtype = self.twist.device, self.twist.dtype
-        u = u.to(dtype)
-        P, N = u.shape[1:3]
-        pos = p.object_radius + u[0] * (p.screen - 2 * p.object_radius)  # (P, N, 2)
-        target = p.target_radius + u[1] * (p.screen - 2 * p.target_radius)  # (P, N, 2)
+        pos, target = self.points(u)  # (P, N, 2) each
         done = self.reached(pos, target)  # (P, N)
-        steps = torch.zeros(P, N, dtype=torch.int64, device=device)
+        steps = torch.zeros(done.shape, dtype=torch.int64, device=done.device)
         return TaskState(pos=pos, target=target, done=done, steps=steps)
+
+    def points(self, u: Tensor) -> tuple[Tensor, Tensor]:
+        """The starts and targets (P, N, 2) of the uniforms ``u`` (2, P, N, 2), in the task's dtype::
+
+            start  = r_object + u_0 (screen - 2 r_object)
+            target = r_target + u_1 (screen - 2 r_target)
+
+        (both in one product and one sum, with the offsets and spans a (2, 1, 1, 1) buffer)."""
+        x = u.to(self.twist.dtype) * self.span + self.offset  # (2, P, N, 2)
+        pos, target = x.unbind(0)
+        return pos, target
 
     def reached(self, pos: Tensor, target: Tensor) -> Tensor:
         """``|d| <= target_radius``: the object's centre is within the target, ``(P, N)`` bool."""
