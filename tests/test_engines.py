@@ -122,7 +122,7 @@ def test_scores_from_the_coefficients_equal_the_log_likelihoods_gradient(kind: s
     a = torch.randn(T, P, N, 2, generator=g, dtype=torch.float64)
     live = torch.rand(T, P, N, generator=g) < 0.8
     stats = _stats_by_hand(policy, x, a, live)
-    got = coefficient_scores(score_coefficients(policy), stats)
+    got = coefficient_scores(score_coefficients(policy), stats.sex)
     torch.testing.assert_close(got, stats_scores(policy, stats), rtol=1e-12, atol=1e-10)
     expected = sum(per_trial_scores(policy, x[t], a[t]) * live[t, ..., None] for t in range(T))
     torch.testing.assert_close(got, expected, rtol=1e-12, atol=1e-10)

@@ -3,6 +3,8 @@
 from __future__ import annotations
 
 import json
+import subprocess
+import sys
 from pathlib import Path
 
 import pytest
@@ -63,6 +65,26 @@ def test_cli_smoke_run_writes_summary_hydra_record_and_events(tmp_path: Path) ->
     assert "task/trajectories" in tags["images"]
     last = acc.Scalars("machine/theta_deg")[-1].value
     assert last == pytest.approx(summary["theta_deg"], abs=1e-4)
+
+
+HEAVY_MODULES = ("sympy", "torch._dynamo", "matplotlib", "torch.utils.tensorboard")
+"""Imports a plain training command must not make: each costs a run 0.3 to 1 s (sympy comes in
+with any explicit gradient handed to ``backward``, ``torch._dynamo`` with ``torch.optim``)."""
+
+
+def test_a_training_run_imports_nothing_heavy(tmp_path: Path) -> None:
+    """The command as a user runs it, with pictures and checkpoints, then a look at what it imported."""
+    code = (
+        "import runpy, sys\n"
+        f"sys.argv = ['train', 'human=ideal', 'debug=smoke', 'hydra.run.dir={tmp_path / 'run'}']\n"
+        "try:\n    runpy.run_module('torchcoadapt.train', run_name='__main__')\n"
+        "except SystemExit as e:\n    assert not e.code, e.code\n"
+        f"print('IMPORTED', [m for m in {HEAVY_MODULES!r} if m in sys.modules])\n"
+    )
+    proc = subprocess.run([sys.executable, "-c", code], cwd=ROOT, capture_output=True, text=True, timeout=300)
+    assert proc.returncode == 0, proc.stderr
+    assert (tmp_path / "run" / "summary.json").is_file()
+    assert "IMPORTED []" in proc.stdout, proc.stdout
 
 
 def test_short_run_moves_theta_most_of_the_way(tmp_path: Path) -> None:

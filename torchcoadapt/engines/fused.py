@@ -49,7 +49,6 @@ from torchcoadapt.model.humans import Human, IdealHuman
 from torchcoadapt.model.noise import gaussian, step_words_of, trial_seeds
 from torchcoadapt.model.policy import LinearPolicy, RotationPolicy
 from torchcoadapt.model.scores import (
-    GaussianStats,
     coefficient_scores,
     mean_and_coefficients,
     parameter_size,
@@ -346,14 +345,8 @@ def fused_rollout(
     c = {name: v.reshape(P, N) if v.dim() else v for name, v in zip(CARRY, full, strict=True)}
     pos = torch.stack([c["px"], c["py"]], -1)  # (P, N, 2)
     steps, path_length = c["steps"], c["path_length"]
-    stats = GaussianStats(
-        n=steps,
-        see=torch.stack([c["see_x"], c["see_y"]], -1),  # (P, N, 2)
-        sex=torch.stack([c["sex_xx"], c["sex_xy"], c["sex_yx"], c["sex_yy"]], -1).reshape(P, N, 2, 2),
-        sxx=torch.stack([c["sxx_xx"], c["sxx_xy"], c["sxx_xy"], c["sxx_yy"]], -1).reshape(P, N, 2, 2),
-        M0=M0,
-    )
-    psi = coefficient_scores(coefficients, stats)  # (P, N, D)
+    sex = torch.stack([c["sex_xx"], c["sex_xy"], c["sex_yx"], c["sex_yy"]], -1).reshape(P, N, 2, 2)
+    psi = coefficient_scores(coefficients, sex)  # (P, N, D): from GaussianStats' sum e x^T
     step_table = None
     if step_sums:
         T = p.max_steps

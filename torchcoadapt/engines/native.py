@@ -51,7 +51,7 @@ from torchcoadapt.model.estimators import StepSums
 from torchcoadapt.model.humans import Human
 from torchcoadapt.model.noise import trial_seeds
 from torchcoadapt.model.policy import RotationPolicy
-from torchcoadapt.model.scores import GaussianStats, coefficient_scores, mean_and_coefficients
+from torchcoadapt.model.scores import coefficient_scores, mean_and_coefficients
 from torchcoadapt.model.task import ReachTask
 
 log = logging.getLogger("torchcoadapt.engines.native")
@@ -557,24 +557,12 @@ def kernel_batch(
     (:func:`~torchcoadapt.model.scores.coefficient_scores`)."""
     P, N = pos0.shape[:2]
     p = task.params
-    out, steps = out.to(pos0.device), steps.to(pos0.device)
+    if out.device != pos0.device:
+        out, steps = out.to(pos0.device), steps.to(pos0.device)
     c = dict(zip(OUTPUTS, out.reshape(len(OUTPUTS), P, N).unbind(0), strict=True))  # name -> (P, N)
     steps = steps.reshape(P, N)
-    at = OUTPUTS.index
-
-    def rows(first: str, k: int, shape: tuple[int, ...]) -> Tensor:
-        """``k`` consecutive rows as a (P, N, *shape) view (no copy)."""
-        block = out[at(first) : at(first) + k].reshape(*shape, P, N)
-        return block.permute(*range(len(shape), len(shape) + 2), *range(len(shape)))
-
-    stats = GaussianStats(
-        n=steps,
-        see=rows("see_x", 2, (2,)),  # (P, N, 2)
-        sex=rows("sex_xx", 4, (2, 2)),  # (P, N, 2, 2)
-        sxx=rows("sxx_xx", 4, (2, 2)),
-        M0=M0,
-    )
-    psi = coefficient_scores(K, stats)  # (P, N, D)
+    sex = out[OUTPUTS.index("sex_xx") :][:4].reshape(2, 2, P, N).permute(2, 3, 0, 1)  # (P, N, 2, 2) view
+    psi = coefficient_scores(K, sex)  # (P, N, D): from GaussianStats' sum e x^T
     sums = None
     if table is not None:
         D = K.shape[1]
@@ -590,6 +578,7 @@ def kernel_batch(
         start=pos0,
         target=target,
         end_distance=c["dist"],  # the kernel's last |d_t|
+        start_distance=c["d0"],  # and its first
         first_action=torch.stack([c["a0x"], c["a0y"]], -1),  # (P, N, 2)
         path_length=c["path_length"],
         target_radius=p.target_radius,

@@ -55,23 +55,28 @@ def assemble(
     step_sums: StepSums | None = None,
     paths: Tensor | None = None,
     path_targets: Tensor | None = None,
+    start_distance: Tensor | None = None,
 ) -> Rollout:
     """The :class:`Rollout` of ``P x N`` trials from their sums.
 
     ``psi`` (P, N, D); ``ret``, ``reward_sum``, ``path_length`` (P, N): sums over a trial's steps;
     ``steps`` (P, N) int; ``start``, ``target`` (P, N, 2): where a trial began and its target;
     ``end_distance`` (P, N): ``|target - pos|`` at its end; ``first_action`` (P, N, 2): the
-    machine's action at its first step (anything for a trial of no step).
+    machine's action at its first step (anything for a trial of no step); ``start_distance``
+    (P, N): ``|target - start|``, where the engine has it already.
     """
     live = steps > 0  # a trial that began inside its target took no step and showed no error
-    shortest = (torch.linalg.vector_norm(target - start, dim=-1) - target_radius).clamp_min(0)  # (P, N)
+    to_go = target - start  # (P, N, 2)
+    if start_distance is None:
+        start_distance = torch.linalg.vector_norm(to_go, dim=-1)
+    shortest = (start_distance - target_radius).clamp_min(0)  # (P, N)
     return Rollout(
         psi=psi,
         ret=ret,
         reward=reward_sum / steps.clamp_min(1),  # a trial of no step has reward_sum 0
         steps=steps,
         success=end_distance <= target_radius,
-        first_error_rad=torch.where(live, signed_angle(first_action, target - start), 0.0),
+        first_error_rad=torch.where(live, signed_angle(first_action, to_go), 0.0),
         # 1 for a straight path to the target's rim; a trial with no distance to go counts as efficient.
         path_efficiency=torch.where(path_length > 0, shortest / path_length.clamp_min(1e-12), 1.0).clamp(
             0, 1

@@ -37,6 +37,7 @@ from pathlib import Path
 from typing import Any
 
 import torch
+import torch.utils.serialization.config  # torch.save imports it on its first use, in a run's clock
 from torch import Tensor, nn
 
 from torchcoadapt.infra.config import Config

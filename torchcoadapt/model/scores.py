@@ -163,14 +163,17 @@ def mean_jacobian(policy: nn.Module) -> tuple[Tensor, Tensor]:
     copies = {
         name: p.unsqueeze(1).repeat(1, 4, *([1] * (p.dim() - 1))).requires_grad_(True) for name, p in named
     }  # name -> (P, 4, ...): copy q for entry q
+    entries = getattr(policy, "matrix_entries", None)
     with torch.enable_grad():
-        M = mean_matrix(policy, copies, (P, 4)).reshape(P, 4, 4)  # (P, copy, entry)
-        grads = torch.autograd.grad(
-            M.diagonal(dim1=1, dim2=2).sum(), list(copies.values()), allow_unused=True
-        )
+        if entries is not None:  # (P, copy, entry) straight from the entries: no views to differentiate
+            M = torch.stack(entries(copies), -1)
+        else:
+            M = mean_matrix(policy, copies, (P, 4)).reshape(P, 4, 4)
+        # backward into the copies (fresh leaves): cheaper than autograd.grad's checks. (Not
+        # M.backward(identity): a given gradient makes torch import sympy, 0.3 s, to compare shapes.)
+        M.diagonal(dim1=1, dim2=2).sum().backward(inputs=list(copies.values()))
     rows = [
-        (torch.zeros_like(c) if g is None else g).reshape(P, 4, -1)
-        for g, c in zip(grads, copies.values(), strict=True)
+        (torch.zeros_like(c) if c.grad is None else c.grad).reshape(P, 4, -1) for c in copies.values()
     ]  # (P, 4, D_name) each
     J = rows[0] if len(rows) == 1 else torch.cat(rows, -1)  # (P, 4, D)
     return M[:, :1].detach().reshape(P, 1, 2, 2), J.mT
@@ -200,10 +203,10 @@ def score_coefficients(policy: nn.Module) -> Tensor:
     return mean_and_coefficients(policy)[1]
 
 
-def coefficient_scores(K: Tensor, stats: GaussianStats) -> Tensor:
-    """``psi_k`` (P, N, D) of every trial from its statistics, at the parameters the actions were
-    drawn with (``M = M0``): summed over the trial's steps, :func:`score_coefficients`' per-step
-    score is ``K`` times the residuals' cross sums::
+def coefficient_scores(K: Tensor, sex: Tensor) -> Tensor:
+    """``psi_k`` (P, N, D) of every trial from its residuals' cross sums ``sex`` (P, N, 2, 2) of
+    :class:`GaussianStats`, at the parameters the actions were drawn with (``M = M0``): summed over
+    the trial's steps, :func:`mean_and_coefficients`' per-step score is ``K`` times those sums::
 
         psi_kh = sum_t sum_q K_hq (e_t x_t^T)_q = sum_q K_hq sex_q
 
@@ -211,5 +214,5 @@ def coefficient_scores(K: Tensor, stats: GaussianStats) -> Tensor:
     there): :func:`stats_scores`' numbers, from one product instead of a backward through the
     log-likelihood of every trial. ``K`` (P, D, 4) from :func:`mean_and_coefficients`; ``psi`` in its dtype.
     """
-    P, N = stats.n.shape
-    return stats.sex.reshape(P, N, 4).to(K) @ K.mT  # (P, N, 4) @ (P, 4, D)
+    P, N = sex.shape[:2]
+    return sex.reshape(P, N, 4).to(K) @ K.mT  # (P, N, 4) @ (P, 4, D)

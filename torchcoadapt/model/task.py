@@ -202,6 +202,5 @@ class ReachTask(nn.Module):
 
 def signed_angle(v: Tensor, w: Tensor) -> Tensor:
     """The angle from ``w`` to ``v`` (..., 2), in (-pi, pi]."""
-    cross = w[..., 0] * v[..., 1] - w[..., 1] * v[..., 0]
-    dot = (w * v).sum(-1)
-    return torch.atan2(cross, dot)
+    (vx, vy), (wx, wy) = v.unbind(-1), w.unbind(-1)
+    return torch.atan2(wx * vy - wy * vx, wx * vx + wy * vy)
