@@ -76,9 +76,10 @@ class Ascent:
         rate = self.lr if lr_scale is None else self.lr * lr_scale[:, None].to(direction)  # (P, 1) or scalar
         offset = 0
         for param in self.params:
-            size = param[0].numel()
-            delta = (rate * direction[:, offset : offset + size]).reshape(param.shape).to(param.dtype)
-            param.add_(delta)
+            size = param.numel() // param.shape[0]
+            # one parameter: the whole direction (no slice to take)
+            part = direction if len(self.params) == 1 else direction[:, offset : offset + size]
+            param.add_((rate * part).reshape(param.shape).to(param.dtype))
             if self.decay > 0:  # the machine forgets: pulled back toward theta = 0
                 param.mul_(1 - self.decay)
             offset += size

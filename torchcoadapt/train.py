@@ -129,6 +129,7 @@ def _train(
     stop = SignalStop().install()
 
     writer = ThreadPoolExecutor(max_workers=1, thread_name_prefix="torchcoadapt-checkpoint")
+    writer.submit(int).result()  # its thread started with the run's other files, not at a checkpoint
     pending: list[Future[None]] = []
 
     def wait_saved() -> None:
