@@ -168,3 +168,24 @@ def test_a_steps_scalars_are_the_bytes_protobuf_writes(tmp_path, step: int) -> N
     read = [e for e in read if e.HasField("summary")]
     assert len(read) == 1 and read[0].step == step
     assert {v.tag: v.simple_value for v in read[0].summary.value} == pytest.approx(values)
+
+
+def test_the_hparams_records_are_the_bytes_of_tensorboards_own_metadata() -> None:
+    """The run writes its HParams records without ``tensorboard.plugins.hparams.metadata`` (50 ms of
+    imports): each summary value is, byte for byte, what that module makes of the same record."""
+    from tensorboard.plugins.hparams import metadata, plugin_data_pb2
+
+    from torchcoadapt.infra.logs import _hparams_value
+
+    start = plugin_data_pb2.SessionStartInfo(start_time_secs=12.5)
+    start.hparams["human.kind"].string_value = "ideal"
+    start.hparams["train.population"].number_value = 32
+    for tag, data in [
+        (metadata.SESSION_START_INFO_TAG, plugin_data_pb2.HParamsPluginData(session_start_info=start)),
+        (metadata.SESSION_END_INFO_TAG, plugin_data_pb2.HParamsPluginData(
+            session_end_info=plugin_data_pb2.SessionEndInfo(end_time_secs=99.0))),
+    ]:  # fmt: skip
+        ref = metadata.summary_pb2.Summary.Value(
+            tag=tag, metadata=metadata.create_summary_metadata(data), tensor=metadata.NULL_TENSOR
+        )
+        assert _hparams_value(tag, data).SerializeToString() == ref.SerializeToString()

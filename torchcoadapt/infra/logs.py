@@ -266,7 +266,7 @@ class RunLogger:
         """
         if self.writer is None:
             return
-        from tensorboard.plugins.hparams import api_pb2, metadata, plugin_data_pb2
+        from tensorboard.plugins.hparams import api_pb2, plugin_data_pb2
 
         start = plugin_data_pb2.SessionStartInfo(start_time_secs=self.started)
         for key, value in hparams.items():
@@ -288,19 +288,33 @@ class RunLogger:
             time_created_secs=self.started,
         )
         for tag, data in [
-            (metadata.EXPERIMENT_TAG, plugin_data_pb2.HParamsPluginData(experiment=experiment)),
-            (metadata.SESSION_START_INFO_TAG, plugin_data_pb2.HParamsPluginData(session_start_info=start)),
-            (metadata.SESSION_END_INFO_TAG, plugin_data_pb2.HParamsPluginData(session_end_info=end)),
+            ("_hparams_/experiment", plugin_data_pb2.HParamsPluginData(experiment=experiment)),
+            ("_hparams_/session_start_info", plugin_data_pb2.HParamsPluginData(session_start_info=start)),
+            ("_hparams_/session_end_info", plugin_data_pb2.HParamsPluginData(session_end_info=end)),
         ]:
-            value = metadata.summary_pb2.Summary.Value(
-                tag=tag, metadata=metadata.create_summary_metadata(data), tensor=metadata.NULL_TENSOR
-            )
-            self.writer.summary(Summary(value=[value]), step)
+            self.writer.summary(Summary(value=[_hparams_value(tag, data)]), step)
         self.scalars({f"{METRICS}{k}": v for k, v in metrics.items()}, step)
 
     def close(self) -> None:
         if self.writer is not None:
             self.writer.close()
+
+
+def _hparams_value(tag: str, data: Any) -> Summary.Value:
+    """The summary value of one HParams record ``data`` (a ``HParamsPluginData``, version 0): what
+    ``tensorboard.plugins.hparams.metadata`` makes of it (its tags, its metadata, its empty float
+    tensor), without importing that module, which costs a run 50 ms for its tensor utilities."""
+    from tensorboard.compat.proto.summary_pb2 import SummaryMetadata
+    from tensorboard.compat.proto.tensor_pb2 import TensorProto
+    from tensorboard.compat.proto.tensor_shape_pb2 import TensorShapeProto
+    from tensorboard.compat.proto.types_pb2 import DT_FLOAT
+
+    data.version = 0
+    meta = SummaryMetadata(
+        plugin_data=SummaryMetadata.PluginData(plugin_name="hparams", content=data.SerializeToString())
+    )
+    empty = TensorProto(dtype=DT_FLOAT, tensor_shape=TensorShapeProto(dim=[TensorShapeProto.Dim(size=0)]))
+    return Summary.Value(tag=tag, metadata=meta, tensor=empty)
 
 
 def _data_type(value: Any) -> int:
