@@ -561,7 +561,13 @@ def kernel_batch(
         out, steps = out.to(pos0.device), steps.to(pos0.device)
     c = dict(zip(OUTPUTS, out.reshape(len(OUTPUTS), P, N).unbind(0), strict=True))  # name -> (P, N)
     steps = steps.reshape(P, N)
-    sex = out[OUTPUTS.index("sex_xx") :][:4].reshape(2, 2, P, N).permute(2, 3, 0, 1)  # (P, N, 2, 2) view
+
+    def rows(first: str, k: int) -> Tensor:
+        """``k`` consecutive rows from ``first`` on, as a (P, N, k) view (no copy)."""
+        at = OUTPUTS.index(first)
+        return out[at : at + k].reshape(k, P, N).permute(1, 2, 0)
+
+    sex = rows("sex_xx", 4).reshape(P, N, 2, 2)  # (P, N, 2, 2): (xx, xy, yx, yy)
     psi = coefficient_scores(K, sex)  # (P, N, D): from GaussianStats' sum e x^T
     sums = None
     if table is not None:
@@ -579,7 +585,7 @@ def kernel_batch(
         target=target,
         end_distance=c["dist"],  # the kernel's last |d_t|
         start_distance=c["d0"],  # and its first
-        first_action=torch.stack([c["a0x"], c["a0y"]], -1),  # (P, N, 2)
+        first_action=rows("a0x", 2),  # (P, N, 2)
         path_length=c["path_length"],
         target_radius=p.target_radius,
         engine="native",
