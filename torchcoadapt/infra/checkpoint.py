@@ -133,11 +133,14 @@ def encode_checkpoint(payload: dict[str, Any]) -> bytes:
     return header + body
 
 
-def write_encoded(path: Path, data: bytes) -> None:
-    """Write a checkpoint's bytes (:func:`encode_checkpoint`) to ``path`` atomically."""
+def write_encoded(path: Path, data: bytes, *, clean: bool = True) -> None:
+    """Write a checkpoint's bytes (:func:`encode_checkpoint`) to ``path`` atomically; ``clean``
+    first removes what a killed earlier write left (:func:`remove_stale_temporaries`): a run's
+    later writes skip that look (it runs beside the training, in the writer thread)."""
     try:
         path.parent.mkdir(parents=True, exist_ok=True)
-        remove_stale_temporaries(path)
+        if clean:
+            remove_stale_temporaries(path)
         fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
     except OSError as err:
         raise CheckpointError(_cannot_write(path, err)) from None
@@ -241,6 +244,7 @@ class Checkpointer:
         self.config_json = json.dumps(config_dict(cfg))  # the run's config, as every checkpoint stores it
         self.every = cfg.train.checkpoint_every
         self.last_update: int | None = None
+        self._cleaned = False  # whether this process removed the stale temporaries of a killed write
         """The update index of the last checkpoint written or read in this process."""
 
     def due(self, update: int) -> bool:
@@ -304,7 +308,9 @@ class Checkpointer:
 
     def write(self, data: bytes, update: int) -> None:
         """Put the checkpoint of ``update`` (:meth:`encode`) on disk, atomically."""
-        write_encoded(self.path, data)
+        # Only an earlier process (killed mid-write) leaves temporaries: this process looks once.
+        write_encoded(self.path, data, clean=not self._cleaned)
+        self._cleaned = True
         self.last_update = update
 
     def restore(
