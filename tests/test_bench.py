@@ -8,6 +8,7 @@ import random
 from pathlib import Path
 
 import numpy as np
+import pytest
 import torch
 from conftest import run_cli
 
@@ -77,3 +78,32 @@ def test_the_references_estimate_the_packages_gradient() -> None:
         x = steps[name]
         se = math.sqrt(ref.var() / len(ref) + x.var() / len(x))
         assert abs(float(x.mean() - ref.mean())) < 4 * se, name
+
+
+def test_alternating_runs_take_each_command_in_turn_and_the_reference_after_each_round(
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    """The headline's ratios compare figures taken in the same stretch of time: the commands' runs
+    alternate, the reference is measured after each round, and every figure is a median."""
+    import torchcoadapt.bench as bench
+
+    calls: list[str] = []
+    times = iter([0.030, 0.020, 0.050, 0.010, 0.040, 0.030])  # a, b, a, b, a, b
+
+    def fake_time_train(overrides: list[str], timeout: float, env: object = None) -> dict[str, object]:
+        calls.append(overrides[0])
+        train_s = next(times)
+        return {"command": overrides[0], "wall_s": 1 + train_s, "train_s": train_s,
+                "startup_s": 1.0, "trial_steps": 600, "trial_steps_per_s": 600 / train_s}  # fmt: skip
+
+    refs = iter([1.0, 3.0, 2.0])
+
+    def reference() -> float:
+        calls.append("ref")
+        return next(refs)
+
+    monkeypatch.setattr(bench, "time_train", fake_time_train)
+    a, b = bench.time_train_alternating([["a"], ["b"]], 60, 3, reference=reference)
+    assert calls == ["a", "b", "ref"] * 3
+    assert a["train_s"] == 0.040 and b["train_s"] == 0.020 and a["reference"] == b["reference"] == 2.0
+    assert a["trial_steps_per_s"] == pytest.approx(600 / 0.040) and a["runs"] == 3

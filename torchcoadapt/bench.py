@@ -390,17 +390,47 @@ def time_train(overrides: list[str], timeout: float, env: dict[str, str] | None 
 
 
 def time_train_median(
-    overrides: list[str], timeout: float, runs: int, env: dict[str, str] | None = None
+    overrides: list[str],
+    timeout: float,
+    runs: int,
+    env: dict[str, str] | None = None,
+    reference: Callable[[], float] | None = None,
 ) -> dict[str, Any]:
     """:func:`time_train` ``runs`` times: each figure (wall, train_s, startup) is its median, the
-    rate that of the median ``train_s`` (one run of some 50 ms of training is noise)."""
-    got = [time_train(overrides, timeout, env) for _ in range(runs)]
-    out = dict(got[0])
-    for key in ("wall_s", "train_s", "startup_s"):
-        out[key] = statistics.median(r[key] for r in got)
-    out["trial_steps_per_s"] = out["trial_steps"] / out["train_s"]
-    out["runs"] = runs
-    return out
+    rate that of the median ``train_s`` (one run of some 50 ms of training is noise).
+    ``reference`` (e.g. the numpy reference's rate) is measured right after each run, its median
+    ``out["reference"]``: on a shared machine whose load drifts, a ratio of figures taken in turn
+    is steadier than one of figures taken minutes apart."""
+    return time_train_alternating([overrides], timeout, runs, env, reference)[0]
+
+
+def time_train_alternating(
+    commands: list[list[str]],
+    timeout: float,
+    runs: int,
+    env: dict[str, str] | None = None,
+    reference: Callable[[], float] | None = None,
+) -> list[dict[str, Any]]:
+    """:func:`time_train_median` of several commands (override lists), their runs taken in turn
+    (one of each, ``runs`` times over), so that their figures compare the same stretch of time."""
+    got: list[list[dict[str, Any]]] = [[] for _ in commands]
+    refs: list[float] = []
+    for _ in range(runs):
+        for out, overrides in zip(got, commands, strict=True):
+            out.append(time_train(overrides, timeout, env))
+        if reference is not None:
+            refs.append(reference())
+    medians = []
+    for runs_of in got:
+        out = dict(runs_of[0])
+        for key in ("wall_s", "train_s", "startup_s"):
+            out[key] = statistics.median(r[key] for r in runs_of)
+        out["trial_steps_per_s"] = out["trial_steps"] / out["train_s"]
+        out["runs"] = runs
+        if refs:
+            out["reference"] = statistics.median(refs)
+        medians.append(out)
+    return medians
 
 
 HEADLINE_SIZES = (16, 1024, 65536)
@@ -442,11 +472,12 @@ def headline(
 
     For each size: ``python -m torchcoadapt.train human=ideal train.population=1
     train.trials_per_update=N train.updates=20``, its ``trial_steps / train_s`` and wall time,
-    against the numpy reference's rate on the same trials per update, measured right after, and
-    the same with another process keeping one core busy. Then the default run and
-    ``estimator=gpomdp``'s (idle and busy), ``debug=smoke``, and logging's share of ``train_s`` at
-    16 trials (the same run with TensorBoard, figures and checkpoints off). Each command runs
-    ``runs`` times, its figures the medians (:func:`time_train_median`).
+    against the numpy reference's rate on the same trials per update (two repeats right after
+    each run, their median over the runs), and the same with another process keeping one core
+    busy. Then the default run and ``estimator=gpomdp``'s (idle and busy), ``debug=smoke``, and
+    logging's share of ``train_s`` at 16 trials (the run with its default logging and with
+    TensorBoard, figures and checkpoints off, taken in turn). Each command runs ``runs`` times,
+    its figures the medians (:func:`time_train_median`, :func:`time_train_alternating`).
     """
     rows = []
     for N in sizes:
@@ -456,17 +487,26 @@ def headline(
             f"train.trials_per_update={N}",
             f"train.updates={updates}",
         ]
-        idle = time_train_median(overrides, timeout, runs)
-        ref = numpy_rate(1, N, updates)
+
+        def reference(N: int = N) -> float:  # the numpy reference, right after each run
+            return numpy_rate(1, N, updates, repeats=2)
+
+        idle = time_train_median(overrides, timeout, runs, reference=reference)
         with BusyCore():
-            busy = time_train_median(overrides, timeout, runs)
-            ref_busy = numpy_rate(1, N, updates)
+            busy = time_train_median(overrides, timeout, runs, reference=reference)
         rows.append(
-            {"trials_per_update": N, "idle": idle, "numpy": ref, "busy": busy, "numpy_busy": ref_busy}
-        )
-    quiet = time_train_median(
-        ["human=ideal", "train.population=1", "train.trials_per_update=16", f"train.updates={updates}",
-         "log.tensorboard=false", "log.figure_every=0", "train.checkpoint_every=0"],
+            {"trials_per_update": N, "idle": idle, "numpy": idle["reference"], "busy": busy,
+             "numpy_busy": busy["reference"]}
+        )  # fmt: skip
+    # Logging's share: the 16-trial command with its default logging and with none, in turn.
+    logged_16 = [
+        "human=ideal",
+        "train.population=1",
+        "train.trials_per_update=16",
+        f"train.updates={updates}",
+    ]
+    logged, quiet = time_train_alternating(
+        [logged_16, [*logged_16, "log.tensorboard=false", "log.figure_every=0", "train.checkpoint_every=0"]],
         timeout, runs,
     )  # fmt: skip
     commands: dict[str, dict[str, Any]] = {}
@@ -486,9 +526,10 @@ def headline(
                 f"train.trials_per_update={N}",
                 f"train.updates={updates}",
             ]
-            run = time_train_median(overrides, timeout, runs, env)
-            no_compiler.append({"trials_per_update": N, "run": run, "numpy": numpy_rate(1, N, updates)})
-    logged = rows[0]["idle"]["train_s"] if rows and rows[0]["trials_per_update"] == 16 else None
+            run = time_train_median(
+                overrides, timeout, runs, env, reference=lambda N=N: numpy_rate(1, N, updates, repeats=2)
+            )
+            no_compiler.append({"trials_per_update": N, "run": run, "numpy": run["reference"]})
     return {
         "updates": updates,
         "runs": runs,
@@ -497,7 +538,8 @@ def headline(
         "gpomdp": commands["gpomdp"],
         "smoke": smoke,
         "no_compiler": no_compiler,
-        "logging_share_16": None if logged is None else max(0.0, 1 - quiet["train_s"] / logged),
+        "logging_share_16": max(0.0, 1 - quiet["train_s"] / logged["train_s"]),
+        "logged_16": logged,
         "quiet_16": quiet,
     }
 
