@@ -2,8 +2,9 @@
 
 The benchmark's update (``torchcoadapt.bench.torch_updater``: trials, scores, estimate, step) at
 ``--batch`` trials (default 65 536 = 1 024 learners x 64), with its parts timed by wrapping them:
-the starts and targets (``ReachTask.reset``), the noise seeds, the kernel, the scores (the
-coefficients ``K`` by one autograd call, then ``K sex``), and the rest. Medians over
+the starts and targets (``ReachTask.draw``, ``ReachTask.points``), the noise seeds, the kernel,
+the scores (the mean's matrix and the coefficients ``K`` by one autograd call, then ``K sex``),
+and the rest. Medians over
 ``--updates`` updates after three warm-up updates.
 """
 
@@ -46,7 +47,8 @@ def main() -> None:
     args = parser.parse_args()
     if not native.available():
         raise SystemExit("the native kernel cannot be built here (no C compiler)")
-    task.ReachTask.reset = timed("starts and targets", task.ReachTask.reset)
+    task.ReachTask.draw = timed("starts and targets", task.ReachTask.draw)
+    task.ReachTask.points = timed("starts and targets ", task.ReachTask.points)
     native.trial_seeds = timed("noise seeds", native.trial_seeds)
     native.run_kernel = timed("kernel", native.run_kernel)
     native.mean_and_coefficients = timed("scores", native.mean_and_coefficients)
@@ -60,6 +62,7 @@ def main() -> None:
     steps = sum(update() for _ in range(args.updates)) / args.updates
     med = {name: statistics.median(ts) * 1e3 for name, ts in PARTS.items()}
     med["scores"] += med.pop("scores ")  # the coefficients, then their product with the sums
+    med["starts and targets"] += med.pop("starts and targets ")  # the draws, then their placement
     parts = ("starts and targets", "noise seeds", "kernel", "scores")
     med["rest"] = med["update"] - sum(med[p] for p in parts)
     print(f"batch {args.batch} {args.dtype}: {steps:.0f} live trial-steps per update")

@@ -476,8 +476,9 @@ def headline(
     each run, their median over the runs), and the same with another process keeping one core
     busy. Then the default run and ``estimator=gpomdp``'s (idle and busy), ``debug=smoke``, and
     logging's share of ``train_s`` at 16 trials (the run with its default logging and with
-    TensorBoard, figures and checkpoints off, taken in turn). Each command runs ``runs`` times,
-    its figures the medians (:func:`time_train_median`, :func:`time_train_alternating`).
+    TensorBoard, figures and checkpoints off, taken in turn, ``2 runs + 1`` times). Each command
+    runs ``runs`` times, its figures the medians (:func:`time_train_median`,
+    :func:`time_train_alternating`).
     """
     rows = []
     for N in sizes:
@@ -498,7 +499,8 @@ def headline(
             {"trials_per_update": N, "idle": idle, "numpy": idle["reference"], "busy": busy,
              "numpy_busy": busy["reference"]}
         )  # fmt: skip
-    # Logging's share: the 16-trial command with its default logging and with none, in turn.
+    # Logging's share: the 16-trial command with its default logging and with none, in turn, more
+    # often than the others (2 runs + 1): it is the difference of two runs of some 30 ms of training.
     logged_16 = [
         "human=ideal",
         "train.population=1",
@@ -507,7 +509,7 @@ def headline(
     ]
     logged, quiet = time_train_alternating(
         [logged_16, [*logged_16, "log.tensorboard=false", "log.figure_every=0", "train.checkpoint_every=0"]],
-        timeout, runs,
+        timeout, 2 * runs + 1,
     )  # fmt: skip
     commands: dict[str, dict[str, Any]] = {}
     for name, overrides in (("default", ["human=ideal"]), ("gpomdp", ["human=ideal", "estimator=gpomdp"])):
