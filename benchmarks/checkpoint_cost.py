@@ -42,7 +42,7 @@ def main(updates: int = 100, repeats: int = 20) -> None:
         save, read = [], []
         for _ in range(repeats):
             t0 = time.perf_counter()
-            ckpt.save(state, policy, human, optimizer, generator)
+            ckpt.write(ckpt.encode(state, policy, human, optimizer, generator), state.update)
             save.append(time.perf_counter() - t0)
         for _ in range(repeats):
             t0 = time.perf_counter()

@@ -266,17 +266,6 @@ class Checkpointer:
                 f"resume={self.run_dir} to continue that run, or choose another hydra.run.dir"
             )
 
-    def save(
-        self,
-        state: RunState,
-        policy: nn.Module,
-        human: nn.Module,
-        optimizer: torch.optim.Optimizer,
-        generator: torch.Generator,
-    ) -> None:
-        """Write the checkpoint of the run as it is now."""
-        self.write(self.encode(state, policy, human, optimizer, generator), state.update)
-
     def encode(
         self,
         state: RunState,
