@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import math
 
+import pytest
 import torch
 
 from torchcoadapt.engines.chooser import rollout
@@ -108,3 +109,18 @@ def test_rollout_counts_only_live_steps() -> None:
     assert out.trial_steps == int(out.steps.sum()) > 0
     assert out.success.float().mean() > 0.9  # at sigma 0.1 nearly every reach ends in the target
     assert ((out.path_efficiency >= 0) & (out.path_efficiency <= 1)).all()
+
+
+def test_starts_and_targets_lie_on_the_screen_and_a_block_cannot_resize_it() -> None:
+    """``points`` maps the uniforms to the screen (the object's and the target's rims inside it,
+    the corners of the unit square to the corners of that range); ``configure`` changes the
+    distortion but refuses a new screen, whose ranges the task keeps in buffers."""
+    task = ReachTask(TaskParams(screen=50.0, object_radius=2.0, target_radius=3.0))
+    u = torch.tensor([0.0, 1.0], dtype=torch.float64).reshape(1, 1, 2, 1).expand(2, 1, 2, 2)
+    pos, target = task.points(u)
+    assert pos.flatten().tolist() == [2.0, 2.0, 48.0, 48.0]
+    assert target.flatten().tolist() == [3.0, 3.0, 47.0, 47.0]
+    task.configure(TaskParams(screen=50.0, object_radius=2.0, target_radius=3.0, bias_deg=30.0))
+    assert task.params.bias_deg == 30.0
+    with pytest.raises(ValueError, match="screen cannot change"):
+        task.configure(TaskParams(screen=60.0, object_radius=2.0, target_radius=3.0))

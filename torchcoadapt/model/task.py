@@ -124,7 +124,12 @@ class ReachTask(nn.Module):
 
     def configure(self, params: TaskParams) -> None:
         """Switch to ``params`` (a schedule's next block or drift step): the twist is rebuilt in place,
-        on the task's device and dtype; the screen and the trial constants must stay as they are."""
+        on the task's device and dtype; the screen and the trial constants must stay as they are
+        (where starts and targets may lie is kept in buffers)."""
+        fixed = ("screen", "object_radius", "target_radius", "max_steps", "v_max", "dt")
+        changed = [k for k in fixed if getattr(params, k) != getattr(self.params, k)]
+        if changed:
+            raise ValueError(f"a task's {', '.join(changed)} cannot change within a run")
         self.params = params
         self.twist.copy_(distortion_matrix(params).to(self.twist))
 
