@@ -158,6 +158,28 @@ def test_the_kernel_records_the_paths_the_step_by_step_loop_records() -> None:
     torch.testing.assert_close(out["native"].path_targets, out["generic"].path_targets)
 
 
+def test_a_recorded_trial_that_starts_in_its_target_stays_where_it_started() -> None:
+    """The kernel holds every recorded trial at its last position (here its first: it takes no
+    step), whatever the threads; before, such a trial was drawn at the screen's corner (0, 0)."""
+    task = make_task(EnvConfig()).double()
+    human, policy = IdealHuman(1).double(), RotationPolicy(population=1).double()
+    pos0 = torch.tensor([[20.0, 30.0], [10.0, 10.0], [40.0, 40.0]], dtype=torch.float64)
+    target = torch.tensor([[20.5, 30.0], [50.0, 50.0], [40.0, 60.0]], dtype=torch.float64)  # trial 0: inside
+    seeds = torch.arange(6, dtype=torch.int64).reshape(2, 3)
+    M0 = torch.tensor([[1.0, 0.0, 0.0, 1.0]], dtype=torch.float64)
+    params = native.kernel_params(task, human, policy, 0.9, torch.float64)
+    T = task.params.max_steps
+    _, steps, _, paths = native.run_kernel(pos0, target, seeds, M0, params, 3, T, record=3)
+    assert paths is not None and paths.shape == (3, T + 1, 2)
+    assert int(steps[0]) == 0
+    torch.testing.assert_close(paths[0], pos0[0].expand(T + 1, 2), rtol=0, atol=0)
+    for k in (1, 2):  # held at the last position each trial reached
+        last = int(steps[k])
+        assert 0 < last < T
+        torch.testing.assert_close(paths[k, last:], paths[k, last].expand(T + 1 - last, 2), rtol=0, atol=0)
+        assert (paths[k, 1 : last + 1] != paths[k, :last]).any(-1).all()  # it moved at every step
+
+
 def test_the_cache_key_changes_with_the_flags(monkeypatch, tmp_path) -> None:
     monkeypatch.setenv("TORCHCOADAPT_CACHE", str(tmp_path))
     monkeypatch.setattr(native, "_LIB", None)

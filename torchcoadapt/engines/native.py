@@ -58,7 +58,7 @@ log = logging.getLogger("torchcoadapt.engines.native")
 
 SOURCE_DIR = Path(__file__).with_name("native_src")
 SOURCES = ("rollout.c", "kernel.h", "person.h")
-ABI_VERSION = 6
+ABI_VERSION = 7
 OUTPUTS = (
     "ret", "reward_sum", "path_length", "see_x", "see_y", "sex_xx", "sex_xy", "sex_yx",
     "sex_yy", "sxx_xx", "sxx_xy", "sxx_yx", "sxx_yy", "a0x", "a0y", "d0", "dist",
@@ -372,7 +372,7 @@ class _Buffers:
             D=D,
             coef=_cpu(coef, dtype) if coef is not None else _no_coefficients(dtype),
             table=torch.zeros(P, max_steps, 1 + 6 * D, dtype=dtype) if D else None,
-            paths=torch.zeros(record, max_steps + 1, 2, dtype=dtype) if record else None,
+            paths=torch.empty(record, max_steps + 1, 2, dtype=dtype) if record else None,  # all written
         )
 
     def pointers(self, record: int) -> tuple[int, ...]:
@@ -388,14 +388,6 @@ class _Buffers:
             record,
             paths,
         )
-
-    def held_paths(self, record: int, max_steps: int) -> Tensor | None:
-        """The recorded paths, each trial held at its last position after its end."""
-        if self.paths is None:
-            return None
-        last = self.steps[:record].clamp_max(max_steps)  # (record,) the index of each trial's last position
-        after = torch.arange(max_steps + 1)[None] > last[:, None]  # (record, T + 1)
-        return torch.where(after[..., None], self.paths[torch.arange(record), last][:, None], self.paths)
 
 
 def run_kernel(
@@ -445,7 +437,7 @@ def run_kernel(
             codes = list(_pool(threads).map(lambda c: fn(B, N, *c, *ptrs, *results), chunks))
     if any(codes):
         raise RuntimeError(f"the native kernel failed (codes {codes})")
-    return buf.out, buf.steps, buf.table, buf.held_paths(record, max_steps)
+    return buf.out, buf.steps, buf.table, buf.paths
 
 
 def run_person_kernel(
@@ -493,7 +485,7 @@ def run_person_kernel(
         code = getattr(lib, f"tca_person_{suffix}")(P, N, 0, P, *ptrs, *rest)
     if code:
         raise RuntimeError(f"the native person kernel failed (code {code})")
-    return buf.out, buf.steps, buf.table, buf.held_paths(record, max_steps)
+    return buf.out, buf.steps, buf.table, buf.paths
 
 
 def native_rollout(

@@ -16,8 +16,8 @@
  * step_out[p, t, :] = [rho, c rho (D), c^2 rho (D), c^2 (D), c (D), tail c^2 (D), tail c (D)],
  * rho = gamma^t r_t; the tails take an ended trial's last c at its step count, for the steps after
  * its end (summed up by the caller). A learner's trials must all lie in one call's [begin, end).
- * The first `record` trials (learner 0's) write their positions to paths[i, t, :] (record, T + 1, 2)
- * for the steps they take (the caller holds the last one to the end).
+ * The first `record` trials (learner 0's) write their positions to paths[i, t, :] (record, T + 1, 2),
+ * each held at its last one after its trial's end (hold_path).
  */
 
 #define CAT_(a, b) a##b
@@ -37,6 +37,14 @@ static void CAT(lane_noise, SUFFIX)(const uint32_t *restrict sa, const uint32_t 
         REAL angle = (REAL)TCA_TWO_PI * u2;
         ex[l] = radius * COS(angle);
         ey[l] = radius * SIN(angle);
+    }
+}
+
+/* A recorded trial's positions row[t, :] (T + 1, 2) after its end at step `last`: its last one. */
+static void CAT(hold_path, SUFFIX)(REAL *restrict row, int64_t last, int64_t max_steps) {
+    for (int64_t s = last + 1; s <= max_steps; s++) {
+        row[2 * s] = row[2 * last];
+        row[2 * s + 1] = row[2 * last + 1];
     }
 }
 
@@ -94,6 +102,11 @@ int CAT(tca_rollout_, SUFFIX)(int64_t B, int64_t N, int64_t begin, int64_t end,
                     out[O_D0 * B + i] = d0;
                     out[O_DIST * B + i] = d0;
                     steps_out[i] = 0;
+                    if (i < record) { /* it stays where it started */
+                        REAL *row = paths + i * (max_steps + 1) * 2;
+                        row[0] = x0; row[1] = y0;
+                        CAT(hold_path, SUFFIX)(row, 0, max_steps);
+                    }
                     continue;
                 }
                 int64_t p = i / N;
@@ -166,8 +179,9 @@ int CAT(tca_rollout_, SUFFIX)(int64_t B, int64_t N, int64_t begin, int64_t end,
         }
         for (int l = 0; l < W && record > 0; l++) { /* the recorded trials' new positions */
             if (!was[l] || idx[l] >= record) continue;
-            REAL *at = paths + (idx[l] * (max_steps + 1) + t[l]) * 2;
-            at[0] = px[l]; at[1] = py[l];
+            REAL *row = paths + idx[l] * (max_steps + 1) * 2;
+            row[2 * t[l]] = px[l]; row[2 * t[l] + 1] = py[l];
+            if (!act[l]) CAT(hold_path, SUFFIX)(row, t[l], max_steps); /* its trial ended here */
         }
         if (D > 0) { /* this step's sums per learner: lanes of one learner may share a row */
             for (int l = 0; l < W; l++) {

@@ -63,6 +63,11 @@ int CAT(tca_person_, SUFFIX)(int64_t P, int64_t N, int64_t p_begin, int64_t p_en
                 out[O_D0 * B + i] = d0;
                 out[O_DIST * B + i] = d0;
                 steps_out[i] = 0;
+                if (i < record) { /* it stays where it started */
+                    REAL *row = paths + i * (max_steps + 1) * 2;
+                    row[0] = x0; row[1] = y0;
+                    CAT(hold_path, SUFFIX)(row, 0, max_steps);
+                }
                 continue;
             }
             uint32_t sa = (uint32_t)seeds[i], sb = (uint32_t)seeds[B + i];
@@ -137,6 +142,7 @@ int CAT(tca_person_, SUFFIX)(int64_t P, int64_t N, int64_t p_begin, int64_t p_en
                 }
                 if (!(dn > rad) || t >= max_steps) break;
             }
+            if (i < record) CAT(hold_path, SUFFIX)(paths + i * (max_steps + 1) * 2, t, max_steps);
             REAL v[NOUT_] = {ret, rsum, path, see_x, see_y, sex_xx, sex_xy, sex_yx, sex_yy,
                              sxx_xx, sxx_xy, sxx_xy, sxx_yy, a0x, a0y, d0, dl};
             for (int q = 0; q < NOUT_; q++) out[q * B + i] = v[q];
