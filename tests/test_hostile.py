@@ -8,6 +8,7 @@ and that no existing file changed or went missing (``train.log`` may only grow).
 
 from __future__ import annotations
 
+import errno
 import json
 import logging
 import math
@@ -17,6 +18,7 @@ import random
 import signal
 import subprocess
 import sys
+import textwrap
 import time
 import zlib
 from collections.abc import Callable
@@ -644,19 +646,29 @@ def test_a_full_disk_or_read_only_directory_stops_in_one_line(
     monkeypatch: pytest.MonkeyPatch,
     errno_name: str,
 ) -> None:
-    import errno
-
-    real = os.replace
-
-    def failing(src: Any, dst: Any) -> None:
-        if str(dst).endswith(ck.FILENAME):
-            raise OSError(getattr(errno, errno_name), os.strerror(getattr(errno, errno_name)), str(dst))
-        real(src, dst)
-
-    monkeypatch.setattr(os, "replace", failing)
+    """The run's writer process (torchcoadapt/infra/writer.py) cannot replace the checkpoint: the
+    failure is made in that process, by a ``sitecustomize`` it imports as it starts."""
+    hook = tmp_path / "hook"
+    hook.mkdir()
+    (hook / "sitecustomize.py").write_text(
+        textwrap.dedent(
+            f"""
+            import errno, os
+            real = os.replace
+            def failing(src, dst, **kwargs):
+                if str(dst).endswith({ck.FILENAME!r}):
+                    code = errno.{errno_name}
+                    raise OSError(code, os.strerror(code), str(dst))
+                real(src, dst, **kwargs)
+            os.replace = failing
+            """
+        )
+    )
+    monkeypatch.setenv("PYTHONPATH", str(hook))
     run_dir = tmp_path / "run"
     code, text = cli(train_app, *TINY, f"hydra.run.dir={run_dir}", capsys=capsys)
     assert code == 2 and f"cannot write {run_dir / ck.FILENAME}" in text
+    assert os.strerror(getattr(errno, errno_name)) in text
     assert not list(run_dir.glob(".checkpoint.pt.*.tmp"))
     assert (run_dir / ".hydra" / "overrides.yaml").is_file()  # an accepted run keeps its records
 

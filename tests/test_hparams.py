@@ -107,7 +107,7 @@ def test_trajectory_pictures_draw_each_path_and_a_legend_for_start_path_and_targ
     import numpy as np
     import torch
 
-    from torchcoadapt.infra.logs import COLOURS, trajectory_picture
+    from torchcoadapt.infra.pictures import COLOURS, trajectory_picture
 
     x = torch.linspace(5, 60, 11, dtype=torch.float64)  # (T + 1,)
     paths = torch.stack([torch.stack([x, x], -1), torch.stack([x, 65 - x], -1)], 1)  # (T + 1, K = 2, 2)
@@ -130,7 +130,7 @@ def test_the_pictures_png_decodes_to_the_picture_itself() -> None:
     import torch
     from PIL import Image
 
-    from torchcoadapt.infra.logs import png_bytes, trajectory_picture
+    from torchcoadapt.infra.pictures import png_bytes, trajectory_picture
 
     x = torch.linspace(5, 60, 11, dtype=torch.float64)
     paths = torch.stack([torch.stack([x, x], -1), torch.stack([x, 65 - x], -1)], 1)

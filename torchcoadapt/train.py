@@ -9,12 +9,10 @@ at once, estimates ``g`` with the configured estimator and steps ``theta <- thet
 from __future__ import annotations
 
 import dataclasses
-import functools
 import logging
 import sys
 import time
 from collections.abc import Callable
-from concurrent.futures import Future, ThreadPoolExecutor
 from pathlib import Path
 from typing import Any
 
@@ -38,8 +36,6 @@ from torchcoadapt.infra.guards import NonFiniteError, SignalStop, check_update, 
 from torchcoadapt.infra.logs import (
     RunLogger,
     flatten,
-    trajectory_background,
-    trajectory_picture,
     write_json_atomic,
 )
 from torchcoadapt.infra.rundir import (
@@ -53,6 +49,7 @@ from torchcoadapt.infra.rundir import (
 )
 from torchcoadapt.infra.schedule import Schedule, cli_updates, run_length, schedule_of
 from torchcoadapt.infra.threads import one_torch_thread
+from torchcoadapt.infra.writer import RunWriter
 from torchcoadapt.learning import Learners, Update, learning_step
 from torchcoadapt.model.distortion import direction_error_deg, linear_optimum, rotation_optimum_of
 from torchcoadapt.model.policy import LinearPolicy, machine_angle_deg
@@ -85,12 +82,13 @@ def train(
     """
     cfg = to_config(cfg)
     schedule = schedule_of(cfg, cli_updates)  # refused, if it is, before the run directory is made
-    with one_torch_thread():
-        return _train(cfg, Path(run_dir), schedule, ready)
+    # The run's files are written by a second process (it starts while the learners are built).
+    with RunWriter.start() as writer, one_torch_thread():
+        return _train(cfg, Path(run_dir), schedule, ready, writer)
 
 
 def _train(
-    cfg: Config, run_dir: Path, schedule: Schedule, ready: Callable[[], None] | None
+    cfg: Config, run_dir: Path, schedule: Schedule, ready: Callable[[], None] | None, writer: RunWriter
 ) -> dict[str, Any]:
     run_dir = Path(run_dir)
     resume = resume_dir(cfg.resume, run_dir)
@@ -120,7 +118,7 @@ def _train(
         ckpt.refuse_existing()
     if ready is not None:
         ready()
-    logger = RunLogger(run_dir, enabled=cfg.log.tensorboard, purge_step=state.update or None)
+    logger = RunLogger(run_dir, enabled=cfg.log.tensorboard, purge_step=state.update or None, writer=writer)
 
     # per update: (P,) degrees, (P,) the first element of g
     theta_hist, grad_hist = state.history["theta_deg"], state.history["grad"]
@@ -128,28 +126,24 @@ def _train(
     split_hist = {tag: state.history[tag] for tag in SPLIT_TAGS}
     stop = SignalStop().install()
 
-    writer = ThreadPoolExecutor(max_workers=1, thread_name_prefix="torchcoadapt-checkpoint")
-    writer.submit(int).result()  # its thread started with the run's other files, not at a checkpoint
-    pending: list[Future[None]] = []
-
     def wait_saved() -> None:
-        """Wait for the checkpoint being written; its error, if any, is raised here."""
-        while pending:
-            pending.pop().result()
+        """Wait for the checkpoints handed over to be on disk; an error writing one is raised here."""
+        saved = writer.wait_saved()
+        if saved is not None:
+            ckpt.last_update = saved
 
     def save() -> None:
-        """A checkpoint of the run as it is now: serialised here, written and synced in the
-        background (atomically; the previous one stays until it is replaced) while the run goes
-        on. The writer thread only waits on the disk, so it does not hold the run back."""
+        """A checkpoint of the run as it is now: serialised here, written and synced by the writer
+        process (atomically, after the events logged before it; the previous one stays until it is
+        replaced) while the run goes on."""
         wait_saved()
-        logger.flush()  # the events on disk reach the checkpoint
-        data = ckpt.encode(state, policy, human, optimizer, generator)
-        pending.append(writer.submit(ckpt.write, data, state.update))
+        writer.checkpoint(ckpt.path, ckpt.encode(state, policy, human, optimizer, generator), state.update)
+        ckpt.last_update = state.update  # handed over: not due again (wait_saved says if it failed)
 
     def cleanup() -> None:
         wait_saved()
-        writer.shutdown()
         logger.close()
+        writer.close()
         stop.restore()
 
     bar = tqdm(
@@ -161,8 +155,6 @@ def _train(
         total=U,
     )
     learners.prepare()  # the engine is loaded (built once) before the clock starts
-    if cfg.log.figure_every > 0 and cfg.log.tensorboard:
-        trajectory_background(cfg.env.screen)  # and what every picture shares is drawn
     start, t0 = state.update, time.perf_counter()
     for update in bar:
         fig_now = cfg.log.figure_every > 0 and (update % cfg.log.figure_every == 0 or update == U - 1)
@@ -198,12 +190,10 @@ def _train(
         row = torch.tensor([values[tag] for tag in SPLIT_TAGS], dtype=torch.float64).reshape(-1, 1)
         for tag, value in zip(SPLIT_TAGS, row.unbind(0), strict=True):  # (1,) each
             split_hist[tag].append(value)
-        if fig_now and batch.paths is not None:
+        if fig_now and batch.paths is not None and batch.path_targets is not None:
             title = f"update {update}: theta = {float(theta_deg[0]):.2f} deg"
-            draw = functools.partial(
-                trajectory_picture, batch.paths.cpu(), batch.path_targets.cpu(), cfg.env.screen, title
-            )
-            logger.picture("task/trajectories", draw, update)
+            paths, targets = batch.paths, batch.path_targets
+            logger.trajectories("task/trajectories", paths, targets, cfg.env.screen, title, update)
         bar.set_postfix(theta_deg=f"{values['machine/theta_deg']:.2f}")
         state.update = update + 1
         # The run's last checkpoint is written after the loop, outside the training clock, as a
@@ -220,7 +210,6 @@ def _train(
     if ckpt.last_update != state.update:
         save()
     wait_saved()
-    writer.shutdown()
     train_s = state.train_s
 
     U = state.update  # updates done: fewer than the run's length after a signal
@@ -279,6 +268,7 @@ def _train(
             step=U,
         )
     logger.close()
+    writer.close()  # the events and the checkpoint are on disk before the summary is
     summary["wall_s"] = time.perf_counter() - STARTED
     write_json_atomic(run_dir / "summary.json", summary)
     stop.forward()  # a job manager's handler (submitit requeues on SIGUSR2), now that all is saved

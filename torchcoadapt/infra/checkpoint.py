@@ -28,9 +28,7 @@ import dataclasses
 import hashlib
 import io
 import json
-import os
 import pickle
-import tempfile
 import zipfile
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -41,6 +39,7 @@ import torch.utils.serialization.config  # torch.save imports it on its first us
 from torch import Tensor, nn
 
 from torchcoadapt.infra.config import Config
+from torchcoadapt.infra.durable import CheckpointError, write_encoded
 from torchcoadapt.infra.rundir import CHECKPOINT_FILE
 
 FORMAT = "torchcoadapt-checkpoint"
@@ -63,10 +62,6 @@ SPLIT_TAGS = (
 HISTORIES = ("theta_deg", "grad", *SPLIT_TAGS)
 """Per-update histories every run keeps, each a list of CPU tensors: (P,) for theta and the
 gradient, (1,) population means for the split tags."""
-
-
-class CheckpointError(ValueError):
-    """A checkpoint that cannot be written or resumed from; the message says which file and why."""
 
 
 @dataclass
@@ -102,20 +97,6 @@ def config_diff(saved: dict[str, Any], now: dict[str, Any], prefix: str = "") ->
     return out
 
 
-def _fsync_dir(path: Path) -> None:
-    """Make a rename in ``path`` durable (a no-op where directories cannot be opened)."""
-    try:
-        fd = os.open(path, os.O_RDONLY)
-    except OSError:
-        return
-    try:
-        os.fsync(fd)
-    except OSError:
-        pass
-    finally:
-        os.close(fd)
-
-
 def write_checkpoint(path: Path, payload: dict[str, Any]) -> None:
     """Write ``payload`` to ``path`` atomically: temporary file, flush, fsync, ``os.replace``."""
     write_encoded(path, encode_checkpoint(payload))
@@ -131,50 +112,6 @@ def encode_checkpoint(payload: dict[str, Any]) -> bytes:
         f"sha256={hashlib.sha256(body).hexdigest()}\n"
     ).encode()
     return header + body
-
-
-def write_encoded(path: Path, data: bytes, *, clean: bool = True) -> None:
-    """Write a checkpoint's bytes (:func:`encode_checkpoint`) to ``path`` atomically; ``clean``
-    first removes what a killed earlier write left (:func:`remove_stale_temporaries`): a run's
-    later writes skip that look (it runs beside the training, in the writer thread)."""
-    try:
-        path.parent.mkdir(parents=True, exist_ok=True)
-        if clean:
-            remove_stale_temporaries(path)
-        fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    except OSError as err:
-        raise CheckpointError(_cannot_write(path, err)) from None
-    try:
-        with os.fdopen(fd, "wb") as f:
-            f.write(data)
-            f.flush()
-            os.fsync(f.fileno())
-        os.chmod(tmp, 0o644)
-        os.replace(tmp, path)
-    except OSError as err:  # a full disk, a read-only directory: the previous checkpoint stays
-        Path(tmp).unlink(missing_ok=True)
-        raise CheckpointError(_cannot_write(path, err)) from None
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
-    _fsync_dir(path.parent)
-
-
-def _cannot_write(path: Path, err: OSError) -> str:
-    kept = "the previous checkpoint is kept" if path.exists() else "no checkpoint was written"
-    return f"cannot write {path} ({err.strerror or err}); {kept}, and the run stops here"
-
-
-def remove_stale_temporaries(path: Path) -> None:
-    """Remove ``.<name>.*.tmp`` files that a killed write left beside ``path``.
-
-    A checkpoint is written by the one process that holds the run directory's lock
-    (:mod:`torchcoadapt.infra.rundir`), so such a file found before a write belongs to an
-    earlier process that was killed mid-write.
-    """
-    for tmp in path.parent.glob(f".{path.name}.*.tmp"):
-        if tmp.is_file() and not tmp.is_symlink():
-            tmp.unlink(missing_ok=True)
 
 
 def _parse_header(path: Path, line: bytes) -> dict[str, str]:

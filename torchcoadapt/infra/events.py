@@ -8,7 +8,10 @@ every checkpoint and at the end), so the events on disk always reach at least th
 
 Each record is TFRecord-framed: ``length (uint64) | masked crc32c(length) | data | masked
 crc32c(data)``. The checksums come from ``google-crc32c`` (C); tensorboard's own fallback is pure
-Python (20 ms for a 50 kB image).
+Python (20 ms for a 50 kB image). The events this module makes itself (the file's version, a
+purge, scalars, an image) are encoded here field by field, byte for byte what protobuf writes
+(tests/test_hparams.py), so that the run's writer process (:mod:`torchcoadapt.infra.writer`)
+imports no protobuf; other summaries come serialised (:meth:`EventFile.summary`).
 """
 
 from __future__ import annotations
@@ -19,14 +22,11 @@ import socket
 import struct
 import time
 from pathlib import Path
+from typing import Any
 
-from tensorboard.compat.proto.event_pb2 import Event, SessionLog
-from tensorboard.compat.proto.summary_pb2 import Summary
+from google_crc32c import value as _crc32c  # (its own pure-Python fallback where its C one is missing)
 
-try:
-    from google_crc32c import value as _crc32c
-except ImportError:  # pragma: no cover - the dependency is declared; tensorboard's slow one otherwise
-    from tensorboard.compat.tensorflow_stub.pywrap_tensorflow import crc32c as _crc32c
+from torchcoadapt.infra.pictures import png_bytes, trajectory_picture
 
 
 def masked_crc32c(data: bytes) -> int:
@@ -42,20 +42,18 @@ class EventFile:
     steps the resumed run writes again), as ``SummaryWriter(purge_step=...)`` does.
     """
 
-    def __init__(self, log_dir: Path, purge_step: int | None = None) -> None:
+    def __init__(self, log_dir: Path, purge_step: int | None = None, pid: int | None = None) -> None:
+        """``pid``: the process named in the file's name (the training's, also when another
+        process writes the file for it); this one's by default."""
         log_dir.mkdir(parents=True, exist_ok=True)
-        name = f"events.out.tfevents.{int(time.time()):010d}.{socket.gethostname()}.{os.getpid()}.0"
+        pid = os.getpid() if pid is None else pid
+        name = f"events.out.tfevents.{int(time.time()):010d}.{socket.gethostname()}.{pid}.0"
         self.path = log_dir / name
         self._file = open(self.path, "wb")  # noqa: SIM115 (held for the run's life, closed by close())
-        self._write(Event(wall_time=time.time(), file_version="brain.Event:2"))
-        if purge_step is not None:
-            self._write(
-                Event(wall_time=time.time(), step=purge_step, session_log=SessionLog(status=SessionLog.START))
-            )
+        self._event(b"\x1a" + _length_delimited(b"brain.Event:2"))  # file_version (3)
+        if purge_step is not None:  # session_log (7): SessionLog(status=START)
+            self._event(b"\x3a\x02\x08\x01", purge_step)
         self.flush()
-
-    def _write(self, event: Event) -> None:
-        self._record(event.SerializeToString())
 
     def _record(self, data: bytes) -> None:
         header = struct.pack("<Q", len(data))
@@ -63,20 +61,48 @@ class EventFile:
         record = header + crcs[0] + data + crcs[1]
         self._file.write(record)
 
-    def summary(self, summary: Summary, step: int) -> None:
-        """Append ``summary`` as the event of ``step``."""
-        self._write(Event(wall_time=time.time(), step=step, summary=summary))
+    def _event(self, fields: bytes, step: int = 0, wall_time: float | None = None) -> None:
+        """``Event(wall_time (1), step (2), <fields>)``: proto3 leaves out a step of 0."""
+        wall = time.time() if wall_time is None else wall_time
+        step_field = b"\x10" + _varint(step) if step else b""
+        self._record(b"\x09" + struct.pack("<d", wall) + step_field + fields)
+
+    def summary(self, summary: Any, step: int, wall_time: float | None = None) -> None:
+        """Append ``summary`` (a ``Summary`` message, or its serialised bytes) as the event of ``step``."""
+        data = summary if isinstance(summary, bytes) else summary.SerializeToString()
+        self._event(b"\x2a" + _length_delimited(data), step, wall_time)  # summary (5)
 
     def scalars(self, values: dict[str, float], step: int, wall_time: float | None = None) -> None:
         """Append the event of ``step`` whose summary holds one ``simple_value`` per tag: the bytes
         ``Event(wall_time, step, summary=Summary(value=[Value(tag, simple_value), ...]))`` serialises
         to, encoded here from each tag's cached prefix (a run's 40 tags a step took protobuf 0.1 ms)."""
-        summary = b"".join(_scalar_value(tag, value) for tag, value in values.items())
-        wall = time.time() if wall_time is None else wall_time
-        step_field = b"\x10" + _varint(step) if step else b""  # proto3: a step of 0 is not written
-        self._record(
-            b"\x09" + struct.pack("<d", wall) + step_field + b"\x2a" + _varint(len(summary)) + summary
+        self.summary(b"".join(_scalar_value(tag, value) for tag, value in values.items()), step, wall_time)
+
+    def image(
+        self, tag: str, png: bytes, height: int, width: int, step: int, wall_time: float | None = None
+    ) -> None:
+        """Append a PNG picture as the event of ``step``: ``Summary(value=[Value(tag, image=Image(
+        height, width, colorspace=3, encoded_image_string=png))])`` (TensorBoard shows it in RGB)."""
+        image = b"".join(
+            (b"\x08", _varint(height), b"\x10", _varint(width), b"\x18\x03", b"\x22", _length_delimited(png))
         )
+        value = b"\x0a" + _length_delimited(tag.encode()) + b"\x22" + _length_delimited(image)
+        self.summary(b"\x0a" + _length_delimited(value), step, wall_time)
+
+    def trajectories(
+        self,
+        tag: str,
+        paths: Any,
+        targets: Any,
+        screen: float,
+        title: str,
+        step: int,
+        wall_time: float | None = None,
+    ) -> None:
+        """Append the picture of a few trials' ``paths`` (T + 1, K, 2) and ``targets`` (K, 2), drawn
+        here (:func:`~torchcoadapt.infra.pictures.trajectory_picture`), as the event of ``step``."""
+        picture = trajectory_picture(paths, targets, screen, title)
+        self.image(tag, png_bytes(picture), picture.height, picture.width, step, wall_time)
 
     def flush(self) -> None:
         self._file.flush()
@@ -86,6 +112,11 @@ class EventFile:
             self._file.flush()
             os.fsync(self._file.fileno())
             self._file.close()
+
+
+def _length_delimited(data: bytes) -> bytes:
+    """A length-delimited field's value: its length as a varint, then ``data``."""
+    return _varint(len(data)) + data
 
 
 def _varint(n: int) -> bytes:

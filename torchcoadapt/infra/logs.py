@@ -12,27 +12,23 @@ after ``human/`` and ``machine/`` in the scalars tab.
 from __future__ import annotations
 
 import dataclasses
-import functools
 import json
 import math
 import os
-import struct
 import tempfile
 import time
-import zlib
-from collections.abc import Callable
 from enum import Enum
 from pathlib import Path
 from typing import Any
 
-import numpy as np
-import PIL.ImageFile  # noqa: F401  (Image.tobytes imports it on first use, in a run's clock: 1.5 ms)
 from PIL import Image
 from tensorboard.compat.proto.summary_pb2 import Summary
 from torch import Tensor
 
 from torchcoadapt.infra.config import SCHEMAS
 from torchcoadapt.infra.events import EventFile
+from torchcoadapt.infra.pictures import png_bytes
+from torchcoadapt.infra.writer import RunWriter, WriterEvents
 
 METRICS = "summary/"
 """The prefix of the final metrics of the HParams entry (``summary/theta_deg``, ...)."""
@@ -106,112 +102,26 @@ def custom_scalars(layout: dict[str, dict[str, list[Any]]]) -> Summary:
     return Summary(value=[Summary.Value(tag="custom_scalars__config__", tensor=tensor, metadata=meta)])
 
 
-COLOURS = [(31, 119, 180), (255, 127, 14), (44, 160, 44), (214, 39, 40), (148, 103, 189), (140, 86, 75)]
-"""The trajectories' colours (matplotlib's first six), one per trial."""
-
-
-def png_bytes(picture: Image.Image) -> bytes:
-    """A palette (``P``) or RGB picture as PNG bytes, written here (8 bits, no interlace, filter 0
-    on every row, zlib level 1, which releases the GIL while it compresses) rather than by
-    Pillow's PNG plugin, whose import and first image cost a run 25 ms."""
-    if picture.mode not in ("P", "RGB"):
-        picture = picture.convert("RGB")
-    width, height = picture.size
-    stride = width * (1 if picture.mode == "P" else 3)
-    rows = np.zeros((height, 1 + stride), dtype=np.uint8)  # each row: its filter byte (0), its pixels
-    rows[:, 1:] = np.frombuffer(picture.tobytes(), dtype=np.uint8).reshape(height, stride)
-
-    def chunk(kind: bytes, data: bytes) -> bytes:
-        return struct.pack(">I", len(data)) + kind + data + struct.pack(">I", zlib.crc32(kind + data))
-
-    colour = 3 if picture.mode == "P" else 2  # indexed, or truecolour
-    parts = [b"\x89PNG\r\n\x1a\n", chunk(b"IHDR", struct.pack(">IIBBBBB", width, height, 8, colour, 0, 0, 0))]
-    if picture.mode == "P":
-        parts.append(chunk(b"PLTE", bytes(picture.getpalette() or [0, 0, 0])))
-    parts += [chunk(b"IDAT", zlib.compress(rows.tobytes(), 1)), chunk(b"IEND", b"")]
-    return b"".join(parts)
-
-
-@functools.cache
-def _font() -> Any:
-    """Pillow's bitmap font, loaded once (each drawing would load it again): on a palette image,
-    which has no antialiasing, it reads better than its default FreeType font, and renders a title
-    in 0.03 ms rather than 0.5 ms."""
-    from PIL import ImageFont
-
-    return ImageFont.load_default_imagefont()
-
-
-def _layout(screen: float, size: int) -> tuple[int, int, int, float]:
-    """The pictures' title band, margin, frame side (pixels) and pixels per screen unit."""
-    top, margin = 22, 8
-    side = size - top - margin
-    return top, margin, side, side / screen
-
-
-@functools.lru_cache(maxsize=4)
-def trajectory_background(screen: float, size: int = 400) -> Any:
-    """What every :func:`trajectory_picture` shares, drawn once: the screen's frame and the legend
-    under it (a dot is a start, a ring a target, a line the path moved). A run with pictures draws
-    it before its first update (with Pillow's drawing module and font loaded)."""
-    from PIL import ImageDraw
-
-    top, margin, side, _ = _layout(screen, size)
-    img = Image.new("P", (size, size + 18), "white")
-    draw = ImageDraw.Draw(img)
-    draw.font = _font()
-    draw.rectangle([(margin, top), (margin + side, top + side)], outline=(120, 120, 120))
-    y = size + 2
-    draw.ellipse([margin, y + 3, margin + 6, y + 9], fill=(60, 60, 60))
-    draw.text((margin + 10, y), "start", fill="black")
-    draw.ellipse([margin + 52, y + 1, margin + 62, y + 11], outline=(60, 60, 60), width=2)
-    draw.text((margin + 66, y), "target (radius 1)", fill="black")
-    draw.line([(margin + 180, y + 6), (margin + 200, y + 6)], fill=(60, 60, 60), width=2)
-    draw.text((margin + 204, y), "path of one trial", fill="black")
-    return img
-
-
-def trajectory_picture(paths: Tensor, targets: Tensor, screen: float, title: str, size: int = 400) -> Any:
-    """A picture of a few trials (a Pillow image): ``paths`` (T + 1, K, 2), ``targets`` (K, 2).
-
-    Each trial's path in its colour, a dot where it started, a ring of the target's radius 1 where
-    its target was, on :func:`trajectory_background` (the screen's frame, a legend), and a title.
-    Drawn with Pillow (a dependency of matplotlib) in a few milliseconds: matplotlib would cost the
-    run a second to import and a tenth of a second a figure. A palette image (its dozen colours):
-    its PNG is encoded in a fifth of the time of an RGB one, at half the size.
-    """
-    from PIL import ImageDraw
-
-    top, margin, side, scale = _layout(screen, size)
-    img = trajectory_background(screen, size).copy()
-    draw = ImageDraw.Draw(img)
-    draw.font = _font()
-
-    def px(x: float, y: float) -> tuple[float, float]:  # screen units -> pixels (y up)
-        return margin + x * scale, top + side - y * scale
-
-    paths, targets = paths.detach().cpu().double(), targets.detach().cpu().double()
-    r_target = max(2.0, 1.0 * scale)
-    for k in range(paths.shape[1]):
-        colour = COLOURS[k % len(COLOURS)]
-        points = [px(float(x), float(y)) for x, y in paths[:, k].tolist()]
-        draw.line(points, fill=colour, width=2)
-        sx, sy = points[0]
-        draw.ellipse([sx - 3, sy - 3, sx + 3, sy + 3], fill=colour)
-        tx, ty = px(*targets[k].tolist())
-        draw.ellipse([tx - r_target, ty - r_target, tx + r_target, ty + r_target], outline=colour, width=2)
-    draw.text((margin, 4), title, fill="black")
-    return img
-
-
 class RunLogger:
     """TensorBoard in the run directory (or nothing, when disabled)."""
 
-    def __init__(self, run_dir: Path, enabled: bool = True, purge_step: int | None = None) -> None:
-        """``purge_step``: on resume, TensorBoard hides the older events at steps >= it."""
+    def __init__(
+        self,
+        run_dir: Path,
+        enabled: bool = True,
+        purge_step: int | None = None,
+        writer: RunWriter | None = None,
+    ) -> None:
+        """``purge_step``: on resume, TensorBoard hides the older events at steps >= it.
+        ``writer``: the run's writer process, which then writes the event file
+        (:mod:`torchcoadapt.infra.writer`); without it, this process does."""
         self.run_dir = run_dir
         self.started = time.time()
-        self.writer = EventFile(run_dir, purge_step) if enabled else None
+        self.writer: EventFile | WriterEvents | None = None
+        if enabled and writer is not None:
+            self.writer = writer.events(run_dir, purge_step)
+        elif enabled:
+            self.writer = EventFile(run_dir, purge_step)
         if self.writer is not None:
             self.writer.summary(custom_scalars(LAYOUT), 0)
 
@@ -228,24 +138,23 @@ class RunLogger:
         # a non-finite value is reported by the guards, never logged
         self.writer.scalars({tag: float(v) for tag, v in values.items() if math.isfinite(v)}, step)
 
-    def picture(self, tag: str, draw: Callable[[], Any], step: int) -> None:
-        """The picture ``draw()`` returns (:meth:`image`), drawn here and now (a few ms). A worker
-        thread drew them once: holding the GIL in Pillow's drawing, it kept the run waiting for
-        longer than the drawing takes (an update of 1 ms took 13-36 ms beside it)."""
+    def trajectories(
+        self, tag: str, paths: Tensor, targets: Tensor, screen: float, title: str, step: int
+    ) -> None:
+        """The picture of a few trials (:func:`~torchcoadapt.infra.pictures.trajectory_picture`):
+        ``paths`` (T + 1, K, 2), ``targets`` (K, 2), drawn by the writer process where the run has
+        one (a few ms it does not spend), else here."""
         if self.writer is None:
             return
-        self.image(tag, draw(), step)
+        self.writer.trajectories(tag, paths.tolist(), targets.tolist(), screen, title, step)
 
     def image(self, tag: str, image: Any, step: int) -> None:
-        """A picture as a PNG (:func:`png_bytes`): a Pillow image (:func:`trajectory_picture`) or
+        """A picture as a PNG (:func:`~torchcoadapt.infra.pictures.png_bytes`): a Pillow image or
         an (H, W, 3) uint8 array."""
         if self.writer is None:
             return
         picture = image if isinstance(image, Image.Image) else Image.fromarray(image)
-        png = Summary.Image(
-            height=picture.height, width=picture.width, colorspace=3, encoded_image_string=png_bytes(picture)
-        )
-        self.writer.summary(Summary(value=[Summary.Value(tag=tag, image=png)]), step)
+        self.writer.image(tag, png_bytes(picture), picture.height, picture.width, step)
 
     def flush(self) -> None:
         """Put every event written so far on disk (the run calls it at each checkpoint)."""
