@@ -427,10 +427,20 @@ def time_train_alternating(
             out[key] = statistics.median(r[key] for r in runs_of)
         out["trial_steps_per_s"] = out["trial_steps"] / out["train_s"]
         out["runs"] = runs
+        out["train_s_runs"] = [r["train_s"] for r in runs_of]  # in the order they ran
         if refs:
             out["reference"] = statistics.median(refs)
         medians.append(out)
     return medians
+
+
+def paired_share(logged: dict[str, Any], quiet: dict[str, Any]) -> float:
+    """Logging's share of ``train_s`` from runs taken in turn (:func:`time_train_alternating`):
+    the median over the rounds of ``1 - quiet / logged``, each round's two runs some 4 s apart. A
+    slow stretch of a shared machine (2x to 3x for seconds) then slows both runs of a round; in a
+    ratio of the two medians it could land on the runs of one side only."""
+    pairs = zip(logged["train_s_runs"], quiet["train_s_runs"], strict=True)
+    return max(0.0, statistics.median(1 - q / lo for lo, q in pairs))
 
 
 HEADLINE_SIZES = (16, 1024, 65536)
@@ -476,7 +486,8 @@ def headline(
     each run, their median over the runs), and the same with another process keeping one core
     busy. Then the default run and ``estimator=gpomdp``'s (idle and busy), ``debug=smoke``, and
     logging's share of ``train_s`` at 16 trials (the run with its default logging and with
-    TensorBoard, figures and checkpoints off, taken in turn, ``2 runs + 1`` times). Each command
+    TensorBoard, figures and checkpoints off, taken in turn, ``2 runs + 3`` times, the median of
+    the rounds' shares: :func:`paired_share`). Each command
     runs ``runs`` times, its figures the medians (:func:`time_train_median`,
     :func:`time_train_alternating`).
     """
@@ -500,7 +511,7 @@ def headline(
              "numpy_busy": busy["reference"]}
         )  # fmt: skip
     # Logging's share: the 16-trial command with its default logging and with none, in turn, more
-    # often than the others (2 runs + 1): it is the difference of two runs of some 30 ms of training.
+    # often than the others (2 runs + 3): it is the difference of two runs of some 30 ms of training.
     logged_16 = [
         "human=ideal",
         "train.population=1",
@@ -509,7 +520,7 @@ def headline(
     ]
     logged, quiet = time_train_alternating(
         [logged_16, [*logged_16, "log.tensorboard=false", "log.figure_every=0", "train.checkpoint_every=0"]],
-        timeout, 2 * runs + 1,
+        timeout, 2 * runs + 3,
     )  # fmt: skip
     commands: dict[str, dict[str, Any]] = {}
     for name, overrides in (("default", ["human=ideal"]), ("gpomdp", ["human=ideal", "estimator=gpomdp"])):
@@ -540,7 +551,7 @@ def headline(
         "gpomdp": commands["gpomdp"],
         "smoke": smoke,
         "no_compiler": no_compiler,
-        "logging_share_16": max(0.0, 1 - quiet["train_s"] / logged["train_s"]),
+        "logging_share_16": paired_share(logged, quiet),
         "logged_16": logged,
         "quiet_16": quiet,
     }
@@ -575,7 +586,12 @@ def print_headline(h: dict[str, Any]) -> None:
         where = f"without a C compiler ({r['run']['engine']}), {r['trials_per_update']} trials"
         print(f"{where}: {cells(r['run'], r['numpy'])}")
     if h["logging_share_16"] is not None:
-        print(f"logging's share of train_s at 16 trials: {100 * h['logging_share_16']:.0f} %")
+        rounds = len(h["logged_16"]["train_s_runs"])
+        of_medians = max(0.0, 1 - h["quiet_16"]["train_s"] / h["logged_16"]["train_s"])
+        print(
+            f"logging's share of train_s at 16 trials: {100 * h['logging_share_16']:.0f} % (median of "
+            f"{rounds} rounds; 1 - the ratio of the medians: {100 * of_medians:.0f} %)"
+        )
 
 
 def environment() -> dict[str, Any]:
