@@ -108,6 +108,8 @@ def test_alternating_runs_take_each_command_in_turn_and_the_reference_after_each
     assert a["train_s"] == 0.040 and b["train_s"] == 0.020 and a["reference"] == b["reference"] == 2.0
     assert a["trial_steps_per_s"] == pytest.approx(600 / 0.040) and a["runs"] == 3
     assert a["train_s_runs"] == [0.030, 0.050, 0.040] and b["train_s_runs"] == [0.020, 0.010, 0.030]
+    # each run's rate over the reference taken after its round: a 20000/1, 12000/3, 15000/2
+    assert a["ratio"] == pytest.approx(7500.0) and b["ratio"] == pytest.approx(20000.0)
     # logging's share, round by round: 1 - 0.020/0.030, 1 - 0.010/0.050, 1 - 0.030/0.040
     assert bench.paired_share(a, b) == pytest.approx(1 - 0.020 / 0.030)  # the median of 1/3, 4/5, 1/4
     assert bench.paired_share(b, a) == 0.0  # never below nothing

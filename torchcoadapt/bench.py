@@ -428,8 +428,11 @@ def time_train_alternating(
         out["trial_steps_per_s"] = out["trial_steps"] / out["train_s"]
         out["runs"] = runs
         out["train_s_runs"] = [r["train_s"] for r in runs_of]  # in the order they ran
-        if refs:
+        if refs:  # the ratio run by run, each against the reference taken right after it
             out["reference"] = statistics.median(refs)
+            out["ratio"] = statistics.median(
+                r["trial_steps"] / r["train_s"] / ref for r, ref in zip(runs_of, refs, strict=True)
+            )
         medians.append(out)
     return medians
 
@@ -476,7 +479,7 @@ def numpy_rate(P: int, N: int, updates: int, dtype: type = np.float64, repeats: 
 
 
 def headline(
-    timeout: float, updates: int = HEADLINE_UPDATES, sizes: tuple[int, ...] = HEADLINE_SIZES, runs: int = 3
+    timeout: float, updates: int = HEADLINE_UPDATES, sizes: tuple[int, ...] = HEADLINE_SIZES, runs: int = 5
 ) -> dict[str, Any]:
     """The training command as users run it, with default logging, checkpoints and figures.
 
@@ -561,13 +564,14 @@ def print_headline(h: dict[str, Any]) -> None:
     head = f"{'train':>10} {'numpy':>10} {'x numpy':>8} {'wall s':>7}"
     print(
         f"\nThe training command ({h['updates']} updates, one learner, default logging;"
-        f" medians of {h['runs']} runs):"
+        f" medians of {h['runs']} runs; x numpy: the median of each run's rate over the numpy"
+        f" reference's taken right after it):"
     )
     print(f"{'trials':>7} {head} | {head} (one core busy)")
 
     def cells(run: dict[str, Any], ref: float) -> str:
         rate = run["trial_steps_per_s"]
-        return f"{rate:10.3g} {ref:10.3g} {rate / ref:8.2f} {run['wall_s']:7.2f}"
+        return f"{rate:10.3g} {ref:10.3g} {run.get('ratio', rate / ref):8.2f} {run['wall_s']:7.2f}"
 
     for r in h["sizes"]:
         idle, busy = cells(r["idle"], r["numpy"]), cells(r["busy"], r["numpy_busy"])
@@ -742,7 +746,7 @@ def parse(argv: list[str]) -> argparse.Namespace:
         help="time the training command itself at 16, 1024, 65536 trials, idle and with a busy core",
     )
     p.add_argument(
-        "--headline-runs", type=int, default=3, help="runs of each headline command (their medians)"
+        "--headline-runs", type=int, default=5, help="runs of each headline command (their medians)"
     )
     p.add_argument("--headline-only", action="store_true", help="the headline alone (no engine table)")
     p.add_argument("--no-cuda", action="store_true", help="skip CUDA even when a device is present")

@@ -311,28 +311,41 @@ def update_scalars(
     weights = {name: p.detach() for name, p in policy.named_parameters()}
     M = mean_matrix(policy, weights, (learners.population, 1))[:, 0]  # (P, 2, 2)
     theta, human = theta_deg.to(f64), human_deg.to(f64)
+    per_learner = torch.stack(  # (7, P), the rows of PER_LEARNER_TAGS
+        [
+            theta,
+            est.grad[:, 0].detach(),
+            est.baseline[:, 0].detach(),
+            human,
+            torch.rsub(human, bias_deg).add_(theta),  # bias - human + theta
+            direction_error_deg(learners.task.twist, M, human),
+            upd.trials,
+        ]
+    )
     per_trial = (batch.ret, batch.reward, batch.steps, batch.success, batch.path_efficiency)
-    trial_means = torch.stack(per_trial).to(f64).mean(2)  # (5, P): over each learner's trials
-    per_learner = {  # tag -> (P,)
-        "machine/theta_deg": theta,
-        "machine/grad": est.grad[:, 0],
-        "machine/baseline": est.baseline[:, 0],
-        "human/compensation_deg": human,
-        "task/residual_deg": bias_deg - human + theta,
-        **dict(zip(TRIAL_TAGS, trial_means, strict=True)),
-        "task/direction_error_deg": direction_error_deg(learners.task.twist, M, human),
-        "machine/trials": upd.trials,
-    }
-    table = torch.stack(list(per_learner.values())).detach().to(f64)  # (tags, P)
+    table = torch.cat([per_learner.to(f64), torch.stack(per_trial).to(f64).mean(2)])  # (tags, P)
     means = table.mean(1).tolist()
-    stds = table.std(1).tolist() if table.shape[1] > 1 else [0.0] * len(per_learner)
+    stds = table.std(1).tolist() if table.shape[1] > 1 else [0.0] * len(means)
     values: dict[str, float] = {}
-    for tag, m, sd in zip(per_learner, means, stds, strict=True):  # one host sync for all tags
+    for tag, m, sd in zip(SCALAR_TAGS, means, stds, strict=True):  # one host sync for all tags
         values[tag], values[f"{tag}_std"] = m, sd
     # -theta's mean and spread, exactly: a negation rounds nothing
     values["machine/compensation_deg"] = -values["machine/theta_deg"]
     values["machine/compensation_deg_std"] = values["machine/theta_deg_std"]
     return values
+
+
+PER_LEARNER_TAGS = (
+    "machine/theta_deg",
+    "machine/grad",
+    "machine/baseline",
+    "human/compensation_deg",
+    "task/residual_deg",
+    "task/direction_error_deg",
+    "machine/trials",
+)
+SCALAR_TAGS = (*PER_LEARNER_TAGS, *TRIAL_TAGS)
+"""The rows of :func:`update_scalars`' table: per learner, then each learner's mean over its trials."""
 
 
 def scheduled_keys(schedule: Schedule) -> list[str]:

@@ -15,13 +15,14 @@ checkpoint on disk has every event before it on disk too; it flushes the event f
 has nothing else to do (TensorBoard sees each update as it is logged).
 
 Nothing is lost when the training stops: at its end, on an error or on a signal, it hands over
-what it queued (events are handed over with the next one at most :data:`HAND_OVER_S` later, a
-checkpoint at once), the pipe closes, and the writer writes everything before it exits. When the
-training is killed (SIGKILL), the writer still writes all that was handed over; only events of its
-last :data:`HAND_OVER_S` can be lost, never a checkpoint. It runs in a session of its own and
-ignores the signals of :data:`IGNORED`, so that a Ctrl-C, or the SIGTERM or SIGUSR2 that a job
-manager sends every process of a job, is the training's alone to handle: it ends its update and
-hands over its checkpoint. If the
+what it queued (an event goes with the first one logged :data:`HAND_OVER_S` or more after the last
+hand-over, a checkpoint at once), the pipe closes, and the writer writes everything before it
+exits. When the training is killed (SIGKILL), the writer still writes all that was handed over:
+only the events of at most :data:`HAND_OVER_S` of training can be lost, never a checkpoint.
+
+The writer runs in a session of its own and ignores the signals of :data:`IGNORED`, so that a
+Ctrl-C, or the SIGTERM or SIGUSR2 that a job manager sends every process of a job, is the
+training's alone to handle: it ends its update and hands over its checkpoint. If the
 writer itself fails (a full disk) or is killed, the training's next hand-over or wait raises
 :class:`~torchcoadapt.infra.durable.CheckpointError` with its message, and the run stops.
 
@@ -56,7 +57,7 @@ IGNORED = tuple(
 """The signals the writer ignores: a terminal's, and what a job manager sends every process of a
 job (SLURM's ``scancel --signal=USR2`` for submitit's requeue, SIGTERM at a time limit)."""
 HAND_OVER_S = 0.02
-"""The longest that an event waits in the training's process before it is handed over."""
+"""Events are handed over together when this much time has passed since the last hand-over."""
 _PIPE_BYTES = 1 << 20
 """The pipes' capacity asked for (Linux), so that a checkpoint is handed over without waiting."""
 
@@ -136,9 +137,9 @@ class RunWriter:
                 self.close()
 
     def send(self, *message: Any, now: bool = False) -> None:
-        """Hand ``message`` over: at once with ``now``, else with the next hand-over at most
-        :data:`HAND_OVER_S` later (each write wakes the writer: some 50 us of an update of 1 ms).
-        Raises :class:`CheckpointError` if the writer has ended."""
+        """Hand ``message`` over: at once with ``now`` or when :data:`HAND_OVER_S` have passed
+        since the last hand-over, else with a later one (each write wakes the writer: some 50 us
+        of an update of 1 ms). Raises :class:`CheckpointError` if the writer has ended."""
         self._queued.append(_frame(message))
         if now or time.monotonic() - self._handed >= HAND_OVER_S:
             self.hand_over()
