@@ -19,8 +19,25 @@ from tensorboard.compat.proto.event_pb2 import Event, SessionLog
 from torchcoadapt.infra.durable import CheckpointError
 from torchcoadapt.infra.writer import RunWriter
 
+pytestmark = pytest.mark.skipif(not Path("/proc/self/stat").exists(), reason="needs Linux's /proc")
+
 PATHS = torch.stack([torch.linspace(5, 60, 11)] * 2, -1)[:, None].repeat(1, 2, 1)  # (T + 1, K = 2, 2)
 TARGETS = torch.tensor([[60.0, 60.0], [60.0, 5.0]])
+
+
+def running(pid: int) -> bool:
+    """Whether process ``pid`` runs (a zombie, ended but not yet reaped, does not)."""
+    try:
+        return Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[0] != "Z"
+    except FileNotFoundError:
+        return False
+
+
+def wait_ended(pid: int, timeout: float = 30) -> None:
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline and running(pid):
+        time.sleep(0.05)
+    assert not running(pid)
 
 
 def events_in(log_dir: Path) -> list[Event]:
@@ -125,10 +142,7 @@ def test_a_killed_training_loses_nothing_it_handed_over(tmp_path: Path) -> None:
     )
     proc = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, timeout=60)
     assert proc.returncode == -signal.SIGKILL
-    pid = int(proc.stdout.split()[0])
-    deadline = time.monotonic() + 30
-    while time.monotonic() < deadline and Path(f"/proc/{pid}").exists():
-        time.sleep(0.05)
+    wait_ended(int(proc.stdout.split()[0]))
     assert (tmp_path / "checkpoint.pt").read_bytes() == b"last"
     steps = [e.step for e in events_in(tmp_path) if e.summary.value]
     assert steps == list(range(200))
@@ -157,3 +171,40 @@ def test_a_training_run_hands_its_files_to_the_writer(
     assert [e.step for e in read if any(v.tag == "task/trajectories" for v in e.summary.value)] == [0, 1, 2]
     assert [e.step for e in read if any(v.tag == "machine/theta_deg" for v in e.summary.value)] == [0, 1, 2]
     assert checkpoint.read_checkpoint(tmp_path / "run" / "checkpoint.pt")["update"] == 3
+
+
+def test_a_run_takes_the_writer_its_program_started(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    """``python -m torchcoadapt.train`` starts its writer before Hydra composes the config; the
+    run then uses that one and starts none of its own."""
+    from conftest import compose_config
+
+    from torchcoadapt.train import train
+
+    RunWriter.prestart()
+    (prestarted,) = RunWriter._prestarted
+    started: list[RunWriter] = []
+    real_start = RunWriter.start.__func__  # type: ignore[attr-defined]
+    monkeypatch.setattr(
+        RunWriter, "start", classmethod(lambda cls: started.append(real_start(cls)) or started[-1])
+    )
+    cfg = compose_config(
+        ["human=ideal", "train.updates=2", "train.population=1", "train.trials_per_update=4"]
+    )
+    train(cfg, tmp_path / "run")
+    assert started == [] and RunWriter._prestarted == []
+    assert prestarted.proc.returncode == 0  # it wrote the run's files and ended with it
+    assert (tmp_path / "run" / "checkpoint.pt").is_file()
+
+
+def test_an_unused_prestarted_writer_ends_with_its_program(tmp_path: Path) -> None:
+    """A refused config (or ``--help``) ends the program before any run: its writer, told
+    nothing, ends too and leaves nothing behind."""
+    script = (
+        "from torchcoadapt.infra.writer import RunWriter; RunWriter.prestart(); "
+        "print(RunWriter._prestarted[0].proc.pid, flush=True)"
+    )
+    proc = subprocess.run(
+        [sys.executable, "-c", script], capture_output=True, text=True, timeout=60, cwd=tmp_path
+    )
+    wait_ended(int(proc.stdout.split()[0]))
+    assert list(tmp_path.iterdir()) == []

@@ -82,22 +82,10 @@ def train(
     """
     cfg = to_config(cfg)
     schedule = schedule_of(cfg, cli_updates)  # refused, if it is, before the run directory is made
-    # The run's files are written by a second process: the program's own, started as it began
-    # (prestart_writer), or one started now, while the learners are built.
-    writer = _PRESTARTED.pop() if _PRESTARTED else RunWriter.start()
-    with writer, one_torch_thread():
+    # The run's files are written by a second process: the one the program started as it began
+    # (RunWriter.prestart), or one started now, while the learners are built.
+    with RunWriter.take() as writer, one_torch_thread():
         return _train(cfg, Path(run_dir), schedule, ready, writer)
-
-
-_PRESTARTED: list[RunWriter] = []
-
-
-def prestart_writer() -> None:
-    """Start the writer process of the program's first run now (``python -m torchcoadapt.train``
-    does, before Hydra composes the config): its own start-up, some 60 ms, then runs beside that
-    composition (some 0.4 s) rather than beside the first updates. Unused, it ends with the program
-    (its pipe closes), having written nothing."""
-    _PRESTARTED.append(RunWriter.start())
 
 
 def _train(
@@ -466,5 +454,5 @@ def _main(cfg: DictConfig) -> None:
 
 if __name__ == "__main__":
     freeze_imports()
-    prestart_writer()
+    RunWriter.prestart()  # its start-up (some 60 ms) beside Hydra's composition, not the training
     main()

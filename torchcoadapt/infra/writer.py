@@ -43,7 +43,7 @@ import time
 import traceback
 from pathlib import Path
 from types import TracebackType
-from typing import Any
+from typing import Any, ClassVar
 
 from torchcoadapt.infra.durable import CheckpointError, write_encoded
 from torchcoadapt.infra.events import EventFile
@@ -95,7 +95,9 @@ def _grow(fd: int) -> None:
 
 
 class RunWriter:
-    """The training's side of the writer process (:func:`start`)."""
+    """The training's side of the writer process (:meth:`start`)."""
+
+    _prestarted: ClassVar[list[RunWriter]] = []
 
     def __init__(self, proc: subprocess.Popen[bytes]) -> None:
         assert proc.stdin is not None and proc.stdout is not None
@@ -123,6 +125,19 @@ class RunWriter:
         assert proc.stdin is not None
         _grow(proc.stdin.fileno())
         return cls(proc)
+
+    @classmethod
+    def prestart(cls) -> None:
+        """Start the writer of the program's first run now: ``python -m torchcoadapt.train`` does,
+        before Hydra composes the config, so that the writer's own start-up (some 60 ms) runs beside
+        that composition (some 0.4 s) rather than beside the first updates. Unused, it ends with
+        the program (its pipe closes), having written nothing."""
+        cls._prestarted.append(cls.start())
+
+    @classmethod
+    def take(cls) -> RunWriter:
+        """The writer :meth:`prestart` started, else a new one (:meth:`start`)."""
+        return cls._prestarted.pop() if cls._prestarted else cls.start()
 
     def __enter__(self) -> RunWriter:
         return self
