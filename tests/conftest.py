@@ -11,6 +11,7 @@ from pathlib import Path
 import pytest
 import torch
 from hydra import compose, initialize_config_dir
+from hypothesis import settings
 from omegaconf import DictConfig
 
 from torchcoadapt import conf_dir
@@ -19,6 +20,11 @@ from torchcoadapt.infra.config import register
 ROOT = Path(__file__).resolve().parent.parent
 
 register()
+
+# Property tests draw the same examples on every run (a fixed seed, derived from each test), so
+# that the suite passes or fails alike on every machine; a new example is a change to the test.
+settings.register_profile("fixed", derandomize=True)
+settings.load_profile("fixed")
 
 
 def compose_config(overrides: Sequence[str] = ()) -> DictConfig:

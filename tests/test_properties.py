@@ -121,8 +121,8 @@ def test_rollout_and_estimators_stay_finite_on_edge_cases(
     assert (batch.steps <= max_steps).all() and (batch.reward.abs() <= 1).all()
     if ending == "all at once":
         assert (batch.steps == 0).all() and (batch.psi == 0).all() and (batch.ret == 0).all()
-    if ending == "none":
-        assert (batch.steps == max_steps).all()
+    if ending == "none":  # crawling: each trial lasts max_steps, unless it starts inside its target
+        assert ((batch.steps == max_steps) | (batch.steps == 0)).all()
     for kind in ("optimal", "mean", "none"):
         est = reinforce(batch.psi, batch.ret, kind)
         assert torch.isfinite(est.grad).all() and torch.isfinite(est.baseline).all(), kind
