@@ -244,11 +244,13 @@ class RunWriter:
                     return str(reply[1])
         except (OSError, ValueError, pickle.UnpicklingError):
             pass
-        code = self.proc.poll()
-        how = "it is still running" if code is None else f"exit code {code}"
+        try:  # its replies ended: it has closed its pipes, and is ending if not ended
+            how = f"exit code {self.proc.wait(timeout=5)}"
+        except subprocess.TimeoutExpired:
+            how = "it is still running"
         return (
             f"the run's writer process (pid {self.proc.pid}) ended unexpectedly ({how}); "
-            f"the last checkpoint stays"
+            f"what it wrote before stays"
         )
 
 
