@@ -22,6 +22,7 @@ from torchcoadapt import conf_dir
 from torchcoadapt.factory import make_generator, make_human, make_optimizer, make_policy
 from torchcoadapt.infra.checkpoint import FILENAME, Checkpointer, RunState, read_checkpoint
 from torchcoadapt.infra.config import register, to_config
+from torchcoadapt.infra.durable import write_encoded
 
 
 def main(updates: int = 100, repeats: int = 20) -> None:
@@ -42,7 +43,7 @@ def main(updates: int = 100, repeats: int = 20) -> None:
         save, read = [], []
         for _ in range(repeats):
             t0 = time.perf_counter()
-            ckpt.write(ckpt.encode(state, policy, human, optimizer, generator), state.update)
+            write_encoded(ckpt.path, ckpt.encode(state, policy, human, optimizer, generator))
             save.append(time.perf_counter() - t0)
         for _ in range(repeats):
             t0 = time.perf_counter()

@@ -208,3 +208,17 @@ def test_an_unused_prestarted_writer_ends_with_its_program(tmp_path: Path) -> No
     )
     wait_ended(int(proc.stdout.split()[0]))
     assert list(tmp_path.iterdir()) == []
+
+
+def test_the_writer_refuses_a_message_it_does_not_know(tmp_path: Path) -> None:
+    """Only an EventFile method's call or the writer's own messages are carried out."""
+    from torchcoadapt.infra.writer import _frame, serve
+
+    read, write = os.pipe()
+    os.write(write, _frame(("open", str(tmp_path), None, 1)) + _frame(("close",)))
+    os.close(write)
+    replies_r, replies_w = os.pipe()
+    with pytest.raises(ValueError, match="unknown message 'close'"):
+        serve(read, replies_w)
+    for fd in (read, replies_r, replies_w):
+        os.close(fd)

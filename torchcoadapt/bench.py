@@ -398,9 +398,10 @@ def time_train_median(
 ) -> dict[str, Any]:
     """:func:`time_train` ``runs`` times: each figure (wall, train_s, startup) is its median, the
     rate that of the median ``train_s`` (one run of some 50 ms of training is noise).
-    ``reference`` (e.g. the numpy reference's rate) is measured right after each run, its median
-    ``out["reference"]``: on a shared machine whose load drifts, a ratio of figures taken in turn
-    is steadier than one of figures taken minutes apart."""
+    ``reference`` (e.g. the numpy reference's rate) is measured right after each run: its median
+    is ``out["reference"]``, and ``out["ratio"]`` the median of each run's rate over the reference
+    taken after it (on a shared machine whose load drifts, a ratio of figures taken in turn is
+    steadier than one of figures taken minutes apart)."""
     return time_train_alternating([overrides], timeout, runs, env, reference)[0]
 
 
@@ -486,8 +487,8 @@ def headline(
     For each size: ``python -m torchcoadapt.train human=ideal train.population=1
     train.trials_per_update=N train.updates=20``, its ``trial_steps / train_s`` and wall time,
     against the numpy reference's rate on the same trials per update (two repeats right after
-    each run, their median over the runs), and the same with another process keeping one core
-    busy. Then the default run and ``estimator=gpomdp``'s (idle and busy), ``debug=smoke``, and
+    each run; the ratio is the median of each run's), and the same with another process keeping
+    one core busy. Then the default run and ``estimator=gpomdp``'s (idle and busy), ``debug=smoke``, and
     logging's share of ``train_s`` at 16 trials (the run with its default logging and with
     TensorBoard, figures and checkpoints off, taken in turn, ``2 runs + 3`` times, the median of
     the rounds' shares: :func:`paired_share`). Each command

@@ -181,7 +181,6 @@ class Checkpointer:
         self.config_json = json.dumps(config_dict(cfg))  # the run's config, as every checkpoint stores it
         self.every = cfg.train.checkpoint_every
         self.last_update: int | None = None
-        self._cleaned = False  # whether this process removed the stale temporaries of a killed write
         """The update index of the last checkpoint written or read in this process."""
 
     def due(self, update: int) -> bool:
@@ -231,13 +230,6 @@ class Checkpointer:
             "train_s": state.train_s,
         }
         return encode_checkpoint(payload)
-
-    def write(self, data: bytes, update: int) -> None:
-        """Put the checkpoint of ``update`` (:meth:`encode`) on disk, atomically."""
-        # Only an earlier process (killed mid-write) leaves temporaries: this process looks once.
-        write_encoded(self.path, data, clean=not self._cleaned)
-        self._cleaned = True
-        self.last_update = update
 
     def restore(
         self,

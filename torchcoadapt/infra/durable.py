@@ -30,9 +30,9 @@ def _fsync_dir(path: Path) -> None:
 
 
 def write_encoded(path: Path, data: bytes, *, clean: bool = True) -> None:
-    """Write a checkpoint's bytes (:func:`encode_checkpoint`) to ``path`` atomically; ``clean``
-    first removes what a killed earlier write left (:func:`remove_stale_temporaries`): a run's
-    later writes skip that look (it runs beside the training, in the writer thread)."""
+    """Write a checkpoint's bytes (:func:`~torchcoadapt.infra.checkpoint.encode_checkpoint`) to
+    ``path`` atomically; ``clean`` first removes what a killed earlier write left
+    (:func:`remove_stale_temporaries`): the run's writer process looks once, at its first write."""
     try:
         path.parent.mkdir(parents=True, exist_ok=True)
         if clean:

@@ -3,15 +3,17 @@
 ``torch.utils.tensorboard.SummaryWriter`` hands every event to a writer thread through a queue; on
 a small machine each hand-off costs milliseconds of GIL switching (about 4 ms an event measured
 here, a third of a small run's training time), and the writer flushes only every two minutes.
-This writer appends each event to a buffered file itself and flushes when told to (the run does at
-every checkpoint and at the end), so the events on disk always reach at least the last checkpoint.
+This writer appends each event to a buffered file itself and flushes when told to: the run's
+writer process (:mod:`torchcoadapt.infra.writer`) does whenever it is idle and before every
+checkpoint, so the events on disk always reach at least the last checkpoint.
 
 Each record is TFRecord-framed: ``length (uint64) | masked crc32c(length) | data | masked
 crc32c(data)``. The checksums come from ``google-crc32c`` (C); tensorboard's own fallback is pure
 Python (20 ms for a 50 kB image). The events this module makes itself (the file's version, a
 purge, scalars, an image) are encoded here field by field, byte for byte what protobuf writes
-(tests/test_hparams.py), so that the run's writer process (:mod:`torchcoadapt.infra.writer`)
-imports no protobuf; other summaries come serialised (:meth:`EventFile.summary`).
+(tests/test_hparams.py, tests/test_writer.py), so that the run's writer process
+(:mod:`torchcoadapt.infra.writer`) imports no protobuf; other summaries come serialised
+(:meth:`EventFile.summary`).
 """
 
 from __future__ import annotations

@@ -156,11 +156,6 @@ class RunLogger:
         picture = image if isinstance(image, Image.Image) else Image.fromarray(image)
         self.writer.image(tag, png_bytes(picture), picture.height, picture.width, step)
 
-    def flush(self) -> None:
-        """Put every event written so far on disk (the run calls it at each checkpoint)."""
-        if self.writer is not None:
-            self.writer.flush()
-
     def hparams(self, hparams: dict[str, Any], metrics: dict[str, float], step: int = 0) -> None:
         """The run's HParams entry: its hyperparameters and its final metrics as ``summary/<name>``.
 

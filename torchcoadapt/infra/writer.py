@@ -40,7 +40,6 @@ import struct
 import subprocess
 import sys
 import time
-import traceback
 from pathlib import Path
 from types import TracebackType
 from typing import Any, ClassVar
@@ -56,6 +55,8 @@ IGNORED = tuple(
 )
 """The signals the writer ignores: a terminal's, and what a job manager sends every process of a
 job (SLURM's ``scancel --signal=USR2`` for submitit's requeue, SIGTERM at a time limit)."""
+EVENT_KINDS = ("summary", "scalars", "image", "trajectories")
+"""The messages that are :class:`~torchcoadapt.infra.events.EventFile` methods' calls."""
 HAND_OVER_S = 0.02
 """Events are handed over together when this much time has passed since the last hand-over."""
 _PIPE_BYTES = 1 << 20
@@ -273,9 +274,6 @@ class WriterEvents:
     def trajectories(self, tag: str, paths: Any, targets: Any, screen: float, title: str, step: int) -> None:
         self.writer.send("trajectories", tag, paths, targets, screen, title, step, time.time())
 
-    def flush(self) -> None:
-        """Nothing to do: the writer flushes whenever it has nothing else to do."""
-
     def close(self) -> None:
         self.writer.send("close_events")
 
@@ -315,8 +313,11 @@ def serve(read_fd: int, write_fd: int) -> None:
                     if events is not None:
                         events.close()
                     events = None
-                elif events is not None:
-                    getattr(events, kind)(*args)
+                elif kind in EVENT_KINDS:
+                    if events is not None:
+                        getattr(events, kind)(*args)
+                else:
+                    raise ValueError(f"the writer was handed an unknown message {kind!r}")
             except OSError as err:
                 where = getattr(err, "filename", None) or (events.path if events is not None else "")
                 reply("error", f"cannot write {where} ({err.strerror or err}); the run stops here")
@@ -334,8 +335,4 @@ def main() -> None:
         signal.signal(sig, signal.SIG_IGN)
     replies = os.dup(1)
     os.dup2(2, 1)
-    try:
-        serve(0, replies)
-    except BaseException:
-        traceback.print_exc()
-        raise
+    serve(0, replies)  # an error in it is printed to stderr, and ends the writer
