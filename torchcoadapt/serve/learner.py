@@ -1,0 +1,216 @@
+"""One participant's machine on the server: the learner of ``play``, driven by submitted trials.
+
+:class:`ParticipantLearner` holds the project's :class:`~torchcoadapt.learning.step.Learners`
+(one pair, ``population=1``, seeded ``seed + number``: the participant's arrival number) and
+does, per trial ``k``, what ``play`` does:
+
+1. :meth:`issue`: the schedule's task for ``k``, then the generator's draws of training's
+   person's clock in its order (the start and target, a simulated human's noise seeds where the
+   configured human draws them, the policy's noise seeds). A trial that starts inside its target
+   is issued too, as training simulates it (it has no step: the page sends it back at once).
+2. :meth:`accept`: replay the page's deflections (:func:`~torchcoadapt.serve.trial.simulate`),
+   assemble the trial, ``learn_trial``; after every ``N`` trials call
+   :func:`~torchcoadapt.learning.step.learning_step`, the one update of the package, with
+   ``adapt=False`` for a batch holding error-clamp trials (as ``play``).
+
+Everything is a pure function of the config, the participant's number and the trials so far.
+:meth:`state` is the learner after an update (torch.save bytes: the policy, the optimiser, the
+human, the generator); :meth:`restore` loads it, and replaying the stored trials since then gives
+the learner again bit for bit (a restart after SIGKILL).
+"""
+
+from __future__ import annotations
+
+import io
+import math
+from typing import Any
+
+import torch
+
+from torchcoadapt.config.schedule import schedule_of, task_record
+from torchcoadapt.engines.result import Rollout, concat
+from torchcoadapt.learning.factory import make_human, make_learners
+from torchcoadapt.learning.step import learn_trial, learning_step, needs_step_sums
+from torchcoadapt.model.human_models import NoisyHuman
+from torchcoadapt.model.humans import Human
+from torchcoadapt.model.noise import trial_seeds
+from torchcoadapt.model.policy import machine_angle_deg
+from torchcoadapt.serve.config import StudyConfig
+from torchcoadapt.serve.trial import Issued, Simulated, simulate, to_rollout
+
+
+def study_trials(cfg: StudyConfig) -> int:
+    """Trials per participant: ``serve.trials``, the blocks' total, or updates x N."""
+    schedule = schedule_of(cfg)
+    if schedule.given:
+        return schedule.total
+    if cfg.serve.trials is not None:
+        return cfg.serve.trials
+    return cfg.train.updates * cfg.train.trials_per_update
+
+
+def human_draws_noise(cfg: StudyConfig) -> bool:
+    """Whether the configured human model draws noise seeds per trial (issued to simulated clients)."""
+    human = make_human(cfg.human, 1, cfg.env.v_max)
+    return isinstance(human, NoisyHuman) and human.draws_noise
+
+
+class ParticipantLearner:
+    """The machine of participant ``number`` (module docstring)."""
+
+    def __init__(self, cfg: StudyConfig, number: int, trials: int, human_noise: bool) -> None:
+        self.cfg, self.number, self.trials, self.human_noise = cfg, number, trials, human_noise
+        person = Human(1, cfg.env.v_max)  # a person's learning is theirs, not a model's
+        self.learners = make_learners(cfg, population=1, seed=cfg.seed + number, human=person)
+        self.schedule = schedule_of(cfg)
+        self.gamma = cfg.estimator.gamma
+        self.step_sums = needs_step_sums(cfg.estimator)
+        self.batch: list[Rollout] = []
+        self.clamped = False
+        self.next = 0  # the trial to be played next
+        self.updates = 0
+        self.issued: Issued | None = None
+        if trials > 0:
+            self.issued = self.issue()
+
+    # -- what the page sees
+
+    @property
+    def theta_deg(self) -> float:
+        return float(machine_angle_deg(self.learners.policy)[0])
+
+    @property
+    def done(self) -> bool:
+        return self.next >= self.trials
+
+    def issue(self) -> Issued:
+        """Trial ``self.next``: its task, start, target and noise seeds (the generator's draws)."""
+        L, k, cfg = self.learners, self.next, self.cfg
+        task, policy, gen = L.task, L.policy, L.generator
+        if self.schedule.given:
+            task.configure(self.schedule.params_at(k))
+        state = task.reset(1, 1, gen)
+        human_seeds = None
+        if self.human_noise:  # the draw a noisy model makes in begin(): the simulated client's
+            h = trial_seeds(gen, (1, 1), task.twist.device)
+            human_seeds = (int(h[0, 0, 0]), int(h[1, 0, 0]))
+        seeds = trial_seeds(gen, (1, 1), task.twist.device)
+        params = {n: p.detach() for n, p in policy.named_parameters()}
+        M = tuple(float(m.reshape(-1)[0]) for m in policy.matrix_entries(params))  # type: ignore[operator]
+        p, e = task.params, cfg.env
+        return Issued(
+            index=k,
+            start=tuple(state.pos[0, 0].tolist()),  # type: ignore[arg-type]
+            target=tuple(state.target[0, 0].tolist()),  # type: ignore[arg-type]
+            seeds=(int(seeds[0, 0, 0]), int(seeds[1, 0, 0])),
+            M=M,  # type: ignore[arg-type]
+            D=tuple(task.twist.reshape(-1).tolist()),  # type: ignore[arg-type]
+            sigma=tuple(float(s) for s in policy.sigma),  # type: ignore[arg-type]
+            clamp=bool(p.clamp),
+            block=self.schedule.block_at(k).index,
+            theta_deg=self.theta_deg,
+            human_seeds=human_seeds,
+            env={
+                "screen": e.screen,
+                "object_radius": e.object_radius,
+                "target_radius": e.target_radius,
+                "v_max": e.v_max,
+                "dt": e.dt,
+                "max_steps": e.max_steps,
+                "distortion": task_record(p),
+            },
+            control={
+                "deadzone": cfg.play.deadzone,
+                "full_speed": cfg.play.full_speed,
+                "step_hz": cfg.play.step_hz,
+                "direct": cfg.play.input.value == "auto",
+            },
+        )
+
+    # -- a played trial
+
+    def replay(self, raws: list[tuple[float, float]]) -> Simulated:
+        """The current trial replayed from the page's deflections (ValueError: not a whole trial)."""
+        assert self.issued is not None
+        return simulate(self.issued, raws, self.gamma)
+
+    def accept(self, sim: Simulated) -> tuple[dict[str, Any] | None, bytes | None]:
+        """Learn from the current trial (replayed as ``sim``) and issue the next; when it completed
+        an update, return its record (play's ``update`` line) and the learner's :meth:`state`."""
+        issued = self.issued
+        assert issued is not None and not self.done
+        L = self.learners
+        self.clamped |= issued.clamp
+        trial = to_rollout(L.policy, sim, issued, self.gamma, self.step_sums)
+        learn_trial(L, trial)  # the person's clock: a model human would learn here (a person: no-op)
+        self.batch.append(trial)
+        self.next += 1
+        record = state = None
+        if len(self.batch) == self.cfg.train.trials_per_update:
+            record = self._update()
+            if record is not None:
+                state = self.state()
+        self.issued = None if self.done else self.issue()
+        return record, state
+
+    def _update(self) -> dict[str, Any] | None:
+        batch = concat(self.batch)
+        self.batch = []
+        before = self.theta_deg
+        adapt, self.clamped = self.cfg.play.adapt and not self.clamped, False
+        upd = learning_step(self.learners, trials=batch, adapt=adapt)
+        if upd is None:  # estimator.until_converged: the next chunk is still to be played
+            return None
+        est = upd.est
+        record = {
+            "update": self.updates,
+            "after_trial": self.next - 1,
+            "applied": adapt,
+            "grad": est.grad[0].tolist(),
+            "baseline": est.baseline[0].tolist(),
+            "theta_deg_before": before,
+            "theta_deg": self.theta_deg,
+        }
+        self.updates += 1
+        return record
+
+    # -- state
+
+    def state(self) -> bytes:
+        """The learner now (right after an update: no trial of the next batch played yet)."""
+        L = self.learners
+        if self.batch or L._first is not None:
+            raise RuntimeError("a learner's state is taken right after an update")
+        out = io.BytesIO()
+        torch.save(
+            {
+                "policy": L.policy.state_dict(),
+                "human": L.human.state_dict(),
+                "optimizer": L.optimizer.state_dict(),
+                "generator": L.generator.get_state(),
+                "next": self.next,
+                "updates": self.updates,
+                "clamped": self.clamped,
+            },
+            out,
+        )
+        return out.getvalue()
+
+    def restore(self, data: bytes) -> None:
+        """Load a :meth:`state` and issue the trial after it."""
+        s = torch.load(io.BytesIO(data), weights_only=True)
+        L = self.learners
+        L.policy.load_state_dict(s["policy"])
+        L.human.load_state_dict(s["human"])
+        L.optimizer.load_state_dict(s["optimizer"])
+        L.generator.set_state(s["generator"])
+        self.next, self.updates, self.clamped = int(s["next"]), int(s["updates"]), bool(s["clamped"])
+        self.batch = []
+        self.issued = None if self.done else self.issue()
+
+
+def finite(values: Any) -> bool:
+    """Every number of a nested list is finite."""
+    if isinstance(values, list | tuple):
+        return all(finite(v) for v in values)
+    return isinstance(values, int | float) and not isinstance(values, bool) and math.isfinite(values)
