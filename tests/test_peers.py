@@ -64,10 +64,23 @@ def test_reinforce_run_writes_results(tmp_path: Path) -> None:
         ["human=nobody"],
     ],
 )
-def test_bad_input_is_refused_and_nothing_written(tmp_path: Path, argv: list[str]) -> None:
+def test_bad_input_is_refused_and_nothing_written(tmp_path: Path, argv: list[str], capsys) -> None:
     out = tmp_path / "peers"
-    assert peers.main(["--agents", "reinforce", "--out", str(out), *argv]) == 2
+    with pytest.raises(SystemExit) as exit_:
+        peers.main(["--agents", "reinforce", "--out", str(out), *argv])
+    assert exit_.value.code == 2
+    (line,) = capsys.readouterr().err.splitlines()
+    assert line.startswith("error: ") and "not allowed" in line
     assert not out.exists()
+
+
+def test_smoke_shrinks_the_comparison_but_keeps_what_is_asked(tmp_path: Path) -> None:
+    args, caps, _ = peers.parse(["debug=smoke", "--max-steps", "sac=50", "--eval-every", "7"])
+    assert args.smoke and args.seeds == 1 and args.eval_states == 32 and args.eval_every == 7
+    assert caps == {**peers.SMOKE["caps"], "sac": 50}
+    args, caps, _ = peers.parse(["human=ideal"])
+    assert not args.smoke and args.seeds == 3 and args.eval_states == 256 and args.eval_every == 1000
+    assert caps == peers.DEFAULT_MAX_STEPS
 
 
 def test_sb3_agents_run_and_report(tmp_path: Path) -> None:

@@ -39,10 +39,8 @@ from typing import Any
 import numpy as np
 import torch
 
-from torchcoadapt.engines.native import available as native_available
-from torchcoadapt.factory import make_learners
-from torchcoadapt.infra.cli import ArgumentParser, freeze_imports
-from torchcoadapt.infra.config import (
+from torchcoadapt.config.compose import ArgumentParser, freeze_imports
+from torchcoadapt.config.schema import (
     Config,
     Dtype,
     Engine,
@@ -53,9 +51,11 @@ from torchcoadapt.infra.config import (
     PolicyConfig,
     TrainConfig,
 )
-from torchcoadapt.infra.logs import write_json_atomic
+from torchcoadapt.engines.native import available as native_available
 from torchcoadapt.learning import Learners, learning_step
+from torchcoadapt.learning.factory import make_learners
 from torchcoadapt.model.task import TaskParams
+from torchcoadapt.run.logs import write_json_atomic
 
 SIZES = (16, 1024, 65536)
 CUDA_SIZE = 2**20
@@ -712,9 +712,9 @@ def parse(argv: list[str]) -> argparse.Namespace:
     p.add_argument(
         "--engines",
         nargs="+",
-        default=[e.value for e in Engine],
+        default=None,
         choices=[e.value for e in Engine],
-        help="engines timed",
+        help="engines timed (default: all; with --quick all but compiled, whose first calls take minutes)",
     )
     p.add_argument(
         "--estimators",
@@ -754,6 +754,8 @@ def parse(argv: list[str]) -> argparse.Namespace:
     p.add_argument("--quick", action="store_true", help="a reduced run for tests: tiny sizes, one repeat")
     p.add_argument("--out", type=Path, default=Path("outputs/bench.json"), help="where the JSON goes")
     args = p.parse_args(argv)
+    if args.engines is None:  # torch.compile's first calls take minutes: a quick run leaves it out
+        args.engines = [e.value for e in Engine if not (args.quick and e == Engine.compiled)]
     if args.quick:
         args.sizes, args.repeats, args.min_time, args.naive_trials = [16, 64], 1, 0.0, 16
         args.headline = False

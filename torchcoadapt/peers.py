@@ -37,12 +37,13 @@ import numpy as np
 import torch
 from tqdm import tqdm
 
-from torchcoadapt.factory import make_learners
-from torchcoadapt.infra.cli import ArgumentParser, freeze_imports
-from torchcoadapt.infra.config import Config, ConfigError
-from torchcoadapt.infra.logs import write_json_atomic
+from torchcoadapt.config.compose import ArgumentParser, fail, freeze_imports
+from torchcoadapt.config.schema import Config, ConfigError
 from torchcoadapt.learning import learning_step
+from torchcoadapt.learning.factory import make_learners
 from torchcoadapt.model.task import signed_angle
+from torchcoadapt.records.durable import write_atomic
+from torchcoadapt.run.logs import write_json_atomic
 
 log = logging.getLogger("torchcoadapt.peers")
 
@@ -117,9 +118,18 @@ def run_reinforce(cfg: Config, seed: int, cap: int, tol: float, ev: Evaluator) -
 
 
 def run_sb3(
-    name: str, cfg: Config, seed: int, cap: int, tol: float, ev: Evaluator, eval_every: int, obs_pos: bool
+    name: str,
+    cfg: Config,
+    seed: int,
+    cap: int,
+    tol: float,
+    ev: Evaluator,
+    eval_every: int,
+    obs_pos: bool,
+    library: dict[str, Any] | None = None,
 ) -> Result:
-    """A Stable-Baselines3 agent at its library defaults on the single-trial env."""
+    """A Stable-Baselines3 agent at its library defaults (``library``: the ones changed) on the
+    single-trial env."""
     from stable_baselines3 import PPO, SAC
     from stable_baselines3.common.callbacks import BaseCallback
 
@@ -128,7 +138,8 @@ def run_sb3(
 
     t0 = time.perf_counter()
     cls = {"ppo": PPO, "sac": SAC}[name]
-    model = cls("MlpPolicy", ReachEnv(cfg=cfg, observe_positions=obs_pos), seed=seed, device="cpu", verbose=0)
+    env = ReachEnv(cfg=cfg, observe_positions=obs_pos)
+    model = cls("MlpPolicy", env, seed=seed, device="cpu", verbose=0, **(library or {}).get(name, {}))
 
     def act(obs: np.ndarray, x: torch.Tensor) -> np.ndarray:
         return model.predict(obs, deterministic=True)[0]
@@ -195,9 +206,9 @@ def markdown_table(rows: Sequence[dict[str, Any]], caps: dict[str, int]) -> str:
     return "\n".join(lines)
 
 
-def parse_caps(items: Sequence[str]) -> dict[str, int]:
-    """``["50000"]`` sets every agent's cap; ``["sac=5000"]`` one agent's."""
-    caps = dict(DEFAULT_MAX_STEPS)
+def parse_caps(items: Sequence[str], defaults: dict[str, int] = DEFAULT_MAX_STEPS) -> dict[str, int]:
+    """``["50000"]`` sets every agent's cap; ``["sac=5000"]`` one agent's; the others keep ``defaults``."""
+    caps = dict(defaults)
     for item in items:
         agent, _, value = item.rpartition("=")
         try:
@@ -214,18 +225,31 @@ def parse_caps(items: Sequence[str]) -> dict[str, int]:
     return caps
 
 
+SMOKE: dict[str, Any] = {
+    "seeds": 1,
+    "eval_states": 32,
+    "eval_every": 100,
+    "caps": {"reinforce": 400, "ppo": 256, "sac": 200},
+    "library": {"ppo": {"n_steps": 256}},
+}
+"""What ``debug=smoke`` changes: of the options left at their defaults, one seed, small caps and
+32 evaluation states; of PPO's defaults, a rollout of 256 steps (not 2,048) to fit the cap."""
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = ArgumentParser(
         prog="python -m torchcoadapt.peers",
         examples=[
             "python -m torchcoadapt.peers --seeds 3 human=ideal",
+            "python -m torchcoadapt.peers debug=smoke  # one seed, small caps: seconds",
             "python -m torchcoadapt.peers --agents reinforce ppo --max-steps ppo=20000 env.bias_deg=20",
         ],
         description=__doc__.split("\n\n")[0] if __doc__ else None,
-        epilog="Remaining arguments are Hydra overrides of the task, e.g. human=ideal env.bias_deg=10.",
+        epilog="Remaining arguments are Hydra overrides of the task, e.g. human=ideal env.bias_deg=10;"
+        " debug=smoke also shrinks the comparison (1 seed, caps of a few hundred steps, 32 states).",
     )
     p.add_argument("--agents", nargs="+", default=list(AGENTS), choices=AGENTS, help="agents to compare")
-    p.add_argument("--seeds", type=int, default=3, help="seeds 0..N-1 per agent")
+    p.add_argument("--seeds", type=int, default=None, help="seeds 0..N-1 per agent (default 3; smoke: 1)")
     p.add_argument(
         "--max-steps",
         nargs="+",
@@ -234,8 +258,8 @@ def build_parser() -> argparse.ArgumentParser:
         help=f"environment-step cap, for all agents or one (a default per agent: {DEFAULT_MAX_STEPS})",
     )
     p.add_argument("--tolerance-deg", type=float, default=1.0, help="the criterion, degrees")
-    p.add_argument("--eval-states", type=int, default=256, help="K fixed evaluation states")
-    p.add_argument("--eval-every", type=int, default=1000, help="SB3 agents: steps between checks")
+    p.add_argument("--eval-states", type=int, default=None, help="K fixed evaluation states (default 256)")
+    p.add_argument("--eval-every", type=int, default=None, help="SB3 agents: steps between checks (1000)")
     p.add_argument("--observe-positions", action="store_true", help="SB3 agents also see the positions")
     p.add_argument("--threads", type=int, default=1, help="torch threads")
     p.add_argument("--out", type=Path, default=None, help="output directory (default: outputs/peers/<time>)")
@@ -243,15 +267,21 @@ def build_parser() -> argparse.ArgumentParser:
     return p
 
 
-def main(argv: Sequence[str] | None = None) -> int:
-    logging.basicConfig(level=logging.INFO, format="[%(asctime)s][%(name)s][%(levelname)s] - %(message)s")
+def parse(argv: Sequence[str] | None) -> tuple[argparse.Namespace, dict[str, int], Config]:
+    """The options, the step caps and the task's config; a refusal exits in one line (status 2)."""
     parser = build_parser()
     args, overrides = parser.parse_known_args(argv)
     bad = [o for o in overrides if o.startswith("-")]
     if bad:
         parser.error(f"unrecognized arguments: {' '.join(bad)}")
+    args.overrides = overrides
+    args.smoke = "debug=smoke" in overrides
+    small = SMOKE if args.smoke else {"seeds": 3, "eval_states": 256, "eval_every": 1000}
+    for key in ("seeds", "eval_states", "eval_every"):
+        if getattr(args, key) is None:
+            setattr(args, key, small[key])
     try:
-        caps = parse_caps(args.max_steps)
+        caps = parse_caps(args.max_steps, SMOKE["caps"] if args.smoke else DEFAULT_MAX_STEPS)
         for key, value, ok in [
             ("--seeds", args.seeds, args.seeds >= 1),
             ("--tolerance-deg", args.tolerance_deg, args.tolerance_deg > 0),
@@ -271,11 +301,13 @@ def main(argv: Sequence[str] | None = None) -> int:
         from torchcoadapt.gym import compose
 
         cfg = compose(overrides)
-    except Exception as err:  # a refused option or override: one message, nothing written
-        log.error("%s", err)
-        return 2
-    torch.set_num_threads(args.threads)
-    out = args.out or Path("outputs/peers") / datetime.now().strftime("%Y-%m-%d_%H-%M-%S")
+    except ConfigError as err:  # a refused option or override: one line, nothing written
+        fail(str(err))
+    return args, caps, cfg
+
+
+def run_all(args: argparse.Namespace, caps: dict[str, int], cfg: Config) -> list[Result]:
+    """Every agent x seed, in turn, one log line each."""
     ev = Evaluator.draw(cfg, args.eval_states, args.observe_positions)
     jobs = [(agent, seed) for agent in args.agents for seed in range(args.seeds)]
     log.info(
@@ -284,7 +316,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         args.agents,
         args.seeds - 1,
         caps,
-        overrides,
+        args.overrides,
     )
     quiet = args.no_progress or not sys.stderr.isatty()
     results = []
@@ -294,7 +326,15 @@ def main(argv: Sequence[str] | None = None) -> int:
             r = run_reinforce(cfg, seed, caps[agent], args.tolerance_deg, ev)
         else:
             r = run_sb3(
-                agent, cfg, seed, caps[agent], args.tolerance_deg, ev, args.eval_every, args.observe_positions
+                agent,
+                cfg,
+                seed,
+                caps[agent],
+                args.tolerance_deg,
+                ev,
+                args.eval_every,
+                args.observe_positions,
+                SMOKE["library"] if args.smoke else None,
             )
         log.info(
             "%s seed %d: %s after %d env steps, %.1f s (error %.2f deg)",
@@ -306,13 +346,23 @@ def main(argv: Sequence[str] | None = None) -> int:
             r.final_error_deg,
         )
         results.append(r)
+    return results
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    logging.basicConfig(level=logging.INFO, format="[%(asctime)s][%(name)s][%(levelname)s] - %(message)s")
+    args, caps, cfg = parse(argv)
+    torch.set_num_threads(args.threads)
+    out = args.out or Path("outputs/peers") / datetime.now().strftime("%Y-%m-%d_%H-%M-%S")
+    results = run_all(args, caps, cfg)
     rows = summarize(results)
     table = markdown_table(rows, caps)
     write_json_atomic(
         out / "results.json",
         {
             "command": "python -m torchcoadapt.peers " + " ".join(argv if argv is not None else sys.argv[1:]),
-            "overrides": list(overrides),
+            "overrides": list(args.overrides),
+            "smoke": args.smoke,
             "tolerance_deg": args.tolerance_deg,
             "eval_states": args.eval_states,
             "caps": caps,
@@ -320,7 +370,7 @@ def main(argv: Sequence[str] | None = None) -> int:
             "runs": [asdict(r) for r in results],
         },
     )
-    (out / "results.md").write_text(table + "\n")
+    write_atomic(out / "results.md", (table + "\n").encode())
     log.info("results in %s\n%s", out, table)
     return 0
 
