@@ -19,10 +19,10 @@ from hydra import compose, initialize_config_dir
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
 from torchcoadapt import conf_dir
-from torchcoadapt.factory import make_generator, make_human, make_optimizer, make_policy
-from torchcoadapt.infra.checkpoint import FILENAME, Checkpointer, RunState, read_checkpoint
-from torchcoadapt.infra.config import register, to_config
-from torchcoadapt.infra.durable import write_encoded
+from torchcoadapt.config.schema import register, to_config
+from torchcoadapt.learning.factory import make_generator, make_human, make_optimizer, make_policy
+from torchcoadapt.records.durable import write_encoded
+from torchcoadapt.run.checkpoint import FILENAME, Checkpointer, RunState, read_checkpoint
 
 
 def main(updates: int = 100, repeats: int = 20) -> None:

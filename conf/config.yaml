@@ -1,4 +1,4 @@
-# The paper's experiment (section V). Every key is documented in torchcoadapt/infra/config.py and the README.
+# The paper's experiment (section V). Every key is documented in torchcoadapt/config/schema.py and the README.
 defaults:
   - base_config
   - env: paper
@@ -24,5 +24,5 @@ hydra:
       override_dirname:
         exclude_keys: [resume]  # a sweep's job directories are named by what they compute
   callbacks:
-    run_dir:  # claim and lock the run directory before Hydra writes (torchcoadapt.infra.rundir)
-      _target_: torchcoadapt.infra.rundir.ClaimRunDir
+    run_dir:  # claim and lock the run directory before Hydra writes (torchcoadapt.records.rundir)
+      _target_: torchcoadapt.records.rundir.ClaimRunDir

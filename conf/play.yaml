@@ -1,7 +1,7 @@
 # python -m torchcoadapt.play: a person steers, the machine adapts online.
 # The groups mean what they mean in training (env.bias_deg, policy.*, estimator.*, optim.lr);
 # of train only trials_per_update and timeline are used; human steers only with play.input=auto.
-# Every key of play is documented in torchcoadapt/infra/config.py (PlayConfig) and docs/play.md.
+# Every key of play is documented in torchcoadapt/config/schema.py (PlayConfig) and docs/play.md.
 defaults:
   - play_config
   - env: paper
@@ -36,5 +36,5 @@ hydra:
   job:
     chdir: false
   callbacks:
-    run_dir:  # claim and lock the run directory before Hydra writes (torchcoadapt.infra.rundir)
-      _target_: torchcoadapt.infra.rundir.ClaimRunDir
+    run_dir:  # claim and lock the run directory before Hydra writes (torchcoadapt.records.rundir)
+      _target_: torchcoadapt.records.rundir.ClaimRunDir

@@ -11,7 +11,7 @@ from pathlib import Path
 from conftest import ROOT
 from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
 
-from torchcoadapt.infra import checkpoint as ck
+from torchcoadapt.run import checkpoint as ck
 
 # Short trials and no figures keep an update at a few tens of milliseconds.
 FAST = ("debug=smoke", "env.max_steps=15", "log.figure_every=0", "train.checkpoint_every=3")

@@ -15,7 +15,7 @@ from hypothesis import settings
 from omegaconf import DictConfig
 
 from torchcoadapt import conf_dir
-from torchcoadapt.infra.config import register
+from torchcoadapt.config.schema import register
 
 ROOT = Path(__file__).resolve().parent.parent
 

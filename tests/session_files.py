@@ -10,7 +10,7 @@ from hydra import compose, initialize_config_dir
 from omegaconf import DictConfig
 
 from torchcoadapt import conf_dir
-from torchcoadapt.infra.session import SessionWriter
+from torchcoadapt.records.session import SessionWriter
 
 ENV = {
     "bias_deg": 10.0,

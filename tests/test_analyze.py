@@ -10,7 +10,7 @@ import torch
 from session_files import play_cfg, write_session
 
 from torchcoadapt.analyze import heading_error_deg, main, normalised_path
-from torchcoadapt.infra.session import read_session
+from torchcoadapt.records.session import read_session
 
 FIGURES = ("theta.png", "reach_times.png", "paths.png")
 PNG = b"\x89PNG\r\n\x1a\n"

@@ -11,9 +11,9 @@ import pytest
 import torch
 from conftest import run_cli
 
-from torchcoadapt.infra import checkpoint as ck
-from torchcoadapt.infra.checkpoint import CheckpointError, read_checkpoint, write_checkpoint
-from torchcoadapt.infra.config import to_config
+from torchcoadapt.config.schema import to_config
+from torchcoadapt.run import checkpoint as ck
+from torchcoadapt.run.checkpoint import CheckpointError, read_checkpoint, write_checkpoint
 from torchcoadapt.train import train
 
 # A run of a few cheap updates: short trials, no figures, no TensorBoard unless asked.

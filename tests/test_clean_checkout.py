@@ -89,7 +89,7 @@ def test_every_commands_smoke_form_leaves_the_checkout_clean(clone: Path) -> Non
 
 def test_the_commands_not_run_above_write_under_outputs_by_default() -> None:
     from torchcoadapt import bench, figures
-    from torchcoadapt.infra.config import MapConfig
+    from torchcoadapt.config.schema import MapConfig
 
     assert bench.parse([]).out.parts[0] == "outputs"  # estimator_study and peers: outputs/<kind>/...
     assert figures.default_out("estimator_study").parts[:2] == ("outputs", "estimator_study")

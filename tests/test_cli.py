@@ -8,12 +8,14 @@ from __future__ import annotations
 
 import importlib
 import logging
+import re
 import sys
+from pathlib import Path
 
 import pytest
 
-from torchcoadapt.infra import cli
-from torchcoadapt.infra.config import CoadaptConfig, to_config, to_play_config
+from torchcoadapt.config import compose as cli
+from torchcoadapt.config.schema import CoadaptConfig, to_config, to_play_config
 
 HYDRA_APPS = ("train", "play", "coadapt")
 KEY_VALUE_APPS = ("figures", "estimator_study")
@@ -145,41 +147,36 @@ def test_debug_smoke_works_without_a_plus_in_every_app(config, check) -> None:
     assert cfg.train.trials_per_update == 4 and cfg.log.progress is False
 
 
-def test_a_plain_run_is_composed_once_and_as_hydra_composes_it(monkeypatch) -> None:
-    """The run's config through :func:`cli.composed_once` is the one Hydra composes itself, and
-    Hydra's second request (``hydra.mode=RUN`` added) is served without composing again."""
-    from hydra._internal.config_loader_impl import ConfigLoaderImpl
-    from hydra._internal.hydra import Hydra
-    from hydra._internal.utils import create_automatic_config_search_path
-    from hydra.core.global_hydra import GlobalHydra
-    from hydra.types import RunMode
-    from omegaconf import OmegaConf
+@pytest.mark.parametrize(
+    ("argv", "expected"),
+    [
+        (["a=1", "b=2"], {"overrides": ["a=1", "b=2"], "multirun": False, "help": False}),
+        (["-m", "seed=1,2"], {"overrides": ["seed=1,2"], "multirun": True}),
+        (["--cfg", "job", "x=1"], {"overrides": ["x=1"], "cfg": "job"}),
+        (["--config-name", "play", "-h"], {"config_name": "play", "help": True}),
+        (["--hydra-help"], {"hydra_help": True, "overrides": []}),
+        (["--info", "searchpath"], {"info": "searchpath"}),
+    ],
+)
+def test_hydras_command_line_is_read_as_hydra_reads_it(argv, expected) -> None:
+    """:func:`cli.hydra_arguments` (the package's own reader of Hydra's documented flags, since
+    Hydra's parser is private API) splits flags from overrides as ``hydra.main`` does."""
+    args = vars(cli.hydra_arguments(argv))
+    assert {k: args[k] for k in expected} == expected
 
-    from torchcoadapt import conf_dir
 
-    loader = Hydra.create_main_hydra2(
-        task_name="train", config_search_path=create_automatic_config_search_path(None, None, str(conf_dir()))
-    ).config_loader
-    try:
-        args = ["debug=smoke", "train.updates=7", "hydra.run.dir=/nowhere"]
-        ref = loader.load_configuration("config", [*args, "hydra.mode=RUN"], run_mode=RunMode.RUN)
-        composed = []
-        load = ConfigLoaderImpl.load_configuration
-        monkeypatch.setattr(
-            ConfigLoaderImpl,
-            "load_configuration",
-            lambda self, *a, **k: composed.append(a) or load(self, *a, **k),
-        )
-        with cli.composed_once("config", args[:2], to_config):
-            mode = loader.load_configuration(
-                "config", args, run_mode=RunMode.MULTIRUN, validate_sweep_overrides=False
-            )
-            run = loader.load_configuration("config", [*args, "hydra.mode=RUN"], run_mode=RunMode.RUN)
-        assert mode.hydra.mode is None and run.hydra.mode == RunMode.RUN
-        assert OmegaConf.to_yaml(run) == OmegaConf.to_yaml(ref)
-        assert len(composed) == 1, composed
-    finally:
-        GlobalHydra.instance().clear()
+def test_no_module_uses_a_dependencys_private_api() -> None:
+    """No module of the package imports or patches Hydra's (or any dependency's) ``_internal``."""
+    import torchcoadapt
+
+    root = Path(torchcoadapt.__file__).parent
+    offenders = [
+        str(path.relative_to(root))
+        for path in root.rglob("*.py")
+        if re.search(r"^\s*(from|import)\s+\w+\._internal", path.read_text(), re.M)
+        or "ConfigLoaderImpl" in path.read_text()
+    ]
+    assert offenders == []
 
 
 def test_a_refusal_inside_hydras_composition_is_one_line(monkeypatch, capsys) -> None:

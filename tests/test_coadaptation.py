@@ -14,9 +14,9 @@ from hydra import compose, initialize_config_dir
 from tests.conftest import run_cli
 from torchcoadapt import conf_dir
 from torchcoadapt.coadapt import gather_maps, run_map
-from torchcoadapt.coadapt_theory import boundary_machine_lr, stability_margin
-from torchcoadapt.infra.config import CoadaptConfig, ConfigError, to_config
-from torchcoadapt.infra.logs import write_json_atomic
+from torchcoadapt.config.schema import CoadaptConfig, ConfigError, to_config
+from torchcoadapt.run.logs import write_json_atomic
+from torchcoadapt.studies.theory import boundary_machine_lr, stability_margin
 from torchcoadapt.train import train
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -221,7 +221,7 @@ def test_map_cli_writes_the_map_and_its_figure(tmp_path) -> None:
 @pytest.mark.parametrize("name", ["human_alone", "both_adaptive", "forgetting_machine", "both_pg"])
 def test_fixed_point_is_where_the_linear_loop_settles(make_cfg, name: str) -> None:
     """fixed_point() against iterating z' = M z + v r for each experiment's own rates."""
-    from torchcoadapt.coadapt_theory import fixed_point, loop_states
+    from torchcoadapt.studies.theory import fixed_point, loop_states
 
     cfg = to_config(make_cfg(f"experiment={name}"))
     states = loop_states(cfg, 2.0)

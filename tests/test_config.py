@@ -5,7 +5,7 @@ from __future__ import annotations
 import pytest
 
 from tests.conftest import compose_config
-from torchcoadapt.infra.config import ConfigError, to_config
+from torchcoadapt.config.schema import ConfigError, to_config
 
 
 def test_defaults_are_the_papers_values() -> None:

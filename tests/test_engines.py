@@ -11,9 +11,9 @@ import torch
 from hydra.errors import ConfigCompositionException
 
 import torchcoadapt.engines.fused as fused
+from torchcoadapt.config.schema import ConfigError, Engine, EnvConfig, to_config
 from torchcoadapt.engines.chooser import rollout
-from torchcoadapt.factory import make_task
-from torchcoadapt.infra.config import ConfigError, Engine, EnvConfig, to_config
+from torchcoadapt.learning.factory import make_task
 from torchcoadapt.model.humans import IdealHuman
 from torchcoadapt.model.policy import LinearPolicy, RotationPolicy
 from torchcoadapt.model.scores import (

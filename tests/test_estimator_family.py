@@ -8,7 +8,7 @@ import math
 import pytest
 import torch
 
-from torchcoadapt.infra.config import ConfigError, to_config
+from torchcoadapt.config.schema import ConfigError, to_config
 from torchcoadapt.model.estimators import (
     BASELINES,
     Estimate,

@@ -9,7 +9,7 @@ import torch
 from conftest import run_cli
 
 from torchcoadapt import estimator_study, figures
-from torchcoadapt.curves import Curves
+from torchcoadapt.studies.curves import Curves
 
 PNG = b"\x89PNG\r\n\x1a\n"
 

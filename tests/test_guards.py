@@ -14,11 +14,11 @@ from hydra.errors import ConfigCompositionException
 from omegaconf import DictConfig, OmegaConf
 from omegaconf.errors import ValidationError
 
-import torchcoadapt.learning as update_module
-from torchcoadapt.infra.checkpoint import read_checkpoint
-from torchcoadapt.infra.config import ConfigError, to_config
-from torchcoadapt.infra.guards import NonFiniteError, check_finite
+import torchcoadapt.learning.step as update_module
+from torchcoadapt.config.schema import ConfigError, to_config
 from torchcoadapt.model.estimators import Estimate
+from torchcoadapt.run.checkpoint import read_checkpoint
+from torchcoadapt.run.guards import NonFiniteError, check_finite
 from torchcoadapt.train import train
 
 FAST = ("train.updates=6", "train.checkpoint_every=2", "env.max_steps=15", "log.figure_every=0")

@@ -33,10 +33,7 @@ from hypothesis import strategies as st
 from session_files import write_session
 
 from torchcoadapt import analyze as analyze_app
-from torchcoadapt.engines import native
-from torchcoadapt.infra import checkpoint as ck
-from torchcoadapt.infra import rundir
-from torchcoadapt.infra.config import (
+from torchcoadapt.config.schema import (
     AdaptiveHumanConfig,
     ConfigError,
     EstimatorConfig,
@@ -44,7 +41,10 @@ from torchcoadapt.infra.config import (
     PGHumanConfig,
     to_config,
 )
-from torchcoadapt.infra.session import SessionError, SessionWarning, read_session
+from torchcoadapt.engines import native
+from torchcoadapt.records import rundir
+from torchcoadapt.records.session import SessionError, SessionWarning, read_session
+from torchcoadapt.run import checkpoint as ck
 from torchcoadapt.train import train
 
 TINY = ("debug=smoke", "env.max_steps=12", "log.figure_every=0", "log.tensorboard=false")
@@ -233,7 +233,7 @@ def test_replay_sigkill_then_resume_is_bit_for_bit(
 
 
 def test_replay_position_is_in_the_state_dict(noisy_session: Path) -> None:
-    from torchcoadapt.factory import make_learners
+    from torchcoadapt.learning.factory import make_learners
 
     cfg = to_config(compose_config((*TINY, "human=replay", f"human.path={noisy_session}")))
     human = make_learners(cfg).human
@@ -646,7 +646,7 @@ def test_a_full_disk_or_read_only_directory_stops_in_one_line(
     monkeypatch: pytest.MonkeyPatch,
     errno_name: str,
 ) -> None:
-    """The run's writer process (torchcoadapt/infra/writer.py) cannot replace the checkpoint: the
+    """The run's writer process (torchcoadapt/run/writer.py) cannot replace the checkpoint: the
     failure is made in that process, by a ``sitecustomize`` it imports as it starts."""
     hook = tmp_path / "hook"
     hook.mkdir()

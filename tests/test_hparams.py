@@ -9,7 +9,7 @@ from tensorboard.backend.event_processing import event_accumulator
 from tensorboard.plugins.custom_scalar import layout_pb2
 from tensorboard.plugins.hparams import api_pb2, metadata
 
-from torchcoadapt.infra.logs import LEADING
+from torchcoadapt.run.logs import LEADING
 from torchcoadapt.train import train
 
 
@@ -107,7 +107,7 @@ def test_trajectory_pictures_draw_each_path_and_a_legend_for_start_path_and_targ
     import numpy as np
     import torch
 
-    from torchcoadapt.infra.pictures import COLOURS, trajectory_picture
+    from torchcoadapt.run.pictures import COLOURS, trajectory_picture
 
     x = torch.linspace(5, 60, 11, dtype=torch.float64)  # (T + 1,)
     paths = torch.stack([torch.stack([x, x], -1), torch.stack([x, 65 - x], -1)], 1)  # (T + 1, K = 2, 2)
@@ -130,7 +130,7 @@ def test_the_pictures_png_decodes_to_the_picture_itself() -> None:
     import torch
     from PIL import Image
 
-    from torchcoadapt.infra.pictures import png_bytes, trajectory_picture
+    from torchcoadapt.run.pictures import png_bytes, trajectory_picture
 
     x = torch.linspace(5, 60, 11, dtype=torch.float64)
     paths = torch.stack([torch.stack([x, x], -1), torch.stack([x, 65 - x], -1)], 1)
@@ -149,7 +149,7 @@ def test_a_steps_scalars_are_the_bytes_protobuf_writes(tmp_path, step: int) -> N
     from tensorboard.compat.proto.event_pb2 import Event
     from tensorboard.compat.proto.summary_pb2 import Summary
 
-    from torchcoadapt.infra.events import EventFile
+    from torchcoadapt.run.events import EventFile
 
     values = {"machine/theta_deg": -3.25, "task/success": 0.0, "x" * 200: -0.0, "é/y": 1e30}
     ref = Event(
@@ -175,7 +175,7 @@ def test_the_hparams_records_are_the_bytes_of_tensorboards_own_metadata() -> Non
     imports): each summary value is, byte for byte, what that module makes of the same record."""
     from tensorboard.plugins.hparams import metadata, plugin_data_pb2
 
-    from torchcoadapt.infra.logs import _hparams_value
+    from torchcoadapt.run.logs import _hparams_value
 
     start = plugin_data_pb2.SessionStartInfo(start_time_secs=12.5)
     start.hparams["human.kind"].string_value = "ideal"

@@ -7,9 +7,9 @@ import math
 import pytest
 import torch
 
+from torchcoadapt.config.schema import AdaptiveHumanConfig, ConfigError, to_config
 from torchcoadapt.engines.chooser import rollout
-from torchcoadapt.factory import make_human, make_task
-from torchcoadapt.infra.config import AdaptiveHumanConfig, ConfigError, to_config
+from torchcoadapt.learning.factory import make_human, make_task
 from torchcoadapt.model.estimators import reinforce
 from torchcoadapt.model.human_models import AdaptiveHuman, NoisyHuman, PGHuman
 from torchcoadapt.model.humans import IdealHuman, Observation, Outcome

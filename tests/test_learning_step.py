@@ -15,16 +15,16 @@ from hydra import compose, initialize_config_dir
 from torchcoadapt import conf_dir
 from torchcoadapt.bench import torch_updater
 from torchcoadapt.coadapt import run_map
-from torchcoadapt.curves import learning_curves
+from torchcoadapt.config.schema import CoadaptConfig, to_config
 from torchcoadapt.engines.chooser import rollout
 from torchcoadapt.engines.native import available as native_available
-from torchcoadapt.factory import make_learners
-from torchcoadapt.infra.config import CoadaptConfig, to_config
 from torchcoadapt.learning import estimate, learning_step
+from torchcoadapt.learning.factory import make_learners
 from torchcoadapt.model.estimators import gpomdp, reinforce
 from torchcoadapt.model.humans import IdealHuman
 from torchcoadapt.model.policy import RotationPolicy
 from torchcoadapt.model.task import ReachTask, TaskParams
+from torchcoadapt.studies.curves import learning_curves
 from torchcoadapt.train import train
 
 ESTIMATORS = ("reinforce", "gpomdp", "enac")

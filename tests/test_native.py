@@ -13,10 +13,10 @@ import torch
 from conftest import compose_config
 
 import torchcoadapt.engines.native as native
+from torchcoadapt.config.schema import EnvConfig, to_config
 from torchcoadapt.engines.chooser import rollout
-from torchcoadapt.factory import make_learners, make_task
-from torchcoadapt.infra.config import EnvConfig, to_config
 from torchcoadapt.learning import learning_step
+from torchcoadapt.learning.factory import make_learners, make_task
 from torchcoadapt.model.humans import IdealHuman
 from torchcoadapt.model.policy import RotationPolicy
 

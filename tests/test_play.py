@@ -14,10 +14,10 @@ import torch
 from conftest import ROOT
 from session_files import play_cfg
 
-from torchcoadapt.infra.config import ConfigError, to_play_config
-from torchcoadapt.infra.session import read_session
+from torchcoadapt.config.schema import ConfigError, to_play_config
 from torchcoadapt.model.estimators import reinforce
 from torchcoadapt.model.policy import paper_score
+from torchcoadapt.records.session import read_session
 
 
 @pytest.fixture
@@ -246,7 +246,7 @@ KILL_MID_TRIAL = """
 import os, signal, sys
 sys.path.insert(0, "tests")
 from session_files import play_cfg
-from torchcoadapt.infra.config import register
+from torchcoadapt.config.schema import register
 from torchcoadapt.play import play
 
 register()

@@ -43,13 +43,13 @@ def test_analyze_ticks_trials_in_whole_numbers(tmp_path, monkeypatch) -> None:
 
     play(play_cfg("play.input=auto", "play.trials=3", "train.trials_per_update=2"), tmp_path)
     ticks = {}
-    save = analyze._save
+    save = analyze.save_png
 
-    def keep(fig, path):
+    def keep(fig, path, **kwargs):
         ticks[path.name] = fig.axes[-1].get_xticks() if path.name != "paths.png" else [0]
-        save(fig, path)
+        save(fig, path, **kwargs)
 
-    monkeypatch.setattr(analyze, "_save", keep)
+    monkeypatch.setattr(analyze, "save_png", keep)
     analyze.analyze(tmp_path / "session.jsonl", tmp_path / "out")
     assert _whole(ticks["theta.png"]) and _whole(ticks["reach_times.png"])
     assert json.loads((tmp_path / "out" / "analysis.json").read_text())["trials"] == 3

@@ -15,8 +15,8 @@ import torch
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
+from torchcoadapt.config.schema import MAX_MAGNITUDE, MIN_SIGMA, ConfigError, EnvConfig, PolicyConfig
 from torchcoadapt.engines.chooser import rollout
-from torchcoadapt.infra.config import MAX_MAGNITUDE, MIN_SIGMA, ConfigError, EnvConfig, PolicyConfig
 from torchcoadapt.model.estimators import optimal_baseline, reinforce
 from torchcoadapt.model.humans import IdealHuman
 from torchcoadapt.model.policy import RotationPolicy

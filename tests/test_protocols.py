@@ -11,12 +11,12 @@ from torch.autograd import gradcheck
 
 import torchcoadapt.engines.native as native
 from tests.conftest import run_cli
+from torchcoadapt.config.schedule import parse_blocks, schedule_of
+from torchcoadapt.config.schema import ConfigError, to_config
 from torchcoadapt.engines.chooser import rollout
 from torchcoadapt.engines.generic import generic_rollout
-from torchcoadapt.factory import make_learners
-from torchcoadapt.infra.config import ConfigError, to_config
-from torchcoadapt.infra.schedule import parse_blocks, schedule_of
 from torchcoadapt.learning import learning_step
+from torchcoadapt.learning.factory import make_learners
 from torchcoadapt.model.distortion import (
     DISTORTIONS,
     direction_error_deg,
@@ -273,8 +273,8 @@ def test_play_counts_blocks_in_trials_records_them_and_analyze_shades_them(monke
     from session_files import play_cfg
 
     from torchcoadapt.analyze import analyze, heading_error_deg
-    from torchcoadapt.infra.session import read_session
     from torchcoadapt.play import play
+    from torchcoadapt.records.session import read_session
 
     blocks = "[{trials:2,bias_deg:0},{trials:1,bias_deg:30,clamp:true},{trials:1,bias_deg:30}]"
     summary = play(play_cfg("play.input=auto", f"schedule.blocks={blocks}"), tmp_path / "s")

@@ -8,10 +8,10 @@ import pytest
 import torch
 from session_files import write_session
 
-from torchcoadapt.infra.config import ConfigError, to_config
-from torchcoadapt.infra.session import read_session
+from torchcoadapt.config.schema import ConfigError, to_config
 from torchcoadapt.model.humans import Observation
 from torchcoadapt.model.replay import ReplayHuman
+from torchcoadapt.records.session import read_session
 from torchcoadapt.train import train
 
 

@@ -11,7 +11,7 @@ import torch
 from cli_runs import FAST, checkpoint_update, scalars, start_cli, wait_for_checkpoint
 from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
 
-from torchcoadapt.infra import checkpoint as ck
+from torchcoadapt.run import checkpoint as ck
 from torchcoadapt.train import train
 
 

@@ -9,8 +9,8 @@ import pytest
 from cli_runs import FAST
 from conftest import run_cli
 
-from torchcoadapt.infra import checkpoint as ck
-from torchcoadapt.infra.checkpoint import CheckpointError
+from torchcoadapt.run import checkpoint as ck
+from torchcoadapt.run.checkpoint import CheckpointError
 from torchcoadapt.train import train
 
 

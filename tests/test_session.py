@@ -7,7 +7,7 @@ import json
 import pytest
 from session_files import write_session
 
-from torchcoadapt.infra.session import (
+from torchcoadapt.records.session import (
     FORMAT,
     VERSION,
     SessionError,

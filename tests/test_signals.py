@@ -12,7 +12,7 @@ from pathlib import Path
 import pytest
 from cli_runs import FAST, checkpoint_update, scalars, start_cli, wait_for_checkpoint
 
-from torchcoadapt.infra.guards import exit_code
+from torchcoadapt.run.guards import exit_code
 from torchcoadapt.train import train
 
 

@@ -16,7 +16,18 @@ from conftest import compose_config
 from omegaconf import DictConfig
 from session_files import play_cfg
 
-from torchcoadapt.coadapt_theory import (
+from torchcoadapt.config.schema import to_config
+from torchcoadapt.engines import native
+from torchcoadapt.engines.timeline import person_rollout
+from torchcoadapt.learning import learning_step
+from torchcoadapt.learning.factory import make_learners
+from torchcoadapt.model.human_models import AdaptiveHuman, NoisyHuman, PGHuman
+from torchcoadapt.model.humans import IdealHuman
+from torchcoadapt.model.policy import RotationPolicy
+from torchcoadapt.model.task import ReachTask, TaskParams
+from torchcoadapt.play import play
+from torchcoadapt.run import checkpoint as ck
+from torchcoadapt.studies.theory import (
     boundary_machine_lr,
     fixed_point,
     loop_states,
@@ -24,17 +35,6 @@ from torchcoadapt.coadapt_theory import (
     person_boundary_machine_lr,
     person_fixed_point,
 )
-from torchcoadapt.engines import native
-from torchcoadapt.engines.timeline import person_rollout
-from torchcoadapt.factory import make_learners
-from torchcoadapt.infra import checkpoint as ck
-from torchcoadapt.infra.config import to_config
-from torchcoadapt.learning import learning_step
-from torchcoadapt.model.human_models import AdaptiveHuman, NoisyHuman, PGHuman
-from torchcoadapt.model.humans import IdealHuman
-from torchcoadapt.model.policy import RotationPolicy
-from torchcoadapt.model.task import ReachTask, TaskParams
-from torchcoadapt.play import play
 from torchcoadapt.train import train
 
 needs_kernel = pytest.mark.skipif(not native.available(), reason="no C compiler for the native kernel")

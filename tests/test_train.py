@@ -12,7 +12,7 @@ from tensorboard.backend.event_processing.event_accumulator import EventAccumula
 
 from tests.conftest import ROOT, compose_config, run_cli
 from tests.session_files import write_session
-from torchcoadapt.infra.config import to_config
+from torchcoadapt.config.schema import to_config
 from torchcoadapt.train import train
 
 TAGS = [

@@ -1,4 +1,4 @@
-"""The run's writer process (torchcoadapt/infra/writer.py): what it is handed reaches the disk, in
+"""The run's writer process (torchcoadapt/run/writer.py): what it is handed reaches the disk, in
 order, whatever happens to the training; its failures reach the training as one message."""
 
 from __future__ import annotations
@@ -16,8 +16,8 @@ import torch
 from tensorboard.backend.event_processing.event_file_loader import RawEventFileLoader
 from tensorboard.compat.proto.event_pb2 import Event, SessionLog
 
-from torchcoadapt.infra.durable import CheckpointError
-from torchcoadapt.infra.writer import RunWriter
+from torchcoadapt.records.durable import CheckpointError
+from torchcoadapt.run.writer import RunWriter
 
 pytestmark = pytest.mark.skipif(not Path("/proc/self/stat").exists(), reason="needs Linux's /proc")
 
@@ -130,7 +130,7 @@ def test_a_killed_training_loses_nothing_it_handed_over(tmp_path: Path) -> None:
         f"""
         import os, signal
         from pathlib import Path
-        from torchcoadapt.infra.writer import RunWriter
+        from torchcoadapt.run.writer import RunWriter
         writer = RunWriter.start()
         events = writer.events(Path({str(tmp_path)!r}))
         for step in range(200):
@@ -155,7 +155,8 @@ def test_a_training_run_hands_its_files_to_the_writer(
     training's own process, neither an event file nor a checkpoint write is ever made."""
     from conftest import compose_config
 
-    from torchcoadapt.infra import checkpoint, durable, logs
+    from torchcoadapt.records import durable
+    from torchcoadapt.run import checkpoint, logs
     from torchcoadapt.train import train
 
     def refused(*args: object, **kwargs: object) -> None:
@@ -200,7 +201,7 @@ def test_an_unused_prestarted_writer_ends_with_its_program(tmp_path: Path) -> No
     """A refused config (or ``--help``) ends the program before any run: its writer, told
     nothing, ends too and leaves nothing behind."""
     script = (
-        "from torchcoadapt.infra.writer import RunWriter; RunWriter.prestart(); "
+        "from torchcoadapt.run.writer import RunWriter; RunWriter.prestart(); "
         "print(RunWriter._prestarted[0].proc.pid, flush=True)"
     )
     proc = subprocess.run(
@@ -212,7 +213,7 @@ def test_an_unused_prestarted_writer_ends_with_its_program(tmp_path: Path) -> No
 
 def test_the_writer_refuses_a_message_it_does_not_know(tmp_path: Path) -> None:
     """Only an EventFile method's call or the writer's own messages are carried out."""
-    from torchcoadapt.infra.writer import _frame, serve
+    from torchcoadapt.run.writer import _frame, serve
 
     read, write = os.pipe()
     os.write(write, _frame(("open", str(tmp_path), None, 1)) + _frame(("close",)))

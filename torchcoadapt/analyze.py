@@ -20,9 +20,7 @@ line is skipped with a warning; a foreign or corrupt file is refused with a mess
 from __future__ import annotations
 
 import math
-import os
 import sys
-import tempfile
 import warnings
 from collections.abc import Sequence
 from pathlib import Path
@@ -31,12 +29,13 @@ from typing import Any
 import torch
 from torch import Tensor
 
-from torchcoadapt.infra.cli import freeze_imports, help_page, plural, wants_help
-from torchcoadapt.infra.config import did_you_mean
-from torchcoadapt.infra.logs import write_json_atomic
-from torchcoadapt.infra.schedule import blocks_of_trials, shade_blocks
-from torchcoadapt.infra.session import Session, SessionError, SessionWarning, Trial, read_session
+from torchcoadapt.config.compose import freeze_imports, help_page, plural, wants_help
+from torchcoadapt.config.schedule import blocks_of_trials, shade_blocks
+from torchcoadapt.config.schema import did_you_mean
 from torchcoadapt.model.task import signed_angle
+from torchcoadapt.records.session import Session, SessionError, SessionWarning, Trial, read_session
+from torchcoadapt.run.logs import write_json_atomic
+from torchcoadapt.studies.plotting import save_png
 
 DEFAULTS = {"block": 10, "heading_steps": 5}
 """The defaults of the integer options."""
@@ -97,23 +96,6 @@ def _moving_mean(values: Sequence[float], window: int) -> list[float]:
     return out
 
 
-def _save(fig: Any, path: Path) -> None:
-    """Save a figure through a temporary file: a PNG is either whole or absent."""
-    from matplotlib import pyplot as plt
-
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".png")
-    os.close(fd)
-    try:
-        fig.savefig(tmp, dpi=110)
-        os.chmod(tmp, 0o644)
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
-    finally:
-        plt.close(fig)
-
-
 def analyze(
     session: Session | Path | str, out: Path | str | None = None, *, block: int = 10, heading_steps: int = 5
 ) -> dict[str, Any]:
@@ -166,7 +148,7 @@ def analyze(
     ax2.legend(loc="best", fontsize=8)
     ax2.xaxis.set_major_locator(MaxNLocator(integer=True))  # trials are whole numbers
     fig.tight_layout()
-    _save(fig, out / "theta.png")
+    save_png(fig, out / "theta.png", dpi=110)
 
     # reach times
     fig, (ax1, ax2) = plt.subplots(2, 1, figsize=(7, 5.5), sharex=True)
@@ -182,7 +164,7 @@ def analyze(
     ax2.set(xlabel="trial")
     ax2.xaxis.set_major_locator(MaxNLocator(integer=True))
     fig.tight_layout()
-    _save(fig, out / "reach_times.png")
+    save_png(fig, out / "reach_times.png", dpi=110)
 
     # paths early vs late
     fig, axes = plt.subplots(2, 2, figsize=(8, 8))
@@ -216,7 +198,7 @@ def analyze(
             title=f"{name}: normalised (target at (1, 0))",
         )
     fig.tight_layout()
-    _save(fig, out / "paths.png")
+    save_png(fig, out / "paths.png", dpi=110)
 
     numbers: dict[str, Any] = {
         "session": str(session.path),

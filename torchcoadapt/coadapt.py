@@ -18,7 +18,7 @@ Chunk ``c`` of ``n`` runs rows ``c, c + n, ...`` (machine lrs) with pairs drawn 
 and compares it with that clock's boundary.
 
 The theory it is compared with (the linearised loop, its fixed points and stability boundary) is in
-:mod:`torchcoadapt.coadapt_theory`.
+:mod:`torchcoadapt.studies.theory`.
 """
 
 from __future__ import annotations
@@ -39,13 +39,13 @@ from omegaconf import DictConfig
 from torch import Tensor
 
 from torchcoadapt import conf_dir
-from torchcoadapt.coadapt_figures import make_figures
-from torchcoadapt.coadapt_theory import boundary_machine_lr, loop_gain, person_boundary_machine_lr
-from torchcoadapt.factory import make_learners
-from torchcoadapt.infra.cli import checked, freeze_imports
-from torchcoadapt.infra.config import CoadaptConfig, ConfigError, Timeline, register, to_config
-from torchcoadapt.infra.logs import write_json_atomic
+from torchcoadapt.config.compose import checked, freeze_imports
+from torchcoadapt.config.schema import CoadaptConfig, ConfigError, Timeline, register, to_config
 from torchcoadapt.learning import learning_step
+from torchcoadapt.learning.factory import make_learners
+from torchcoadapt.run.logs import write_json_atomic
+from torchcoadapt.studies.coadapt_figures import make_figures
+from torchcoadapt.studies.theory import boundary_machine_lr, loop_gain, person_boundary_machine_lr
 
 log = logging.getLogger("torchcoadapt.coadapt")
 

@@ -36,15 +36,21 @@ from typing import Any
 
 import torch
 
-from torchcoadapt.curves import learning_curves
+from torchcoadapt.config import compose as cli
+from torchcoadapt.config.compose import (
+    UsageError,
+    compose_training,
+    default_out,
+    freeze_imports,
+    parse_floats,
+)
+from torchcoadapt.config.schema import Config, ConfigError, EstimatorName
 from torchcoadapt.engines.chooser import rollout
-from torchcoadapt.factory import make_generator, make_human, make_policy, make_task
-from torchcoadapt.figures import UsageError, compose_checked, default_out, parse_floats, pyplot, save_png
-from torchcoadapt.infra import cli
-from torchcoadapt.infra.cli import freeze_imports
-from torchcoadapt.infra.config import Config, ConfigError, EstimatorName
-from torchcoadapt.infra.logs import write_json_atomic
+from torchcoadapt.learning.factory import make_generator, make_human, make_policy, make_task
 from torchcoadapt.model.estimators import BASELINES, Baseline, Estimate, enac, gpomdp, reinforce
+from torchcoadapt.run.logs import write_json_atomic
+from torchcoadapt.studies.curves import learning_curves
+from torchcoadapt.studies.plotting import pyplot, save_png
 
 ESTIMATORS = tuple(e.value for e in EstimatorName)
 
@@ -314,7 +320,7 @@ def help_text() -> str:
         "python -m torchcoadapt.estimator_study",
         "python -m torchcoadapt.estimator_study part=fixed repeats=16 debug=smoke",
     )
-    return cli.help_page(__doc__ or "", own | cli.config_defaults(compose_checked([]), keys), examples)
+    return cli.help_page(__doc__ or "", own | cli.config_defaults(compose_training([]), keys), examples)
 
 
 def main(argv: Sequence[str] | None = None) -> int:
@@ -324,7 +330,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         return 0
     try:
         a = parse_study_args(argv)
-        cfg = compose_checked(a.overrides)
+        cfg = compose_training(a.overrides)
     except (UsageError, ConfigError) as err:
         print(f"error: {err}", file=sys.stderr)
         return 2

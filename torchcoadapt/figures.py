@@ -17,9 +17,7 @@ refused with one message and exit status 2 before anything is run or written.
 from __future__ import annotations
 
 import json
-import os
 import sys
-import tempfile
 import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, replace
@@ -29,21 +27,24 @@ from typing import Any
 import torch
 from torch import Tensor
 
-from torchcoadapt.curves import Curves, learning_curves
-from torchcoadapt.infra import cli
-from torchcoadapt.infra.cli import freeze_imports
-from torchcoadapt.infra.config import Config, ConfigError, to_config
-from torchcoadapt.infra.logs import write_json_atomic
+from torchcoadapt.config import compose as cli
+from torchcoadapt.config.compose import (
+    UsageError,
+    compose_training,
+    default_out,
+    freeze_imports,
+    parse_floats,
+)
+from torchcoadapt.config.schema import Config, ConfigError
+from torchcoadapt.run.logs import write_json_atomic
+from torchcoadapt.studies.curves import Curves, learning_curves
+from torchcoadapt.studies.plotting import pyplot, save_png
 
 GAMMAS: tuple[float, ...] = (0.0, 0.25, 0.5, 0.75, 0.9, 0.99)
 """Fig. 4's reward factors."""
 SIGMAS: tuple[float, ...] = (0.02, 0.05, 0.1, 0.2, 0.5)
 """Fig. 5's policy standard deviations (sigma1 = sigma2)."""
 FIGS = ("4", "5", "6", "7")
-
-
-class UsageError(ValueError):
-    """A command-line argument that is not allowed; the message says what is."""
 
 
 @dataclass
@@ -54,16 +55,6 @@ class Args:
     sigmas: tuple[float, ...]
     threads: int
     overrides: list[str]
-
-
-def parse_floats(key: str, value: str, ok: Callable[[float], bool], allowed: str) -> tuple[float, ...]:
-    try:
-        values = tuple(float(v) for v in value.strip("[]").split(",") if v.strip())
-    except ValueError:
-        values = ()
-    if not values or not all(ok(v) for v in values):
-        raise UsageError(f"{key}={value!r} is not allowed: {key} must be a comma list of numbers {allowed}")
-    return values
 
 
 def parse_args(argv: Sequence[str]) -> Args:
@@ -93,17 +84,6 @@ def parse_args(argv: Sequence[str]) -> Args:
         else:
             overrides.append(arg)
     return Args(figs, out, gammas, sigmas, threads, overrides)
-
-
-def compose_checked(overrides: Sequence[str]) -> Config:
-    """The validated config ``torchcoadapt.train <overrides>`` would run (raises ConfigError in one line)."""
-    config = cli.compose_checked("config", overrides, to_config)
-    assert isinstance(config, Config)
-    return config
-
-
-def default_out(kind: str) -> Path:
-    return Path("outputs") / kind / time.strftime("%Y-%m-%d") / time.strftime("%H-%M-%S")
 
 
 # ---------------------------------------------------------------- statistics of a population
@@ -163,15 +143,6 @@ def _updates_to(mean: Tensor, optimum: float, tol: float) -> int | None:
 # ---------------------------------------------------------------- drawing
 
 
-def pyplot() -> Any:
-    import matplotlib
-
-    matplotlib.use("Agg")
-    from matplotlib import pyplot as plt
-
-    return plt
-
-
 def sweep_figure(records: dict[str, dict[str, Any]], label: str, title: str, optimum: float) -> Any:
     """theta with the learners' 95 % band per value (left), the residual's RMS (right, log)."""
     plt = pyplot()
@@ -220,21 +191,6 @@ def single_figure(rec: dict[str, Any], key: str, ylabel: str, title: str, ref: f
     ax.legend(fontsize=7)
     fig.tight_layout()
     return fig
-
-
-def save_png(fig: Any, path: Path) -> None:
-    """Save ``fig`` to ``path`` through a temporary file: never half a PNG."""
-    plt = pyplot()
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".png")
-    os.close(fd)
-    try:
-        fig.savefig(tmp, dpi=90)
-        os.chmod(tmp, 0o644)
-        os.replace(tmp, path)
-    finally:
-        Path(tmp).unlink(missing_ok=True)
-        plt.close(fig)
 
 
 # ---------------------------------------------------------------- the figures
@@ -304,7 +260,7 @@ def help_text() -> str:
     }
     keys = ("train.population", "train.updates", "train.trials_per_update", "estimator.gamma", "optim.lr")
     examples = ("python -m torchcoadapt.figures fig=all", "python -m torchcoadapt.figures fig=6 debug=smoke")
-    return cli.help_page(__doc__ or "", own | cli.config_defaults(compose_checked([]), keys), examples)
+    return cli.help_page(__doc__ or "", own | cli.config_defaults(compose_training([]), keys), examples)
 
 
 def main(argv: Sequence[str] | None = None) -> int:
@@ -314,7 +270,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         return 0
     try:
         args = parse_args(argv)
-        cfg = compose_checked(args.overrides)
+        cfg = compose_training(args.overrides)
     except (UsageError, ConfigError) as err:
         print(f"error: {err}", file=sys.stderr)
         return 2

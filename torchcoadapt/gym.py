@@ -50,10 +50,10 @@ from gymnasium.vector import AutoresetMode, VectorEnv
 from omegaconf import DictConfig
 from torch import Tensor
 
-from torchcoadapt.factory import make_human, make_task
-from torchcoadapt.infra.cli import compose_checked
-from torchcoadapt.infra.config import Config, to_config
+from torchcoadapt.config.compose import compose_checked
+from torchcoadapt.config.schema import Config, to_config
 from torchcoadapt.learning import learn_human
+from torchcoadapt.learning.factory import make_human, make_task
 from torchcoadapt.model.humans import Observation, Outcome
 from torchcoadapt.model.task import TaskState, signed_angle
 

@@ -24,7 +24,7 @@ timeline simulates it. The policy's noise is the counter-based noise of training
 generator, so that a session steered by a model and training on the person's timeline with
 ``train.population=1`` and the same seed follow the same trajectory (tests/test_timeline.py).
 
-Everything is recorded in ``session.jsonl`` (:mod:`torchcoadapt.infra.session`) in the run directory,
+Everything is recorded in ``session.jsonl`` (:mod:`torchcoadapt.records.session`) in the run directory,
 with TensorBoard scalars and ``summary.json`` as in training. Keys: Escape ends the session,
 ``play.overlay_key`` (F1) toggles the experimenter's overlay, F12 saves a screenshot.
 
@@ -54,22 +54,22 @@ from omegaconf import DictConfig
 from torch import Tensor
 
 from torchcoadapt import conf_dir
+from torchcoadapt.config.compose import checked, freeze_imports, plural
+from torchcoadapt.config.schedule import schedule_of, task_record
+from torchcoadapt.config.schema import ConfigError, PlayConfig, PlaySessionConfig, register, to_play_config
 from torchcoadapt.engines.result import assemble, concat
-from torchcoadapt.factory import make_human, make_learners
-from torchcoadapt.infra.cli import checked, freeze_imports, plural
-from torchcoadapt.infra.config import ConfigError, PlayConfig, PlaySessionConfig, register, to_play_config
-from torchcoadapt.infra.logs import RunLogger, flatten, write_json_atomic
-from torchcoadapt.infra.rundir import RunDirError, commit_records, lock, release, undo
-from torchcoadapt.infra.schedule import schedule_of, task_record
-from torchcoadapt.infra.session import SessionWriter
 from torchcoadapt.learning import learn_trial, learning_step, needs_step_sums
+from torchcoadapt.learning.factory import make_human, make_learners
 from torchcoadapt.model.estimators import StepSums
 from torchcoadapt.model.humans import Human, Observation
 from torchcoadapt.model.noise import gaussian_pairs, trial_seeds
 from torchcoadapt.model.policy import machine_angle_deg
 from torchcoadapt.model.scores import per_trial_scores
 from torchcoadapt.model.task import ReachTask, TaskState
-from torchcoadapt.train import schedule_scalars, update_scalars
+from torchcoadapt.records.rundir import RunDirError, commit_records, lock, release, undo
+from torchcoadapt.records.session import SessionWriter
+from torchcoadapt.run.logs import RunLogger, flatten, write_json_atomic
+from torchcoadapt.run.metrics import schedule_scalars, update_scalars
 
 log = logging.getLogger("torchcoadapt.play")
 

@@ -12,8 +12,8 @@ import sys
 from pathlib import Path
 from typing import Any
 
-from torchcoadapt.infra.cli import ArgumentParser, freeze_imports
-from torchcoadapt.infra.schedule import shade_blocks
+from torchcoadapt.config.compose import ArgumentParser, freeze_imports
+from torchcoadapt.config.schedule import shade_blocks
 
 
 def theta_figure(summary: dict[str, Any]) -> Any:

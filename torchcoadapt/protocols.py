@@ -19,9 +19,9 @@ import sys
 from pathlib import Path
 from typing import Any
 
-from torchcoadapt.infra.cli import freeze_imports
-from torchcoadapt.infra.logs import write_json_atomic
-from torchcoadapt.infra.schedule import shade_blocks
+from torchcoadapt.config.compose import freeze_imports
+from torchcoadapt.config.schedule import shade_blocks
+from torchcoadapt.run.logs import write_json_atomic
 
 RUNS = {
     "abc": ("abc_human", "abc_both"),

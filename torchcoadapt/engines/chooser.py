@@ -1,7 +1,7 @@
 """The engine chooser: :func:`rollout` runs one update's trials on the engine asked for, or says once
 why it runs another.
 
-``train.engine`` (:class:`~torchcoadapt.infra.config.Engine`):
+``train.engine`` (:class:`~torchcoadapt.config.schema.Engine`):
 
 - ``native``: the C kernel (:mod:`~torchcoadapt.engines.native`), on the CPU; ``compiled`` on other
   devices; ``eager`` without a C compiler;

@@ -291,7 +291,7 @@ def native_or_fallback(device: torch.device) -> tuple[str, str | None]:
 def kernel_threads() -> int:
     """Threads for the kernel: ``$TORCHCOADAPT_THREADS``, else one per core this process may use
     (its CPU affinity). They take chunks of trials dynamically, so a core that another process
-    keeps busy holds nobody up (torch itself runs on one thread: torchcoadapt/infra/threads.py)."""
+    keeps busy holds nobody up (torch itself runs on one thread: torchcoadapt/run/threads.py)."""
     env = os.environ.get("TORCHCOADAPT_THREADS", "")
     if env.isdigit() and int(env) > 0:
         return int(env)

@@ -42,7 +42,7 @@ class ReplayHuman(Human):
     length: Tensor
 
     def __init__(self, session: Any, population: int = 1, v_max: float = 1.0, mode: str = "relative") -> None:
-        """``session``: a recorded session as :func:`torchcoadapt.infra.session.read_session` reads it
+        """``session``: a recorded session as :func:`torchcoadapt.records.session.read_session` reads it
         (its ``trials`` with ``steps``, ``u``, ``pos``, ``target``; its ``env`` with ``v_max``)."""
         super().__init__(population, v_max)
         if mode not in ("relative", "absolute"):

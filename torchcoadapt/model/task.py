@@ -47,7 +47,7 @@ __all__ = ["ReachTask", "TaskParams", "TaskState", "rotation_matrix", "signed_an
 class TaskParams:
     """Constants of the task, the paper's values (section V) and the project's where it is silent;
     the state lives in :class:`TaskState`. The one list of them: the config schema ``env``
-    (:class:`~torchcoadapt.infra.config.EnvConfig`) extends this class with its range checks."""
+    (:class:`~torchcoadapt.config.schema.EnvConfig`) extends this class with its range checks."""
 
     distortion: str = "rotation"
     """The device's distortion x = D u: rotation (bias_deg), gain, mirror, shear or matrix

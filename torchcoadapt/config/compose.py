@@ -12,29 +12,26 @@ the argparse apps use :class:`ArgumentParser`, whose errors are one line too.
 from __future__ import annotations
 
 import argparse
-import contextlib
-import copy
 import functools
 import gc
 import itertools
 import re
 import sys
+import time
 from collections.abc import Callable, Iterator, Sequence
+from pathlib import Path
 from typing import Any, NoReturn
 
 from hydra import compose, initialize_config_dir
-from hydra._internal.config_loader_impl import ConfigLoaderImpl
-from hydra._internal.utils import get_args_parser
 from hydra.core.global_hydra import GlobalHydra
 from hydra.core.override_parser.overrides_parser import OverridesParser
 from hydra.core.override_parser.types import Override
 from hydra.errors import HydraException
-from hydra.types import RunMode
-from omegaconf import DictConfig, open_dict, read_write
+from omegaconf import DictConfig
 from omegaconf.errors import OmegaConfBaseException
 
 from torchcoadapt import conf_dir
-from torchcoadapt.infra.config import ConfigError, did_you_mean, register, unknown_key
+from torchcoadapt.config.schema import Config, ConfigError, did_you_mean, register, to_config, unknown_key
 
 Check = Callable[[DictConfig], Any]
 """An app's own validation of a composed config (raises :class:`ConfigError`)."""
@@ -220,97 +217,56 @@ _SKIP = (
 """Hydra flags after which the command line is left to Hydra (its own output, or configs elsewhere)."""
 
 
+def hydra_arguments(argv: Sequence[str]) -> argparse.Namespace:
+    """Hydra's command line read as Hydra reads it (its documented flags, then the overrides).
+
+    The app's own parser of Hydra's flags: Hydra's is private API (``hydra._internal``).
+    """
+    parser = argparse.ArgumentParser(add_help=False, allow_abbrev=False)
+    parser.add_argument("overrides", nargs="*")
+    parser.add_argument("--help", "-h", action="store_true")
+    parser.add_argument("--hydra-help", action="store_true")
+    parser.add_argument("--version", action="store_true")
+    parser.add_argument("--cfg", "-c", choices=["job", "hydra", "all"])
+    parser.add_argument("--resolve", action="store_true")
+    parser.add_argument("--package", "-p")
+    parser.add_argument("--run", "-r", action="store_true")
+    parser.add_argument("--multirun", "-m", action="store_true")
+    parser.add_argument("--shell-completion", "-sc", action="store_true")
+    parser.add_argument("--config-path", "-cp")
+    parser.add_argument("--config-name", "-cn")
+    parser.add_argument("--config-dir", "-cd")
+    parser.add_argument("--experimental-rerun")
+    parser.add_argument("--info", "-i", nargs="?", const="all")
+    args, _ = parser.parse_known_args(list(argv))
+    return args
+
+
 def checked(config_name: str, check: Check) -> Callable[[Callable[[], None]], Callable[[], None]]:
     """Stack above ``@hydra.main``: refuse a bad command line in one line (exit 2) before Hydra runs.
 
-    Hydra's own flags pass through; ``--help`` and ``--cfg`` are checked like a run. A plain run
-    (no ``-m``, no Hydra flag) is checked inside Hydra's first composition, before Hydra makes the
-    run's directory, and that composition is the run's (:func:`composed_once`): one composition
-    instead of three (some 0.4 s of the command's start).
+    The overrides are composed with Hydra's public compose API and checked
+    (:func:`compose_checked`) before Hydra makes the run's directory; Hydra then composes the run's
+    config itself. Hydra's own flags (``--hydra-help``, ``--info``, ...) pass through to Hydra;
+    ``--help`` and ``--cfg`` are checked like a run.
     """
 
     def wrap(hydra_main: Callable[[], None]) -> Callable[[], None]:
         @functools.wraps(hydra_main)
         def main() -> None:
-            args = get_args_parser().parse_args(sys.argv[1:])
+            args = hydra_arguments(sys.argv[1:])
             flags = any(getattr(args, flag, None) for flag in _SKIP)
             keep = [o for o in args.overrides if not o.lstrip("+~").startswith("hydra")]
-            if flags or args.multirun or args.help or args.cfg is not None:
-                if not flags:
-                    try:
-                        compose_checked(args.config_name or config_name, keep, check, sweeps=args.multirun)
-                    except ConfigError as err:
-                        fail(str(err))
-                hydra_main()
-                return
-            with composed_once(args.config_name or config_name, keep, check):
-                hydra_main()
+            if not flags:
+                try:
+                    compose_checked(args.config_name or config_name, keep, check, sweeps=args.multirun)
+                except ConfigError as err:
+                    fail(str(err))
+            hydra_main()
 
         return main
 
     return wrap
-
-
-_RUN_MODE = "hydra.mode=RUN"
-"""The override Hydra adds to a run's command line once it knows the run is not a sweep."""
-
-
-@contextlib.contextmanager
-def composed_once(config_name: str, overrides: Sequence[str], check: Check) -> Iterator[None]:
-    """Within the block, Hydra composes a run's config once, checked as :func:`compose_checked`
-    does.
-
-    Hydra composes a plain run's config twice (once to read ``hydra.mode``, once to run), with the
-    same overrides. Here the first composition is checked (a refusal is one line, exit 2, before
-    any directory exists) and kept; Hydra's later requests for the same config name and overrides
-    get a copy. A composition Hydra refuses only for its own ``hydra.*`` keys is left to Hydra to
-    report, as before. Other compositions (a resumed run's saved overrides) are untouched.
-    """
-    try:
-        parsed = parse_overrides(overrides)
-    except ConfigError as err:
-        fail(str(err))
-    if any(o.is_sweep_override() for o in parsed):
-        bad = next(o for o in parsed if o.is_sweep_override())
-        fail(f"{bad.input_line!r} is a sweep: sweeps need -m (--multirun)")
-    load = ConfigLoaderImpl.load_configuration
-    kept: dict[tuple[str | None, tuple[str, ...]], DictConfig] = {}
-
-    def load_once(self: ConfigLoaderImpl, config_name: str | None, overrides: list[str], **kwargs: Any):
-        key = (config_name, tuple(overrides))
-        if key in kept:
-            return copy.deepcopy(kept[key])
-        if key[1][-1:] == (_RUN_MODE,) and (key[0], key[1][:-1]) in kept:  # Hydra's run, once it knows
-            cfg = copy.deepcopy(kept[key[0], key[1][:-1]])  # the mode: as if composed with the override
-            cfg.hydra.mode = RunMode.RUN
-            cfg.hydra.overrides.hydra.append(_RUN_MODE)
-            return cfg
-        if kept:  # not the run's config: composed as Hydra would
-            return load(self, config_name, overrides, **kwargs)
-        try:
-            cfg = load(self, config_name, overrides, **{**kwargs, "run_mode": RunMode.RUN})
-        except (HydraException, OmegaConfBaseException, ValueError) as err:
-            app = [o.input_line for o in parsed]
-            try:  # the app's keys alone compose: the refusal is about Hydra's own keys
-                load(self, config_name, app, **{**kwargs, "run_mode": RunMode.RUN})
-            except (HydraException, OmegaConfBaseException, ValueError) as app_err:
-                fail(explain(app_err, config_name or "", parsed))
-            raise err
-        app_cfg = copy.deepcopy(cfg)
-        with read_write(app_cfg), open_dict(app_cfg):
-            del app_cfg["hydra"]
-        try:
-            check(app_cfg)
-        except ConfigError as err:
-            fail(str(err))
-        kept[key] = cfg
-        return copy.deepcopy(cfg)
-
-    ConfigLoaderImpl.load_configuration = load_once  # type: ignore[method-assign]
-    try:
-        yield
-    finally:
-        ConfigLoaderImpl.load_configuration = load  # type: ignore[method-assign]
 
 
 def freeze_imports() -> None:
@@ -374,3 +330,31 @@ def config_defaults(cfg: Any, keys: Sequence[str]) -> dict[str, Any]:
             value = getattr(value, part)
         out[key] = value.value if hasattr(value, "value") and not isinstance(value, int | float) else value
     return out
+
+
+# ---------------------------------------------------------------- the apps that take key=value arguments
+
+
+class UsageError(ValueError):
+    """A command-line argument that is not allowed; the message says what is."""
+
+
+def parse_floats(key: str, value: str, ok: Callable[[float], bool], allowed: str) -> tuple[float, ...]:
+    try:
+        values = tuple(float(v) for v in value.strip("[]").split(",") if v.strip())
+    except ValueError:
+        values = ()
+    if not values or not all(ok(v) for v in values):
+        raise UsageError(f"{key}={value!r} is not allowed: {key} must be a comma list of numbers {allowed}")
+    return values
+
+
+def compose_training(overrides: Sequence[str]) -> Config:
+    """The validated config ``torchcoadapt.train <overrides>`` would run (raises ConfigError in one line)."""
+    config = compose_checked("config", overrides, to_config)
+    assert isinstance(config, Config)
+    return config
+
+
+def default_out(kind: str) -> Path:
+    return Path("outputs") / kind / time.strftime("%Y-%m-%d") / time.strftime("%H-%M-%S")

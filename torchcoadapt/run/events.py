@@ -4,7 +4,7 @@
 a small machine each hand-off costs milliseconds of GIL switching (about 4 ms an event measured
 here, a third of a small run's training time), and the writer flushes only every two minutes.
 This writer appends each event to a buffered file itself and flushes when told to: the run's
-writer process (:mod:`torchcoadapt.infra.writer`) does whenever it is idle and before every
+writer process (:mod:`torchcoadapt.run.writer`) does whenever it is idle and before every
 checkpoint, so the events on disk always reach at least the last checkpoint.
 
 Each record is TFRecord-framed: ``length (uint64) | masked crc32c(length) | data | masked
@@ -12,7 +12,7 @@ crc32c(data)``. The checksums come from ``google-crc32c`` (C); tensorboard's own
 Python (20 ms for a 50 kB image). The events this module makes itself (the file's version, a
 purge, scalars, an image) are encoded here field by field, byte for byte what protobuf writes
 (tests/test_hparams.py, tests/test_writer.py), so that the run's writer process
-(:mod:`torchcoadapt.infra.writer`) imports no protobuf; other summaries come serialised
+(:mod:`torchcoadapt.run.writer`) imports no protobuf; other summaries come serialised
 (:meth:`EventFile.summary`).
 """
 
@@ -28,7 +28,7 @@ from typing import Any
 
 from google_crc32c import value as _crc32c  # (its own pure-Python fallback where its C one is missing)
 
-from torchcoadapt.infra.pictures import png_bytes, trajectory_picture
+from torchcoadapt.run.pictures import png_bytes, trajectory_picture
 
 
 def masked_crc32c(data: bytes) -> int:
@@ -102,7 +102,7 @@ class EventFile:
         wall_time: float | None = None,
     ) -> None:
         """Append the picture of a few trials' ``paths`` (T + 1, K, 2) and ``targets`` (K, 2), drawn
-        here (:func:`~torchcoadapt.infra.pictures.trajectory_picture`), as the event of ``step``."""
+        here (:func:`~torchcoadapt.run.pictures.trajectory_picture`), as the event of ``step``."""
         picture = trajectory_picture(paths, targets, screen, title)
         self.image(tag, png_bytes(picture), picture.height, picture.width, step, wall_time)
 

@@ -8,8 +8,8 @@ picture, 0.07 ms an update on its scalars and 1 to 2 ms of the next update besid
 checkpoint's write in a thread (GIL hand-offs at its system calls) on some 30 ms of training; a
 thread cannot take the pictures off the training either, since drawing holds the GIL.
 
-The writer imports neither torch nor protobuf (:mod:`~torchcoadapt.infra.events` encodes its
-records by hand, :mod:`~torchcoadapt.infra.pictures` draws with Pillow), so it starts in some 50 ms,
+The writer imports neither torch nor protobuf (:mod:`~torchcoadapt.run.events` encodes its
+records by hand, :mod:`~torchcoadapt.run.pictures` draws with Pillow), so it starts in some 50 ms,
 while the run builds its learners. It writes in the order things were handed over, so a
 checkpoint on disk has every event before it on disk too; it flushes the event file whenever it
 has nothing else to do (TensorBoard sees each update as it is logged).
@@ -24,7 +24,7 @@ The writer runs in a session of its own and ignores the signals of :data:`IGNORE
 Ctrl-C, or the SIGTERM or SIGUSR2 that a job manager sends every process of a job, is the
 training's alone to handle: it ends its update and hands over its checkpoint. If the
 writer itself fails (a full disk) or is killed, the training's next hand-over or wait raises
-:class:`~torchcoadapt.infra.durable.CheckpointError` with its message, and the run stops.
+:class:`~torchcoadapt.records.durable.CheckpointError` with its message, and the run stops.
 
 Frames, both ways: ``length (uint32, little-endian) | pickle``; the replies are
 ``("saved", update)``, ``("error", message)``.
@@ -44,8 +44,8 @@ from pathlib import Path
 from types import TracebackType
 from typing import Any, ClassVar
 
-from torchcoadapt.infra.durable import CheckpointError, write_encoded
-from torchcoadapt.infra.events import EventFile
+from torchcoadapt.records.durable import CheckpointError, write_encoded
+from torchcoadapt.run.events import EventFile
 
 _HEADER = struct.Struct("<I")
 IGNORED = tuple(
@@ -56,7 +56,7 @@ IGNORED = tuple(
 """The signals the writer ignores: a terminal's, and what a job manager sends every process of a
 job (SLURM's ``scancel --signal=USR2`` for submitit's requeue, SIGTERM at a time limit)."""
 EVENT_KINDS = ("summary", "scalars", "image", "trajectories")
-"""The messages that are :class:`~torchcoadapt.infra.events.EventFile` methods' calls."""
+"""The messages that are :class:`~torchcoadapt.run.events.EventFile` methods' calls."""
 HAND_OVER_S = 0.02
 """Events are handed over together when this much time has passed since the last hand-over."""
 _PIPE_BYTES = 1 << 20
@@ -256,7 +256,7 @@ class RunWriter:
 
 
 class WriterEvents:
-    """An :class:`~torchcoadapt.infra.events.EventFile`'s methods, the file written by the writer."""
+    """An :class:`~torchcoadapt.run.events.EventFile`'s methods, the file written by the writer."""
 
     def __init__(self, writer: RunWriter) -> None:
         self.writer = writer

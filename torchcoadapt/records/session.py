@@ -3,7 +3,7 @@
 One JSON object per line (UTF-8, ``\\n``-terminated):
 
 ``header`` (line 1)
-    ``{"format": "torchcoadapt.infra.session", "version": 1, "created": ISO time, "torchcoadapt": version,
+    ``{"format": "torchcoadapt.records.session", "version": 1, "created": ISO time, "torchcoadapt": version,
     "config": {the full resolved config}, "meta": {...}}``.
 ``step`` (one per task step)
     ``{"type": "step", "trial": k, "t": t, "time": s, "raw": [2], "u": [2], "x": [2], "a": [2],
@@ -47,7 +47,7 @@ from torch import Tensor
 
 from torchcoadapt import __version__
 
-FORMAT = "torchcoadapt.infra.session"
+FORMAT = "torchcoadapt.records.session"
 VERSION = 1
 
 

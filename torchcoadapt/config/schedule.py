@@ -38,7 +38,7 @@ from typing import Any
 
 import torch
 
-from torchcoadapt.infra.config import Config, ConfigError, check_distortion
+from torchcoadapt.config.schema import Config, ConfigError, check_distortion
 from torchcoadapt.model.distortion import DISTORTION_KEYS
 from torchcoadapt.model.task import TaskParams
 

@@ -22,11 +22,11 @@ from hydra.core.config_store import ConfigStore
 from omegaconf import MISSING, DictConfig, OmegaConf
 
 from torchcoadapt import conf_dir
-from torchcoadapt.infra.rundir import RESUME_AUTO, pending_subdir
-from torchcoadapt.infra.session import SessionError, read_session
 from torchcoadapt.model.distortion import DISTORTIONS
 from torchcoadapt.model.estimators import Baseline
 from torchcoadapt.model.task import TaskParams
+from torchcoadapt.records.rundir import RESUME_AUTO, pending_subdir
+from torchcoadapt.records.session import SessionError, read_session
 
 
 class Dtype(str, Enum):
@@ -365,7 +365,7 @@ class PolicyConfig:
 
 @dataclass
 class ScheduleConfig:
-    """Blocks of a protocol (baseline, perturbation, clamp, washout, drift): torchcoadapt/infra/schedule.py.
+    """Blocks of a protocol (baseline, perturbation, clamp, washout, drift): torchcoadapt/config/schedule.py.
 
     Each block is a mapping with its length ``updates`` (play counts it in trials), any of the
     distortion's keys of ``env`` (distortion, bias_deg, gain, mirror_deg, shear, matrix), ``clamp``,
@@ -748,7 +748,7 @@ def register() -> None:
     # conf/config.yaml: a resumed run writes into the resumed directory (resume=auto keeps the new,
     # or the sweep's, directory and resumes only where it holds a checkpoint). Hydra writes its
     # records into a pending folder that the run moves to .hydra/ (or .hydra/resume-<time>/ beside
-    # the original ones) once accepted, and removes when refused (torchcoadapt.infra.rundir).
+    # the original ones) once accepted, and removes when refused (torchcoadapt.records.rundir).
     OmegaConf.register_new_resolver(
         "tca.run_dir", lambda resume, new: new if resume in (None, RESUME_AUTO) else resume, replace=True
     )

@@ -13,11 +13,11 @@ from dataclasses import dataclass
 import torch
 from torch import Tensor
 
-from torchcoadapt.factory import make_learners
-from torchcoadapt.infra.config import Config
-from torchcoadapt.infra.threads import one_torch_thread
+from torchcoadapt.config.schema import Config
 from torchcoadapt.learning import learning_step
+from torchcoadapt.learning.factory import make_learners
 from torchcoadapt.model.policy import machine_angle_deg
+from torchcoadapt.run.threads import one_torch_thread
 
 
 @dataclass

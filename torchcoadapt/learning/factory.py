@@ -1,4 +1,4 @@
-"""Build what a run trains from a validated :class:`~torchcoadapt.infra.config.Config`.
+"""Build what a run trains from a validated :class:`~torchcoadapt.config.schema.Config`.
 
 The one place that maps config options to objects (the task, the human, the policy, the
 optimiser, the generator), shared by training and every other entry point; :func:`make_learners`
@@ -12,14 +12,14 @@ from collections.abc import Callable
 import torch
 from torch import Tensor
 
-from torchcoadapt.infra.config import Config, ConfigError, EnvConfig, HumanConfig, OptimConfig, PolicyConfig
-from torchcoadapt.infra.session import read_session
-from torchcoadapt.learning import Ascent, Learners
+from torchcoadapt.config.schema import Config, ConfigError, EnvConfig, HumanConfig, OptimConfig, PolicyConfig
+from torchcoadapt.learning.step import Ascent, Learners
 from torchcoadapt.model.human_models import AdaptiveHuman, NoisyHuman, PGHuman
 from torchcoadapt.model.humans import Human, IdealHuman
 from torchcoadapt.model.policy import LinearPolicy, RotationPolicy
 from torchcoadapt.model.replay import ReplayHuman
 from torchcoadapt.model.task import ReachTask, TaskParams
+from torchcoadapt.records.session import read_session
 
 HUMANS: dict[str, Callable[..., Human]] = {
     "ideal": lambda cfg, population, v_max: IdealHuman(population, v_max),

@@ -38,9 +38,9 @@ import torch
 import torch.utils.serialization.config  # torch.save imports it on its first use, in a run's clock
 from torch import Tensor, nn
 
-from torchcoadapt.infra.config import Config
-from torchcoadapt.infra.durable import CheckpointError, write_encoded
-from torchcoadapt.infra.rundir import CHECKPOINT_FILE
+from torchcoadapt.config.schema import Config
+from torchcoadapt.records.durable import CheckpointError, write_encoded
+from torchcoadapt.records.rundir import CHECKPOINT_FILE
 
 FORMAT = "torchcoadapt-checkpoint"
 VERSION = 1

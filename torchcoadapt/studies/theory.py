@@ -67,8 +67,8 @@ import math
 import torch
 from torch import Tensor
 
+from torchcoadapt.config.schema import Config, Timeline
 from torchcoadapt.engines.chooser import rollout
-from torchcoadapt.infra.config import Config, Timeline
 from torchcoadapt.model.estimators import reinforce
 from torchcoadapt.model.humans import IdealHuman
 from torchcoadapt.model.policy import RotationPolicy

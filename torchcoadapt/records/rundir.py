@@ -65,7 +65,7 @@ _CLAIMS: dict[Path, Claim] = {}
 RESUME_AUTO = "auto"
 """``resume=auto``: continue from the run directory's own checkpoint if there is one."""
 CHECKPOINT_FILE = "checkpoint.pt"
-"""The checkpoint's name in a run directory (:mod:`torchcoadapt.infra.checkpoint`)."""
+"""The checkpoint's name in a run directory (:mod:`torchcoadapt.run.checkpoint`)."""
 
 
 def resume_dir(resume: str | None, run_dir: Path | str) -> Path | None:

@@ -15,7 +15,7 @@ On a person's clock (``train.timeline=person``) the human learns after every tri
 the trials are played (:func:`learn_trial`; simulated by
 :func:`~torchcoadapt.engines.timeline.person_rollout`), and the step leaves it be.
 
-:class:`Learners` holds what one run trains; :func:`~torchcoadapt.factory.make_learners` builds it
+:class:`Learners` holds what one run trains; :func:`~torchcoadapt.learning.factory.make_learners` builds it
 from a config.
 """
 
@@ -28,10 +28,10 @@ from dataclasses import dataclass, field
 import torch
 from torch import Tensor
 
+from torchcoadapt.config.schema import Config, EstimatorConfig, Timeline
 from torchcoadapt.engines.chooser import prepare, rollout
 from torchcoadapt.engines.result import Rollout
 from torchcoadapt.engines.timeline import person_rollout
-from torchcoadapt.infra.config import Config, EstimatorConfig, Timeline
 from torchcoadapt.model.estimators import Estimate, UntilConverged, enac, gpomdp, reinforce
 from torchcoadapt.model.humans import Human, Outcome
 from torchcoadapt.model.task import ReachTask

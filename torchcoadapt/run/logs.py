@@ -14,8 +14,6 @@ from __future__ import annotations
 import dataclasses
 import json
 import math
-import os
-import tempfile
 import time
 from enum import Enum
 from pathlib import Path
@@ -25,10 +23,11 @@ from PIL import Image
 from tensorboard.compat.proto.summary_pb2 import Summary
 from torch import Tensor
 
-from torchcoadapt.infra.config import SCHEMAS
-from torchcoadapt.infra.events import EventFile
-from torchcoadapt.infra.pictures import png_bytes
-from torchcoadapt.infra.writer import RunWriter, WriterEvents
+from torchcoadapt.config.schema import SCHEMAS
+from torchcoadapt.records.durable import write_atomic
+from torchcoadapt.run.events import EventFile
+from torchcoadapt.run.pictures import png_bytes
+from torchcoadapt.run.writer import RunWriter, WriterEvents
 
 METRICS = "summary/"
 """The prefix of the final metrics of the HParams entry (``summary/theta_deg``, ...)."""
@@ -57,20 +56,8 @@ LEADING = ("optim.lr", "seed", "train.trials_per_update", "train.population", "e
 
 
 def write_json_atomic(path: Path, data: dict[str, Any]) -> None:
-    """Write ``data`` to ``path`` through a temporary file and ``os.replace``: never half a file."""
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    try:
-        with os.fdopen(fd, "w") as f:
-            json.dump(data, f, indent=2, allow_nan=False)
-            f.write("\n")
-            f.flush()
-            os.fsync(f.fileno())
-        os.chmod(tmp, 0o644)  # mkstemp makes it private; a summary is for everyone to read
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
+    """Write ``data`` as indented JSON to ``path`` atomically (:func:`.durable.write_atomic`)."""
+    write_atomic(path, (json.dumps(data, indent=2, allow_nan=False) + "\n").encode())
 
 
 def custom_scalars(layout: dict[str, dict[str, list[Any]]]) -> Summary:
@@ -114,7 +101,7 @@ class RunLogger:
     ) -> None:
         """``purge_step``: on resume, TensorBoard hides the older events at steps >= it.
         ``writer``: the run's writer process, which then writes the event file
-        (:mod:`torchcoadapt.infra.writer`); without it, this process does."""
+        (:mod:`torchcoadapt.run.writer`); without it, this process does."""
         self.run_dir = run_dir
         self.started = time.time()
         self.writer: EventFile | WriterEvents | None = None
@@ -141,7 +128,7 @@ class RunLogger:
     def trajectories(
         self, tag: str, paths: Tensor, targets: Tensor, screen: float, title: str, step: int
     ) -> None:
-        """The picture of a few trials (:func:`~torchcoadapt.infra.pictures.trajectory_picture`):
+        """The picture of a few trials (:func:`~torchcoadapt.run.pictures.trajectory_picture`):
         ``paths`` (T + 1, K, 2), ``targets`` (K, 2), drawn by the writer process where the run has
         one (a few ms it does not spend), else here."""
         if self.writer is None:
@@ -149,7 +136,7 @@ class RunLogger:
         self.writer.trajectories(tag, paths.tolist(), targets.tolist(), screen, title, step)
 
     def image(self, tag: str, image: Any, step: int) -> None:
-        """A picture as a PNG (:func:`~torchcoadapt.infra.pictures.png_bytes`): a Pillow image or
+        """A picture as a PNG (:func:`~torchcoadapt.run.pictures.png_bytes`): a Pillow image or
         an (H, W, 3) uint8 array."""
         if self.writer is None:
             return

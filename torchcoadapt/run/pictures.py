@@ -1,6 +1,6 @@
 """A run's trajectory pictures and their PNG bytes, drawn with Pillow alone.
 
-Neither torch nor numpy is imported here: the run's writer process (:mod:`torchcoadapt.infra.writer`)
+Neither torch nor numpy is imported here: the run's writer process (:mod:`torchcoadapt.run.writer`)
 draws the pictures, and it starts in some 50 ms because it imports nothing else. The paths come as
 nested sequences (``tolist()`` of a tensor, or a tensor itself: anything with ``tolist``).
 """

@@ -1,0 +1,1 @@
+"""The configuration: typed schemas and their validation, block protocols, composition with Hydra."""

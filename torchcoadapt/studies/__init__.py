@@ -1,0 +1,1 @@
+"""What the apps that study runs share: learning curves and the person's-clock theory."""
