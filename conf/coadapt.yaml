@@ -25,12 +25,12 @@ map:
   divergence_deg: 45.0
   compensated: 0.9
   gain_trials: 16384
-  figures_dir: outputs/coadapt/figures  # map.figures_dir=docs/figures redraws the committed ones
+  figures_dir: outputs/coadapt/figures  # docs/figures redraws the committed ones; debug=smoke: the run's dir
   runs_dir: outputs/coadapt/${train.timeline}
 
 hydra:
-  run:
-    dir: outputs/coadapt/${train.timeline}/map_${human.name}
+  run:  # every map a directory of its own; a map already there is never overwritten
+    dir: outputs/coadapt/${train.timeline}/map_${human.name}/${now:%Y-%m-%d}/${now:%H-%M-%S}
   sweep:  # the chunks of a map split into jobs (map.chunks, map.chunk), gathered by map.gather=<dir>
     dir: outputs/coadapt/${train.timeline}/chunks_${human.name}/${now:%Y-%m-%d_%H-%M-%S}
     subdir: ${hydra.job.num}_${hydra.job.override_dirname}

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import math
+import re
 from pathlib import Path
 
 import numpy as np
@@ -212,7 +213,7 @@ def test_map_cli_writes_the_map_and_its_figure(tmp_path) -> None:
         f"hydra.run.dir={tmp_path / 'run'}",
     )
     assert res.returncode == 0, res.stderr
-    assert "diverged: machine lr 1.6" in res.stderr + res.stdout
+    assert re.search(r"[12] of 4 pairs diverged .* in 1 of 2 cells", res.stderr + res.stdout)
     m = json.loads((tmp_path / "run" / "map.json").read_text())
     assert m["cells"][1][0]["diverged"] and not m["cells"][0][0]["diverged"]
     assert (tmp_path / "figs" / "coadapt_run.png").stat().st_size > 0  # named after the run dir

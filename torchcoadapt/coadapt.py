@@ -27,7 +27,6 @@ import json
 import logging
 import math
 import shutil
-import sys
 import time
 from pathlib import Path
 from typing import Any
@@ -39,9 +38,9 @@ from omegaconf import DictConfig
 from torch import Tensor
 
 from torchcoadapt import conf_dir
-from torchcoadapt.config.compose import checked, freeze_imports
+from torchcoadapt.config.compose import checked, fail, freeze_imports
 from torchcoadapt.config.schema import CoadaptConfig, ConfigError, Timeline, register, to_config
-from torchcoadapt.learning import learning_step
+from torchcoadapt.learning import Learners, learning_step
 from torchcoadapt.learning.factory import make_learners
 from torchcoadapt.run.logs import write_json_atomic
 from torchcoadapt.studies.coadapt_figures import make_figures
@@ -54,40 +53,36 @@ def _none_if_nan(x: float) -> float | None:
     return x if math.isfinite(x) else None
 
 
-def run_map(cfg: CoadaptConfig, *, progress: bool = False) -> dict[str, Any]:
-    """Run every cell of the map at once; the summary that ``map.json`` holds.
-
-    A pair whose |residual| exceeds ``map.divergence_deg`` (or stops being finite) is flagged as
-    diverged at that update and frozen there (neither learner moves again), so nothing non-finite
-    is ever computed from it; a cell with a diverged pair reports ``diverged`` with the fraction
-    and the first update, a message in ``messages``, and ``null`` for its metrics.
-    """
+def _population(cfg: CoadaptConfig) -> tuple[list[int], Tensor, Tensor]:
+    """This chunk's rows of the map, and every learner's machine lr and human rate, ``(P,)`` each:
+    learner ``p`` sits in cell ``(p // (n_rate L), p // L % n_rate)``."""
     m = cfg.map
     device, dtype = cfg.torch_device, cfg.torch_dtype
     rows = list(range(len(m.machine_lr)))[m.chunk :: m.chunks]  # this chunk's rows of the whole map
-    machine_lr = [m.machine_lr[i] for i in rows]
-    lrs = torch.tensor(machine_lr, dtype=dtype, device=device)  # (rows,)
+    lrs = torch.tensor([m.machine_lr[i] for i in rows], dtype=dtype, device=device)  # (rows,)
     rates = torch.tensor(m.human_rate, dtype=dtype, device=device)  # (cols,)
-    n_lr, n_rate, L = len(machine_lr), len(m.human_rate), m.learners
-    P, N, U = n_lr * n_rate * L, cfg.train.trials_per_update, cfg.train.updates
-    lr = (
-        lrs[:, None, None].expand(n_lr, n_rate, L).reshape(P)
-    )  # (P,) learner p sits in cell (p // (n_rate L), p // L % n_rate)
-    rate = rates[None, :, None].expand(n_lr, n_rate, L).reshape(P)  # (P,)
-    bias = cfg.env.bias_deg
-    decay = cfg.optim.decay
+    n_lr, n_rate, L = len(rows), len(m.human_rate), m.learners
+    lr = lrs[:, None, None].expand(n_lr, n_rate, L).reshape(-1)  # (P,)
+    rate = rates[None, :, None].expand(n_lr, n_rate, L).reshape(-1)  # (P,)
+    return rows, lr, rate
 
-    # Every learner its own machine lr and human rate; the learning step's one update for all.
-    per_learner = {("lr" if cfg.human.name == "pg" else "b_slow"): rate}
-    learners = make_learners(cfg, P, cfg.seed + m.chunk, machine_lr=lr, **per_learner)
+
+def _train_pairs(cfg: CoadaptConfig, learners: Learners, progress: bool) -> tuple[Tensor, Tensor, Tensor]:
+    """Every pair's updates; the human's and the machine's compensation per update, ``(U, P)``
+    degrees each, and the update each pair diverged at (``-1``: never), ``(P,)``.
+
+    A pair whose |residual| exceeds ``map.divergence_deg`` (or stops being finite) is flagged as
+    diverged at that update and frozen there (neither learner moves again), so nothing non-finite
+    is ever computed from it.
+    """
+    device, dtype = cfg.torch_device, cfg.torch_dtype
     human, policy = learners.human, learners.policy
-
+    P, U, bias = policy.theta.shape[0], cfg.train.updates, cfg.env.bias_deg
     active = torch.ones(P, dtype=torch.bool, device=device)  # (P,)
     diverged_at = torch.full((P,), -1, dtype=torch.int64, device=device)  # (P,)
     h_hist = torch.zeros(U, P, dtype=dtype, device=device)  # (U, P) human compensation, degrees
     m_hist = torch.zeros(U, P, dtype=dtype, device=device)  # (U, P) machine compensation, degrees
     theta = policy.theta.detach().clone()  # (P,) the machine's state; policy.theta is what the trials use
-    t0 = time.perf_counter()
     for update in range(U):
         with torch.no_grad():
             # A frozen pair's trials are discarded; it reaches with the twist undone so that its
@@ -99,7 +94,7 @@ def run_map(cfg: CoadaptConfig, *, progress: bool = False) -> dict[str, Any]:
         h = human.compensation_deg.to(dtype)  # (P,)
         c_m = -torch.rad2deg(theta)  # (P,)
         resid = bias - h - c_m  # (P,)
-        bad = active & ~(torch.isfinite(resid) & (resid.abs() <= m.divergence_deg))
+        bad = active & ~(torch.isfinite(resid) & (resid.abs() <= cfg.map.divergence_deg))
         diverged_at = torch.where(bad, update, diverged_at)
         active &= ~bad
         h_hist[update], m_hist[update] = h, c_m
@@ -107,36 +102,65 @@ def run_map(cfg: CoadaptConfig, *, progress: bool = False) -> dict[str, Any]:
             log.info("update %d/%d: %d of %d pairs diverged", update + 1, U, int((~active).sum()), P)
     with torch.no_grad():
         policy.theta.copy_(theta)
-    elapsed = time.perf_counter() - t0
+    return h_hist, m_hist, diverged_at
 
-    G, G_se = loop_gain(
-        bias, cfg.estimator.gamma, tuple(cfg.policy.sigma), trials=m.gain_trials, seed=cfg.seed
-    )
-    cells = _cell_metrics(h_hist, m_hist, diverged_at, n_lr, n_rate, L, bias, m.compensated)
+
+def _boundaries(cfg: CoadaptConfig, G: float) -> dict[str, Any]:
+    """The derived stability boundary's machine lr at the map's human rates and along a curve."""
+    m, N = cfg.map, cfg.train.trials_per_update
     a = float(getattr(cfg.human, "a_slow", 1.0))
     human_decay = float(getattr(cfg.human, "decay", 0.0))
     person = cfg.train.timeline == Timeline.person
 
     def boundary_of(r: Tensor) -> Tensor:
         """The derived boundary's machine lr at human rates ``r``, on the map's timeline."""
-        if person:  # the delayed machine step: the block map's spectral radius (coadapt_theory)
+        if person:  # the delayed machine step: the block map's spectral radius (studies.theory)
             return person_boundary_machine_lr(
-                r, G, N, human=cfg.human.name, a=a, human_decay=human_decay, decay=decay
+                r, G, N, human=cfg.human.name, a=a, human_decay=human_decay, decay=cfg.optim.decay
             )
-        return boundary_machine_lr(r, cfg.human.name, G, a=a, human_decay=human_decay, decay=decay)
+        return boundary_machine_lr(r, cfg.human.name, G, a=a, human_decay=human_decay, decay=cfg.optim.decay)
 
-    boundary = boundary_of(rates.cpu().double())
+    boundary = boundary_of(torch.tensor(m.human_rate, dtype=torch.float64))
     lo, hi = math.log10(min(m.human_rate)) - 0.2, math.log10(max(m.human_rate)) + 0.2
     curve_rates = torch.logspace(lo, hi, 60, dtype=torch.float64)  # (60,) for the figure's line
-    curve = boundary_of(curve_rates)
+    return {
+        "human_retention_A": a if cfg.human.name != "pg" else 1 - human_decay,
+        "boundary_machine_lr": [_none_if_nan(float(x)) for x in boundary],
+        "boundary_curve": {
+            "human_rate": curve_rates.tolist(),
+            "machine_lr": [_none_if_nan(float(x)) for x in boundary_of(curve_rates)],
+        },
+    }
+
+
+def run_map(cfg: CoadaptConfig, *, progress: bool = False) -> dict[str, Any]:
+    """Run every cell of the map at once; the summary that ``map.json`` holds.
+
+    A cell with a diverged pair (see :func:`_train_pairs`) reports ``diverged`` with the fraction
+    and the first update, a message in ``messages``, and ``null`` for its metrics.
+    """
+    m = cfg.map
+    rows, lr, rate = _population(cfg)
+    machine_lr = [m.machine_lr[i] for i in rows]
+    n_lr, n_rate, L = len(rows), len(m.human_rate), m.learners
+    U, N, bias = cfg.train.updates, cfg.train.trials_per_update, cfg.env.bias_deg
+    # Every learner its own machine lr and human rate; the learning step's one update for all.
+    per_learner = {("lr" if cfg.human.name == "pg" else "b_slow"): rate}
+    learners = make_learners(cfg, lr.shape[0], cfg.seed + m.chunk, machine_lr=lr, **per_learner)
+    t0 = time.perf_counter()
+    h_hist, m_hist, diverged_at = _train_pairs(cfg, learners, progress)
+    elapsed = time.perf_counter() - t0
+    G, G_se = loop_gain(
+        bias, cfg.estimator.gamma, tuple(cfg.policy.sigma), trials=m.gain_trials, seed=cfg.seed
+    )
+    cells = _cell_metrics(h_hist, m_hist, diverged_at, n_lr, n_rate, L, bias, m.compensated)
     return {
         "human": cfg.human.name,
         "timeline": cfg.train.timeline.value,
         "machine_lr": machine_lr,
         "human_rate": list(m.human_rate),
         "human_rate_means": "lr" if cfg.human.name == "pg" else "B",
-        "human_retention_A": a if cfg.human.name != "pg" else 1 - human_decay,
-        "machine_decay": decay,
+        "machine_decay": cfg.optim.decay,
         "learners_per_cell": L,
         "updates": U,
         "trials_per_update": N,
@@ -145,11 +169,7 @@ def run_map(cfg: CoadaptConfig, *, progress: bool = False) -> dict[str, Any]:
         "compensated": m.compensated,
         "loop_gain_G": G,
         "loop_gain_G_se": G_se,
-        "boundary_machine_lr": [_none_if_nan(float(x)) for x in boundary],
-        "boundary_curve": {
-            "human_rate": curve_rates.tolist(),
-            "machine_lr": [_none_if_nan(float(x)) for x in curve],
-        },
+        **_boundaries(cfg, G),
         "cells": cells,
         "messages": _messages(cells, machine_lr, list(m.human_rate), L, m.divergence_deg),
         "curves": {  # (U, rows, cols) cell means per update, degrees; diverged pairs frozen where they left
@@ -160,6 +180,20 @@ def run_map(cfg: CoadaptConfig, *, progress: bool = False) -> dict[str, Any]:
         "seed": cfg.seed,
         **({"chunk": {"index": m.chunk, "of": m.chunks, "rows": rows}} if m.chunks > 1 else {}),
     }
+
+
+def diverged_line(summary: dict[str, Any]) -> str | None:
+    """The one warning of a map with diverged pairs: how many of how many, in how many cells."""
+    cells = [c for row in summary["cells"] for c in row]
+    L = summary["learners_per_cell"]
+    pairs = round(sum(c["diverged_fraction"] * L for c in cells))
+    if not pairs:
+        return None
+    hit = sum(1 for c in cells if c["diverged"])
+    return (
+        f"{pairs} of {len(cells) * L} pairs diverged (|residual| > {summary['divergence_deg']:g} deg),"
+        f" in {hit} of {len(cells)} cells: their metrics are null (map.json's messages name them)"
+    )
 
 
 def _messages(
@@ -282,38 +316,55 @@ def _check(cfg: DictConfig) -> CoadaptConfig:
 register()
 
 
-@checked("coadapt", _check)
-@hydra.main(version_base="1.3", config_path=str(conf_dir()), config_name="coadapt")
-def main(cfg: DictConfig) -> None:
-    run_dir = Path(HydraConfig.get().runtime.output_dir)
+def _prepare(cfg: DictConfig, run_dir: Path) -> tuple[CoadaptConfig, dict[str, Any] | None]:
+    """The validated config and, with ``map.gather``, the gathered map; a refusal exits in one line
+    (status 2), leaving nothing behind but what was there: a map already in ``run_dir`` is kept."""
     try:
+        if (run_dir / "map.json").exists():
+            raise ConfigError(
+                f"{run_dir} already holds a map.json: a map is never overwritten; give another"
+                " hydra.run.dir, or move that one away"
+            )
         config = to_config(cfg, CoadaptConfig)
         assert isinstance(config, CoadaptConfig)
         gathered = gather_maps(Path(config.map.gather)) if config.map.gather else None
     except ConfigError as err:
-        log.error("%s", err)
         if run_dir.is_dir() and {p.name for p in run_dir.iterdir()} <= {".hydra", "coadapt.log"}:
             shutil.rmtree(run_dir, ignore_errors=True)  # nothing but Hydra's records of a refused run
-        sys.exit(2)
+        fail(str(err))
+    return config, gathered
+
+
+def _announce(config: CoadaptConfig) -> None:
+    m = config.map
+    log.info(
+        "map: %d machine lr x %d human rates x %d pairs, %d updates of %d trials (human=%s)%s",
+        len(range(len(m.machine_lr))[m.chunk :: m.chunks]),
+        len(m.human_rate),
+        m.learners,
+        config.train.updates,
+        config.train.trials_per_update,
+        config.human.name,
+        f", chunk {m.chunk} of {m.chunks}" if m.chunks > 1 else "",
+    )
+
+
+@checked("coadapt", _check)
+@hydra.main(version_base="1.3", config_path=str(conf_dir()), config_name="coadapt")
+def main(cfg: DictConfig) -> None:
+    hydra_cfg = HydraConfig.get()
+    run_dir = Path(hydra_cfg.runtime.output_dir)
+    config, gathered = _prepare(cfg, run_dir)
     m = config.map
     if gathered is None:
         # The map's per-step tensors are small: one thread avoids the oversubscription that slows
         # them several-fold on a shared machine.
         torch.set_num_threads(1)
-        log.info(
-            "map: %d machine lr x %d human rates x %d pairs, %d updates of %d trials (human=%s)%s",
-            len(range(len(m.machine_lr))[m.chunk :: m.chunks]),
-            len(m.human_rate),
-            m.learners,
-            config.train.updates,
-            config.train.trials_per_update,
-            config.human.name,
-            f", chunk {m.chunk} of {m.chunks}" if m.chunks > 1 else "",
-        )
+        _announce(config)
     summary = run_map(config, progress=True) if gathered is None else gathered
     write_json_atomic(run_dir / "map.json", summary)
-    for msg in summary["messages"]:
-        log.warning("diverged: %s", msg)
+    if line := diverged_line(summary):
+        log.warning("%s", line)
     log.info(
         "wrote %s (%.0f s%s; G = %.3f +- %.3f)",
         run_dir / "map.json",
@@ -322,8 +373,10 @@ def main(cfg: DictConfig) -> None:
         summary["loop_gain_G"],
         summary["loop_gain_G_se"],
     )
+    smoke = hydra_cfg.runtime.choices.get("debug") == "smoke"
+    figures = run_dir if smoke else Path(m.figures_dir)  # a smoke map's figure replaces no other
     if m.figures_dir and m.chunks == 1:  # a chunk's rows are drawn with the whole map, after the gather
-        for path in make_figures(Path(m.runs_dir), Path(m.figures_dir), maps=[run_dir / "map.json"]):
+        for path in make_figures({}, figures, maps=[run_dir / "map.json"]):
             log.info("figure: %s", path)
 
 

@@ -1,25 +1,30 @@
-"""The co-adaptation figures: ``python -m torchcoadapt.coadapt_figures [RUNS_DIR] [FIGURES_DIR]``.
+"""The co-adaptation figures: ``python -m torchcoadapt.coadapt_figures [--runs DIR] [--out DIR]``.
 
-Reads the experiment runs (``RUNS_DIR/<experiment>/summary.json``, default ``outputs/coadapt/batch``,
-written by ``python -m torchcoadapt.train experiment=<name>``; ``outputs/coadapt/person`` with
-``train.timeline=person``) and the maps (``RUNS_DIR/map_*/map.json``, written by
-``python -m torchcoadapt.coadapt``) and writes ``FIGURES_DIR/coadapt_*.png`` (default
-``outputs/coadapt/figures``; the figures of docs/coadaptation.md: ``docs/figures``), with the suffix
-``_person`` for runs on a person's clock. A missing run is skipped with a note.
+Takes the latest full run of each co-adaptation experiment (``human_alone``, ``machine_alone``,
+``both_adaptive``, ``both_pg``, ``forgetting_machine``: ``python -m torchcoadapt.train
+experiment=<name>``, each into a directory of its own below ``outputs/<name>/``) made on
+``train.timeline`` (``--timeline``, default batch), and the latest full map of each human
+(``map_<human>/``: ``python -m torchcoadapt.coadapt``), says which runs it used, writes
+``coadapt_*.png`` into ``--out`` (default ``outputs/coadapt/figures``; the figures of
+docs/coadaptation.md: ``--out docs/figures``), with the suffix ``_person`` for runs on a person's
+clock, and prints the experiments' tails beside the theory's fixed points. Smoke runs
+(``debug=smoke``) are left aside unless ``--smoke`` asks for them; with no full run at all, it
+refuses in one line. A missing experiment is skipped with a note.
 """
 
 from __future__ import annotations
 
-import json
+import argparse
 import sys
 from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
 from torchcoadapt import conf_dir
-from torchcoadapt.config.compose import freeze_imports, help_page, wants_help
+from torchcoadapt.config.compose import ArgumentParser, fail, freeze_imports
 from torchcoadapt.config.schema import register, to_config
 from torchcoadapt.studies.coadapt_figures import EXPERIMENTS, make_figures
+from torchcoadapt.studies.runs import Gathered, Run, latest_full
 from torchcoadapt.studies.theory import fixed_point, loop_states
 
 
@@ -32,63 +37,107 @@ def _compose(overrides: list[str]) -> Any:
         return compose(config_name="config", overrides=keep)
 
 
-def report(runs_dir: Path, G: float | None = None) -> str:
-    """A markdown table: each experiment's tail (last 10 % of updates, mean over learners) beside
-    the noiseless linearised loop's fixed point (:func:`torchcoadapt.coadapt.fixed_point`)."""
-    from omegaconf import OmegaConf
+def _row(run: Run, G: float) -> str:
+    """One experiment's row: its tail beside the noiseless linearised loop's fixed point."""
+    s = run.summary()
+    t = s["tail"]
+    fp = ""
+    if run.overrides or (run.path / ".hydra" / "overrides.yaml").is_file():
+        cfg = to_config(_compose(list(run.overrides)))
+        f = fixed_point(loop_states(cfg, G), cfg.env.bias_deg)
+        fp = f"{f['human']:.2f} / {f['machine']:.2f} / {f['residual']:.2f}"
+    smoke = " (smoke)" if run.smoke else ""
+    return (
+        f"| {run.experiment}{smoke} | {s['updates']} | {t['human/compensation_deg']:.2f} | "
+        f"{t['machine/compensation_deg']:.2f} | {t['task/residual_deg']:.2f} | {fp} |"
+    )
 
+
+def report(runs: dict[str, Run], G: float = 2.0) -> str:
+    """A markdown table: each experiment's tail (last 10 % of updates, mean over learners) beside
+    the noiseless linearised loop's fixed point (:func:`torchcoadapt.studies.theory.fixed_point`)."""
     register()
-    if G is None:
-        maps = sorted(runs_dir.glob("map_*/map.json"))
-        G = json.loads(maps[0].read_text())["loop_gain_G"] if maps else 2.0
     lines = [
         "| experiment | updates | human (deg) | machine (deg) | residual (deg) "
         f"| fixed point h / m / e (G = {G:.2f}) |",
         "| --- | --- | --- | --- | --- | --- |",
     ]
-    for name in EXPERIMENTS:
-        run = runs_dir / name
-        if not (run / "summary.json").is_file():
-            continue
-        s = json.loads((run / "summary.json").read_text())
-        t = s["tail"]
-        fp = ""
-        overrides = run / ".hydra" / "overrides.yaml"
-        if overrides.is_file():
-            cfg = to_config(_compose([str(o) for o in OmegaConf.load(overrides)]))
-            f = fixed_point(loop_states(cfg, G), cfg.env.bias_deg)
-            fp = f"{f['human']:.2f} / {f['machine']:.2f} / {f['residual']:.2f}"
-        lines.append(
-            f"| {name} | {s['updates']} | {t['human/compensation_deg']:.2f} | "
-            f"{t['machine/compensation_deg']:.2f} | {t['task/residual_deg']:.2f} | {fp} |"
-        )
+    lines += [_row(runs[name], G) for name in EXPERIMENTS if name in runs]
     return "\n".join(lines)
 
 
-def main(argv: Sequence[str] | None = None) -> int:
-    args = list(sys.argv[1:] if argv is None else argv)
-    if wants_help(args):
-        keys = {"RUNS_DIR": "outputs/coadapt", "FIGURES_DIR": "outputs/coadapt/figures"}
-        examples = (
+def map_names(root: Path) -> list[str]:
+    """The maps' directory names (``map_<human>``) at most three floors below ``root``."""
+    return sorted({d.name for pattern in ("map_*", "*/map_*", "*/*/map_*") for d in root.glob(pattern)})
+
+
+def parse(argv: Sequence[str] | None) -> argparse.Namespace:
+    parser = ArgumentParser(
+        prog="python -m torchcoadapt.coadapt_figures",
+        description=(__doc__ or "").split("\n\n")[0],
+        examples=[
             "python -m torchcoadapt.coadapt_figures",
-            "python -m torchcoadapt.coadapt_figures outputs/coadapt docs/figures  # redraws the docs",
+            "python -m torchcoadapt.coadapt_figures --out docs/figures  # redraws the docs' figures",
+            "python -m torchcoadapt.coadapt_figures --timeline person",
+            "python -m torchcoadapt.coadapt_figures --smoke  # after the debug=smoke runs",
+        ],
+    )
+    parser.add_argument("runs_dir", nargs="?", type=Path, help="the same as --runs", metavar="RUNS_DIR")
+    parser.add_argument("figures_dir", nargs="?", type=Path, help="the same as --out", metavar="FIGURES_DIR")
+    parser.add_argument("--runs", type=Path, default=Path("outputs"), help="where the runs and maps are")
+    parser.add_argument("--out", type=Path, default=Path("outputs/coadapt/figures"), help="the figures")
+    parser.add_argument(
+        "--timeline",
+        choices=["batch", "person"],
+        default=None,
+        help="train.timeline of the runs (default: batch, or the name of RUNS_DIR when it is one)",
+    )
+    parser.add_argument("--smoke", action="store_true", help="take smoke runs (debug=smoke) too")
+    args = parser.parse_args(argv)
+    args.runs = args.runs_dir or args.runs
+    args.out = args.figures_dir or args.out
+    if args.timeline is None:
+        args.timeline = args.runs.name if args.runs.name in ("batch", "person") else "batch"
+    if not args.runs.is_dir():
+        fail(f"--runs {args.runs} is not a directory: give the directory the runs are under")
+    return args
+
+
+def _said(what: str, found: Gathered, smoke: bool) -> None:
+    for line in found.lines():
+        print(f"  {what} {line}")
+    for name in found.missing:
+        aside = found.smoke_skipped.get(name, 0)
+        note = (
+            f"; {aside} smoke run{'s' if aside != 1 else ''} left aside (--smoke takes them)" if aside else ""
         )
-        print(help_page(__doc__ or "", keys, examples))
-        return 0
-    if len(args) > 2 or any(a.startswith("-") for a in args):
-        print(
-            "error: usage: python -m torchcoadapt.coadapt_figures [RUNS_DIR] [FIGURES_DIR] (see --help)",
-            file=sys.stderr,
+        print(f"  {what} {name}: none{'' if smoke else ' full'}{note}")
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    args = parse(argv)
+    runs = latest_full(args.runs, EXPERIMENTS, timeline=args.timeline, smoke=args.smoke)
+    maps = latest_full(
+        args.runs, map_names(args.runs), timeline=args.timeline, smoke=args.smoke, marker="map.json"
+    )
+    if not runs.runs and not maps.runs:
+        aside = sum(runs.smoke_skipped.values()) + sum(maps.smoke_skipped.values())
+        fail(
+            f"no full run of the co-adaptation experiments or maps on train.timeline={args.timeline} under"
+            f" {args.runs}"
+            + (f" ({aside} smoke runs left aside: --smoke takes them)" if aside else "")
+            + ": run python -m torchcoadapt.train experiment=<name> or python -m torchcoadapt.coadapt"
         )
-        return 2
-    runs_dir = Path(args[0]) if args else Path("outputs/coadapt/batch")
-    figures_dir = Path(args[1]) if len(args) > 1 else Path("outputs/coadapt/figures")
-    if not runs_dir.is_dir():
-        print(f"error: no runs directory {runs_dir}", file=sys.stderr)
-        return 2
-    for path in make_figures(runs_dir, figures_dir):
+    print(f"runs used (train.timeline={args.timeline}{', smoke runs included' if args.smoke else ''}):")
+    _said("experiment", runs, args.smoke)
+    _said("map", maps, args.smoke)
+    map_files = [run.path / "map.json" for run in maps.runs.values()]
+    paths = {name: run.path for name, run in runs.runs.items()}
+    for path in make_figures(paths, args.out, map_files, timeline=args.timeline):
         print(f"wrote {path}")
-    print(report(runs_dir))
+    if runs.runs:
+        G = next((run.summary("map.json")["loop_gain_G"] for run in maps.runs.values()), 2.0)
+        print(report(runs.runs, G))
     return 0
 
 

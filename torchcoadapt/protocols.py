@@ -1,10 +1,13 @@
 """The block protocols of motor-adaptation studies, measured: ``python -m torchcoadapt.protocols``.
 
-Reads the ``summary.json`` of the protocol experiments (``conf/experiment/``: ``abc_*``,
-``drift_*``, ``mirror_*``, ``washout_*``, each run by ``python -m torchcoadapt.train
-experiment=<name>`` into ``outputs/protocols/<name>``), prints the numbers of docs/protocols.md as a
-table, writes them to ``<out>/protocols.json`` and draws one figure per protocol into ``<out>``
-(default ``outputs/protocols/figures``; ``--out docs/figures`` redraws the docs' figures).
+Reads the ``summary.json`` of the latest full run of each protocol experiment
+(``conf/experiment/``: ``abc_*``, ``drift_*``, ``mirror_*``, ``washout_*``, each run by
+``python -m torchcoadapt.train experiment=<name>`` into a directory of its own below
+``outputs/<name>/``), says which runs it used, prints the numbers of docs/protocols.md as a table,
+writes them to ``<out>/protocols.json`` and draws one figure per protocol into ``<out>`` (default
+``outputs/protocols/figures``; ``--out docs/figures`` redraws the docs' figures). Smoke runs
+(``debug=smoke``) are left aside unless ``--smoke`` asks for them; an experiment without a full
+run is refused in one line.
 
 Every angle is the population mean of the run's per-update curves: the human's compensation, the
 machine's (``-theta``), their sum (the pair's), and ``task/direction_error_deg``.
@@ -12,16 +15,17 @@ machine's (``-theta``), their sum (the pair's), and ``task/direction_error_deg``
 
 from __future__ import annotations
 
-import argparse
-import json
 import math
 import sys
+from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
-from torchcoadapt.config.compose import freeze_imports
+from torchcoadapt.config.compose import ArgumentParser, fail, freeze_imports
 from torchcoadapt.config.schedule import shade_blocks
 from torchcoadapt.run.logs import write_json_atomic
+from torchcoadapt.studies.plotting import pyplot, save_png
+from torchcoadapt.studies.runs import latest_full
 
 RUNS = {
     "abc": ("abc_human", "abc_both"),
@@ -44,6 +48,11 @@ def total_deg(summary: dict[str, Any]) -> list[float]:
 
 def blocks(summary: dict[str, Any]) -> list[dict[str, Any]]:
     return list(summary.get("blocks", []))
+
+
+def _at(values: list[float], k: int, block: dict[str, Any]) -> float | None:
+    """``values[k]`` when update ``k`` lies in ``block`` (a block cut short has no such update)."""
+    return values[k] if block["start"] <= k < block["end"] else None
 
 
 def first_reaching(values: list[float], start: int, end: int, level: float) -> int | None:
@@ -75,8 +84,8 @@ def abc_numbers(s: dict[str, Any]) -> dict[str, Any]:
         "A2_updates_to_half": first_reaching(total, a2["start"], a2["end"], half),
         "A1_start_deg": total[a1["start"] - 1],
         "A2_start_deg": total[a2["start"] - 1],
-        "A1_after_5_deg": total[a1["start"] + 4],
-        "A2_after_5_deg": total[a2["start"] + 4],
+        "A1_after_5_deg": _at(total, a1["start"] + 4, a1),
+        "A2_after_5_deg": _at(total, a2["start"] + 4, a2),
     }
 
 
@@ -95,11 +104,11 @@ def drift_numbers(s: dict[str, Any]) -> dict[str, Any]:
     def mismatch(lag: int) -> float:
         return sum((total[k] - bias[k - lag]) ** 2 for k in range(lo, U))
 
-    lag = min(range(0, lo), key=mismatch)
+    swing = amp(bias[lo:])  # 0 when the run is too short to see the drift (a smoke run)
     return {
         "mean_abs_error_deg": sum(err[lo:]) / (U - lo),
-        "gain": amp(total[lo:]) / amp(bias[lo:]),
-        "lag_updates": lag,
+        "gain": amp(total[lo:]) / swing if swing > 0 else None,
+        "lag_updates": min(range(0, lo), key=mismatch) if lo > 0 and swing > 0 else None,
     }
 
 
@@ -145,11 +154,7 @@ NUMBERS = {"abc": abc_numbers, "drift": drift_numbers, "mirror": mirror_numbers,
 
 def draw(protocol: str, summaries: dict[str, dict[str, Any]], out: Path) -> Path:
     """The figure of one protocol: its runs' curves over updates, the blocks shaded."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    from matplotlib import pyplot as plt
-
+    plt = pyplot()
     names = list(summaries)
     fig, axes = plt.subplots(len(names), 1, figsize=(7, 2.4 * len(names)), sharex=True, squeeze=False)
     for ax, name in zip(axes[:, 0], names, strict=True):
@@ -176,41 +181,59 @@ def draw(protocol: str, summaries: dict[str, dict[str, Any]], out: Path) -> Path
         ax.legend(loc="lower right", fontsize=7)
     axes[-1, 0].set(xlabel="update")
     fig.tight_layout()
-    out.mkdir(parents=True, exist_ok=True)
     path = out / f"protocols_{protocol}.png"
-    fig.savefig(path, dpi=100)
-    plt.close(fig)
+    save_png(fig, path, dpi=100)
     return path
 
 
-def main(argv: list[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(prog="python -m torchcoadapt.protocols", description=__doc__)
-    parser.add_argument("--runs", type=Path, default=Path("outputs/protocols"), help="the experiments' runs")
-    parser.add_argument(
-        "--out", type=Path, default=None, help="figures and protocols.json (default: <runs>/figures)"
+def parse(argv: Sequence[str] | None) -> Any:
+    parser = ArgumentParser(
+        prog="python -m torchcoadapt.protocols",
+        description=__doc__.split("\n\n")[0] if __doc__ else None,
+        examples=[
+            "python -m torchcoadapt.protocols",
+            "python -m torchcoadapt.protocols --out docs/figures  # redraws the docs' figures",
+            "python -m torchcoadapt.protocols --smoke  # after the experiments' debug=smoke runs",
+        ],
     )
-    args = parser.parse_args(argv)
-    out = args.out or args.runs / "figures"
+    parser.add_argument("--runs", type=Path, default=Path("outputs"), help="where the experiments' runs are")
+    parser.add_argument(
+        "--out", type=Path, default=Path("outputs/protocols/figures"), help="figures and protocols.json"
+    )
+    parser.add_argument("--smoke", action="store_true", help="take smoke runs (debug=smoke) too")
+    return parser.parse_args(argv)
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    args = parse(argv)
+    names = [name for protocol in RUNS.values() for name in protocol]
+    found = latest_full(args.runs, names, smoke=args.smoke)
+    if found.missing:
+        name = found.missing[0]
+        smoke = found.smoke_skipped.get(name, 0)
+        aside = (
+            f" ({smoke} smoke run{'s' if smoke != 1 else ''} left aside: --smoke takes them)" if smoke else ""
+        )
+        fail(
+            f"no {'' if args.smoke else 'full '}run of experiment {name} under {args.runs}{aside}:"
+            f" run python -m torchcoadapt.train experiment={name} first"
+            + (
+                f" (and {len(found.missing) - 1} more: {', '.join(found.missing[1:])})"
+                if found.missing[1:]
+                else ""
+            )
+        )
+    print("runs used:", *found.lines(), sep="\n  ")
     results: dict[str, Any] = {}
     for protocol, names in RUNS.items():
-        summaries = {}
-        for name in names:
-            path = args.runs / name / "summary.json"
-            try:
-                summaries[name] = json.loads(path.read_text())
-            except (OSError, json.JSONDecodeError) as err:
-                print(
-                    f"error: cannot read {path} ({type(err).__name__}): run"
-                    f" python -m torchcoadapt.train experiment={name} first",
-                    file=sys.stderr,
-                )
-                return 2
+        summaries = {name: found.runs[name].summary() for name in names}
         results[protocol] = {name: NUMBERS[protocol](s) for name, s in summaries.items()}
-        print(draw(protocol, summaries, out))
-    write_json_atomic(out / "protocols.json", results)
-    for protocol, by_run in results.items():
+        print(draw(protocol, summaries, args.out))
+    results["runs"] = {name: str(run.path) for name, run in found.runs.items()}
+    write_json_atomic(args.out / "protocols.json", results)
+    for protocol in RUNS:
         print(f"\n{protocol}")
-        for name, numbers in by_run.items():
+        for name, numbers in results[protocol].items():
             shown = ", ".join(
                 f"{k} {v:.2f}" if isinstance(v, float) else f"{k} {v}" for k, v in numbers.items()
             )

@@ -7,21 +7,18 @@ from __future__ import annotations
 import itertools
 import json
 import math
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import Any
+
+from torchcoadapt.studies.plotting import pyplot, save_png
 
 EXPERIMENTS = ("human_alone", "machine_alone", "both_adaptive", "both_pg", "forgetting_machine")
 """The experiment configs of conf/experiment/, in the order the split figure shows them."""
 
 
 def _plt() -> Any:
-    import matplotlib
-
-    matplotlib.use("Agg")
-    from matplotlib import pyplot as plt
-
-    return plt
+    return pyplot()
 
 
 def steady_state_deg(run_dir: Path) -> float | None:
@@ -93,8 +90,7 @@ def split_figure(runs: dict[str, tuple[dict[str, Any], Path]], path: Path) -> Pa
     first = next(iter(runs.values()))[1]
     fig.suptitle(f"train.timeline={timeline_of(first)}", fontsize=9)
     fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
+    save_png(fig, path, dpi=110)
     return path
 
 
@@ -165,30 +161,32 @@ def map_figure(m: dict[str, Any], path: Path) -> Path:
         fontsize=9,
     )
     fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
+    save_png(fig, path, dpi=110)
     return path
 
 
-def make_figures(runs_dir: Path, figures_dir: Path, maps: Sequence[Path] = ()) -> list[Path]:
-    """Write every figure whose runs exist; the paths written."""
+def make_figures(
+    runs: Mapping[str, Path], figures_dir: Path, maps: Sequence[Path] = (), *, timeline: str = "batch"
+) -> list[Path]:
+    """Write the split figure of the experiment ``runs`` (name -> run directory, in
+    :data:`EXPERIMENTS`' order) and one figure per map (``map.json`` paths); the paths written."""
     figures_dir.mkdir(parents=True, exist_ok=True)
     written: list[Path] = []
-    runs = {}
-    for name in EXPERIMENTS:
-        summary = runs_dir / name / "summary.json"
-        if summary.is_file():
-            runs[name] = (json.loads(summary.read_text()), summary.parent)
-        else:
-            print(f"skipped {name}: no {summary} (run: python -m torchcoadapt.train experiment={name})")
-    if runs:
-        suffix = _suffix(timeline_of(next(iter(runs.values()))[1]))
-        written.append(split_figure(runs, figures_dir / f"coadapt_split{suffix}.png"))
-    found = sorted({Path(p).resolve() for p in [*maps, *runs_dir.glob("map_*/map.json")]})
-    for path in found:
+    loaded = {
+        name: (json.loads((runs[name] / "summary.json").read_text()), runs[name])
+        for name in EXPERIMENTS
+        if name in runs
+    }
+    if loaded:
+        written.append(split_figure(loaded, figures_dir / f"coadapt_split{_suffix(timeline)}.png"))
+    for path in maps:
         m = json.loads(Path(path).read_text())
-        name = f"coadapt_{Path(path).parent.name}{_suffix(m.get('timeline', 'batch'))}.png"
+        name = f"coadapt_{map_name(Path(path))}{_suffix(m.get('timeline', 'batch'))}.png"
         written.append(map_figure(m, figures_dir / name))
-    if not found:
-        print(f"skipped the map: no {runs_dir}/map_*/map.json (run: python -m torchcoadapt.coadapt)")
     return written
+
+
+def map_name(map_json: Path) -> str:
+    """``map_<human>``: the directory a map's run lives in (``.../map_<human>/<date>/<time>/map.json``,
+    or ``.../map_<human>/map.json``)."""
+    return next((p.name for p in map_json.parents if p.name.startswith("map_")), map_json.parent.name)

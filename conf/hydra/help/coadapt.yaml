@@ -4,8 +4,10 @@ template: |-
   python -m torchcoadapt.coadapt [key=value ...]
 
   The co-adaptation map: every (machine lr, human rate) cell with map.learners pairs of a learning
-  human and the machine, all batched in one population. Writes outputs/coadapt/map_<human>/map.json
-  and the figures coadapt_*.png into map.figures_dir.
+  human and the machine, all batched in one population. Writes map.json into a directory of its own,
+  outputs/coadapt/${train.timeline}/map_${human.name}/<date>/<time>/ (a map already there is never
+  overwritten), and the map's figure coadapt_map_${human.name}*.png into map.figures_dir (debug=smoke:
+  into the map's directory). python -m torchcoadapt.coadapt_figures draws the latest full maps again.
 
   Main keys (current value):
     human=${oc.select:hydra.runtime.choices.human,${human.name}}   adaptive_single (the rate is its B) or pg (the rate is its lr)
