@@ -1,0 +1,47 @@
+"""The parametric bootstrap: the fitted human on the same protocol, simulated and refitted.
+
+Each participant's fitted model is simulated ``B`` times in one batched call of the project's
+simulator (:func:`~torchcoadapt.fit.simulate.replay`: the session's starts, targets, twists,
+clamps and the machine's recorded ``theta``), and the ``B`` simulated sessions are refitted in
+one batch of rows (two starts each: the fitted values and one drawn start). The draws give
+percentile intervals and the population the recommendation is made for.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import torch
+from torch import Tensor
+
+from torchcoadapt.fit.fitting import Data, Fit, fit_rows
+from torchcoadapt.fit.models import PARAM_KEYS
+from torchcoadapt.fit.observe import Participant
+from torchcoadapt.fit.simulate import replay
+
+
+def bootstrap(
+    fit: Fit, person: Participant, draws: int, generator: torch.Generator
+) -> tuple[dict[str, Tensor], dict[str, Any]]:
+    """``draws`` refits of ``fit``'s model to sessions simulated from it: the draws' parameters
+    (draws,) each, and their summary (percentile 95 % intervals, standard errors, bias)."""
+    model = fit.model
+    truth = {k: torch.full((draws,), v, dtype=torch.float64) for k, v in fit.params.items()}
+    sim = replay(person.protocol, truth, generator)
+    observed = torch.isfinite(person.y)[None].expand(draws, -1)  # the session's missing hand directions
+    data = Data(y=sim.y, e=sim.e, mask=observed.clone())
+    spread = float(person.y[torch.isfinite(person.y)].std())
+    z0 = torch.cat([fit.z[None].expand(draws, -1), model.starts(draws + 1, generator, max(spread, 0.5))[1:]])
+    z, ll, _ = fit_rows(model, data, z0)
+    ll = torch.where(torch.isfinite(ll), ll, -torch.inf).reshape(2, draws)
+    best = ll.argmax(0)  # (draws,)
+    zb = z.reshape(2, draws, model.k)[best, torch.arange(draws)]
+    p = model.params(zb)
+    out = {k: p[k].detach() for k in PARAM_KEYS}
+    summary: dict[str, Any] = {"draws": draws, "ci95": {}, "se": {}, "bias": {}}
+    for k in PARAM_KEYS:
+        v = out[k]
+        summary["ci95"][k] = [float(v.quantile(0.025)), float(v.quantile(0.975))]
+        summary["se"][k] = float(v.std()) if draws > 1 else 0.0
+        summary["bias"][k] = float(v.mean()) - fit.params[k]
+    return out, summary

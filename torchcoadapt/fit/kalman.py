@@ -1,0 +1,165 @@
+"""The exact likelihood of the linear-Gaussian adaptation model, batched in torch.
+
+The model of one participant's trials ``n = 0 .. N-1`` (angles in degrees), with the error the
+person saw ``e[n]`` as a known input (Albert & Shadmehr 2018)::
+
+    x[n+1] = A x[n] + b e[n] + w[n],    w[n] ~ N(0, diag(q))      state noise
+    y[n]   = 1^T x[n] + v[n],           v[n] ~ N(0, r)            execution noise
+    x[0]   = 0 (known: a naive participant)
+
+with ``x`` the fast and slow states (a one-rate model has ``A_f = b_f = q_f = 0``), ``y`` the
+initial hand direction relative to the target. ``e[n]`` depends on ``v[n]`` (the person sees
+the error of the movement they made), but it only enters the states after trial ``n``, so the
+prediction-error decomposition ``p(y | e) = prod_n p(y[n] | y[:n], e[:n])`` that the Kalman filter
+computes is the exact likelihood of the hand directions (the distribution of ``e[n]`` given
+``y[n]`` is the machine's and the screen's, free of the human's parameters).
+
+:func:`kalman_loglik` runs the filter for ``S`` rows at once (every start and every participant
+in one batch): the loop over trials is sequential, each step a few element-wise operations on
+(S,) tensors, compiled with TorchScript so that autograd differentiates it quickly.
+:func:`deterministic_loglik` is the same likelihood without state noise (``q = 0``: the states
+are a deterministic function of the inputs), computed for all trials at once by an FFT
+convolution; it equals :func:`kalman_loglik` at ``q = 0`` (tests/fit/test_kalman.py).
+"""
+
+from __future__ import annotations
+
+import math
+import warnings
+
+import torch
+from torch import Tensor
+
+LOG_2PI = math.log(2 * math.pi)
+
+
+def _filter(
+    a: Tensor, b: Tensor, q: Tensor, r: Tensor, y: Tensor, e: Tensor, m: Tensor
+) -> tuple[Tensor, Tensor, Tensor]:
+    """The two-state filter. ``a, b, q`` (S, 2); ``r`` (S,); ``y, e, m`` (N, S), ``m`` 1 where
+    ``y`` was observed, else 0. Returns the log-likelihood (S,), the one-step predictions of ``y``
+    (N, S) and their variances (N, S) (the innovation variances, without the execution noise
+    where ``y`` is missing)."""
+    S = a.shape[0]
+    zero = torch.zeros(S, dtype=a.dtype, device=a.device)
+    af, as_ = a[:, 0], a[:, 1]
+    bf, bs = b[:, 0], b[:, 1]
+    qf, qs = q[:, 0], q[:, 1]
+    af2, as2, afs = af * af, as_ * as_, af * as_
+    m1, m2 = zero, zero
+    p11, p12, p22 = zero, zero, zero
+    terms = []
+    means = []
+    variances = []
+    for n in range(y.shape[0]):
+        mn = m[n]
+        pred = m1 + m2
+        v = (y[n] - pred) * mn
+        s1 = p11 + p12
+        s2 = p12 + p22
+        sv = s1 + s2 + r
+        k1 = s1 / sv * mn
+        k2 = s2 / sv * mn
+        terms.append(mn * (torch.log(sv) + v * v / sv))
+        means.append(pred)
+        variances.append(sv)
+        m1 = af * (m1 + k1 * v) + bf * e[n]
+        m2 = as_ * (m2 + k2 * v) + bs * e[n]
+        p11 = af2 * (p11 - k1 * s1) + qf
+        p12 = afs * (p12 - k1 * s2)
+        p22 = as2 * (p22 - k2 * s2) + qs
+    t = torch.stack(terms)
+    ll = -0.5 * (t.sum(0) + 1.8378770664093453 * m.sum(0))  # log(2 pi)
+    return ll, torch.stack(means), torch.stack(variances)
+
+
+_filter_eager = _filter  # the Python loop: autograd can differentiate it twice (the Hessian)
+with warnings.catch_warnings():  # TorchScript is deprecated, and still the fastest loop on a CPU
+    warnings.simplefilter("ignore", DeprecationWarning)
+    _filter_scripted = torch.jit.script(_filter)
+
+
+def _rows(x: Tensor, S: int) -> Tensor:
+    """Data (P, N) or (N,) as (N, S) for ``S = starts x P`` rows (row ``i`` is participant ``i % P``)."""
+    x = x.to(torch.float64)
+    if x.dim() == 1:
+        x = x[None]
+    P = x.shape[0]
+    if S % P:
+        raise ValueError(f"{S} rows are not a whole number of starts for {P} participants")
+    return x.repeat(S // P, 1).t().contiguous()
+
+
+def kalman_loglik(
+    a: Tensor, b: Tensor, q: Tensor, r: Tensor, y: Tensor, e: Tensor, mask: Tensor | None = None
+) -> Tensor:
+    """Log-likelihood (S,) of the hand directions ``y`` given the seen errors ``e``.
+
+    ``a``, ``b``, ``q`` (S, n_states) with ``n_states`` 1 or 2 (a one-rate model may give 1);
+    ``r`` (S,); ``y``, ``e`` (P, N) or (N,), degrees, shared by the ``S / P`` starts of each
+    participant; ``mask`` (P, N) bool, where ``y`` was observed (default: everywhere).
+    """
+    ll, _, _ = kalman_predict(a, b, q, r, y, e, mask)
+    return ll
+
+
+def filter_eager(
+    a: Tensor, b: Tensor, q: Tensor, r: Tensor, y: Tensor, e: Tensor, mask: Tensor | None = None
+) -> tuple[Tensor, Tensor, Tensor]:
+    """:func:`kalman_predict` through the plain Python loop, which autograd differentiates twice."""
+    return kalman_predict(a, b, q, r, y, e, mask, eager=True)
+
+
+def kalman_predict(
+    a: Tensor,
+    b: Tensor,
+    q: Tensor,
+    r: Tensor,
+    y: Tensor,
+    e: Tensor,
+    mask: Tensor | None = None,
+    *,
+    eager: bool = False,
+) -> tuple[Tensor, Tensor, Tensor]:
+    """:func:`kalman_loglik` with the one-step predictions of ``y`` (S, N) and their variances (S, N)."""
+    a, b, q = (_two(t) for t in (a, b, q))
+    S = a.shape[0]
+    m = torch.ones_like(torch.as_tensor(y, dtype=torch.float64)) if mask is None else mask.to(torch.float64)
+    y0 = torch.where(m > 0, torch.as_tensor(y, dtype=torch.float64), 0.0)
+    run = _filter_eager if eager else _filter_scripted
+    ll, mean, var = run(a, b, q, r, _rows(y0, S), _rows(torch.as_tensor(e), S), _rows(m, S))
+    return ll, mean.t(), var.t()
+
+
+def _two(t: Tensor) -> Tensor:
+    """(S, 1) -> (S, 2) with the fast column 0 (the one-rate model's empty fast state)."""
+    t = t.to(torch.float64)
+    return torch.cat([torch.zeros_like(t), t], 1) if t.shape[1] == 1 else t
+
+
+def states(a: Tensor, b: Tensor, e: Tensor) -> Tensor:
+    """The noise-free states' sum ``1^T x[n]`` (S, N) driven by ``e`` (S, N) from ``x[0] = 0``,
+    all trials at once (FFT convolution): ``x_i[n] = b_i sum_{k < n} a_i^(n-1-k) e[k]``."""
+    a, b = _two(a), _two(b)
+    S, N = e.shape
+    L = 1 << (2 * N - 1).bit_length()
+    j = torch.arange(N, dtype=torch.float64, device=e.device)
+    # a^j = exp(j log a); a = 0 (an empty state) gives 0^0 = 1 at j = 0 and 0 after.
+    h = torch.exp(j * torch.log(a.clamp_min(1e-300))[..., None])  # (S, 2, N)
+    conv = torch.fft.irfft(torch.fft.rfft(e[:, None], L) * torch.fft.rfft(h, L), L)[..., :N]  # (S, 2, N)
+    x = (b[..., None] * conv).sum(1)  # (S, N): the states after trial n, i.e. x[n + 1]
+    return torch.cat([torch.zeros(S, 1, dtype=x.dtype, device=x.device), x[:, :-1]], 1)
+
+
+def deterministic_loglik(
+    a: Tensor, b: Tensor, r: Tensor, y: Tensor, e: Tensor, mask: Tensor | None = None
+) -> Tensor:
+    """:func:`kalman_loglik` with no state noise (``q = 0``), every trial at once."""
+    S = a.shape[0]
+    y = torch.as_tensor(y, dtype=torch.float64)
+    observed = torch.ones_like(y, dtype=torch.bool) if mask is None else mask
+    m = _rows(observed.to(torch.float64), S).t()  # (S, N)
+    yy = _rows(torch.where(observed, y, 0.0), S).t()
+    c = states(a, b, _rows(torch.as_tensor(e), S).t())  # (S, N)
+    v = (yy - c) * m
+    return -0.5 * (m.sum(1) * (LOG_2PI + torch.log(r)) + (v * v).sum(1) / r)
