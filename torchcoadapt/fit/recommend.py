@@ -16,9 +16,10 @@ Two predictions, made on the same grid of learning rates:
   the residual is the noise-free one of the pair's states after each update,
   ``bias + theta - c_h``, and a pair is unstable when it ends with a residual above the twist.
 
-A rate reaches the level at the first trial after which the median residual of its stable
-pairs stays below ``level_deg`` up to ``horizon``; the recommended rate is the one that reaches
-it in the fewest trials among those whose pairs are stable with probability ``>= stable``.
+A rate reaches the level at the first trial after which the mean residual of its stable pairs
+(the expected co-adaptation curve) stays below ``level_deg`` up to ``horizon``; the recommended
+rate is the one that reaches it in the fewest trials among those whose pairs are stable with
+probability ``>= stable``.
 """
 
 from __future__ import annotations
@@ -73,10 +74,11 @@ def _choose(
 ) -> dict[str, Any]:
     """``residual`` (L, D, T) per rate, draw and sample (every ``every`` trials); ``stable`` (L, D) bool.
 
-    A rate reaches the level when the median over the stable draws of ``|residual|`` stays below it."""
+    A rate reaches the level when the mean residual of its stable draws (the expected co-adaptation
+    curve: the states' noise averages out) stays below it in magnitude."""
     p_stable = stable.to(torch.float64).mean(1)
-    med = residual.abs().where(stable[..., None], torch.nan).nanmedian(1).values  # (L, T)
-    trials = _first_below(torch.nan_to_num(med, nan=torch.inf), level, every)  # (L,)
+    mean = residual.where(stable[..., None], torch.nan).nanmean(1)  # (L, T)
+    trials = _first_below(torch.nan_to_num(mean, nan=torch.inf), level, every)  # (L,)
     best = None
     for i in range(len(grid)):
         fine = float(p_stable[i]) >= p and math.isfinite(float(trials[i]))

@@ -117,11 +117,11 @@ def figures(out: Path, observed: dict[str, Any], rec: dict[str, Any] | None) -> 
             every = rec["trials_per_update"] if key == "_simulation_residual" else 1
             t = torch.arange(1, res.shape[-1] + 1) * every
             for lr, colour in ((rec["session_lr"], "C0"), (rec["optim_lr"], "C1")):
-                if lr is None:
+                if lr is None or lr <= 0:
                     continue
                 i = min(range(len(grid)), key=lambda j: abs(math.log(grid[j] / lr)))
                 r = res[i].clamp(-1e3, 1e3)
-                med = r.median(0).values
+                med = r.mean(0)
                 name = "simulated" if key == "_simulation_residual" else "theory"
                 a2.plot(t, med, style, color=colour, lw=1.2, label=f"{name}, lr {grid[i]:.3g}")
                 if key == "_simulation_residual":
@@ -129,7 +129,7 @@ def figures(out: Path, observed: dict[str, Any], rec: dict[str, Any] | None) -> 
                     a2.fill_between(t, lo, hi, color=colour, alpha=0.15)
         a2.axhline(rec["level_deg"], color="C2", ls=":", lw=1)
         a2.axhline(-rec["level_deg"], color="C2", ls=":", lw=1)
-        a2.set(xlabel="trial", title="predicted for the fitted population (median, 10-90 %)")
+        a2.set(xlabel="trial", title="predicted for the fitted population (mean, 10-90 %)")
         a2.legend(fontsize=7)
         fig.tight_layout()
         save_figure(fig, out / "recommendation.png")
