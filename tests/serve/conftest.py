@@ -104,7 +104,7 @@ class Server:
         self.folder = folder
         args = [
             sys.executable, "-m", "torchcoadapt.serve", *BASE, f"hydra.run.dir={folder}",
-            f"serve.port={self.port}", "hydra.job_logging=disabled", "hydra.hydra_logging=disabled",
+            f"serve.port={self.port}", "hydra/job_logging=disabled", "hydra/hydra_logging=disabled",
             *overrides,
         ]  # fmt: skip
         env = {**os.environ, "PYTHONUNBUFFERED": "1"}

@@ -43,6 +43,7 @@ from starlette.responses import FileResponse, HTMLResponse, JSONResponse, Respon
 from starlette.routing import Mount, Route
 from starlette.staticfiles import StaticFiles
 
+from torchcoadapt.config.schedule import schedule_of
 from torchcoadapt.records.session import MAX_COMMAND
 from torchcoadapt.run.events import EventFile
 from torchcoadapt.serve.config import SAFE, StudyConfig
@@ -195,6 +196,7 @@ class Study:
         url = database or cfg.serve.database or sqlite_url(self.dir / "study.sqlite")
         self.store = Store(url)
         self.trials = study_trials(cfg)
+        self.schedule = schedule_of(cfg)
         self.human_noise = human_draws_noise(cfg)
         self.config = plain(cfg)
         self.operator_token = self.store.study_value(
@@ -359,6 +361,7 @@ class Study:
             "trials": self.trials,
             "break_every": cfg.serve.break_every,
             "inter_trial_s": cfg.play.inter_trial_s,
+            "preview_s": cfg.serve.preview_s,
             "env": {
                 "screen": e.screen,
                 "object_radius": e.object_radius,
@@ -527,13 +530,21 @@ def build_app(study: Study) -> Starlette:
                 "trials": r.next_trial,
                 "updates": r.updates,
                 "theta_deg": r.theta_deg,
+                "block": study.schedule.block_at(min(r.next_trial, study.trials - 1)).index,
                 "completed": bool(r.completed),
                 "last_contact": r.last_contact,
                 "source": json.loads(r.source),
             }
             for r in rows
         ]
-        return _json({"participants": out, "trials": study.trials, "optimum_deg": -study.cfg.env.bias_deg})
+        return _json(
+            {
+                "participants": out,
+                "trials": study.trials,
+                "optimum_deg": -study.cfg.env.bias_deg,
+                "completion_code": study.completion_code,
+            }
+        )
 
     async def operator_theta(request: Request) -> Response:
         operator_ok(request)

@@ -64,6 +64,8 @@ class ServeConfig:
     """... and in a burst."""
     max_body_kb: int = 256
     """The largest request body accepted, kilobytes."""
+    preview_s: float = 0.4
+    """The target shows this long before the trial's first step (the stick is live: one aims)."""
     break_every: int = 0
     """A break screen every this many trials (0: only between schedule blocks)."""
     takeover: bool = True
@@ -85,6 +87,7 @@ class ServeConfig:
         _require(self.rate_per_s > 0, "serve.rate_per_s", "> 0", self.rate_per_s)
         _require(self.rate_burst >= 1, "serve.rate_burst", "an integer >= 1", self.rate_burst)
         _require(1 <= self.max_body_kb <= 16384, "serve.max_body_kb", "in [1, 16384]", self.max_body_kb)
+        _require(0 <= self.preview_s <= 10, "serve.preview_s", "in [0, 10]", self.preview_s)
         _require(self.break_every >= 0, "serve.break_every", "an integer >= 0", self.break_every)
         _require(1 <= self.workers <= 64, "serve.workers", "in [1, 64]", self.workers)
         _require(
