@@ -9,16 +9,16 @@ server's θ, the export against what the page recorded, and prints the page's ti
 
 from __future__ import annotations
 
+import itertools
 import json
 import math
 import os
 import statistics
 import time
-from pathlib import Path
 
 import httpx
 import pytest
-from conftest import CHROMIUM, CHROMIUM_ARGS, ROOT, chromium_missing
+from conftest import CHROMIUM, CHROMIUM_ARGS, chromium_missing
 
 pytestmark = pytest.mark.skipif(chromium_missing() is not None, reason=str(chromium_missing()))
 
@@ -60,9 +60,7 @@ def _state(page) -> dict:
 
 def _begin(page, url: str) -> Hand:
     page.goto(url)
-    page.wait_for_function(
-        "() => document.querySelector('.screen.active') && document.querySelector('.screen.active').id !== 'screen-loading'"
-    )
+    page.wait_for_function("() => (document.querySelector('.screen.active') || {}).id !== 'screen-loading'")
     if _state(page)["screen"] == "screen-consent":
         page.click("#consent-yes")
         page.click("#start")
@@ -170,7 +168,7 @@ def test_a_participant_plays_the_study_in_chromium(start_server, tmp_path) -> No
     for k in range(TRIALS):
         body = recorded[k]["body"]
         f = body["frames"]
-        intervals += [b - a for a, b in itertools_pairwise(f)]
+        intervals += [b - a for a, b in itertools.pairwise(f)]
         if body["reach_ms"] > 0:
             rates.append(1000 * body["samples"] / body["reach_ms"])
     print(
@@ -179,10 +177,3 @@ def test_a_participant_plays_the_study_in_chromium(start_server, tmp_path) -> No
         f"{statistics.median(rates):.0f} per s (median over trials); steps at 20 Hz"
     )
     assert 1 <= statistics.median(intervals) <= 100
-
-
-def itertools_pairwise(xs):
-    return zip(xs, xs[1:], strict=False)
-
-
-_ = (Path, ROOT)
