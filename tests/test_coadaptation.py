@@ -118,7 +118,9 @@ def test_both_learning_shrinks_the_residual(make_cfg, tmp_path) -> None:
     )
     summary = train(cfg, tmp_path)
     curves = summary["curves"]
-    assert curves["task/residual_deg"][0] < 10.0
+    # as the trials met it: the first update's trials met neither learner's share, the next ones did
+    assert curves["task/residual_deg"][0] == pytest.approx(10.0)
+    assert curves["task/residual_deg"][1] < 10.0
     assert abs(summary["tail"]["task/residual_deg"]) < 2.0  # from 10 deg; SE ~0.3 deg here
     assert summary["tail"]["human/compensation_deg"] > 0.5  # both took a share
     assert summary["tail"]["machine/compensation_deg"] > 0.5
@@ -126,7 +128,8 @@ def test_both_learning_shrinks_the_residual(make_cfg, tmp_path) -> None:
         assert len(curves[tag]) == 15 and tag in summary["final"]
     s = summary
     total = s["final"]["human/compensation_deg"] + s["final"]["machine/compensation_deg"]
-    assert total + s["final"]["task/residual_deg"] == pytest.approx(10.0)
+    # exact per learner; the population's circular means add up to within the spread's second order
+    assert total + s["final"]["task/residual_deg"] == pytest.approx(10.0, abs=0.01)
 
 
 def test_machine_forgetting_is_geometric(make_cfg, tmp_path) -> None:

@@ -48,6 +48,7 @@ from torch import Tensor
 from torchcoadapt.engines.fused import step_constants
 from torchcoadapt.engines.result import Rollout, assemble
 from torchcoadapt.model.estimators import StepSums
+from torchcoadapt.model.human_models import kernel_fields
 from torchcoadapt.model.humans import Human
 from torchcoadapt.model.noise import trial_seeds
 from torchcoadapt.model.policy import RotationPolicy
@@ -58,7 +59,7 @@ log = logging.getLogger("torchcoadapt.engines.native")
 
 SOURCE_DIR = Path(__file__).with_name("native_src")
 SOURCES = ("rollout.c", "kernel.h", "person.h")
-ABI_VERSION = 7
+ABI_VERSION = 8
 OUTPUTS = (
     "ret", "reward_sum", "path_length", "see_x", "see_y", "sex_xx", "sex_xy", "sex_yx",
     "sex_yy", "sxx_xx", "sxx_xy", "sxx_yx", "sxx_yy", "a0x", "a0y", "d0", "dist",
@@ -67,12 +68,10 @@ OUTPUTS = (
 :data:`torchcoadapt.engines.fused.CARRY` (``sxx`` written out in full, so that the statistics are views
 of the rows), the first action, and the distance to the target at the start and the end."""
 
-HUMAN_FIELDS = (
-    "a_fast", "b_fast", "a_slow", "b_slow", "error_clip", "planning_sd", "execution_sd", "signal_k",
-    "sigma", "lr", "decay", "baseline_rate", "x_fast", "x_slow", "phi", "ret_baseline", "baseline_seen",
-)  # fmt: skip
+HUMAN_FIELDS = kernel_fields()
 """A pair's human in the person's-clock kernel (native_src/person.h): the columns of its
-``(P, len(HUMAN_FIELDS))`` table, the parameters and then the state it updates."""
+``(P, len(HUMAN_FIELDS))`` table, the parameters and then the state it updates, derived from the
+humans' parameter dataclasses (:func:`~torchcoadapt.model.human_models.kernel_fields`)."""
 
 PARALLEL_MIN = 4096
 """Batches smaller than this run in the calling thread: below it, starting threads costs more
@@ -197,7 +196,7 @@ def _open(path: Path) -> ctypes.CDLL:
         + [ctypes.c_void_p] * 3
         + [ctypes.c_int64]
         + [ctypes.c_void_p] * 2
-        + [ctypes.c_int64, ctypes.c_void_p]
+        + [ctypes.c_int64, ctypes.c_void_p, ctypes.c_void_p]
     )
     for dtype in ("f64", "f32"):
         fn = getattr(lib, f"tca_person_{dtype}")
@@ -325,14 +324,17 @@ def _no_coefficients(dtype: torch.dtype) -> Tensor:
 def kernel_params(
     task: ReachTask, human: Human, policy: torch.nn.Module, gamma: float, dtype: torch.dtype
 ) -> Tensor:
-    """The kernels' ``params`` (13,) in ``dtype``: the twist (4), the policy's sigma (2), the step's
-    constants (v_max, dt, lo, hi, target_radius, gamma) and the dtype's smallest normal number."""
+    """The kernels' ``params`` (14,) in ``dtype``: the twist (4), the policy's sigma (2), the step's
+    constants (v_max, dt, lo, hi, target_radius, gamma), the dtype's smallest normal number, and
+    the error clamp (1 or 0; read by the person's kernel only: the chooser never sends a clamped
+    task to the batch kernel, :data:`~torchcoadapt.engines.chooser.HONOURS`)."""
     return torch.tensor(
         [
             *task.twist.reshape(4).tolist(),
             *policy.get_buffer("sigma").tolist(),
             *step_constants(task, human, gamma),  # v_max, dt, lo, hi, target_radius, gamma
             torch.finfo(dtype).tiny,
+            float(bool(task.params.clamp)),
         ],
         dtype=dtype,
     )
@@ -402,7 +404,8 @@ def run_kernel(
     record: int = 0,
 ) -> tuple[Tensor, Tensor, Tensor | None, Tensor | None]:
     """The kernel on ``B`` flat trials: ``pos0, target`` (B, 2), ``seeds`` (2, B) int64, ``M0`` (P, 4),
-    ``params`` (13,): twist (4), sigma (2), v_max, dt, lo, hi, target_radius, gamma, tiny;
+    ``params`` (13,) or more: twist (4), sigma (2), v_max, dt, lo, hi, target_radius, gamma, tiny
+    (:func:`kernel_params`; the batch kernel reads no further);
     ``coef`` (P, D, 4): the score coefficients for G(PO)MDP's step sums (None: none kept).
 
     ``record``: the first trials (learner 0's) whose positions are kept.
@@ -454,13 +457,16 @@ def run_person_kernel(
     max_steps: int,
     coef: Tensor | None = None,
     record: int = 0,
+    comp: Tensor | None = None,
 ) -> tuple[Tensor, Tensor, Tensor | None, Tensor | None]:
     """The person's-clock kernel (native_src/person.h): each pair's ``N`` trials in turn, its human
     learning after every one. ``pos0, target`` (B, 2) pair-major (``i = p N + k``), ``seeds`` and
     ``hseeds`` (2, B) int64 (the policy's and the human's noise; ``hseeds`` None when ``noise`` is
-    0), ``M0`` (P, 4), ``params`` (13,) as :func:`run_kernel`; ``human`` (P, len(HUMAN_FIELDS)) in
-    the kernel's dtype, its state columns updated in place; ``kind`` 0 (no learning), 1 (adaptive),
-    2 (pg); ``noise`` bits 1 planning, 2 execution, 4 speed, 8 exploration.
+    0), ``M0`` (P, 4), ``params`` (14,) as :func:`kernel_params` (its last entry: the error clamp);
+    ``human`` (P, len(HUMAN_FIELDS)) in the kernel's dtype, its state columns updated in place;
+    ``kind`` 0 (no learning), 1 (adaptive), 2 (pg); ``noise`` bits 1 planning, 2 execution, 4
+    speed, 8 exploration; ``comp`` (B,) a contiguous CPU tensor of the trials' dtype that receives
+    each trial's compensation as the trial met it (radians), or None.
 
     Returns what :func:`run_kernel` returns, for these trials.
     """
@@ -476,7 +482,10 @@ def run_person_kernel(
     B, P = args[0].shape[0], M0.shape[0]
     buf = _Buffers.make(lib, B, P, dtype, max_steps, coef, record)
     ptrs = [t.data_ptr() for t in (*args, seeds, hs, M0, params)]
-    rest = (max_steps, kind, noise, human.data_ptr(), *buf.pointers(record))
+    if comp is not None and (comp.dtype != dtype or not comp.is_contiguous() or comp.numel() != B):
+        raise ValueError("comp must be a contiguous CPU tensor of the trials' dtype, one entry a trial")
+    comp_ptr = 0 if comp is None else comp.data_ptr()
+    rest = (max_steps, kind, noise, human.data_ptr(), *buf.pointers(record), comp_ptr)
     # A pair's trials are sequential: threads take 8 pairs at a time (native_src/person.h).
     threads = max(1, min(kernel_threads(), B // PARALLEL_MIN, P // 8))
     if lib.tca_openmp():

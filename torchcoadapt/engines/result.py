@@ -10,7 +10,7 @@ from torch import Tensor
 
 from torchcoadapt.model.estimators import StepSums
 from torchcoadapt.model.humans import Outcome
-from torchcoadapt.model.task import signed_angle
+from torchcoadapt.model.task import TaskParams, signed_angle
 
 
 @dataclass
@@ -29,6 +29,8 @@ class Rollout:
     path_targets: Tensor | None = None  # (K, 2) their targets
     engine: str = "generic"  # the engine that simulated the trials
     fallback: str | None = None  # why that is not the engine asked for (None: it is)
+    compensation_deg: Tensor | None = None  # (P, N) the human's compensation as each trial met it
+    tasks: tuple[TaskParams, ...] = ()  # the task of each trial when they differ (empty: the task's own)
 
     @property
     def trial_steps(self) -> int:
@@ -104,6 +106,9 @@ def concat(rollouts: list[Rollout]) -> Rollout:
     def cat(name: str) -> Tensor:
         return torch.cat([getattr(r, name) for r in rollouts], dim=1)
 
+    comps = [r.compensation_deg for r in rollouts]
+    tasks = tuple(t for r in rollouts for t in r.tasks)
+
     return Rollout(
         psi=cat("psi"),
         ret=cat("ret"),
@@ -114,4 +119,6 @@ def concat(rollouts: list[Rollout]) -> Rollout:
         path_efficiency=cat("path_efficiency"),
         step_sums=step_sums,
         engine=first.engine,
+        compensation_deg=torch.cat(comps, 1) if all(c is not None for c in comps) else None,  # type: ignore[misc]
+        tasks=tasks if len(tasks) == sum(r.psi.shape[1] for r in rollouts) else (),
     )

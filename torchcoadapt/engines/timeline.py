@@ -20,15 +20,26 @@ Two ways to run it, giving the same trials (tests/test_timeline.py):
   ``N`` times: any human and any policy.
 
 Both draw from the generator in the same order, trial by trial: the trials' starts and targets,
-the human's noise seeds, the policy's noise seeds.
+the human's noise seeds, the policy's noise seeds. Both honour error clamps (the kernel writes
+out :meth:`~torchcoadapt.model.task.ReachTask.shown`); what neither honours is refused
+(:data:`~torchcoadapt.engines.chooser.HONOURS`): a human's reaction time runs one trial per call
+on the generic engine.
+
+``tasks`` gives each of the ``N`` trials its own task (a schedule counted in trials whose block
+boundary, or drift step, falls inside the update): the trials run in runs of equal tasks, in
+order, the task configured for each run; the human carries its state from one to the next. The
+Rollout keeps each trial's task (``tasks``) and the human's compensation as each trial met it
+(``compensation_deg``).
 """
 
 from __future__ import annotations
 
+from collections.abc import Sequence
+
 import torch
 from torch import Tensor, nn
 
-from torchcoadapt.engines.chooser import rollout
+from torchcoadapt.engines.chooser import features, lacking, refuse_unless_honoured, rollout
 from torchcoadapt.engines.native import (
     HUMAN_FIELDS,
     kernel_batch,
@@ -42,7 +53,7 @@ from torchcoadapt.model.humans import Human, IdealHuman
 from torchcoadapt.model.noise import trial_seeds
 from torchcoadapt.model.policy import RotationPolicy
 from torchcoadapt.model.scores import mean_and_coefficients
-from torchcoadapt.model.task import ReachTask
+from torchcoadapt.model.task import ReachTask, TaskParams
 
 KERNEL_HUMANS = (IdealHuman, NoisyHuman, AdaptiveHuman, PGHuman)
 """The humans whose per-trial rule the kernel writes out (these exact classes)."""
@@ -56,6 +67,12 @@ def choose_person(engine: str, task: ReachTask, human: Human, policy: nn.Module)
     runs on, and why it is not the kernel (None when ``native`` was not asked for)."""
     if engine != "native":
         return engine, None
+    missing = lacking("person", features(task, human))
+    if missing:
+        return "generic", (
+            f"train.timeline=person on train.engine=native: the kernel does not honour "
+            f"{', '.join(missing)}; one trial per call on the generic engine"
+        )
     if type(policy) is not RotationPolicy or type(human) not in KERNEL_HUMANS:
         names = ", ".join(h.__name__ for h in KERNEL_HUMANS)
         return "generic", (
@@ -64,6 +81,8 @@ def choose_person(engine: str, task: ReachTask, human: Human, policy: nn.Module)
             "trial per call on the generic engine"
         )
     ran, why = native_or_fallback(task.twist.device)
+    if ran == "native":
+        refuse_unless_honoured("person", features(task, human))
     return ran, None if why is None else f"train.timeline=person: {why}, one trial per call"
 
 
@@ -79,12 +98,63 @@ def person_rollout(
     record: int = 0,
     step_sums: bool = False,
     engine: str = "native",
+    tasks: Sequence[TaskParams] | None = None,
 ) -> Rollout:
     """Each pair's ``N`` trials in turn, its human learning after every one (module docstring).
 
-    ``record=K`` keeps the paths of learner 0's first ``K`` trials; ``step_sums`` G(PO)MDP's sums.
+    ``record=K`` keeps the paths of learner 0's first ``K`` trials (with ``tasks`` of more than one
+    run: of the first run's trials only); ``step_sums`` G(PO)MDP's sums; ``tasks`` (N,) the task
+    of each trial (None: the task as it is; afterwards the task is the last trial's).
     The human's state afterwards is its state after the ``N``-th trial.
     """
+    if tasks is not None:
+        if len(tasks) != N:
+            raise ValueError(f"tasks gives {len(tasks)} trials' tasks for {N} trials")
+        runs = _runs(tasks)
+        if len(runs) > 1:
+            parts = []
+            for params, n in runs:
+                task.configure(params)
+                part = person_rollout(
+                    task, human, policy, n, gamma, generator, check_every=check_every,
+                    record=record if not parts else 0, step_sums=step_sums, engine=engine,
+                )  # fmt: skip
+                parts.append(part)
+            batch = concat(parts)
+            batch.paths, batch.path_targets = parts[0].paths, parts[0].path_targets
+            batch.tasks = tuple(tasks)
+            batch.fallback = next((t.fallback for t in parts if t.fallback), None)
+            return batch
+        task.configure(tasks[0])
+    batch = _person_rollout(task, human, policy, N, gamma, generator, check_every, record, step_sums, engine)
+    if tasks is not None:
+        batch.tasks = tuple(tasks)
+    return batch
+
+
+def _runs(tasks: Sequence[TaskParams]) -> list[tuple[TaskParams, int]]:
+    """``tasks`` as runs of equal tasks, in order: (task, trials)."""
+    runs: list[tuple[TaskParams, int]] = []
+    for params in tasks:
+        if runs and runs[-1][0] == params:
+            runs[-1] = (params, runs[-1][1] + 1)
+        else:
+            runs.append((params, 1))
+    return runs
+
+
+def _person_rollout(
+    task: ReachTask,
+    human: Human,
+    policy: nn.Module,
+    N: int,
+    gamma: float,
+    generator: torch.Generator,
+    check_every: int,
+    record: int,
+    step_sums: bool,
+    engine: str,
+) -> Rollout:
     ran, why = choose_person(engine, task, human, policy)
     if ran == "native":
         batch = _native(task, human, policy, N, gamma, generator, step_sums=step_sums, record=record)  # type: ignore[arg-type]
@@ -92,11 +162,13 @@ def person_rollout(
         return batch
     trials: list[Rollout] = []
     for k in range(N):
+        met = human.compensation_deg.detach().to(torch.float64).cpu()[:, None]  # (P, 1) as trial k meets it
         trial = rollout(
             task, human, policy, 1, gamma, generator, check_every=check_every,
             record=1 if k < record else 0, step_sums=step_sums, engine=ran,
         )  # fmt: skip
         human.learn_trial(trial.outcome())
+        trial.compensation_deg = met
         trials.append(trial)
     batch = concat(trials)
     if record:
@@ -159,6 +231,7 @@ def _native(
     coef = K.to(dtype) if step_sums else None
     table, kind, noise = human_table(human, dtype)
     record = min(record, N)
+    comp = torch.empty(B, dtype=dtype)  # each trial's compensation as it met it, radians
     out, steps, sums, paths = run_person_kernel(
         pos0.reshape(B, 2),
         target.reshape(B, 2),
@@ -173,9 +246,12 @@ def _native(
         task.params.max_steps,
         coef,
         record,
+        comp,
     )
     with torch.no_grad():
         for name in STATE.get(type(human), ()):  # type: ignore[call-overload]
             buffer = human.get_buffer(name)
             setattr(human, name, table[:, HUMAN_FIELDS.index(name)].to(buffer.device, buffer.dtype))
-    return kernel_batch(task, pos0, target, M0, K, out, steps, sums, paths, record)
+    batch = kernel_batch(task, pos0, target, M0, K, out, steps, sums, paths, record)
+    batch.compensation_deg = torch.rad2deg(comp.to(torch.float64)).reshape(P, N)
+    return batch

@@ -15,6 +15,11 @@ On a person's clock (``train.timeline=person``) the human learns after every tri
 the trials are played (:func:`learn_trial`; simulated by
 :func:`~torchcoadapt.engines.timeline.person_rollout`), and the step leaves it be.
 
+The machine does not learn from an update that holds an error-clamp trial (as in ``play``): its
+trials showed no error, and the machine keeps what it had. The :class:`Update` keeps what the
+trials met (:class:`Met`): the machine before its step, the human's compensation at each trial,
+each trial's task; the metrics of an update describe those, not the state after the step.
+
 :class:`Learners` holds what one run trains; :func:`~torchcoadapt.learning.factory.make_learners` builds it
 from a config.
 """
@@ -22,7 +27,7 @@ from a config.
 from __future__ import annotations
 
 import logging
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 
 import torch
@@ -34,7 +39,9 @@ from torchcoadapt.engines.result import Rollout
 from torchcoadapt.engines.timeline import person_rollout
 from torchcoadapt.model.estimators import Estimate, UntilConverged, enac, gpomdp, reinforce
 from torchcoadapt.model.humans import Human, Outcome
-from torchcoadapt.model.task import ReachTask
+from torchcoadapt.model.policy import machine_angle_deg
+from torchcoadapt.model.scores import mean_matrix
+from torchcoadapt.model.task import ReachTask, TaskParams
 
 log = logging.getLogger("torchcoadapt.engines")
 
@@ -116,6 +123,7 @@ class Learners:
     _chunks: UntilConverged | None = field(default=None, repr=False)
     _trial_steps: int = field(default=0, repr=False)
     _said: set[str] = field(default_factory=set, repr=False)  # the engine fallbacks logged so far
+    _met: tuple[Tensor, Tensor, Tensor, TaskParams] | None = field(default=None, repr=False)
 
     @property
     def population(self) -> int:
@@ -130,10 +138,26 @@ class Learners:
         """Load the engine the run uses (the native kernel) before its first update."""
         prepare(self.cfg.train.engine.value, self.task.twist.device)
 
-    def simulate(self, record: int = 0) -> Rollout:
+    def simulate(self, record: int = 0, tasks: Sequence[TaskParams] | None = None) -> Rollout:
         """One chunk of ``train.trials_per_update`` trials per learner, on the configured engine
-        (on a person's clock: each pair's trials in turn, the human learning after every one)."""
+        (on a person's clock: each pair's trials in turn, the human learning after every one).
+
+        ``tasks`` (N,) gives each trial its task (a person's clock only: a schedule counted in
+        trials whose boundary falls inside the update); on ``batch`` they must all be one task."""
         c = self.cfg
+        if tasks is not None and self.person_clock:
+            return person_rollout(
+                self.task, self.human, self.policy, c.train.trials_per_update, c.estimator.gamma,
+                self.generator, check_every=c.train.check_every, record=record,
+                step_sums=needs_step_sums(c.estimator), engine=c.train.engine.value, tasks=tasks,
+            )  # fmt: skip
+        if tasks is not None:
+            if any(t != tasks[0] for t in tasks):
+                raise ValueError(
+                    "train.timeline=batch runs the N trials of an update at once, under one task: "
+                    "a block boundary inside an update needs train.timeline=person"
+                )
+            self.task.configure(tasks[0])
         run = person_rollout if self.person_clock else rollout
         return run(
             self.task,
@@ -150,6 +174,22 @@ class Learners:
 
 
 @dataclass
+class Met:
+    """What the trials of one update met: the machine as it was before its step, the human at each
+    trial, each trial's task. (The state after the step is the next update's.)"""
+
+    theta_deg: Tensor  # (P,) the machine's theta (the linear machine's nearest rotation), degrees
+    matrix: Tensor  # (P, 2, 2) the machine's mean matrix M
+    human_deg: Tensor  # (P, N) the human's compensation as each trial met it, degrees
+    tasks: tuple[TaskParams, ...]  # (N,) each trial's task
+
+    @property
+    def clamped(self) -> list[bool]:
+        """Which of the trials were error-clamp trials (N,)."""
+        return [bool(t.clamp) for t in self.tasks]
+
+
+@dataclass
 class Update:
     """What one update did."""
 
@@ -158,6 +198,8 @@ class Update:
     trials: Tensor  # (P,) trials the estimate used per learner
     trial_steps: int  # live trial-steps simulated, all chunks
     engine: str  # the engine that simulated the trials (play: "person")
+    met: Met | None = None  # what the first chunk's trials met (None: not known)
+    stepped: bool = True  # whether the machine stepped (not: adapt=False, or a clamp trial)
 
 
 def learning_step(
@@ -168,6 +210,7 @@ def learning_step(
     adapt: bool = True,
     frozen: Tensor | None = None,
     stop: Callable[[], bool] | None = None,
+    tasks: Sequence[TaskParams] | None = None,
 ) -> Update | None:
     """One update of every learner: trials -> estimate -> machine step -> the human learns.
 
@@ -181,14 +224,23 @@ def learning_step(
     update ends with the chunks drawn so far, as if ``estimator.max_trials`` were reached, so that
     a stop request is honoured within one chunk however large ``max_trials`` is.
     On ``train.timeline=person`` the human learned during the trials (:func:`learn_trial`) and
-    the step does not teach it again.
+    the step does not teach it again. ``tasks`` (N,): each simulated trial's task (of the first
+    chunk; later chunks keep the last one), see :meth:`Learners.simulate`. The machine does not
+    step when any trial of the update was an error-clamp trial.
     """
     cfg = learners.cfg.estimator
     N = learners.cfg.train.trials_per_update
     # Before the trials: on a person's clock the human moves while they are simulated.
     saved = _snapshot(learners) if frozen is not None and bool(frozen.any()) else None
+    if learners._first is None:  # what the first chunk's trials meet
+        learners._met = _before(learners)
     while True:
-        batch = learners.simulate(record if learners._first is None else 0) if trials is None else trials
+        if trials is not None:
+            batch = trials
+        elif learners._first is None:
+            batch = learners.simulate(record, tasks)
+        else:
+            batch = learners.simulate(0)
         est = estimate(cfg, batch)
         if batch.fallback is not None and batch.fallback not in learners._said:  # once per run
             learners._said.add(batch.fallback)
@@ -209,13 +261,49 @@ def learning_step(
     else:
         est, used = chunks.result()
 
-    if adapt:
+    met = _what_met(learners, first)
+    stepped = adapt and not any(met.clamped)
+    if stepped:
         step_machine(learners, est.direction)
     if not learners.person_clock:
         learners.human.learn(first.outcome())
     if saved is not None and frozen is not None:
         _restore(learners, saved, frozen)
-    return Update(batch=first, est=est, trials=used, trial_steps=trial_steps, engine=first.engine)
+    return Update(
+        batch=first,
+        est=est,
+        trials=used,
+        trial_steps=trial_steps,
+        engine=first.engine,
+        met=met,
+        stepped=stepped,
+    )
+
+
+def _before(learners: Learners) -> tuple[Tensor, Tensor, Tensor, TaskParams]:
+    """The machine's theta and matrix, the human's compensation and the task, before the trials."""
+    policy = learners.policy
+    weights = {name: p.detach() for name, p in policy.named_parameters()}
+    M = mean_matrix(policy, weights, (learners.population, 1))[:, 0].detach().clone()  # (P, 2, 2)
+    theta = machine_angle_deg(policy).detach().clone()  # (P,)
+    human = learners.human.compensation_deg.detach().clone()  # (P,)
+    return theta, M, human, learners.task.params
+
+
+def _what_met(learners: Learners, first: Rollout) -> Met:
+    """What the first chunk's trials met: the machine before the step, the human at each trial
+    (the rollout's record on a person's clock; its state before the trials on batch), each trial's
+    task (the rollout's, else the task before the trials)."""
+    assert learners._met is not None
+    theta, M, human, params = learners._met
+    learners._met = None
+    N = first.ret.shape[1]
+    if first.compensation_deg is not None:
+        per_trial = first.compensation_deg.to(human.device, torch.float64)
+    else:  # batch: every trial met the state of the update's start (play: the state it has now)
+        per_trial = human.to(torch.float64)[:, None].expand(-1, N)
+    tasks = first.tasks if len(first.tasks) == N else (params,) * N
+    return Met(theta_deg=theta, matrix=M, human_deg=per_trial, tasks=tasks)
 
 
 def step_machine(learners: Learners, direction: Tensor) -> None:

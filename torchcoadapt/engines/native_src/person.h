@@ -8,9 +8,13 @@
  *     aim = c + s_p eta + xi_k + s_e eps_t      the human's aim offset (eta, xi: counter 0 of the
  *                                               human's seeds; eps_t, zeta_t: counter t + 1)
  *     u = v_max (1 + k_s zeta_t) R(-aim) d/|d|  the human's command (the ideal human: aim 0, k_s 0)
- *     x = R(gamma_bias) u,  a = M0 x + sigma e_t,  pos' = clamp(pos + a dt),  r as in kernel.h
+ *     x = R(gamma_bias) u,  a = M0 x + sigma e_t,  pos' = clamp(pos + s dt),  r as in kernel.h
  *
- * and after the trial, from its first screen motion a_0 (e = -angle(a_0, target - start),
+ * where the screen motion s is the action a itself, or under an error clamp (prm[13] != 0,
+ * ReachTask.shown) |a| d/|d|: straight at the target at the action's speed, whatever the command,
+ * so that the human sees no error. The scores are the action's (a), clamped or not.
+ *
+ * and after the trial, from its first screen motion s_0 (e = -angle(a_0, target - start),
  * clipped) or its return R:
  *
  *     adaptive (kind 1):  x_f <- A_f x_f + B_f e,  x_s <- A_s x_s + B_s e,  c = x_f + x_s
@@ -20,7 +24,8 @@
  * A trial that starts inside its target takes no step and teaches nothing. The per-trial sums,
  * the step table for G(PO)MDP (one learner's rows per pair) and the recorded paths are those of
  * tca_rollout_ (kernel.h), for the flat trial index i = p N + k. hum (P, HUM_) holds each pair's
- * human: its parameters and its state, updated in place.
+ * human: its parameters and its state, updated in place; comp (B,), when not NULL, receives each
+ * trial's c as the trial met it (before its learning), radians.
  */
 
 /* The N(0, 1) pair of counter t of seeds (sa, sb): noise.py's gaussian. */
@@ -41,13 +46,15 @@ int CAT(tca_person_, SUFFIX)(int64_t P, int64_t N, int64_t p_begin, int64_t p_en
                              const REAL *restrict M0, const REAL *restrict prm, int64_t max_steps,
                              int64_t kind, int64_t noise, REAL *restrict hum, REAL *restrict out,
                              int64_t *restrict steps_out, int64_t D, const REAL *restrict coef,
-                             REAL *restrict step_out, int64_t record, REAL *restrict paths) {
-    /* prm: as tca_rollout_; noise: bits 1 planning, 2 execution, 4 speed, 8 exploration */
+                             REAL *restrict step_out, int64_t record, REAL *restrict paths,
+                             REAL *restrict comp) {
+    /* prm: as tca_rollout_, then the clamp flag; noise: bits 1 planning, 2 execution, 4 speed, 8 exploration */
     if (D < 0 || D > DMAX || kind < 0 || kind > 2) return 2;
     const int64_t B = P * N, S = 1 + 6 * D;
     const REAL t00 = prm[0], t01 = prm[1], t10 = prm[2], t11 = prm[3], s0 = prm[4], s1 = prm[5];
     const REAL v_max = prm[6], dt = prm[7], lo = prm[8], hi = prm[9], rad = prm[10], gamma = prm[11];
     const REAL tiny = prm[12];
+    const int clamp = prm[13] != 0;
     for (int64_t p = p_begin; p < p_end; p++) {
         REAL *h = hum + p * HUM_;
         const REAL m0 = M0[4 * p], m1 = M0[4 * p + 1], m2 = M0[4 * p + 2], m3 = M0[4 * p + 3];
@@ -58,6 +65,7 @@ int CAT(tca_person_, SUFFIX)(int64_t P, int64_t N, int64_t p_begin, int64_t p_en
             REAL x0 = pos0[2 * i], y0 = pos0[2 * i + 1], gx = target[2 * i], gy = target[2 * i + 1];
             REAL wx = gx - x0, wy = gy - y0;
             REAL d0 = SQRT(wx * wx + wy * wy);
+            if (comp) comp[i] = kind == 1 ? h[H_XF] + h[H_XS] : (kind == 2 ? h[H_PHI] : 0);
             if (d0 <= rad || max_steps <= 0) { /* no step, nothing learned */
                 for (int q = 0; q < NOUT_; q++) out[q * B + i] = 0;
                 out[O_D0 * B + i] = d0;
@@ -106,6 +114,10 @@ int CAT(tca_person_, SUFFIX)(int64_t P, int64_t N, int64_t p_begin, int64_t p_en
                 CAT(pair_noise, SUFFIX)(sa, sb, (uint32_t)t, &ex, &ey);
                 REAL e_x = s0 * ex, e_y = s1 * ey;
                 REAL ax = (m0 * xx + m1 * xy) + e_x, ay = (m2 * xx + m3 * xy) + e_y;
+                if (clamp) { /* the screen goes straight at the target at the action's speed */
+                    REAL sp = SQRT(ax * ax + ay * ay);
+                    ax = sp * dx; ay = sp * dy;
+                }
                 REAL nx = px + ax * dt, ny = py + ay * dt;
                 nx = nx < lo ? lo : nx; nx = nx > hi ? hi : nx;
                 ny = ny < lo ? lo : ny; ny = ny > hi ? hi : ny;
@@ -181,7 +193,7 @@ int CAT(tca_person_all_, SUFFIX)(int64_t P, int64_t N, int threads, const REAL *
                                  const REAL *restrict prm, int64_t max_steps, int64_t kind, int64_t noise,
                                  REAL *restrict hum, REAL *restrict out, int64_t *restrict steps_out,
                                  int64_t D, const REAL *restrict coef, REAL *restrict step_out,
-                                 int64_t record, REAL *restrict paths) {
+                                 int64_t record, REAL *restrict paths, REAL *restrict comp) {
     int rc = 0;
 #ifdef _OPENMP
     int64_t per = 8, chunks = (P + per - 1) / per;
@@ -190,12 +202,12 @@ int CAT(tca_person_all_, SUFFIX)(int64_t P, int64_t N, int threads, const REAL *
         int64_t begin = k * per, end = (k + 1) * per;
         if (end > P) end = P;
         rc |= CAT(tca_person_, SUFFIX)(P, N, begin, end, pos0, target, seeds, hseeds, M0, prm, max_steps, kind,
-                                       noise, hum, out, steps_out, D, coef, step_out, record, paths);
+                                       noise, hum, out, steps_out, D, coef, step_out, record, paths, comp);
     }
 #else
     (void)threads;
     rc = CAT(tca_person_, SUFFIX)(P, N, 0, P, pos0, target, seeds, hseeds, M0, prm, max_steps, kind, noise, hum,
-                                  out, steps_out, D, coef, step_out, record, paths);
+                                  out, steps_out, D, coef, step_out, record, paths, comp);
 #endif
     return rc;
 }

@@ -41,7 +41,7 @@ static inline uint32_t h32(uint32_t x) {
     return x ^ (x >> 15);
 }
 
-int tca_abi_version(void) { return 7; }
+int tca_abi_version(void) { return 8; }
 
 /* Trials per chunk a thread takes at a time (tca_rollout_all_*). */
 #define CHUNK 2048
