@@ -15,8 +15,10 @@ Shape vocabulary, used in every comment and assertion of the package:
 Angles are radians inside the code and degrees in configs, logs and ``summary.json``.
 """
 
+import importlib
 import time
 from pathlib import Path
+from typing import Any
 
 STARTED = time.perf_counter()
 """When the package was first imported: ``wall_s`` in ``summary.json`` counts from here."""
@@ -30,3 +32,54 @@ def conf_dir() -> Path:
         if (candidate / "config.yaml").is_file():
             return candidate
     raise FileNotFoundError("torchcoadapt's conf/ directory is missing from the installation")
+
+
+# The public API: the names a researcher uses, stable across internal moves. Loaded on first use
+# (PEP 562), so that ``import torchcoadapt`` stays light: the run's writer process imports the
+# package without torch.
+_EXPORTS = {
+    # the model
+    "ReachTask": "torchcoadapt.model.task",
+    "TaskParams": "torchcoadapt.model.task",
+    "distortion_matrix": "torchcoadapt.model.distortion",
+    "rotation_matrix": "torchcoadapt.model.distortion",
+    "linear_optimum": "torchcoadapt.model.distortion",
+    "direction_error_deg": "torchcoadapt.model.distortion",
+    "RotationPolicy": "torchcoadapt.model.policy",
+    "LinearPolicy": "torchcoadapt.model.policy",
+    "Human": "torchcoadapt.model.humans",
+    "IdealHuman": "torchcoadapt.model.humans",
+    "Outcome": "torchcoadapt.model.humans",
+    "NoisyHuman": "torchcoadapt.model.human_models",
+    "AdaptiveHuman": "torchcoadapt.model.human_models",
+    "PGHuman": "torchcoadapt.model.human_models",
+    "ReplayHuman": "torchcoadapt.model.replay",
+    "reinforce": "torchcoadapt.model.estimators",
+    "gpomdp": "torchcoadapt.model.estimators",
+    "enac": "torchcoadapt.model.estimators",
+    "Estimate": "torchcoadapt.model.estimators",
+    # the learning step and what it trains
+    "learning_step": "torchcoadapt.learning.step",
+    "Learners": "torchcoadapt.learning.step",
+    "make_learners": "torchcoadapt.learning.factory",
+    # the configuration
+    "Config": "torchcoadapt.config.schema",
+    "compose": "torchcoadapt.config.compose",
+    # a whole run
+    "rollout": "torchcoadapt.engines.chooser",
+}
+__all__ = [*_EXPORTS, "train", "conf_dir"]
+
+
+def __getattr__(name: str) -> Any:
+    if name == "train":  # the training module is callable: torchcoadapt.train(cfg) -> summary
+        return importlib.import_module("torchcoadapt.train")
+    if name in _EXPORTS:
+        value = getattr(importlib.import_module(_EXPORTS[name]), "compose_training" if name == "compose" else name)
+        globals()[name] = value
+        return value
+    raise AttributeError(f"module 'torchcoadapt' has no attribute {name!r}")
+
+
+def __dir__() -> list[str]:
+    return sorted([*globals(), *__all__])

@@ -60,6 +60,32 @@ def _check(psi: Tensor, ret: Tensor) -> None:
         )
 
 
+def _guarded_ratio(num: Tensor, den: Tensor) -> Tensor:
+    # den = <c^2> = 0 only when every trial's (cumulated) score is 0: then the baselined term is 0
+    # for any b, and b = 0 is reported instead of 0/0.
+    return torch.where(den > 0, num / den.clamp_min(torch.finfo(den.dtype).tiny), 0.0)
+
+
+def baseline_kind(kind: Baseline | str) -> Baseline:
+    """``kind`` as a :class:`Baseline`; an unknown one is a ``ValueError`` naming those allowed."""
+    try:
+        return Baseline(kind)
+    except ValueError:
+        raise ValueError(f"unknown baseline {kind!r}; allowed: {', '.join(BASELINES)}") from None
+
+
+def _select_baseline(
+    kind: Baseline | str, v: Tensor, wv: Tensor | None = None, w: Tensor | None = None
+) -> Tensor:
+    """The one dispatch of the baselines, on averages over trials (or sums, all alike):
+    ``optimal`` ``<w v> / <w>`` (``w`` the squared scores), ``mean`` ``<v>``, ``none`` 0."""
+    kind = baseline_kind(kind)
+    if kind is Baseline.optimal:
+        assert wv is not None and w is not None, "the optimal baseline needs <w v> and <w>"
+        return _guarded_ratio(wv, w)
+    return v if kind is Baseline.mean else torch.zeros_like(v)
+
+
 def optimal_baseline(psi: Tensor, ret: Tensor) -> Tensor:
     """``b_h = <psi_kh^2 R_k> / <psi_kh^2>`` (P, D), the variance-minimising constant per element."""
     _check(psi, ret)
@@ -74,13 +100,9 @@ def optimal_baseline(psi: Tensor, ret: Tensor) -> Tensor:
 def baseline(psi: Tensor, ret: Tensor, kind: Baseline | str) -> Tensor:
     """The baseline ``b`` (P, D) of the given kind: ``optimal``, ``mean`` (``<R_k>``) or ``none`` (0)."""
     _check(psi, ret)
-    if kind == "optimal":
+    if baseline_kind(kind) is Baseline.optimal:
         return optimal_baseline(psi, ret)
-    if kind == "mean":
-        return ret.mean(1, keepdim=True).expand(-1, psi.shape[2])  # (P, D)
-    if kind == "none":
-        return torch.zeros(psi.shape[0], psi.shape[2], dtype=psi.dtype, device=psi.device)
-    raise ValueError(f"unknown baseline {kind!r}; allowed: {', '.join(BASELINES)}")
+    return _select_baseline(kind, ret.mean(1, keepdim=True).expand(-1, psi.shape[2]))  # (P, D)
 
 
 def reinforce(psi: Tensor, ret: Tensor, kind: Baseline | str = "optimal") -> Estimate:
@@ -93,12 +115,6 @@ def reinforce(psi: Tensor, ret: Tensor, kind: Baseline | str = "optimal") -> Est
 # ---------------------------------------------------------------------------------------------
 # The estimator family of Peters & Schaal (2008): G(PO)MDP and the episodic natural actor-critic.
 # ---------------------------------------------------------------------------------------------
-
-
-def _guarded_ratio(num: Tensor, den: Tensor) -> Tensor:
-    # den = <c^2> = 0 only when every trial's (cumulated) score is 0: then the baselined term is 0
-    # for any b, and b = 0 is reported instead of 0/0.
-    return torch.where(den > 0, num / den.clamp_min(torch.finfo(den.dtype).tiny), 0.0)
 
 
 def gpomdp_reference(
@@ -128,15 +144,9 @@ def gpomdp_reference(
     c = score.cumsum(2)  # (P, N, T, D)
     disc = gamma ** torch.arange(T, dtype=r.dtype, device=r.device)  # (T,)
     rt = r * disc  # (P, N, T) gamma^t r_t
-    if kind == "optimal":
-        w = c.square()  # (P, N, T, D)
-        b = _guarded_ratio((w * rt[..., None]).mean(1), w.mean(1))  # (P, T, D)
-    elif kind == "mean":
-        b = rt.mean(1)[..., None].expand(-1, -1, score.shape[3])  # (P, T, D)
-    elif kind == "none":
-        b = torch.zeros_like(c[:, 0])  # (P, T, D)
-    else:
-        raise ValueError(f"unknown baseline {kind!r}; allowed: {', '.join(BASELINES)}")
+    w = c.square()  # (P, N, T, D)
+    mean_rt = rt.mean(1)[..., None].expand(-1, -1, score.shape[3])  # (P, T, D)
+    b = _select_baseline(kind, mean_rt, (w * rt[..., None]).mean(1), w.mean(1))  # (P, T, D)
     g = (c * (rt[..., None] - b[:, None])).sum(2).mean(1)  # (P, D)
     return Estimate(grad=g, baseline=b.sum(1))
 
@@ -232,14 +242,7 @@ def gpomdp(sums: StepSums, kind: Baseline | str = "optimal") -> Estimate:
     is ``sum_t b_t`` (P, D), on the scale of a return.
     """
     N = sums.n
-    if kind == "optimal":
-        b = _guarded_ratio(sums.c2_rho, sums.c2)  # (P, T, D)
-    elif kind == "mean":
-        b = (sums.rho / N)[..., None].expand_as(sums.c)  # (P, T, D)
-    elif kind == "none":
-        b = torch.zeros_like(sums.c)  # (P, T, D)
-    else:
-        raise ValueError(f"unknown baseline {kind!r}; allowed: {', '.join(BASELINES)}")
+    b = _select_baseline(kind, (sums.rho / N)[..., None].expand_as(sums.c), sums.c2_rho, sums.c2)  # (P, T, D)
     g = (sums.c_rho - b * sums.c).sum(1) / N  # (P, D)
     return Estimate(grad=g, baseline=b.sum(1))
 
@@ -269,19 +272,14 @@ def enac(psi: Tensor, ret: Tensor, kind: Baseline | str = "optimal") -> Estimate
     """
     _check(psi, ret)
     P, N, D = psi.shape
-    if kind == "optimal":
+    if baseline_kind(kind) is Baseline.optimal:
         phi = torch.cat([psi, torch.ones_like(psi[..., :1])], -1)  # (P, N, D + 1)
         A = phi.mT @ phi / N  # (P, D + 1, D + 1)
         y = (phi * ret[..., None]).mean(1)  # (P, D + 1)
         sol = (torch.linalg.pinv(A, hermitian=True) @ y[..., None])[..., 0]  # (P, D + 1)
         w, J = sol[:, :D], sol[:, D]  # (P, D), (P,)
     else:
-        if kind == "mean":
-            J = ret.mean(1)  # (P,)
-        elif kind == "none":
-            J = torch.zeros_like(ret[:, 0])  # (P,)
-        else:
-            raise ValueError(f"unknown baseline {kind!r}; allowed: {', '.join(BASELINES)}")
+        J = _select_baseline(kind, ret.mean(1))  # (P,): <R> or 0
         F = psi.mT @ psi / N  # (P, D, D)
         v = (psi * (ret - J[:, None])[..., None]).mean(1)  # (P, D)
         w = (torch.linalg.pinv(F, hermitian=True) @ v[..., None])[..., 0]  # (P, D)

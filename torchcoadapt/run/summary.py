@@ -1,0 +1,84 @@
+"""A training run's ``summary.json``, built by one function from the run's state and histories."""
+
+from __future__ import annotations
+
+from typing import Any
+
+import torch
+
+from torchcoadapt.config.schedule import Schedule
+from torchcoadapt.config.schema import Config
+from torchcoadapt.learning import Learners
+from torchcoadapt.model.distortion import linear_optimum, rotation_optimum_of
+from torchcoadapt.model.policy import LinearPolicy
+from torchcoadapt.run.checkpoint import SPLIT_TAGS, RunState
+from torchcoadapt.run.metrics import scheduled_keys
+
+
+def build_summary(
+    cfg: Config,
+    learners: Learners,
+    state: RunState,
+    schedule: Schedule,
+    engines: dict[str, int],
+    signal: str | None,
+) -> dict[str, Any]:
+    """The summary of a run after ``state.update`` updates (fewer than its length after a signal):
+    the final and tail (last 10 % of updates) theta, every update's curves, the engines that ran,
+    the blocks of a schedule, the linear machine's matrix. ``signal``: the one that stopped it."""
+    U, P = state.update, cfg.train.population
+    thetas = torch.stack(state.history["theta_deg"])  # (U, P)
+    grads = torch.stack(state.history["grad"])  # (U, P)
+    tail = thetas[-max(1, U // 10) :]  # the last 10 % of updates
+    split = {tag: [float(v) for v in state.history[tag]] for tag in SPLIT_TAGS}  # tag -> (U,) floats
+    summary: dict[str, Any] = {
+        "theta_deg": float(thetas[-1].mean()),
+        "theta_deg_tail": float(tail.mean()),
+        "theta_deg_per_learner": thetas[-1].tolist(),
+        "optimum_deg": rotation_optimum_of(learners.task.params),
+        "theta0_deg": cfg.policy.theta0_deg,
+        "updates": U,
+        "population": P,
+        "trials_per_update": cfg.train.trials_per_update,
+        "trials": state.trials,
+        "trial_steps": state.trial_steps,
+        "train_s": state.train_s,
+        "engine": max(engines, key=engines.__getitem__) if engines else None,
+        "engines": engines,
+        "seed": cfg.seed,
+        "interrupted": signal is not None,
+        "curves": {
+            "theta_deg_mean": thetas.mean(1).tolist(),
+            "theta_deg_std": (thetas.std(1) if P > 1 else torch.zeros(U)).tolist(),
+            "grad_mean": grads.mean(1).tolist(),
+            **split,
+        },
+        "final": {tag: curve[-1] for tag, curve in split.items()},
+        "tail": {tag: sum(curve[-len(tail) :]) / len(tail) for tag, curve in split.items()},
+    }
+    if schedule.given:  # the blocks (first and end update of each) and each update's block and task
+        summary["blocks"] = schedule.describe()
+        summary["curves"]["schedule/block"] = [schedule.block_at(u).index for u in range(U)]
+        for key in scheduled_keys(schedule):
+            summary["curves"][f"schedule/{key}"] = [getattr(schedule.params_at(u), key) for u in range(U)]
+    policy = learners.policy
+    if isinstance(policy, LinearPolicy):
+        summary["matrix"] = policy.M.detach().mean(0).reshape(4).tolist()
+        summary["matrix_per_learner"] = policy.M.detach().reshape(P, 4).tolist()
+        summary["optimum_matrix"] = linear_optimum(learners.task.twist.double().cpu()).reshape(4).tolist()
+    if signal is not None:
+        summary["signal"] = signal
+    return summary
+
+
+def final_metrics(summary: dict[str, Any], last: dict[str, float]) -> dict[str, float]:
+    """The HParams tab's metrics of a run: its final theta, error against the optimum, success,
+    return and training time, for comparing a sweep's runs side by side."""
+    return {
+        "theta_deg": summary["theta_deg"],
+        "theta_deg_tail": summary["theta_deg_tail"],
+        "error_deg": abs(summary["theta_deg_tail"] - summary["optimum_deg"]),
+        "success": last["task/success"],
+        "return": last["task/return"],
+        "train_s": summary["train_s"],
+    }
