@@ -25,7 +25,8 @@ CHAINS = {
     " play.instructions=false play.summary_s=0"
     f" && {PY} -m torchcoadapt.analyze session=$(ls outputs/play/*/*/session.jsonl | head -1)",
     "coadapt, coadapt_figures": f"{PY} -m torchcoadapt.coadapt debug=smoke"
-    f" && {PY} -m torchcoadapt.coadapt_figures",
+    f" && {PY} -m torchcoadapt.coadapt_figures --smoke",
+    "peers": f"{PY} -m torchcoadapt.peers debug=smoke",
     "figures": f"{PY} -m torchcoadapt.figures fig=6 debug=smoke",
     "train --help": f"{PY} -m torchcoadapt.train --help",
 }
@@ -54,7 +55,7 @@ def test_every_commands_smoke_form_leaves_the_checkout_clean(clone: Path) -> Non
     chains = dict(CHAINS)
     if importlib.util.find_spec("pygame") is None:
         del chains["play, analyze"]
-    if importlib.util.find_spec("gymnasium") is None:
+    if importlib.util.find_spec("gymnasium") is None or importlib.util.find_spec("stable_baselines3") is None:
         del chains["peers"]
     env = {
         **os.environ,

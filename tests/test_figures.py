@@ -52,20 +52,37 @@ def test_study_command_end_to_end(tmp_path, capsys) -> None:
 @pytest.mark.parametrize(
     ("module", "arg", "message"),
     [
-        (figures, "fig=8", "fig must be one of 4, 5, 6, 7, all"),
+        (figures, "fig=8", "fig must be a comma list of 4, 5, 6, 7, all"),
+        (figures, "figg=6", "unknown key figg (did you mean fig?)"),
+        (figures, "--figg=6", "(did you mean --fig?)"),
         (figures, "gammas=0,2", "gammas must be"),
         (figures, "train.population=0", "train.population must be"),
-        (figures, "no_such_key=1", "no_such_key"),
+        (figures, "train.updatez=3", "did you mean train.updates?"),
+        (figures, "no_such_key=1", "unknown key no_such_key"),
+        (figures, "fig", "'fig' is not allowed here"),
         (estimator_study, "estimators=ppo", "estimators must be"),
-        (estimator_study, "part=some", "part must be one of"),
+        (estimator_study, "part=some", "part must be a comma list of all, fixed, converge"),
         (estimator_study, "repeats=1", "repeats must be"),
+        (estimator_study, "repeat=8", "(did you mean repeats?)"),
     ],
 )
 def test_bad_arguments_are_refused_before_anything_is_written(tmp_path, capsys, module, arg, message) -> None:
     out = tmp_path / "out"
-    assert module.main([arg, "debug=smoke", f"out={out}"]) == 2
-    assert message in capsys.readouterr().err
+    with pytest.raises(SystemExit) as stop:
+        module.main([arg, "debug=smoke", f"out={out}"])
+    (line,) = capsys.readouterr().err.splitlines()
+    assert stop.value.code == 2 and line.startswith("error: ") and message in line, line
     assert not out.exists()
+
+
+@pytest.mark.parametrize("module", [figures, estimator_study])
+def test_the_help_page_is_plain_text_with_the_defaults_and_examples(module, capsys) -> None:
+    with pytest.raises(SystemExit) as stop:
+        module.main(["--help"])
+    out = capsys.readouterr().out
+    assert stop.value.code == 0 and "(default: " in out and "train.population=" in out
+    assert out.split("examples:")[1].count(f"python -m torchcoadapt.{module.__name__.split('.')[-1]}") == 2
+    assert not any(markup in out for markup in (":data:", ":func:", ":class:", "``"))
 
 
 def test_band_is_the_mean_its_interval_and_the_learners_percentiles() -> None:
@@ -96,3 +113,12 @@ def test_stays_within_counts_trials_until_theta_settles_for_good() -> None:
     assert c.stays_within(-10.0, 0.5, min_stay=2).tolist() == [30.0, torch.inf, 30.0]
     theta[-1, 1] = -11.0  # now outside at the end
     assert torch.isinf(Curves(theta, theta + 10, torch.zeros(4, 3), trials).stays_within(-10.0, 0.5)[1])
+
+
+def test_a_diverged_tail_is_said_not_printed() -> None:
+    row = {"tail_rms_deg": 939777.6, "diverged_learners": 2, "tail_rms_deg_of_the_rest": None}
+    assert estimator_study.tail_error(row, population=2) == "diverged"
+    row = {"tail_rms_deg": 706.6, "diverged_learners": 1, "tail_rms_deg_of_the_rest": 3.951}
+    assert estimator_study.tail_error(row, population=2) == "3.95 (1 of 2 diverged)"
+    row = {"tail_rms_deg": 8.234, "diverged_learners": 0, "tail_rms_deg_of_the_rest": 8.234}
+    assert estimator_study.tail_error(row, population=2) == "8.23"

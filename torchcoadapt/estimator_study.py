@@ -36,13 +36,17 @@ from typing import Any
 
 import torch
 
-from torchcoadapt.config import compose as cli
 from torchcoadapt.config.compose import (
-    UsageError,
+    ArgumentParser,
     compose_training,
+    config_defaults,
     default_out,
+    directory_option,
+    fail,
+    floats_option,
     freeze_imports,
-    parse_floats,
+    int_option,
+    names_option,
 )
 from torchcoadapt.config.schema import Config, ConfigError, EstimatorName
 from torchcoadapt.engines.chooser import rollout
@@ -53,6 +57,8 @@ from torchcoadapt.studies.curves import learning_curves
 from torchcoadapt.studies.plotting import pyplot, save_png
 
 ESTIMATORS = tuple(e.value for e in EstimatorName)
+DIVERGED_DEG = 90.0
+"""A learner whose tail RMS distance to the optimum exceeds this (a quarter turn) has diverged."""
 
 
 @dataclass
@@ -67,43 +73,52 @@ class StudyArgs:
     overrides: list[str]
 
 
-def _names(key: str, value: str, allowed: Sequence[str]) -> tuple[str, ...]:
-    names = tuple(v for v in value.strip("[]").split(",") if v)
-    if not names or any(n not in allowed for n in names):
-        raise UsageError(
-            f"{key}={value!r} is not allowed: {key} must be a comma list of {', '.join(allowed)}"
-        )
-    return names
+def build_parser() -> ArgumentParser:
+    keys = ("train.population", "train.updates", "train.trials_per_update", "estimator.gamma", "optim.lr")
+    p = ArgumentParser(
+        prog="python -m torchcoadapt.estimator_study",
+        description=(__doc__ or "").split("\n\nArguments are")[0].replace("``", ""),
+        epilog="Every other key=value argument is a config override as for python -m torchcoadapt.train"
+        " (estimator.until_converged=true, debug=smoke, ...); its main keys now: "
+        + ", ".join(f"{k}={v}" for k, v in config_defaults(compose_training([]), keys).items())
+        + ".\nThe options can be written key=value too (part=fixed, out=DIR).",
+        examples=[
+            "python -m torchcoadapt.estimator_study",
+            "python -m torchcoadapt.estimator_study part=fixed repeats=16 debug=smoke",
+        ],
+    )
+    add = p.add_argument
+    add(
+        "--part", type=names_option("part", ("all", "fixed", "converge")), default="all", help="the parts run"
+    )
+    add("--repeats", type=int_option("repeats", 2), default=64, help="fixed: independent batches per theta")
+    add("--within", type=floats_option("within", lambda v: v > 0, "> 0"), default="0.5", help="converge: deg")
+    add(
+        "--estimators",
+        type=names_option("estimators", ESTIMATORS),
+        default=",".join(ESTIMATORS),
+        help="which",
+    )
+    add("--baselines", type=names_option("baselines", BASELINES), default=",".join(BASELINES), help="which")
+    add(
+        "--out",
+        type=directory_option("out"),
+        default=None,
+        help="default: outputs/estimator_study/<date>/<time>",
+    )
+    add("--threads", type=int_option("threads", 1), default=1, help="torch threads")
+    return p
 
 
-def parse_study_args(argv: Sequence[str]) -> StudyArgs:
-    a = StudyArgs(("fixed", "converge"), 64, 0.5, ESTIMATORS, BASELINES, None, 1, [])
-    for arg in argv:
-        key, eq, value = arg.partition("=")
-        if not eq:
-            raise UsageError(f"{arg!r} is not allowed here: arguments are key=value")
-        if key == "part":
-            if value not in ("all", "fixed", "converge"):
-                raise UsageError(f"part={value!r} is not allowed: part must be one of all, fixed, converge")
-            a.parts = ("fixed", "converge") if value == "all" else (value,)
-        elif key in ("repeats", "threads"):
-            least = 2 if key == "repeats" else 1
-            if not value.isdigit() or int(value) < least:
-                raise UsageError(f"{key}={value!r} is not allowed: {key} must be an integer >= {least}")
-            setattr(a, key, int(value))
-        elif key == "within":
-            a.within = parse_floats(key, value, lambda v: v > 0, "> 0")[0]
-        elif key == "estimators":
-            a.estimators = _names(key, value, ESTIMATORS)
-        elif key == "baselines":
-            a.baselines = _names(key, value, BASELINES)
-        elif key == "out":
-            if not value:
-                raise UsageError("out='' is not allowed: out must name a directory")
-            a.out = Path(value)
-        else:
-            a.overrides.append(arg)
-    return a
+def parse_study_args(argv: Sequence[str] | None) -> StudyArgs:
+    """This command's own options and the config overrides; a refusal exits in one line (status 2)."""
+    ns, overrides = build_parser().parse_with_overrides(argv)
+    parts = (
+        ("fixed", "converge") if "all" in ns.part else tuple(p for p in ("fixed", "converge") if p in ns.part)
+    )
+    return StudyArgs(
+        parts, ns.repeats, ns.within[0], ns.estimators, ns.baselines, ns.out, ns.threads, overrides
+    )
 
 
 def fixed_theta(
@@ -170,6 +185,8 @@ def converge(
         used = c.stays_within(optimum, within, min_stay=max(1, U // 5))  # (P,)
         reached = used[torch.isfinite(used)]
         err = c.theta_deg.double() - optimum  # (U + 1, P)
+        per_learner = err[-max(1, U // 5) :].square().mean(0).sqrt()  # (P,) tail RMS of each learner
+        gone = ~(per_learner <= DIVERGED_DEG)  # (P,) diverged (or not finite)
         tail_rms = float(err[-max(1, U // 5) :].square().mean().sqrt())
         rms = err.square().mean(1).sqrt()  # (U + 1,)
         rows.append(
@@ -181,6 +198,10 @@ def converge(
                 "median_trials": float(reached.median()) if reached.numel() else None,
                 "trials_per_learner": float(c.trials.double().sum(0).mean()),
                 "tail_rms_deg": tail_rms,
+                "diverged_learners": int(gone.sum()),
+                "tail_rms_deg_of_the_rest": float(per_learner[~gone].square().mean().sqrt())
+                if bool((~gone).any())
+                else None,
             }
         )
         curves[f"{name}/{kind}"] = rms.tolist()
@@ -196,6 +217,17 @@ def converge(
         "rows": rows,
         "rms_curves": curves,
     }
+
+
+def tail_error(row: dict[str, Any], population: int) -> str:
+    """The tail RMS error as the table shows it: ``diverged`` for learners that turned away (a tail
+    RMS over :data:`DIVERGED_DEG`), whose error is no measure of the estimator's accuracy."""
+    gone = row.get("diverged_learners", 0)
+    if not gone:
+        return f"{row['tail_rms_deg']:.2f}"
+    if row.get("tail_rms_deg_of_the_rest") is None:
+        return "diverged" if gone == population else f"diverged ({gone} of {population})"
+    return f"{row['tail_rms_deg_of_the_rest']:.2f} ({gone} of {population} diverged)"
 
 
 def tables(data: dict[str, Any]) -> str:
@@ -235,7 +267,7 @@ def tables(data: dict[str, Any]) -> str:
             med = "-" if r["median_trials"] is None else f"{r['median_trials']:.0f}"
             lines.append(
                 f"| {r['estimator']} | {r['baseline']} | {r['lr']:.3g} | {r['reached']:.0%} | {med}"
-                f" | {r['trials_per_learner']:.0f} | {r['tail_rms_deg']:.2f} |"
+                f" | {r['trials_per_learner']:.0f} | {tail_error(r, cv['population'])} |"
             )
         lines.append("")
     return "\n".join(lines)
@@ -304,36 +336,12 @@ def run_study(cfg: Config, a: StudyArgs, out: Path, log: Callable[[str], None] =
     return data
 
 
-def help_text() -> str:
-    """``python -m torchcoadapt.estimator_study --help``."""
-    own = {
-        "part": "all (fixed, converge)",
-        "repeats": 64,
-        "within": 0.5,
-        "estimators": ",".join(ESTIMATORS),
-        "baselines": ",".join(BASELINES),
-        "out": "outputs/estimator_study/<date>/<time>",
-        "threads": 1,
-    }
-    keys = ("train.population", "train.updates", "train.trials_per_update", "estimator.gamma", "optim.lr")
-    examples = (
-        "python -m torchcoadapt.estimator_study",
-        "python -m torchcoadapt.estimator_study part=fixed repeats=16 debug=smoke",
-    )
-    return cli.help_page(__doc__ or "", own | cli.config_defaults(compose_training([]), keys), examples)
-
-
 def main(argv: Sequence[str] | None = None) -> int:
-    argv = sys.argv[1:] if argv is None else list(argv)
-    if cli.wants_help(argv):
-        print(help_text())
-        return 0
+    a = parse_study_args(argv)
     try:
-        a = parse_study_args(argv)
         cfg = compose_training(a.overrides)
-    except (UsageError, ConfigError) as err:
-        print(f"error: {err}", file=sys.stderr)
-        return 2
+    except ConfigError as err:
+        fail(str(err))
     torch.set_num_threads(a.threads)
     out = a.out or default_out("estimator_study")
     print(f"estimator study ({', '.join(a.parts)}) -> {out}")

@@ -1,17 +1,13 @@
 """Reproduce the paper's Figs. 4-7 with bands over many learners: ``python -m torchcoadapt.figures fig=all``.
 
-- Fig. 4: the reward factor ``gamma`` swept over :data:`GAMMAS`: theta and the residual twist.
-- Fig. 5: the policy's ``sigma1 = sigma2`` swept over :data:`SIGMAS`: the same.
+- Fig. 4: the reward factor gamma swept over --gammas: theta and the residual twist.
+- Fig. 5: the policy's sigma1 = sigma2 swept over --sigmas: the same.
 - Fig. 6: theta over updates at the composed config (the paper's gamma 0.5, lr 0.1, sigma 0.1).
-- Fig. 7: the gradient estimate ``g`` over updates at the same config.
+- Fig. 7: the gradient estimate g over updates at the same config.
 
-Arguments are ``key=value``: ``fig=4|5|6|7|all``, ``out=DIR`` (default
-``outputs/figures/<date>/<time>``), ``gammas=0,0.5,0.9`` and ``sigmas=0.05,0.1`` to change a
-sweep, ``threads=N`` (torch threads, default 1); every other argument is a config override as for
-``torchcoadapt.train`` (``train.population=40``, ``estimator=gpomdp``, ``debug=smoke``, ...).
-Each value of a sweep is one population of ``train.population`` learners trained together. Writes
-``fig<k>.png`` and ``figures.json`` (the plotted curves) in the output directory; a bad argument is
-refused with one message and exit status 2 before anything is run or written.
+Each value of a sweep is one population of train.population learners trained together. Writes
+fig<k>.png and figures.json (the plotted curves) in the output directory; a bad argument is
+refused in one line (exit 2) before anything is run or written.
 """
 
 from __future__ import annotations
@@ -27,13 +23,17 @@ from typing import Any
 import torch
 from torch import Tensor
 
-from torchcoadapt.config import compose as cli
 from torchcoadapt.config.compose import (
-    UsageError,
+    ArgumentParser,
     compose_training,
+    config_defaults,
     default_out,
+    directory_option,
+    fail,
+    floats_option,
     freeze_imports,
-    parse_floats,
+    int_option,
+    names_option,
 )
 from torchcoadapt.config.schema import Config, ConfigError
 from torchcoadapt.run.logs import write_json_atomic
@@ -57,33 +57,54 @@ class Args:
     overrides: list[str]
 
 
-def parse_args(argv: Sequence[str]) -> Args:
-    """Split ``key=value`` arguments into this command's own and config overrides."""
-    figs: tuple[str, ...] = FIGS
-    out, gammas, sigmas, threads, overrides = None, GAMMAS, SIGMAS, 1, []
-    for arg in argv:
-        key, _, value = arg.partition("=")
-        if key == "fig":
-            if value not in (*FIGS, "all"):
-                raise UsageError(f"fig={value!r} is not allowed: fig must be one of 4, 5, 6, 7, all")
-            figs = FIGS if value == "all" else (value,)
-        elif key == "out":
-            if not value:
-                raise UsageError("out='' is not allowed: out must name a directory")
-            out = Path(value)
-        elif key == "gammas":
-            gammas = parse_floats(key, value, lambda v: 0 <= v <= 1, "in [0, 1]")
-        elif key == "sigmas":
-            sigmas = parse_floats(key, value, lambda v: v > 0, "> 0")
-        elif key == "threads":
-            if not value.isdigit() or int(value) < 1:
-                raise UsageError(f"threads={value!r} is not allowed: threads must be an integer >= 1")
-            threads = int(value)
-        elif "=" not in arg:
-            raise UsageError(f"{arg!r} is not allowed here: arguments are key=value")
-        else:
-            overrides.append(arg)
-    return Args(figs, out, gammas, sigmas, threads, overrides)
+def build_parser() -> ArgumentParser:
+    keys = ("train.population", "train.updates", "train.trials_per_update", "estimator.gamma", "optim.lr")
+    p = ArgumentParser(
+        prog="python -m torchcoadapt.figures",
+        description="The paper's Figs. 4-7 with bands over many learners.\n\n"
+        + (__doc__ or "").split("\n\n", 1)[1].strip().rstrip('"'),
+        epilog="Every other key=value argument is a config override as for python -m torchcoadapt.train"
+        " (train.population=40, estimator=gpomdp, debug=smoke, ...); its main keys now: "
+        + ", ".join(f"{k}={v}" for k, v in config_defaults(compose_training([]), keys).items())
+        + ".\nThe options can be written key=value too (fig=6, out=DIR).",
+        examples=[
+            "python -m torchcoadapt.figures fig=all",
+            "python -m torchcoadapt.figures fig=6 debug=smoke",
+        ],
+    )
+    p.add_argument(
+        "--fig",
+        type=names_option("fig", (*FIGS, "all")),
+        default="all",
+        help="figures: 4, 5, 6, 7 or all, or a comma list",
+    )
+    p.add_argument(
+        "--out",
+        type=directory_option("out"),
+        default=None,
+        help="output directory (default: outputs/figures/<date>/<time>)",
+    )
+    p.add_argument(
+        "--gammas",
+        type=floats_option("gammas", lambda v: 0 <= v <= 1, "in [0, 1]"),
+        default=",".join(f"{g:g}" for g in GAMMAS),
+        help="Fig. 4's gammas",
+    )
+    p.add_argument(
+        "--sigmas",
+        type=floats_option("sigmas", lambda v: v > 0, "> 0"),
+        default=",".join(f"{g:g}" for g in SIGMAS),
+        help="Fig. 5's sigmas",
+    )
+    p.add_argument("--threads", type=int_option("threads", 1), default=1, help="torch threads")
+    return p
+
+
+def parse_args(argv: Sequence[str] | None) -> Args:
+    """This command's own options and the config overrides; a refusal exits in one line (status 2)."""
+    ns, overrides = build_parser().parse_with_overrides(argv)
+    figs = FIGS if "all" in ns.fig else tuple(f for f in FIGS if f in ns.fig)
+    return Args(figs, ns.out, tuple(ns.gammas), tuple(ns.sigmas), ns.threads, overrides)
 
 
 # ---------------------------------------------------------------- statistics of a population
@@ -249,31 +270,12 @@ def make_figures(cfg: Config, args: Args, out: Path, log: Callable[[str], None] 
     return data
 
 
-def help_text() -> str:
-    """``python -m torchcoadapt.figures --help``."""
-    own = {
-        "fig": "all (4, 5, 6, 7)",
-        "out": "outputs/figures/<date>/<time>",
-        "gammas": ",".join(f"{g:g}" for g in GAMMAS),
-        "sigmas": ",".join(f"{s:g}" for s in SIGMAS),
-        "threads": 1,
-    }
-    keys = ("train.population", "train.updates", "train.trials_per_update", "estimator.gamma", "optim.lr")
-    examples = ("python -m torchcoadapt.figures fig=all", "python -m torchcoadapt.figures fig=6 debug=smoke")
-    return cli.help_page(__doc__ or "", own | cli.config_defaults(compose_training([]), keys), examples)
-
-
 def main(argv: Sequence[str] | None = None) -> int:
-    argv = sys.argv[1:] if argv is None else list(argv)
-    if cli.wants_help(argv):
-        print(help_text())
-        return 0
+    args = parse_args(argv)
     try:
-        args = parse_args(argv)
         cfg = compose_training(args.overrides)
-    except (UsageError, ConfigError) as err:
-        print(f"error: {err}", file=sys.stderr)
-        return 2
+    except ConfigError as err:
+        fail(str(err))
     torch.set_num_threads(args.threads)
     out = args.out or default_out("figures")
     print(f"figures {', '.join(args.figs)} -> {out} ({_describe(cfg)})")

@@ -177,6 +177,25 @@ def parse_overrides(args: Sequence[str]) -> list[Override]:
 
 MAX_CHECKS = 16
 """The most compositions a sweep's check runs (about 0.1 s each)."""
+MAX_KEY = 255
+"""The longest key a command line may name (the longest config key is a few dozen characters)."""
+
+
+def refuse_unsafe_overrides(overrides: Sequence[str]) -> None:
+    """Refuse, in one line (:class:`ConfigError`), a key longer than :data:`MAX_KEY` and a value
+    holding an OmegaConf interpolation (``${...}``: ``${oc.env:HOME}`` would read the
+    environment, ``${a}`` another key): a value on the command line is the value itself."""
+    for arg in overrides:
+        key, _, value = str(arg).partition("=")
+        if len(key) > MAX_KEY:
+            raise ConfigError(
+                f"a key of {len(key)} characters ({key[:40]}...) is not allowed: keys are at most {MAX_KEY}"
+            )
+        if "${" in value:
+            raise ConfigError(
+                f"{key}={value[:60]!r} is not allowed: interpolations (${{...}}) are not read from the "
+                "command line; give the value itself"
+            )
 
 
 def compose_checked(
@@ -189,6 +208,7 @@ def compose_checked(
     ``-m``), each value of a sweep is checked (up to :data:`MAX_CHECKS` compositions; a job of a
     longer sweep still refuses a bad value itself); the first combination's result is returned.
     """
+    refuse_unsafe_overrides(overrides)
     parsed = parse_overrides(overrides)
     if any(o.is_sweep_override() for o in parsed) and not sweeps:
         bad = next(o for o in parsed if o.is_sweep_override())
@@ -287,8 +307,15 @@ class _Formatter(argparse.ArgumentDefaultsHelpFormatter, argparse.RawDescription
 
 
 class ArgumentParser(argparse.ArgumentParser):
-    """An ``argparse`` parser for the apps' help pages and refusals: each option's default in
-    ``--help``, ``examples`` after the options, and a refusal in one line (``error: ...``, exit 2)."""
+    """The one parser of the apps that are not Hydra apps (the apps that read files, and the
+    studies that run the training config under their own options).
+
+    Each option's default in ``--help``, ``examples`` after the options, a refusal in one line
+    (``error: ...``, exit 2) that names the closest option, and ``key=value`` spellings of the
+    options: ``out=DIR`` is ``--out DIR``, ``heading_steps=5`` is ``--heading-steps 5``.
+    :meth:`parse_with_overrides` leaves every other ``key=value`` argument to the training config
+    (``debug=smoke``, ``train.population=40``), refusing a key that is neither.
+    """
 
     def __init__(self, *args: Any, examples: Sequence[str] = (), **kwargs: Any) -> None:
         kwargs.setdefault("formatter_class", _Formatter)
@@ -297,11 +324,63 @@ class ArgumentParser(argparse.ArgumentParser):
             kwargs["epilog"] = (epilog + "\n\nexamples:\n" + "\n".join(f"  {e}" for e in examples)).strip()
         super().__init__(*args, **kwargs)
 
+    def _own_keys(self) -> list[str]:
+        """The options' names as ``key=value`` keys (``heading_steps``), help aside."""
+        return [
+            o[2:].replace("-", "_")
+            for a in self._actions
+            for o in a.option_strings
+            if o.startswith("--") and o != "--help"
+        ]
+
+    def _spelled(self, arg: str) -> str:
+        """``key=value`` of an option as ``--key=value``; anything else as it is."""
+        key, sep, value = arg.partition("=")
+        flag = "--" + key.replace("_", "-")
+        if sep and not arg.startswith("-") and flag in self._option_string_actions and flag != "--help":
+            return f"{flag}={value}"
+        return arg
+
+    def parse_known_args(  # type: ignore[override]
+        self, args: Sequence[str] | None = None, namespace: argparse.Namespace | None = None
+    ) -> tuple[argparse.Namespace, list[str]]:
+        argv = [self._spelled(a) for a in (sys.argv[1:] if args is None else args)]
+        return super().parse_known_args(argv, namespace)
+
+    def parse_with_overrides(self, argv: Sequence[str] | None = None) -> tuple[argparse.Namespace, list[str]]:
+        """The options, and the ``key=value`` arguments left for the training config; refuses an
+        unknown option, an argument that is not ``key=value``, and a key that is neither an option
+        nor the training config's (with the closest of both)."""
+        args, rest = self.parse_known_args(argv)
+        for arg in rest:
+            if arg.startswith("-"):
+                self.error(f"unrecognized arguments: {arg}")
+            if "=" not in arg or arg.startswith("="):
+                self.error(f"{arg!r} is not allowed here: arguments are --option value or key=value")
+        if rest:
+            known = known_keys("config")
+            top = {k.split(".")[0] for k in known}
+            for arg in rest:
+                key = arg.partition("=")[0].lstrip("+~")
+                if key.split(".")[0] not in top and key.split(".")[0] != "hydra":
+                    close = did_you_mean(key, self._own_keys()) or did_you_mean(key, known)
+                    fail(
+                        f"unknown key {key}{close}; this command's own keys are"
+                        f" {', '.join(self._own_keys())}, every other key is the training config's"
+                        f" (python -m torchcoadapt.train --help)"
+                    )
+        return args, rest
+
     def error(self, message: str) -> NoReturn:
         if message.startswith("unrecognized arguments: "):  # the closest option for a typo
             options = [o for a in self._actions for o in a.option_strings]
             unknown = message.split(": ", 1)[1].split()
-            message += "".join(did_you_mean(u.split("=")[0], options) for u in unknown if u.startswith("-"))
+            message += "".join(
+                did_you_mean(u.split("=")[0], options)
+                if u.startswith("-")
+                else did_you_mean(u.split("=")[0], self._own_keys())
+                for u in unknown
+            )
         fail(f"{message} (see {self.prog} --help)")
 
 
@@ -347,6 +426,60 @@ def parse_floats(key: str, value: str, ok: Callable[[float], bool], allowed: str
     if not values or not all(ok(v) for v in values):
         raise UsageError(f"{key}={value!r} is not allowed: {key} must be a comma list of numbers {allowed}")
     return values
+
+
+def floats_option(key: str, ok: Callable[[float], bool], allowed: str) -> Callable[[str], tuple[float, ...]]:
+    """An :class:`ArgumentParser` ``type=``: a comma list of numbers, each ``ok`` (``allowed`` says which)."""
+
+    def parse(value: str) -> tuple[float, ...]:
+        try:
+            return parse_floats(key, value, ok, allowed)
+        except UsageError as err:
+            raise argparse.ArgumentTypeError(str(err)) from None
+
+    return parse
+
+
+def names_option(key: str, allowed: Sequence[str]) -> Callable[[str], tuple[str, ...]]:
+    """An :class:`ArgumentParser` ``type=``: a comma list of names out of ``allowed``."""
+
+    def parse(value: str) -> tuple[str, ...]:
+        names = tuple(v for v in value.strip("[]").split(",") if v)
+        if not names or any(n not in allowed for n in names):
+            bad = next((n for n in names if n not in allowed), value)
+            raise argparse.ArgumentTypeError(
+                f"{key}={value!r} is not allowed: {key} must be a comma list of {', '.join(allowed)}"
+                + did_you_mean(bad, allowed)
+            )
+        return names
+
+    return parse
+
+
+def int_option(key: str, least: int) -> Callable[[str], int]:
+    """An :class:`ArgumentParser` ``type=``: an integer ``>= least``."""
+
+    def parse(value: str) -> int:
+        if not value.strip().isdigit() or int(value) < least:
+            raise argparse.ArgumentTypeError(
+                f"{key}={value!r} is not allowed: {key} must be an integer >= {least}"
+            )
+        return int(value)
+
+    return parse
+
+
+def directory_option(key: str) -> Callable[[str], Path]:
+    """An :class:`ArgumentParser` ``type=``: a directory to write into (made if missing, not a file)."""
+
+    def parse(value: str) -> Path:
+        if not value:
+            raise argparse.ArgumentTypeError(f"{key}='' is not allowed: {key} must name a directory")
+        if Path(value).exists() and not Path(value).is_dir():
+            raise argparse.ArgumentTypeError(f"{key}={value} is a file: {key} must be a directory")
+        return Path(value)
+
+    return parse
 
 
 def compose_training(overrides: Sequence[str]) -> Config:
