@@ -54,12 +54,13 @@ def run(cfg: object, run_dir: Path) -> None:
     except Exception as err:  # a database that cannot be opened: one line, not a traceback
         fail(f"cannot open the study's database ({type(err).__name__}: {str(err).splitlines()[0][:200]})")
     s = cfg.serve  # type: ignore[attr-defined]
+    _Server = _server_class()
     app = build_app(study)
     config = uvicorn.Config(
         app, host=s.host, port=s.port, workers=1, log_level="warning", access_log=False,
         timeout_graceful_shutdown=30, server_header=False, date_header=False,
     )  # fmt: skip
-    server = uvicorn.Server(config)
+    server = _Server(config)
 
     async def serve() -> None:
         task = asyncio.create_task(server.serve())
@@ -81,6 +82,20 @@ def run(cfg: object, run_dir: Path) -> None:
     if not server.started:
         fail(f"cannot listen on {s.host}:{s.port} (in use, or not an address of this machine)")
     print("stopped: every acknowledged trial is in the database", flush=True)
+
+
+def _server_class() -> type:
+    import uvicorn
+
+    class Server(uvicorn.Server):
+        """uvicorn's server, which after a graceful stop on SIGTERM or SIGINT exits with status 0
+        (uvicorn raises the signal again once it stopped, so that the process dies by it)."""
+
+        def handle_exit(self, sig: int, frame: object) -> None:
+            super().handle_exit(sig, frame)  # type: ignore[arg-type]
+            self._captured_signals.clear()
+
+    return Server
 
 
 EXPORT_KEYS = ("dir", "out", "database")
