@@ -64,17 +64,36 @@ def test_analyze_reads_a_truncated_session_with_a_warning(recorded, tmp_path, ca
         (["session=FOREIGN"], "not a torchcoadapt session file"),
         (["session=MISSING"], "no such file"),
         ([], "session=<path> is required"),
-        (["session=X", "bins=3"], "unknown argument 'bins=3'"),
+        (["session=X", "bins=3"], "unrecognized arguments: bins=3"),
+        (["sesion=X"], "did you mean session?"),
         (["session=X", "block=0"], "block must be an integer >= 1"),
+        (["session=EMPTYDIR"], "is a directory without a session.jsonl"),
     ],
 )
 def test_analyze_refuses_bad_input_and_writes_nothing(tmp_path, capsys, args, message):
     foreign = tmp_path / "notes.jsonl"
     foreign.write_text('{"run": 1, "loss": 0.5}\n')
-    args = [a.replace("FOREIGN", str(foreign)).replace("MISSING", str(tmp_path / "none.jsonl")) for a in args]
-    assert main([*args, f"out={tmp_path / 'out'}"]) == 2
-    assert message in capsys.readouterr().err
+    (tmp_path / "empty").mkdir()
+    args = [
+        a.replace("FOREIGN", str(foreign))
+        .replace("MISSING", str(tmp_path / "none.jsonl"))
+        .replace("EMPTYDIR", str(tmp_path / "empty"))
+        for a in args
+    ]
+    try:
+        code = main([*args, f"out={tmp_path / 'out'}"])
+    except SystemExit as stop:
+        code = stop.code
+    (line,) = capsys.readouterr().err.splitlines()
+    assert code == 2 and line.startswith("error: ") and message in line, line
     assert not (tmp_path / "out").exists() and not (tmp_path / "analysis").exists()
+
+
+def test_analyze_takes_the_play_runs_directory(recorded, tmp_path, capsys):
+    out = tmp_path / "figs"
+    assert main([str(recorded.parent), f"out={out}"]) == 0
+    assert json.loads((out / "analysis.json").read_text())["session"] == str(recorded)
+    assert main([f"--session={recorded.parent}", f"out={tmp_path / 'again'}"]) == 0
 
 
 def test_heading_error_and_normalised_path(tmp_path):

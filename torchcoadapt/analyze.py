@@ -12,8 +12,9 @@ Writes into ``out`` (default: ``analysis/`` beside the session file):
 - ``analysis.json``: the numbers behind the figures; ``theta_deg_final`` is the session's final
   ``theta``, after the update that followed the last trial (the value ``play`` reports).
 
-Options (``key=value``): ``session`` (required), ``out``, ``block`` (trials per early / late block,
-default 10), ``heading_steps`` (default 5). Only valid session files are read: a truncated last
+Options (``--option value`` or ``key=value``): ``session`` (required: the file, or the play run's
+directory holding it), ``out``, ``block`` (trials per early / late block, default 10),
+``heading_steps`` (default 5). Only valid session files are read: a truncated last
 line is skipped with a warning; a foreign or corrupt file is refused with a message and exit 2.
 """
 
@@ -29,19 +30,23 @@ from typing import Any
 import torch
 from torch import Tensor
 
-from torchcoadapt.config.compose import freeze_imports, help_page, plural, wants_help
+from torchcoadapt.config.compose import (
+    ArgumentParser,
+    directory_option,
+    fail,
+    freeze_imports,
+    int_option,
+    plural,
+)
 from torchcoadapt.config.schedule import blocks_of_trials, shade_blocks
-from torchcoadapt.config.schema import did_you_mean
 from torchcoadapt.model.task import signed_angle
+from torchcoadapt.records.rundir import RunDirError, claim_run
 from torchcoadapt.records.session import Session, SessionError, SessionWarning, Trial, read_session
 from torchcoadapt.run.logs import write_json_atomic
-from torchcoadapt.studies.plotting import save_png
+from torchcoadapt.studies.plotting import pyplot, save_png
 
 DEFAULTS = {"block": 10, "heading_steps": 5}
 """The defaults of the integer options."""
-USAGE = (
-    "usage: python -m torchcoadapt.analyze session=<session.jsonl> [out=<dir>] [block=10] [heading_steps=5]"
-)
 
 
 def heading_error_deg(trial: Trial, steps: int = 5) -> float:
@@ -96,38 +101,19 @@ def _moving_mean(values: Sequence[float], window: int) -> list[float]:
     return out
 
 
-def analyze(
-    session: Session | Path | str, out: Path | str | None = None, *, block: int = 10, heading_steps: int = 5
-) -> dict[str, Any]:
-    """Write the figures and ``analysis.json`` of a session into ``out``; return the numbers."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    from matplotlib import pyplot as plt
+def _theta_figure(session: Session, heading: list[float], block: int, heading_steps: int, path: Path) -> None:
+    """theta over trials (the optimum, the updates, a schedule's blocks) and the heading error."""
+    plt = pyplot()
     from matplotlib.ticker import MaxNLocator
 
-    if not isinstance(session, Session):
-        session = read_session(session)
     trials = session.trials
-    if not trials:
-        raise SessionError(f"{session.path}: the session holds no completed trial")
-    out = Path(out) if out is not None else session.path.parent / "analysis"
-    out.mkdir(parents=True, exist_ok=True)
-    env = session.env
-    bias, screen = float(env["bias_deg"]), float(env["screen"])
+    bias = float(session.env["bias_deg"])
     index = [tr.index + 1 for tr in trials]  # 1-based trial numbers
-    theta = [tr.theta_deg for tr in trials]
-    heading = [heading_error_deg(tr, heading_steps) for tr in trials]
-    reach = [tr.reach_s for tr in trials]
-    steps = [float(tr.steps) for tr in trials]
     adapt = bool(session.config.get("play", {}).get("adapt", True))
-    early, late = _blocks(trials, block)
-
-    # theta and heading error over trials
     fig, (ax1, ax2) = plt.subplots(2, 1, figsize=(7, 5.5), sharex=True)
-    final = final_theta_deg(session)
     # theta during each trial, then after the last update (at the next trial's place)
-    ax1.step([*index, index[-1] + 1], [*theta, final], where="post", label="theta (machine)")
+    ax1.step([*index, index[-1] + 1], [*(tr.theta_deg for tr in trials), final_theta_deg(session)],
+             where="post", label="theta (machine)")  # fmt: skip
     ax1.axhline(-bias, color="k", ls="--", lw=1, label=f"optimum {-bias:+.1f} deg")
     for u in session.updates:
         ax1.axvline(u["after_trial"] + 1.5, color="0.85", lw=0.8, zorder=0)
@@ -148,12 +134,21 @@ def analyze(
     ax2.legend(loc="best", fontsize=8)
     ax2.xaxis.set_major_locator(MaxNLocator(integer=True))  # trials are whole numbers
     fig.tight_layout()
-    save_png(fig, out / "theta.png", dpi=110)
+    save_png(fig, path, dpi=110)
 
-    # reach times
+
+def _reach_figure(trials: list[Trial], block: int, path: Path) -> None:
+    """Reach time and steps per trial, with their moving means and the targets missed."""
+    plt = pyplot()
+    from matplotlib.ticker import MaxNLocator
+
+    index = [tr.index + 1 for tr in trials]
     fig, (ax1, ax2) = plt.subplots(2, 1, figsize=(7, 5.5), sharex=True)
     missed = [i for i, tr in zip(index, trials, strict=True) if not tr.reached]
-    for ax, values, label in ((ax1, reach, "reach time (s)"), (ax2, steps, "steps")):
+    for ax, values, label in (
+        (ax1, [tr.reach_s for tr in trials], "reach time (s)"),
+        (ax2, [float(tr.steps) for tr in trials], "steps"),
+    ):
         ax.plot(index, values, ".", ms=4, color="0.5")
         ax.plot(index, _moving_mean(values, block), lw=1.5, label=f"moving mean of {block}")
         if missed:
@@ -164,9 +159,13 @@ def analyze(
     ax2.set(xlabel="trial")
     ax2.xaxis.set_major_locator(MaxNLocator(integer=True))
     fig.tight_layout()
-    save_png(fig, out / "reach_times.png", dpi=110)
+    save_png(fig, path, dpi=110)
 
-    # paths early vs late
+
+def _paths_figure(env: dict[str, Any], early: list[Trial], late: list[Trial], path: Path) -> None:
+    """The paths of the first and the last trials, on the screen and normalised."""
+    plt = pyplot()
+    screen = float(env["screen"])
     fig, axes = plt.subplots(2, 2, figsize=(8, 8))
     for col, (name, group) in enumerate((("first", early), ("last", late))):
         ax = axes[0, col]
@@ -198,18 +197,24 @@ def analyze(
             title=f"{name}: normalised (target at (1, 0))",
         )
     fig.tight_layout()
-    save_png(fig, out / "paths.png", dpi=110)
+    save_png(fig, path, dpi=110)
 
-    numbers: dict[str, Any] = {
+
+def _numbers(session: Session, heading: list[float], block: int, heading_steps: int) -> dict[str, Any]:
+    """What ``analysis.json`` holds."""
+    trials = session.trials
+    early, late = _blocks(trials, block)
+    blocks = blocks_of_trials([tr.block for tr in trials], [tr.distortion for tr in trials])
+    return {
         "session": str(session.path),
         "trials": len(trials),
         "updates": len(session.updates),
-        "adapt": adapt,
+        "adapt": bool(session.config.get("play", {}).get("adapt", True)),
         "ended": session.end["reason"] if session.end else None,
-        "optimum_deg": -bias,
-        "theta_deg_first": theta[0],
-        "theta_deg_last": theta[-1],  # during the last trial
-        "theta_deg_final": final,  # after the last update: the session's final theta
+        "optimum_deg": -float(session.env["bias_deg"]),
+        "theta_deg_first": trials[0].theta_deg,
+        "theta_deg_last": trials[-1].theta_deg,  # during the last trial
+        "theta_deg_final": final_theta_deg(session),  # after the last update: the session's final theta
         "block": len(early),
         "reach_s_first": _mean([tr.reach_s for tr in early]),
         "reach_s_last": _mean([tr.reach_s for tr in late]),
@@ -224,50 +229,91 @@ def analyze(
         "warnings": session.warnings,
         "figures": ["theta.png", "reach_times.png", "paths.png"],
     }
+
+
+def analyze(
+    session: Session | Path | str, out: Path | str | None = None, *, block: int = 10, heading_steps: int = 5
+) -> dict[str, Any]:
+    """Write the figures and ``analysis.json`` of a session into ``out``; return the numbers."""
+    if not isinstance(session, Session):
+        session = read_session(session)
+    trials = session.trials
+    if not trials:
+        raise SessionError(f"{session.path}: the session holds no completed trial")
+    out = Path(out) if out is not None else session.path.parent / "analysis"
+    out.mkdir(parents=True, exist_ok=True)
+    heading = [heading_error_deg(tr, heading_steps) for tr in trials]
+    early, late = _blocks(trials, block)
+    _theta_figure(session, heading, block, heading_steps, out / "theta.png")
+    _reach_figure(trials, block, out / "reach_times.png")
+    _paths_figure(session.env, early, late, out / "paths.png")
+    numbers = _numbers(session, heading, block, heading_steps)
     write_json_atomic(out / "analysis.json", numbers)
     return numbers
 
 
-def parse_args(argv: Sequence[str]) -> dict[str, Any]:
-    """``key=value`` arguments; raises ValueError with the usage on anything else."""
-    allowed = {"session": str, "out": str, "block": int, "heading_steps": int}
-    args: dict[str, Any] = {}
-    for arg in argv:
-        key, sep, value = arg.partition("=")
-        if not sep or key not in allowed:
-            hint = did_you_mean(key, allowed)
-            raise ValueError(f"unknown argument {arg!r}{hint}; allowed keys: {', '.join(allowed)}")
-        try:
-            args[key] = allowed[key](value)
-        except ValueError:
-            raise ValueError(f"{key}={value!r} is not allowed: {key} must be an integer >= 1") from None
-        if allowed[key] is int and args[key] < 1:
-            raise ValueError(f"{key}={value!r} is not allowed: {key} must be an integer >= 1")
-    if "session" not in args:
-        raise ValueError("session=<path> is required (see --help)")
-    return args
-
-
-def help_text() -> str:
-    """``python -m torchcoadapt.analyze --help``."""
-    keys = {"session": "(required) a session.jsonl", "out": "<session dir>/analysis", **DEFAULTS}
-    examples = (
-        "python -m torchcoadapt.analyze session=outputs/play/<date>/<time>/session.jsonl",
-        "python -m torchcoadapt.analyze session=<session.jsonl> out=outputs/analysis block=20",
+def build_parser() -> ArgumentParser:
+    p = ArgumentParser(
+        prog="python -m torchcoadapt.analyze",
+        description="Draw a recorded session (play's session.jsonl).\n\n"
+        + (__doc__ or "").split("\n\n", 1)[1].split("\n\nOptions")[0].replace("``", "").replace("**", ""),
+        epilog="The options can be written key=value too (session=PATH out=DIR block=20). Only valid"
+        " session files are read: a truncated last line is skipped with a warning; a foreign or"
+        " corrupt file is refused in one line (exit 2).",
+        examples=[
+            "python -m torchcoadapt.analyze session=outputs/play/<date>/<time>/session.jsonl",
+            "python -m torchcoadapt.analyze outputs/play/<date>/<time> out=outputs/analysis block=20",
+        ],
     )
-    return help_page(f"{USAGE}\n\n{__doc__}", keys, examples)
+    p.add_argument("session_arg", nargs="?", metavar="SESSION", help="the same as --session")
+    p.add_argument("--session", help="(required) a session.jsonl, or the play run's directory holding one")
+    p.add_argument(
+        "--out", type=directory_option("out"), help="output directory (default: analysis/ beside it)"
+    )
+    p.add_argument("--block", type=int_option("block", 1), default=DEFAULTS["block"], help="trials per block")
+    p.add_argument(
+        "--heading-steps",
+        type=int_option("heading_steps", 1),
+        default=DEFAULTS["heading_steps"],
+        help="steps of a trial's heading error",
+    )
+    return p
+
+
+def session_file(given: str) -> Path:
+    """The session file ``session=`` names: the file itself, or ``session.jsonl`` in a directory
+    (a play run's); a directory without one is refused in one line."""
+    path = Path(given)
+    if path.is_dir():
+        if (path / "session.jsonl").is_file():
+            return path / "session.jsonl"
+        fail(
+            f"session={given} is a directory without a session.jsonl: give a play run's session.jsonl"
+            " or the directory that holds it"
+        )
+    return path
+
+
+def parse_args(argv: Sequence[str] | None) -> dict[str, Any]:
+    """The options as a dict (``session``, ``out``, ``block``, ``heading_steps``); a refusal exits in
+    one line (status 2)."""
+    parser = build_parser()
+    ns = parser.parse_args(argv)
+    if ns.session_arg and "=" in ns.session_arg and not Path(ns.session_arg).exists():
+        parser.error(f"unrecognized arguments: {ns.session_arg}")  # a mistyped key=value, with the closest
+    given = ns.session or ns.session_arg
+    if given is None:
+        parser.error("session=<path> is required: a session.jsonl, or the play run's directory holding one")
+    return {
+        "session": session_file(given),
+        "out": ns.out,
+        "block": ns.block,
+        "heading_steps": ns.heading_steps,
+    }
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    argv = sys.argv[1:] if argv is None else argv
-    if wants_help(argv):
-        print(help_text())
-        return 0
-    try:
-        args = parse_args(argv)
-    except ValueError as err:
-        print(f"error: {err}", file=sys.stderr)
-        return 2
+    args = parse_args(argv)
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always", SessionWarning)
         try:
@@ -277,20 +323,19 @@ def main(argv: Sequence[str] | None = None) -> int:
             return 2
     for w in caught:
         print(f"warning: {w.message}", file=sys.stderr)
-    if (given := args.get("out")) and Path(given).exists() and not Path(given).is_dir():
-        print(
-            f"error: out={given} is a file; out must be a directory (it is created if missing)",
-            file=sys.stderr,
-        )
-        return 2
-    try:
-        numbers = analyze(
-            session,
-            args.get("out"),
-            block=args.get("block", DEFAULTS["block"]),
-            heading_steps=args.get("heading_steps", DEFAULTS["heading_steps"]),
-        )
-    except SessionError as err:
+    out = Path(args.get("out") or session.path.parent / "analysis")
+    try:  # the run-directory contract (torchcoadapt.records.rundir): claimed, or refused in one line
+        with claim_run(out, app="analyze", key="out") as run:
+            if not session.trials:
+                raise SessionError(f"{session.path}: the session holds no completed trial")
+            run.accept()
+            numbers = analyze(
+                session,
+                run.path,
+                block=args.get("block", DEFAULTS["block"]),
+                heading_steps=args.get("heading_steps", DEFAULTS["heading_steps"]),
+            )
+    except (SessionError, RunDirError) as err:
         print(f"error: {err}", file=sys.stderr)
         return 2
     except OSError as err:  # out= under a file, a read-only or full disk
@@ -298,7 +343,6 @@ def main(argv: Sequence[str] | None = None) -> int:
             f"error: cannot write the analysis ({err.strerror or err}): {err.filename or ''}", file=sys.stderr
         )
         return 2
-    out = Path(args.get("out") or session.path.parent / "analysis")
     print(
         f"{plural(numbers['trials'], 'trial')}, {plural(numbers['updates'], 'update')}; "
         f"theta {numbers['theta_deg_first']:+.2f} -> {numbers['theta_deg_final']:+.2f} deg "
