@@ -235,9 +235,11 @@ def fit_model(
             agree=int((lli >= lli[best] - 1e-3).sum()),
             least_squares=least[i] if least else None,
         )
-        if intervals:
-            wald(fit, data.subset(i))
         fits.append(fit)
+    if intervals:
+        H = hessians(model, torch.stack([f.z for f in fits]), data)
+        for fit, h in zip(fits, H, strict=True):
+            wald(fit, h)
     return fits
 
 
@@ -253,19 +255,22 @@ TRANSFORMS: dict[str, tuple[Callable[[Tensor], Tensor], Callable[[float], float]
 retention, log for a rate or a noise, so that an interval stays inside the constraints."""
 
 
-def hessian(model: Model, z: Tensor, data: Data) -> Tensor:
-    """The Hessian (k, k) of the negative log-likelihood at ``z`` (k,), by autograd (twice)."""
+def hessians(model: Model, z: Tensor, data: Data) -> Tensor:
+    """The Hessians (P, k, k) of the participants' negative log-likelihoods at their ``z`` (P, k),
+    by autograd twice: the rows are independent, so one backward pass per coordinate gives that
+    row of every participant's Hessian."""
+    zz = z.detach().clone().requires_grad_(True)
+    with torch.enable_grad():
+        nll = -loglik(model, zz, data, eager=model.state_noise).sum()
+        (g,) = torch.autograd.grad(nll, zz, create_graph=True)
+        rows = [torch.autograd.grad(g[:, j].sum(), zz, retain_graph=True)[0] for j in range(model.k)]
+    return torch.stack(rows, 1).detach()  # (P, k, k): row j of each Hessian
 
-    def nll(zz: Tensor) -> Tensor:
-        return -loglik(model, zz[None], data, eager=model.state_noise)[0]
 
-    return torch.autograd.functional.hessian(nll, z.detach().clone(), vectorize=True)
-
-
-def wald(fit: Fit, data: Data) -> None:
-    """Fill ``fit.ci95`` from the Hessian; warn, naming the flat direction, where it is near-singular."""
+def wald(fit: Fit, H: Tensor) -> None:
+    """Fill ``fit.ci95`` from the Hessian ``H`` (k, k) of the negative log-likelihood at ``fit.z``;
+    warn, naming the flat direction, where it is near-singular."""
     model = fit.model
-    H = hessian(model, fit.z, data)
     H = 0.5 * (H + H.T)
     evals, evecs = torch.linalg.eigh(H)
     lo, hi = float(evals[0]), float(evals[-1])

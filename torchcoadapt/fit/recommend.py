@@ -143,6 +143,7 @@ def simulate(
         Config,
         EstimatorConfig,
         OptimConfig,
+        Timeline,
         TrainConfig,
     )
     from torchcoadapt.learning import learning_step
@@ -162,7 +163,7 @@ def simulate(
         human=AdaptiveHumanConfig(),
         estimator=EstimatorConfig(gamma=s.gamma),
         optim=OptimConfig(lr=1.0, decay=s.decay),
-        train=TrainConfig(trials_per_update=N, population=P, timeline="person"),  # type: ignore[arg-type]
+        train=TrainConfig(trials_per_update=N, population=P, timeline=Timeline.person),
         seed=seed,
     )
     cfg.env.bias_deg = s.bias_deg

@@ -178,8 +178,10 @@ def coadapt(
     from torchcoadapt.config.schema import (
         AdaptiveHumanConfig,
         Config,
+        Engine,
         EstimatorConfig,
         OptimConfig,
+        Timeline,
         TrainConfig,
     )
     from torchcoadapt.learning import learning_step
@@ -197,8 +199,8 @@ def coadapt(
         estimator=EstimatorConfig(gamma=gamma),
         optim=OptimConfig(lr=lr),
         train=TrainConfig(
-            trials_per_update=trials_per_update, population=P, timeline="person", engine="generic"
-        ),  # type: ignore[arg-type]
+            trials_per_update=trials_per_update, population=P, timeline=Timeline.person, engine=Engine.generic
+        ),
         seed=seed,
     )
     cfg.env.bias_deg = bias_deg
