@@ -7,7 +7,6 @@ starts, so nothing runs or is written for them; ``test_clean_checkout.py`` runs 
 from __future__ import annotations
 
 import importlib
-import logging
 import re
 import sys
 from pathlib import Path
@@ -38,15 +37,12 @@ def refusal(app: str, arg: str, monkeypatch, capsys, caplog) -> str:
         with pytest.raises(SystemExit) as stop:
             module.main()
         code = stop.value.code
-    elif app == "peers":
-        pytest.importorskip("gymnasium")
-        with caplog.at_level(logging.ERROR):
-            code = module.main(["--seeds", "1", arg])
-        return_lines = [r.getMessage() for r in caplog.records if r.levelno >= logging.ERROR]
-        assert code == 2 and len(return_lines) == 1, return_lines
-        return return_lines[0]
-    else:
-        code = module.main([arg])
+    else:  # the shared ArgumentParser: a refusal is SystemExit(2)
+        if app == "peers":
+            pytest.importorskip("gymnasium")
+        with pytest.raises(SystemExit) as stop:
+            module.main(["--seeds", "1", arg] if app == "peers" else [arg])
+        code = stop.value.code
     out, err = capsys.readouterr()
     lines = [line for line in err.splitlines() if line.strip()]
     assert code == 2 and len(lines) == 1 and out == "", (code, out, err)
@@ -77,7 +73,9 @@ def test_every_bad_key_is_refused_in_one_line_with_exit_2(app, kind, monkeypatch
         ("bench", ["--trials", "abc"], "invalid int value: 'abc'"),
         ("bench", ["--repeats", "0"], "--repeats=0 is not allowed"),
         ("plots", ["run", "--outt", "x.png"], "did you mean --out?"),
-        ("coadapt_figures", ["-x"], "usage:"),
+        ("coadapt_figures", ["-x"], "unrecognized arguments: -x"),
+        ("figures", ["figg=6"], "unknown key figg (did you mean fig?)"),
+        ("protocols", ["--outt", "x"], "did you mean --out?"),
     ],
 )
 def test_the_other_apps_refuse_in_one_line_too(app, args, says, capsys) -> None:
@@ -117,15 +115,10 @@ def test_each_hydra_app_has_its_own_help_page(app, config) -> None:
     assert page.split("Examples:")[1].count(f"python -m torchcoadapt.{app}") >= 2
 
 
-@pytest.mark.parametrize("app", ["figures", "estimator_study", "analyze", "coadapt_figures"])
-def test_the_key_value_apps_have_help_pages(app, capsys) -> None:
-    module = importlib.import_module(f"torchcoadapt.{app}")
-    assert module.main(["--help"]) == 0
-    out = capsys.readouterr().out
-    assert "Main keys (default):" in out and out.split("Examples:")[1].count("python -m torchcoadapt.") == 2
-
-
-@pytest.mark.parametrize("app", ["bench", "peers", "plots"])
+@pytest.mark.parametrize(
+    "app",
+    ["bench", "peers", "plots", "figures", "estimator_study", "analyze", "coadapt_figures", "protocols"],
+)
 def test_the_argparse_apps_have_help_pages_with_defaults_and_examples(app, capsys) -> None:
     if app == "peers":
         pytest.importorskip("gymnasium")
@@ -134,7 +127,7 @@ def test_the_argparse_apps_have_help_pages_with_defaults_and_examples(app, capsy
         module.main(["--help"])
     out = capsys.readouterr().out
     assert stop.value.code == 0 and "examples:" in out
-    assert out.split("examples:")[1].count(f"python -m torchcoadapt.{app}") == 2
+    assert out.split("examples:")[1].count(f"python -m torchcoadapt.{app}") >= 2
     assert app == "plots" or "(default: " in out
 
 
