@@ -124,3 +124,18 @@ def test_vector_env_serves_many_trials_with_autoreset(cfg) -> None:
         ended += term | trunc
     assert ended.min() >= 1  # every trial reached its target and restarted at least once
     assert envs.single_observation_space.contains(obs[0])
+
+
+def test_the_module_as_a_program_prints_help_and_runs_a_demo(capsys) -> None:
+    from torchcoadapt.gym import demo
+
+    with pytest.raises(SystemExit) as stop:
+        demo(["--help"])
+    assert stop.value.code == 0 and "python -m torchcoadapt.gym --episodes" in capsys.readouterr().out
+    assert demo(["--episodes", "1", "human=ideal"]) == 0
+    lines = capsys.readouterr().out.splitlines()
+    assert lines[0].startswith("torchcoadapt/Reach-v0") and len(lines) == 3
+    assert "twist undone, episode 0" in lines[2] and "(reached)" in lines[2]  # the optimal agent reaches
+    with pytest.raises(SystemExit) as stop:
+        demo(["--episodes", "0"])
+    assert stop.value.code == 2 and capsys.readouterr().err.startswith("error: --episodes=0 is not allowed")

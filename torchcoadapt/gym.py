@@ -39,6 +39,7 @@ default): the step after a trial ended resets that trial, ignores its action and
 
 from __future__ import annotations
 
+import sys
 from collections.abc import Sequence
 from typing import Any, ClassVar
 
@@ -51,7 +52,7 @@ from omegaconf import DictConfig
 from torch import Tensor
 
 from torchcoadapt.config.compose import compose_checked
-from torchcoadapt.config.schema import Config, to_config
+from torchcoadapt.config.schema import Config, ConfigError, to_config
 from torchcoadapt.learning import learn_human
 from torchcoadapt.learning.factory import make_human, make_task
 from torchcoadapt.model.humans import Observation, Outcome
@@ -305,3 +306,50 @@ def _register() -> None:
 
 
 _register()
+
+
+def demo(argv: Sequence[str] | None = None) -> int:
+    """``python -m torchcoadapt.gym``: the environment's help page, or a few episodes of a random
+    agent and of the optimal rotation (the twist undone), with their returns."""
+    from torchcoadapt.config.compose import ArgumentParser, fail
+
+    parser = ArgumentParser(
+        prog="python -m torchcoadapt.gym",
+        description="The task as a Gymnasium environment (torchcoadapt/Reach-v0; import torchcoadapt.gym"
+        " registers it). Run as a program: a few episodes of a random agent and of the agent that"
+        " undoes the twist, with their returns and lengths (docs/peers.md).",
+        epilog="Remaining key=value arguments are config overrides of the task, as for"
+        " python -m torchcoadapt.train (human=ideal env.bias_deg=20 ...).",
+        examples=["python -m torchcoadapt.gym", "python -m torchcoadapt.gym --episodes 5 env.bias_deg=20"],
+    )
+    parser.add_argument("--episodes", type=int, default=3, help="episodes per agent")
+    parser.add_argument("--seed", type=int, default=0, help="the first episode's seed")
+    args, overrides = parser.parse_with_overrides(argv)
+    if args.episodes < 1:
+        parser.error(f"--episodes={args.episodes} is not allowed: --episodes must be an integer >= 1")
+    try:
+        env = ReachEnv(overrides=overrides)
+    except ConfigError as err:
+        fail(str(err))
+    twist = np.deg2rad(env.cfg.env.bias_deg)
+    undo = np.array([[np.cos(-twist), -np.sin(-twist)], [np.sin(-twist), np.cos(-twist)]])
+
+    def optimal(obs: np.ndarray) -> np.ndarray:
+        return (undo @ obs[:2]).astype(np.float32)  # R(-gamma_bias) x: the joystick's intent
+
+    print(f"{ENV_ID}: observation {env.observation_space}, action {env.action_space}")
+    for name, act in (("random", lambda obs: env.action_space.sample()), ("twist undone", optimal)):
+        for k in range(args.episodes):
+            obs, _ = env.reset(seed=args.seed + k)
+            env.action_space.seed(args.seed + k)
+            total, steps, done = 0.0, 0, False
+            while not done:
+                obs, reward, terminated, truncated, _ = env.step(act(obs))
+                total, steps, done = total + float(reward), steps + 1, terminated or truncated
+            end = "reached" if terminated else "timed out"
+            print(f"{name:>12}, episode {k}: return {total:+.2f} over {steps} steps ({end})")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(demo())
