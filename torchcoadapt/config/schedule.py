@@ -6,8 +6,20 @@ A schedule is a list of blocks, each a mapping::
     {updates: 20, clamp: true}                      error-clamp trials: the screen goes straight at the target
     {updates: 200, bias_deg: 0, drift: {kind: sinusoid, amplitude: 20, period: 100}}
 
-- ``updates``: the block's length (required, an integer >= 1); ``trials`` is a synonym. Training
-  counts it in updates, a person's session in ``play`` in trials.
+- ``updates`` or ``trials``: the block's length (one of them, an integer >= 1), in its unit.
+  Training counts ``updates`` in updates of ``train.trials_per_update = N`` trials, ``trials`` in
+  trials; a person's session in ``play`` (and ``serve``) counts both in trials.
+
+  On ``train.timeline=person`` (each pair's trials one after another) a block given in trials may
+  end inside an update: each trial then runs under its own block's task and the human learns
+  from it under that task, while the machine still steps once after every ``N`` trials, from all
+  ``N`` of them (and not at all when any of them was an error-clamp trial). Such a straddling
+  update is counted in the block of its first trial (``block_at``, ``params_at``, the per-block
+  summaries), and its metrics describe its ``N`` trials under their own tasks. The training loop
+  gives the learning step each trial's task (:meth:`Schedule.tasks_of_update`); a caller that
+  does not refuses such a schedule (``straddle=False``). On ``train.timeline=batch`` the ``N``
+  trials of an update run at once, under one task: there a block in trials must last a whole
+  number of updates, and a drift given in trials is refused.
 - Any of the distortion's keys of ``env`` (``distortion``, ``bias_deg``, ``gain``, ``mirror_deg``,
   ``shear``, ``matrix``) and ``clamp``: the block's task is ``env`` with these replaced. A key a
   block does not name keeps its ``env`` value (not the previous block's): a washout says
@@ -16,8 +28,8 @@ A schedule is a list of blocks, each a mapping::
   human sees no error, and the machine does not learn from them (the learning step's
   ``adapt=False``).
 - ``drift``: the block's value of one scalar key (``key``: ``bias_deg`` (default), ``mirror_deg``,
-  ``shear``) changes at every update ``k = 0 .. L - 1`` of the block, from the block's own value
-  ``v0``::
+  ``shear``) changes at every step ``k = 0 .. L - 1`` of the block (an update, or a trial for a
+  block given in trials), from the block's own value ``v0``::
 
       ramp       v_k = v0 + (to - v0) k / (L - 1)
       sinusoid   v_k = v0 + amplitude sin(2 pi k / period)
@@ -64,7 +76,11 @@ class Drift:
 
 @dataclass(frozen=True)
 class Block:
-    """One block: its index, its first update (or trial), its length and its task."""
+    """One block: its index, its first update (or trial), its length and its task.
+
+    In a schedule of ``per_update > 1`` (training's, :func:`schedule_of`) ``start`` and ``length``
+    count trials, and ``step`` is the trials of one of the block's own steps (``N`` for a block
+    given in updates, 1 for one given in trials); otherwise they count the caller's own unit."""
 
     index: int
     start: int
@@ -74,6 +90,10 @@ class Block:
     drift: Drift | None = None
     walk: tuple[float, ...] = ()
     """For a random walk: the cumulated steps ``z_1 + ... + z_k``, k = 0 .. L - 1."""
+    step: int = 1
+    """The trials (or the caller's units) of one of the block's steps: its unit."""
+    unit: str = "updates"
+    """The unit its length was given in: ``updates`` or ``trials``."""
 
     @property
     def end(self) -> int:
@@ -85,8 +105,9 @@ class Block:
         if d is None:
             return self.params
         v0 = float(getattr(self.params, d.key))
+        L = self.length // self.step  # the block's steps
         if d.kind == "ramp":
-            v = v0 + (d.to - v0) * k / max(1, self.length - 1)
+            v = v0 + (d.to - v0) * k / max(1, L - 1)
         elif d.kind == "sinusoid":
             v = v0 + d.amplitude * math.sin(2 * math.pi * k / d.period)
         else:
@@ -95,9 +116,17 @@ class Block:
             v = min(180.0, max(-180.0, v))
         return replace(self.params, **{d.key: v})
 
-    def describe(self) -> dict[str, Any]:
-        """What ``summary.json`` and ``session.jsonl`` record of the block."""
-        out: dict[str, Any] = {"block": self.index, "start": self.start, "end": self.end}
+    def describe(self, per_update: int = 1) -> dict[str, Any]:
+        """What ``summary.json`` and ``session.jsonl`` record of the block: its ``start`` and ``end``
+        in updates (of ``per_update`` trials; a fraction where it ends inside one), with
+        ``start_trial`` and ``end_trial`` when they count trials (``per_update > 1``)."""
+
+        def unit(trial: int) -> float | int:
+            return trial // per_update if trial % per_update == 0 else trial / per_update
+
+        out: dict[str, Any] = {"block": self.index, "start": unit(self.start), "end": unit(self.end)}
+        if per_update > 1:
+            out |= {"start_trial": self.start, "end_trial": self.end, "unit": self.unit}
         out |= task_record(self.params)
         if self.drift is not None:
             out["drift"] = dict(vars(self.drift))
@@ -106,30 +135,59 @@ class Block:
 
 @dataclass(frozen=True)
 class Schedule:
-    """The blocks of a run; with no blocks, one block of ``env`` as it is."""
+    """The blocks of a run; with no blocks, one block of ``env`` as it is.
+
+    ``per_update``: the trials of one update when the blocks count trials (training's schedule,
+    :func:`schedule_of`); 1 when they count the caller's own unit (a person's session: trials).
+    ``k`` of :meth:`block_at`, :meth:`params_at` and :attr:`total` always counts updates (or the
+    caller's unit); the trial-by-trial view is :meth:`trial_params`, :meth:`tasks_of_update`."""
 
     blocks: tuple[Block, ...]
     given: bool = False
     """Whether the config gave blocks (else the one block is ``env`` for the whole run)."""
+    per_update: int = 1
 
     @property
     def total(self) -> int:
+        """The run's length: updates (the last one may end after the blocks' last trial)."""
+        return -(-self.blocks[-1].end // self.per_update)
+
+    @property
+    def total_trials(self) -> int:
+        """The blocks' trials in all (with ``per_update`` 1: the caller's units)."""
         return self.blocks[-1].end
 
-    def block_at(self, k: int) -> Block:
-        """The block of update (or trial) ``k``; past the end, the last block."""
+    def _block_of(self, t: int) -> Block:
         for block in self.blocks:
-            if k < block.end:
+            if t < block.end:
                 return block
         return self.blocks[-1]
 
+    def block_at(self, k: int) -> Block:
+        """The block of update (or trial) ``k``: of its first trial; past the end, the last block."""
+        return self._block_of(k * self.per_update)
+
+    def trial_params(self, t: int) -> TaskParams:
+        """The task of trial ``t`` (with ``per_update`` 1: of the caller's unit ``t``)."""
+        block = self._block_of(t)
+        return block.params_at(min((t - block.start) // block.step, block.length // block.step - 1))
+
     def params_at(self, k: int) -> TaskParams:
-        """The task of update (or trial) ``k``."""
-        block = self.block_at(k)
-        return block.params_at(min(k - block.start, block.length - 1))
+        """The task of update (or trial) ``k``: that of its first trial."""
+        return self.trial_params(k * self.per_update)
+
+    def tasks_of_update(self, k: int) -> tuple[TaskParams, ...]:
+        """The task of each of update ``k``'s ``per_update`` trials, in order."""
+        return tuple(self.trial_params(k * self.per_update + j) for j in range(self.per_update))
+
+    def straddles(self, k: int) -> bool:
+        """Whether the trials of update ``k`` do not all have one task (a boundary or a drift step
+        inside it)."""
+        tasks = self.tasks_of_update(k)
+        return any(t != tasks[0] for t in tasks)
 
     def describe(self) -> list[dict[str, Any]]:
-        return [b.describe() for b in self.blocks]
+        return [b.describe(self.per_update) for b in self.blocks]
 
 
 def _plain(value: Any) -> Any:
@@ -191,13 +249,15 @@ def _drift(raw: Any, where: str) -> Drift:
 
 
 def parse_blocks(
-    raw: Sequence[Any], env: TaskParams, seed: int = 0, max_block: int | None = None
+    raw: Sequence[Any], env: TaskParams, seed: int = 0, max_block: int | None = None, per_update: int = 1
 ) -> Schedule:
     """The :class:`Schedule` of ``schedule.blocks`` over the task ``env`` (raises :class:`ConfigError`);
-    ``max_block`` cuts every block to at most that length (a smoke run of a protocol)."""
+    ``max_block`` cuts every block to at most that many updates (of ``per_update`` trials; a smoke
+    run of a protocol); ``per_update > 1``: the blocks count trials, an update ``per_update`` of them (a
+    block in updates lasts ``per_update`` times its length)."""
     if not raw:
-        block = Block(index=0, start=0, length=1, params=env)
-        return Schedule((block,))
+        block = Block(index=0, start=0, length=per_update, params=env, step=per_update)
+        return Schedule((block,), per_update=per_update)
     blocks: list[Block] = []
     start = 0
     for i, item in enumerate(raw):
@@ -214,14 +274,14 @@ def parse_blocks(
             )
         lengths = [k for k in ("updates", "trials") if k in item]
         if len(lengths) != 1:
-            raise ConfigError(f"{where} must give its length as updates (or its synonym trials), once")
+            raise ConfigError(f"{where} must give its length once: updates or trials")
         length = item[lengths[0]]
         if isinstance(length, bool) or not isinstance(length, int) or length < 1:
             raise ConfigError(
                 f"{where}.{lengths[0]}={length!r} is not allowed: a block's length must be an integer >= 1"
             )
-        if max_block is not None:
-            length = min(length, max_block)
+        if max_block is not None:  # max_block updates: max_block * per_update trials
+            length = min(length, max_block * (per_update if lengths[0] == "trials" else 1))
         changes = {k: v for k, v in item.items() if k in (*DISTORTION_KEYS, "distortion", "clamp")}
         if "clamp" in changes and not isinstance(changes["clamp"], bool):
             raise ConfigError(
@@ -245,22 +305,78 @@ def parse_blocks(
         check_distortion(params, f"{where}.")
         drift = _drift(item["drift"], f"{where}.drift") if "drift" in item else None
         walk = _walk(seed, i, length) if drift is not None and drift.kind == "walk" else ()
-        blocks.append(Block(index=i, start=start, length=length, params=params, drift=drift, walk=walk))
-        start += length
-    return Schedule(tuple(blocks), given=True)
+        step = per_update if lengths[0] == "updates" else 1
+        blocks.append(
+            Block(
+                index=i, start=start, length=length * step, params=params, drift=drift, walk=walk,
+                step=step, unit=lengths[0],
+            )
+        )  # fmt: skip
+        start += length * step
+    return Schedule(tuple(blocks), given=True, per_update=per_update)
 
 
-def schedule_of(cfg: Config, cli_updates: int | None = None) -> Schedule:
+_SESSION: Any = object()
+
+
+def schedule_of(
+    cfg: Config,
+    cli_updates: int | None = _SESSION,
+    *,
+    per_update: int | None = None,
+    straddle: bool = False,
+) -> Schedule:
     """The run's schedule; with blocks, a ``train.updates`` given on the command line
-    (``cli_updates``) must equal their total, or the run is refused."""
+    (``cli_updates``) must equal their total, or the run is refused.
+
+    Training passes ``cli_updates`` (None when the command line gives none): its schedule counts
+    trials, ``train.trials_per_update`` to an update (``per_update``), so that a block may be given
+    in ``trials``. A person's session (``play``, ``serve``) passes nothing: its blocks count its
+    trials, whichever key gives them. ``straddle``: the caller gives each trial its own task
+    (:meth:`Schedule.tasks_of_update`), so a block boundary or a drift step may fall inside an
+    update on ``train.timeline=person``; without it such a schedule is refused."""
+    training = cli_updates is not _SESSION
+    if not training:
+        cli_updates = None
+    N = per_update if per_update is not None else (cfg.train.trials_per_update if training else 1)
     env = TaskParams(**{f: getattr(cfg.env, f) for f in TaskParams.__dataclass_fields__})
-    schedule = parse_blocks(list(cfg.schedule.blocks), env, cfg.seed, cfg.schedule.max_block)
+    schedule = parse_blocks(list(cfg.schedule.blocks), env, cfg.seed, cfg.schedule.max_block, N)
+    if schedule.given and N > 1:
+        _refuse_straddles(schedule, str(getattr(cfg.train.timeline, "value", cfg.train.timeline)), straddle)
     if schedule.given and cli_updates is not None and cli_updates != schedule.total:
         raise ConfigError(
             f"train.updates={cli_updates} is not allowed: schedule.blocks last {schedule.total} updates"
             " in all, and that total is the run's length (leave train.updates out or make it equal)"
         )
     return schedule
+
+
+def _refuse_straddles(schedule: Schedule, timeline: str, straddle: bool) -> None:
+    """Refuse what the clock cannot run: on batch, a block in trials that ends inside an update or
+    drifts every trial; on person, the same unless the caller gives each trial its task."""
+    N = schedule.per_update
+    for b in schedule.blocks:
+        where = f"schedule.blocks[{b.index}]"
+        drifts = b.drift is not None and b.step % N != 0
+        ends = b.end % N != 0 and b is not schedule.blocks[-1]
+        if not (drifts or ends):
+            continue
+        what = (
+            f"{where} drifts every trial"
+            if drifts
+            else f"{where} ends at trial {b.end}, inside update {b.end // N}"
+        )
+        if timeline == "batch":
+            raise ConfigError(
+                f"{what} is not allowed on train.timeline=batch: the {N} trials of an update"
+                f" (train.trials_per_update) run at once under one task; give it in updates, make"
+                f" its length a multiple of {N} trials, or use train.timeline=person"
+            )
+        if not straddle:
+            raise ConfigError(
+                f"{what} is not allowed here: this program runs an update's {N} trials under one"
+                f" task; make its length a multiple of {N} trials (train.trials_per_update)"
+            )
 
 
 def run_length(cfg: Config, schedule: Schedule) -> int:

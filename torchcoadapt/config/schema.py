@@ -8,6 +8,7 @@ Each YAML option in ``conf/<group>/`` starts from the schema of its group
 
 from __future__ import annotations
 
+import bisect
 import dataclasses
 import difflib
 import math
@@ -24,9 +25,12 @@ from omegaconf import MISSING, DictConfig, OmegaConf
 from torchcoadapt import conf_dir
 from torchcoadapt.model.distortion import DISTORTIONS
 from torchcoadapt.model.estimators import Baseline
+from torchcoadapt.model.human_models import AdaptiveHumanParams, NoisyHumanParams, PGHumanParams
+from torchcoadapt.model.humans import HumanParams
+from torchcoadapt.model.replay import ReplayHumanParams
 from torchcoadapt.model.task import TaskParams
 from torchcoadapt.records.rundir import RESUME_AUTO, pending_subdir
-from torchcoadapt.records.session import SessionError, read_session
+from torchcoadapt.records.session import MAX_STEPS, SessionError, read_session
 
 
 class Dtype(str, Enum):
@@ -94,7 +98,12 @@ class EnvConfig(TaskParams):
 
     def __post_init__(self) -> None:
         _require(-180 <= self.bias_deg <= 180, "env.bias_deg", "in [-180, 180]", self.bias_deg)
-        _require(self.max_steps >= 1, "env.max_steps", "an integer >= 1", self.max_steps)
+        _require(
+            1 <= self.max_steps <= MAX_STEPS,
+            "env.max_steps",
+            f"an integer in [1, {MAX_STEPS}] (the longest trial a session records)",
+            self.max_steps,
+        )
         _require(
             _in(0, self.object_radius, MAX_MAGNITUDE) and self.object_radius > 0,
             "env.object_radius",
@@ -123,7 +132,49 @@ class EnvConfig(TaskParams):
         _require(
             _in(0, self.dt, MAX_MAGNITUDE) and self.dt > 0, "env.dt", f"in (0, {MAX_MAGNITUDE:g}]", self.dt
         )
+        check_trials_can_be_made(self)
         check_distortion(self, "env.")
+
+
+MIN_OUTSIDE = 0.01
+"""The smallest share of (start, target) draws whose start lies outside its target that a screen
+may have: the task, play and the Gymnasium env redraw a start inside its target, so a screen on
+which (almost) every start lies inside would draw forever."""
+
+
+def outside_share(screen: float, object_radius: float, target_radius: float, grid: int = 12) -> float:
+    """The share of (start, target) pairs, on a ``grid x grid`` lattice of each one's square (the
+    midpoints of the cells), whose start lies outside the target (``|start - target| > target_radius``)."""
+    a, b = screen - 2 * object_radius, screen - 2 * target_radius
+    starts = [object_radius + a * (i + 0.5) / grid for i in range(grid)]
+    targets = [target_radius + b * (i + 0.5) / grid for i in range(grid)]
+    d2 = sorted((s - t) ** 2 for s in starts for t in targets)  # one axis's squared offsets
+    r2 = target_radius**2
+    inside = sum(bisect.bisect_right(d2, r2 - x) for x in d2)  # pairs of axes with dx2 + dy2 <= r2
+    return 1 - inside / len(d2) ** 2
+
+
+def check_trials_can_be_made(p: TaskParams) -> None:
+    """Refuse a screen that cannot make a trial: one where (almost) no start lies outside its target
+    (:data:`MIN_OUTSIDE`), and one with targets the object can never reach (its centre is kept
+    ``object_radius`` from the edges, so a target in a corner ends its reach only if
+    ``object_radius <= target_radius (1 + 1/sqrt 2)``)."""
+    share = outside_share(p.screen, p.object_radius, p.target_radius)
+    _require(
+        share >= MIN_OUTSIDE,
+        "env.screen",
+        f"wide enough that starts lie outside their targets (with env.object_radius={p.object_radius:g} and "
+        f"env.target_radius={p.target_radius:g}, {share:.1%} of them do; at least {MIN_OUTSIDE:.0%} needed)",
+        p.screen,
+    )
+    reach = p.target_radius * (1 + 1 / math.sqrt(2))
+    _require(
+        p.object_radius <= reach,
+        "env.object_radius",
+        f"<= env.target_radius x 1.707 = {reach:g}, or a target in a corner cannot be reached (the "
+        "object's centre stays object_radius from the edges)",
+        p.object_radius,
+    )
 
 
 def check_distortion(p: TaskParams, prefix: str) -> None:
@@ -154,11 +205,22 @@ def check_distortion(p: TaskParams, prefix: str) -> None:
 
 
 @dataclass
-class HumanConfig:
-    """The person at the joystick."""
+class HumanConfig(HumanParams):
+    """The person at the joystick: its timing are the fields of
+    :class:`~torchcoadapt.model.humans.HumanParams`, range-checked; each kind's schema below
+    extends its parameters' dataclass (:mod:`torchcoadapt.model.human_models`) the same way."""
 
     name: str = "ideal"
     """Which human model: see conf/human/."""
+
+    def __post_init__(self) -> None:
+        for key in ("reaction_ms", "ramp_ms", "pause_ms", "pause_window_ms"):
+            value = getattr(self, key)
+            _require(_in(0, value, 60_000), f"human.{key}", "in [0, 60000] milliseconds", value)
+        _require(_in(0, self.pause_prob, 1), "human.pause_prob", "in [0, 1]", self.pause_prob)
+        _require(
+            _in(0, self.step_hz, 10_000) and self.step_hz > 0, "human.step_hz", "in (0, 10000]", self.step_hz
+        )
 
 
 @dataclass
@@ -182,38 +244,15 @@ class Timeline(str, Enum):
         return self.value
 
 
-class TrialMapping(str, Enum):
-    """How the ``N`` parallel trials of an update drive a trial-by-trial human model."""
-
-    mean = "mean"
-    """One model trial per update, driven by the mean error of the ``N`` trials."""
-    sequential = "sequential"
-    """``N`` model trials per update in sequence, each driven by one trial's error (all ``N``
-    errors were made with the state at the start of the update)."""
-
-
-class Rates(str, Enum):
-    """The states of the state-space human."""
-
-    two = "two"
-    """Fast and slow states (Smith et al. 2006)."""
-    one = "one"
-    """The slow state alone (the fast one switched off): the single-rate model."""
-
-
 @dataclass
-class NoisyHumanConfig(HumanConfig):
-    """The ideal user with motor noise (van Beers 2009; Harris & Wolpert 1998)."""
+class NoisyHumanConfig(NoisyHumanParams, HumanConfig):
+    """The ideal user with motor noise (van Beers 2009; Harris & Wolpert 1998): the fields of
+    :class:`~torchcoadapt.model.human_models.NoisyHumanParams`, range-checked."""
 
     name: str = "noisy"
-    planning_deg: float = 1.0
-    """SD of the planning noise on the aim, drawn once per trial, degrees."""
-    execution_deg: float = 3.0
-    """SD of the execution noise on the command's direction, drawn every step, degrees."""
-    signal_dependent: float = 0.0
-    """k of the signal-dependent noise: the speed is ``v_max (1 + k eps)``, eps ~ N(0, 1) per step."""
 
     def __post_init__(self) -> None:
+        super().__post_init__()
         for key in ("planning_deg", "execution_deg"):
             value = getattr(self, key)
             _require(_in(0, value, MAX_ANGLE_SD), f"human.{key}", f"in [0, {MAX_ANGLE_SD:g}] degrees", value)
@@ -226,30 +265,15 @@ class NoisyHumanConfig(HumanConfig):
 
 
 @dataclass
-class AdaptiveHumanConfig(NoisyHumanConfig):
+class AdaptiveHumanConfig(AdaptiveHumanParams, NoisyHumanConfig):
     """The state-space user: ``x_f' = A_f x_f + B_f e``, ``x_s' = A_s x_s + B_s e`` (Smith et al. 2006).
 
     ``e`` is the error it saw on the screen: the target direction minus the direction of the
-    object's first motion, degrees (positive while the twist is under-compensated).
+    object's first motion, degrees (positive while the twist is under-compensated). The fields of
+    :class:`~torchcoadapt.model.human_models.AdaptiveHumanParams`, range-checked.
     """
 
     name: str = "adaptive"
-    rates: Rates = Rates.two
-    """two (fast + slow states) or one (the slow state alone, the single-rate model)."""
-    a_fast: float = 0.92
-    """Retention A_f of the fast state, per model trial."""
-    b_fast: float = 0.10
-    """Error sensitivity B_f of the fast state."""
-    a_slow: float = 0.99
-    """Retention A_s of the slow state (the single rate's A)."""
-    b_slow: float = 0.035
-    """Error sensitivity B_s of the slow state (the single rate's B)."""
-    error_clip_deg: float | None = None
-    """Clip the error at +-this many degrees (implicit learning saturates near 6); null: no clip."""
-    trial_mapping: TrialMapping = TrialMapping.mean
-    """mean (one model trial per update) or sequential (N model trials per update)."""
-    x0_deg: float = 0.0
-    """Initial compensation, degrees, put in the slow state."""
 
     def __post_init__(self) -> None:
         super().__post_init__()
@@ -269,29 +293,16 @@ class AdaptiveHumanConfig(NoisyHumanConfig):
 
 
 @dataclass
-class PGHumanConfig(NoisyHumanConfig):
+class PGHumanConfig(PGHumanParams, NoisyHumanConfig):
     """The reward-learning user: its aim offset phi learned by episodic REINFORCE from the paper's reward.
 
     Each trial it aims at ``gamma_target + phi + eps``, ``eps ~ N(0, sigma^2)``; after an update
     ``phi <- (1 - decay) phi + lr g`` with Table 1's estimate ``g`` (score ``eps / sigma^2``)
-    from the same discounted returns the machine learns from.
+    from the same discounted returns the machine learns from. The fields of
+    :class:`~torchcoadapt.model.human_models.PGHumanParams`, range-checked.
     """
 
     name: str = "pg"
-    planning_deg: float = 0.0
-    execution_deg: float = 0.0
-    sigma_deg: float = 2.0
-    """SD of its exploration, the Gaussian aim perturbation drawn once per trial, degrees."""
-    lr: float = 0.05
-    """Its learning rate."""
-    decay: float = 0.0
-    """Its forgetting: phi is pulled toward 0 by this fraction each update (each trial on
-    train.timeline=person)."""
-    baseline_rate: float = 0.1
-    """train.timeline=person only: its per-trial baseline, a running mean of its returns,
-    b <- b + baseline_rate (R - b) (the first trial's return starts it)."""
-    phi0_deg: float = 0.0
-    """Initial aim offset, degrees."""
 
     def __post_init__(self) -> None:
         super().__post_init__()
@@ -367,15 +378,18 @@ class PolicyConfig:
 class ScheduleConfig:
     """Blocks of a protocol (baseline, perturbation, clamp, washout, drift): torchcoadapt/config/schedule.py.
 
-    Each block is a mapping with its length ``updates`` (play counts it in trials), any of the
-    distortion's keys of ``env`` (distortion, bias_deg, gain, mirror_deg, shear, matrix), ``clamp``,
-    and ``drift`` ({kind: ramp|sinusoid|walk, key, to, amplitude, period, sd}). Empty: no schedule.
+    Each block is a mapping with its length, ``updates`` or ``trials`` (its unit; play counts both
+    in trials), any of the distortion's keys of ``env`` (distortion, bias_deg, gain, mirror_deg,
+    shear, matrix), ``clamp``, and ``drift`` ({kind: ramp|sinusoid|walk, key, to, amplitude, period,
+    sd}). Empty: no schedule. A block in trials may end inside an update on the person's clock
+    (torchcoadapt/config/schedule.py says how that update is counted).
     """
 
     blocks: list[Any] = field(default_factory=list)
     """The blocks in order; the run's length is their total."""
     max_block: int | None = None
-    """Cut every block to at most this many updates (``debug=smoke``: 2); null: as given."""
+    """Cut every block to at most this many updates (a block in trials: this many updates' trials;
+    ``debug=smoke``: 2); null: as given."""
 
     def __post_init__(self) -> None:
         _require(
@@ -654,6 +668,73 @@ def check_memory(cfg: Config) -> None:
             + f" needs about {need / 2**30:.1f} GiB, more than this machine's {have / 2**30:.1f} GiB: "
             "use fewer learners or trials (or a smaller estimator.max_trials)"
         )
+    for what, size in memory_parts(cfg):
+        need += size
+        if need > have:
+            raise ConfigError(
+                f"{what} needs about {size / 2**30:.1f} GiB (the run {need / 2**30:.1f} GiB in all), more "
+                f"than this machine's {have / 2**30:.1f} GiB: make it smaller"
+            )
+
+
+def check_allocation(what: str, need: int, device: torch.device | str = "cpu") -> None:
+    """Refuse, before allocating, ``need`` bytes that ``device`` cannot hold; ``what`` names the
+    setting that asks for them (an app's own sizes: the Gymnasium env's ``num_envs``, the
+    benchmark's ``--eval-states``)."""
+    have = machine_memory(torch.device(device))
+    if need > have:
+        raise ConfigError(
+            f"{what} needs about {need / 2**30:.1f} GiB, more than this machine's {have / 2**30:.1f} GiB: "
+            "make it smaller"
+        )
+
+
+HISTORY_TAGS = 8
+"""Per-update histories a run keeps (one (P,) tensor each: theta, the gradient and the split tags)."""
+BYTES_PER_HISTORY = 256
+"""A bound on one history entry's tensor beside its ``8 P`` bytes of values."""
+BYTES_PER_WALK_STEP = 64
+"""A random-walk drift's memory per update: its draws (a tensor) and their cumulated values (floats)."""
+
+
+def _blocks_length(cfg: Config) -> tuple[int, int]:
+    """The run's updates by its blocks (0 without any) and the updates of its random-walk blocks."""
+    total = walks = 0
+    cut = cfg.schedule.max_block
+    for item in cfg.schedule.blocks or []:
+        get = getattr(item, "get", None)
+        length = get("updates") if get is not None else None
+        if isinstance(length, bool) or not isinstance(length, int) or length < 0:
+            continue  # refused with its block's name when the schedule is read
+        length = min(length, cut) if cut is not None else length
+        total += length
+        drift = get("drift")
+        if getattr(drift, "get", None) is not None and drift.get("kind") == "walk":
+            walks += length
+    return total, walks
+
+
+def memory_parts(cfg: Config) -> list[tuple[str, int]]:
+    """What a run allocates besides one update's trials: its histories over its length, its
+    random-walk drifts, and a co-adaptation map's population (``map``)."""
+    P, N = cfg.train.population, cfg.train.trials_per_update
+    blocks, walks = _blocks_length(cfg)
+    updates = blocks or cfg.train.updates
+    parts = [(f"train.updates={updates} of histories", updates * HISTORY_TAGS * (8 * P + BYTES_PER_HISTORY))]
+    if walks:
+        parts.append((f"schedule.blocks' random walks of {walks} updates", walks * BYTES_PER_WALK_STEP))
+    m = getattr(cfg, "map", None)
+    if m is not None:
+        rows = len(range(len(m.machine_lr))[m.chunk :: m.chunks])
+        pairs = rows * len(m.human_rate) * m.learners
+        parts.append(
+            (
+                f"the map's {rows} x {len(m.human_rate)} x {m.learners} learners (map.machine_lr x "
+                f"map.human_rate x map.learners) over train.updates={updates}",
+                pairs * (N * BYTES_PER_TRIAL + 2 * 8 * updates),
+            )
+        )
+    return parts
 
 
 def check_device(device: str) -> None:
@@ -766,25 +847,15 @@ def register() -> None:
 # --- A recorded person as a human, and the interactive session (python -m torchcoadapt.play) ---
 
 
-class ReplayMode(str, Enum):
-    """How a recorded command is replayed against a new trial's target."""
-
-    relative = "relative"
-    absolute = "absolute"
-
-
 @dataclass
-class ReplayHumanConfig(HumanConfig):
-    """A recorded person's intended commands, replayed open-loop (``torchcoadapt.model.replay``)."""
+class ReplayHumanConfig(ReplayHumanParams, HumanConfig):
+    """A recorded person's intended commands, replayed open-loop (``torchcoadapt.model.replay``):
+    the fields of :class:`~torchcoadapt.model.replay.ReplayHumanParams`, range-checked."""
 
     name: str = "replay"
-    path: str = ""
-    """The session.jsonl written by ``python -m torchcoadapt.play``."""
-    mode: ReplayMode = ReplayMode.relative
-    """relative: the recorded aim error and speed, applied to the new target direction;
-    absolute: the recorded command vector as it was."""
 
     def __post_init__(self) -> None:
+        super().__post_init__()
         _require(self.path != "", "human.path", "the path of a recorded session.jsonl", self.path)
         try:
             session = read_session(self.path)
@@ -844,7 +915,7 @@ class PlayConfig:
 
     def __post_init__(self) -> None:
         _require(self.trials >= 1, "play.trials", "an integer >= 1", self.trials)
-        _require(self.step_hz >= 0, "play.step_hz", ">= 0 (0: unpaced)", self.step_hz)
+        _require(_in(0, self.step_hz, 10_000), "play.step_hz", "in [0, 10000] (0: unpaced)", self.step_hz)
         _require(self.window_px >= 100, "play.window_px", "an integer >= 100", self.window_px)
         _require(0 <= self.deadzone < 1, "play.deadzone", "in [0, 1)", self.deadzone)
         _require(self.mouse_radius_px >= 1, "play.mouse_radius_px", "an integer >= 1", self.mouse_radius_px)
