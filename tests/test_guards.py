@@ -59,15 +59,16 @@ def poison_estimator(monkeypatch, value: float) -> None:
         (lambda mp: poison_rollout(mp, "ret"), r"non-finite return at update 3 \(learner\(s\) 0\)"),
         (lambda mp: poison_rollout(mp, "reward"), r"non-finite reward at update 3 \(learner\(s\) 0\)"),
         (lambda mp: poison_estimator(mp, math.inf), r"non-finite gradient at update 3 \(learner\(s\) 0, 1\)"),
-        (lambda mp: poison_estimator(mp, 1e308), r"non-finite policy parameter theta at update 3"),
+        (lambda mp: poison_estimator(mp, 1e308), r"gradient beyond float32's range \(1e\+308, .*at update 3"),
+        (lambda mp: poison_estimator(mp, 1e38), r"parameter theta beyond float32.s range .*at update 3"),
     ],
-    ids=["return", "reward", "gradient", "parameter"],
+    ids=["return", "reward", "gradient", "huge-gradient", "parameter"],
 )
 def test_a_non_finite_value_stops_the_run_naming_it(
     make_cfg, tmp_path: Path, monkeypatch, poison, quantity: str
 ) -> None:
     poison(monkeypatch)
-    cfg = make_cfg(*FAST, "optim.lr=10")  # lr 10 x grad 1e308 overflows theta
+    cfg = make_cfg(*FAST, "optim.lr=10")  # lr 10 x grad 1e38 takes theta beyond float32's range
     with pytest.raises(NonFiniteError, match=quantity) as err:
         train(cfg, tmp_path)
     assert f"Last good checkpoint: {tmp_path / 'checkpoint.pt'} (after 2 updates)" in str(err.value)

@@ -16,15 +16,38 @@ Hydra writes its records (``config.yaml``, ``hydra.yaml``, ``overrides.yaml``) i
 moves them to ``.hydra/`` (a new run) or ``.hydra/resume-<time>/`` (a resumption) once the run
 was accepted; :func:`undo` removes them, and the directory itself only where this command created
 it, when a run is refused. A directory or record that came from the user is never removed.
+
+**The contract every app that writes follows** (:func:`claim_run`; the Hydra apps get the first
+three steps from :class:`ClaimRunDir` before Hydra writes, and :func:`claim_run` then reuses that
+claim):
+
+1. claim the directory exclusively or refuse it: create it (``mkdir``; its missing parents too) or
+   take an existing one, and hold an exclusive ``flock`` on it; a directory held by another
+   process, a path that is a file, or one that cannot be made is refused in one line;
+2. refuse a directory that holds another app's run, naming that app: the first app to claim a
+   directory writes :data:`MARKER` (one line, the app's name) into it; a directory without one is
+   recognised by the files its app leaves (:data:`SIGNATURES`);
+3. refuse a new run (not a resumption) where the app's own outputs already are (``outputs=``);
+4. commit Hydra's records only once the command is accepted (:meth:`Run.accept`);
+5. never delete what the command did not create: a refused command removes the directory only
+   where it created it (and then each parent it created, only while empty), else only its
+   pending records and the marker it wrote.
+
+The lock is released when the command ends. A run whose files are written by another process
+(the training's writer, :mod:`torchcoadapt.run.writer`) waits for that process inside the
+``with`` block, before the lock is released; a writer left behind by a killed run takes the lock
+itself before it writes again, and gives up what it holds when another process has the run.
 """
 
 from __future__ import annotations
 
+import contextlib
 import os
 import re
 import shutil
 import stat
 import sys
+from collections.abc import Iterator, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -42,6 +65,16 @@ PENDING = ".pending-"
 """Prefix of the folder under ``.hydra/`` that Hydra writes a command's records into."""
 
 
+MARKER = ".torchcoadapt-app"
+"""The file that names the app whose run a directory holds (one line, e.g. ``train``)."""
+SIGNATURES = {"checkpoint.pt": "train", "session.jsonl": "play", "map.json": "coadapt"}
+"""The files that name the app of a directory written before :data:`MARKER` existed."""
+APP_OF_CONFIG = {"config": "train"}
+"""A Hydra app's name where its primary config is not named after it."""
+MAX_MARKER = 64
+"""Bytes read from a marker (an app's name is a few)."""
+
+
 class RunDirError(ValueError):
     """A run directory that cannot be used; the message names it and says what to do."""
 
@@ -57,6 +90,12 @@ class Claim:
     """``.hydra/`` was there before this command."""
     fd: int | None
     """The open descriptor that holds the lock (closed when the process ends)."""
+    app: str | None = None
+    """The app that claimed it."""
+    marked: bool = False
+    """This command wrote :data:`MARKER`: :func:`undo` removes it."""
+    parents: tuple[Path, ...] = ()
+    """The parents this command created, innermost first: :func:`undo` removes each while empty."""
 
 
 _CLAIMS: dict[Path, Claim] = {}
@@ -119,11 +158,57 @@ def check_resume(resume: str) -> Path:
     return path
 
 
-def lock(run_dir: Path, created: bool = False) -> Claim:
-    """Hold ``run_dir`` for this process: :class:`RunDirError` if another process holds it."""
+def owner(run_dir: Path | str) -> str | None:
+    """The app whose run ``run_dir`` holds: its :data:`MARKER`, else the app of a file of
+    :data:`SIGNATURES` found there; ``None`` for a directory no app has written."""
+    run_dir = Path(run_dir)
+    try:
+        with open(run_dir / MARKER, "rb") as f:
+            name = f.read(MAX_MARKER).decode("utf-8", "replace").strip()
+        return name if re.fullmatch(r"[a-z_][a-z0-9_]{0,31}", name) else "unknown"
+    except FileNotFoundError:
+        pass
+    except OSError:
+        return "unknown"
+    for file, app in SIGNATURES.items():
+        if (run_dir / file).exists():
+            return app
+    return None
+
+
+def _refuse_foreign(run_dir: Path, app: str, holder: str) -> RunDirError:
+    return RunDirError(
+        f"{run_dir} holds a {holder} run ({MARKER if (run_dir / MARKER).exists() else 'its files'}); "
+        f"{app} does not write into another app's run directory: choose another directory"
+    )
+
+
+def _mark(claim: Claim, run_dir: Path, app: str, mark: bool = True) -> None:
+    """Refuse another app's directory; name ``app`` in one that no app has written yet (``mark``)."""
+    holder = owner(claim.path)
+    if holder is not None and holder != app:
+        raise _refuse_foreign(run_dir, app, holder)
+    claim.app = app
+    if holder is None and mark:
+        from torchcoadapt.records.durable import write_atomic
+
+        try:
+            write_atomic(claim.path / MARKER, f"{app}\n".encode())
+        except OSError as err:
+            raise RunDirError(f"cannot write in the run directory {run_dir} ({err.strerror})") from None
+        claim.marked = True
+
+
+def lock(run_dir: Path, created: bool = False, app: str | None = None, mark: bool = True) -> Claim:
+    """Hold ``run_dir`` for this process: :class:`RunDirError` if another process holds it, or
+    (``app`` given) if it holds another app's run; a directory no app has written gets
+    :data:`MARKER` naming ``app`` (unless not ``mark``)."""
     key = Path(os.path.abspath(run_dir))
     if key in _CLAIMS:
-        return _CLAIMS[key]
+        held = _CLAIMS[key]
+        if app is not None and held.app != app:
+            _mark(held, Path(run_dir), app, mark)
+        return held
     records_existed = (key / RECORDS).exists()
     fd = None
     if fcntl is not None:
@@ -140,16 +225,45 @@ def lock(run_dir: Path, created: bool = False) -> Claim:
                 "for it to end, or choose another directory"
             ) from None
     claim = Claim(key, created, records_existed, fd)
+    if app is not None:
+        try:
+            _mark(claim, Path(run_dir), app, mark)
+        except RunDirError:
+            if fd is not None:
+                os.close(fd)
+            raise
     _CLAIMS[key] = claim
     return claim
 
 
-def claim(run_dir: Path, *, resume: bool, unique: bool) -> Path:
-    """Create (``unique``: under a fresh name) and lock the run directory; return its path."""
+def _missing_parents(path: Path) -> tuple[Path, ...]:
+    """The ancestors of ``path`` that do not exist, innermost first."""
+    out: list[Path] = []
+    for parent in Path(os.path.abspath(path)).parents:
+        if parent.exists() or parent.is_symlink():
+            break
+        out.append(parent)
+    return tuple(out)
+
+
+def claim(
+    run_dir: Path,
+    *,
+    resume: bool,
+    unique: bool,
+    app: str | None = None,
+    key: str = "hydra.run.dir",
+    mark: bool = True,
+) -> Path:
+    """Create (``unique``: under a fresh name) and lock the run directory; return its path.
+    ``app``: refuse another app's run, and (``mark``) mark the directory as this app's
+    (:func:`lock`); ``key``: the setting that named the directory, for messages."""
     if run_dir.exists() and not run_dir.is_dir():
-        raise RunDirError(f"hydra.run.dir={run_dir} is a file, not a directory; choose another directory")
+        raise RunDirError(f"{key}={run_dir} is a file, not a directory; choose another directory")
     created = False
+    parents: tuple[Path, ...] = ()
     if not resume:
+        parents = _missing_parents(run_dir)
         try:
             run_dir.parent.mkdir(parents=True, exist_ok=True)
         except OSError as err:
@@ -167,8 +281,24 @@ def claim(run_dir: Path, *, resume: bool, unique: bool) -> Path:
                 run_dir = base.with_name(f"{base.name}-{n}")
             except OSError as err:
                 raise RunDirError(f"cannot create the run directory {run_dir} ({err.strerror})") from None
-    lock(run_dir, created)
+    try:
+        held = lock(run_dir, created, app, mark)
+    except RunDirError:
+        if created:
+            run_dir.rmdir()
+            _remove_empty(parents)
+        raise
+    if created and not held.parents:
+        held.parents = parents
     return run_dir
+
+
+def _remove_empty(parents: Sequence[Path]) -> None:
+    for parent in parents:
+        try:
+            parent.rmdir()
+        except OSError:  # not empty (another command's files), or gone: it stays
+            return
 
 
 def commit_records(run_dir: Path, subdir: Any) -> None:
@@ -199,7 +329,11 @@ def undo(run_dir: Path, subdir: Any) -> None:
     if c is not None and c.created:
         release(run_dir)
         shutil.rmtree(c.path, ignore_errors=True)
+        _remove_empty(c.parents)
         return
+    if c is not None and c.marked:
+        (c.path / MARKER).unlink(missing_ok=True)
+        c.marked = False
     if _is_ours(subdir):
         shutil.rmtree(run_dir / subdir, ignore_errors=True)
         records = run_dir / RECORDS
@@ -212,6 +346,80 @@ def release(run_dir: Path) -> None:
     c = _CLAIMS.pop(Path(os.path.abspath(run_dir)), None)
     if c is not None and c.fd is not None:
         os.close(c.fd)
+
+
+@dataclass
+class Run:
+    """A run directory claimed by :func:`claim_run`."""
+
+    path: Path
+    """The directory (its unique name, where one was made from the time)."""
+    app: str
+    records: Any = None
+    """Hydra's ``output_subdir`` of this command (its pending records), or None."""
+    created: bool = False
+    """This command created the directory."""
+    accepted: bool = False
+    """The command was accepted: its records are committed, nothing is removed any more."""
+
+    def accept(self) -> None:
+        """The command was accepted: commit Hydra's records (:func:`commit_records`); from now on
+        the directory's files are the user's, and a failure removes nothing."""
+        if not self.accepted:
+            self.accepted = True
+            if self.records is not None:
+                commit_records(self.path, self.records)
+
+
+@contextlib.contextmanager
+def claim_run(
+    run_dir: Path | str,
+    *,
+    app: str,
+    resume: bool = False,
+    outputs: Sequence[str] = (),
+    records: Any = None,
+    unique: bool = False,
+    key: str = "hydra.run.dir",
+    mark: bool = True,
+) -> Iterator[Run]:
+    """Claim ``run_dir`` for one command of ``app``, under the contract of this module's docstring::
+
+        with claim_run(out, app="figures", outputs=("figure1.png",), key="out") as run:
+            check_everything()       # a failure here undoes what this command made
+            run.accept()             # the command is accepted: records committed, nothing removed
+            write_the_outputs(run.path)
+
+    Raises :class:`RunDirError` (one line) before anything is written for: a path that is a file
+    or cannot be created, a directory another process holds, a directory holding another app's
+    run (named), and, unless ``resume``, a directory that already holds one of ``outputs``.
+    ``records``: Hydra's ``output_subdir`` (``HydraConfig.get().output_subdir``), committed at
+    :meth:`Run.accept`. ``mark=False`` for a directory that is shared by nature (a figures folder
+    such as ``docs/figures``): no :data:`MARKER` is written there, another app's run is still refused.
+    An exception (Ctrl-C included) before :meth:`Run.accept` removes what this
+    command made (:func:`undo`) and propagates; a block that ends normally is accepted. The lock is
+    released when the block ends: wait for any process that writes the run's files inside it.
+    """
+    path = Path(run_dir)
+    chosen = claim(path, resume=resume, unique=unique, app=app, key=key, mark=mark)
+    held = _CLAIMS[Path(os.path.abspath(chosen))]
+    run = Run(chosen, app, records, held.created)
+    try:
+        if not resume:
+            there = [name for name in outputs if (chosen / name).exists()]
+            if there:
+                raise RunDirError(
+                    f"{key}={chosen} already holds {there[0]} of an earlier {app} run; choose another "
+                    "directory (nothing was overwritten)"
+                )
+        yield run
+        run.accept()
+    except BaseException:
+        if not run.accepted:
+            undo(chosen, records)
+        raise
+    finally:
+        release(chosen)
 
 
 def _refuse(err: Exception) -> None:
@@ -233,7 +441,9 @@ class ClaimRunDir(Callback):
             # Only a name made from the time (the default) is made unique; a directory named on
             # the command line or by an experiment is used as named (a checkpoint there is refused).
             default = str(OmegaConf.to_container(config.hydra.run, resolve=False)["dir"])  # type: ignore[index]
-            chosen = claim(run_dir, resume=bool(resume), unique="${now:" in default and not resume)
+            name = str(OmegaConf.select(config, "hydra.job.config_name", default="") or "")
+            app = APP_OF_CONFIG.get(name, name) or None
+            chosen = claim(run_dir, resume=bool(resume), unique="${now:" in default and not resume, app=app)
         except RunDirError as err:
             _refuse(err)
             return

@@ -32,6 +32,8 @@ corrupt file with a :class:`SessionError` that says where and why.
 
 from __future__ import annotations
 
+import array
+import dataclasses
 import datetime
 import json
 import math
@@ -217,6 +219,10 @@ _END_KEYS = {"reason": str, "trials": int}
 _ENV_KEYS = ("bias_deg", "screen", "target_radius", "object_radius", "v_max", "dt", "max_steps")
 
 
+MAX_STEPS = 1_000_000
+"""Most steps a recorded trial may have (``env.max_steps`` is capped at it where sessions are written)."""
+MAX_BLOCK = 1_000_000
+"""Largest schedule block index a trial may name."""
 MAX_LINE = 1 << 20
 """Longest line read (bytes): a step line is a few hundred bytes, the header a few kilobytes."""
 MAX_MAGNITUDE = 1e6
@@ -277,8 +283,71 @@ _ENV_RULES: dict[str, tuple[str, Any]] = {
     "object_radius": (f"a number in (0, {MAX_MAGNITUDE:g}]", lambda v: 0 < v <= MAX_MAGNITUDE),
     "v_max": (f"a number in (0, {MAX_MAGNITUDE:g}]", lambda v: 0 < v <= MAX_MAGNITUDE),
     "dt": (f"a number in (0, {MAX_MAGNITUDE:g}]", lambda v: 0 < v <= MAX_MAGNITUDE),
-    "max_steps": ("an integer in [1, 1000000]", lambda v: isinstance(v, int) and 1 <= v <= 1_000_000),
+    "max_steps": (
+        f"an integer in [1, {MAX_STEPS}]",
+        lambda v: isinstance(v, int) and 1 <= v <= MAX_STEPS,
+    ),
 }
+
+
+def _shown(value: Any) -> str:
+    """A value in a message: short (a long string or a big container is cut)."""
+    text = json.dumps(value) if not isinstance(value, float) or math.isfinite(value) else repr(value)
+    return text if len(text) <= 60 else text[:57] + "..."
+
+
+def _check_task(record: dict[str, Any], where: str) -> None:
+    """A trial's optional ``block`` (an index) and ``distortion`` (its task, JSON of a few keys)."""
+    k = record["trial"]
+    block = record.get("block", 0)
+    if not isinstance(block, int) or isinstance(block, bool) or not 0 <= block <= MAX_BLOCK:
+        raise SessionError(
+            f"{where}: trial.block should be an integer in [0, {MAX_BLOCK}], got {_shown(block)}"
+        )
+    task = record.get("distortion")
+    if task is None:
+        return
+    if not isinstance(task, dict) or len(task) > 32:
+        raise SessionError(
+            f"{where}: trial.distortion should be a JSON object of the task's keys, got {_shown(task)}"
+        )
+    for key, value in task.items():
+        _check_plain(value, f"{where}: trial {k}'s distortion.{key}", depth=2)
+    for key, kind, want in (("distortion", str, "a name"), ("clamp", bool, "true or false")):
+        if key in task and not isinstance(task[key], kind):
+            raise SessionError(f"{where}: trial.distortion.{key} should be {want}, got {_shown(task[key])}")
+    if "bias_deg" in task and (
+        isinstance(task["bias_deg"], bool) or not isinstance(task["bias_deg"], int | float)
+    ):
+        raise SessionError(
+            f"{where}: trial.distortion.bias_deg should be a number, got {_shown(task['bias_deg'])}"
+        )
+    drift = task.get("drift")
+    if drift is not None and not (
+        isinstance(drift, dict) and isinstance(drift.get("kind"), str) and isinstance(drift.get("key"), str)
+    ):
+        raise SessionError(
+            f"{where}: trial.distortion.drift should name its kind and key, got {_shown(drift)}"
+        )
+
+
+def _check_plain(value: Any, where: str, depth: int) -> None:
+    """A small JSON value: finite numbers in range, short strings, shallow short containers."""
+    if value is None or isinstance(value, bool):
+        return
+    if isinstance(value, int | float):
+        try:
+            _number(value, where, "the value")
+        except _SkipTrialError as err:
+            raise SessionError(str(err)) from None
+    elif isinstance(value, str):
+        if len(value) > 256:
+            raise SessionError(f"{where}: a string of {len(value)} characters (at most 256)")
+    elif isinstance(value, list | dict) and depth > 0 and len(value) <= 64:
+        for v in value.values() if isinstance(value, dict) else value:
+            _check_plain(v, where, depth - 1)
+    else:
+        raise SessionError(f"{where}: should be a number, a name or a short list, got {_shown(value)}")
 
 
 def _check_header(header: Any, where: str) -> dict[str, Any]:
@@ -294,7 +363,25 @@ def _check_header(header: Any, where: str) -> dict[str, Any]:
         raise SessionError(f"{where}: format version {version} is newer than this reader's ({VERSION})")
     if version < 1:
         raise SessionError(f"{where}: format version {version} does not exist (versions 1 to {VERSION})")
-    env = header.get("config", {}).get("env") if isinstance(header.get("config"), dict) else None
+    config = header.get("config")
+    if not isinstance(config, dict):
+        raise SessionError(f"{where}: the header's config should be a JSON object, got {_shown(config)}")
+    for section in ("env", "play", "train", "human", "policy", "schedule"):
+        if section in config and not isinstance(config[section], dict):
+            raise SessionError(
+                f"{where}: the header's config.{section} should be a JSON object, "
+                f"got {_shown(config[section])}"
+            )
+    if "meta" in header and not isinstance(header["meta"], dict):
+        raise SessionError(
+            f"{where}: the header's meta should be a JSON object, got {_shown(header['meta'])}"
+        )
+    play = config.get("play", {})
+    if "adapt" in play and not isinstance(play["adapt"], bool):
+        raise SessionError(
+            f"{where}: the header's config.play.adapt should be true or false, got {_shown(play['adapt'])}"
+        )
+    env = config.get("env")
     if not isinstance(env, dict) or any(k not in env for k in _ENV_KEYS):
         raise SessionError(f"{where}: the header's config lacks env ({', '.join(_ENV_KEYS)})")
     for key, (allowed, ok) in _ENV_RULES.items():
@@ -307,24 +394,70 @@ def _check_header(header: Any, where: str) -> dict[str, Any]:
     return header
 
 
-def _trial(record: dict[str, Any], steps: list[dict[str, Any]], where: str, v_max: float) -> Trial:
+_COLUMNS = ("time", "raw", "u", "x", "a", "next_pos", "reward")
+
+
+class _Steps:
+    """The step lines of the trial in progress, kept as columns of float64 (8 bytes a number,
+    not a parsed record each): a session's memory is its trials' numbers."""
+
+    def __init__(self) -> None:
+        self.trial: int | None = None
+        self.n = 0
+        self.wrong: tuple[int, int] | None = None  # the first (trial, t) out of place
+        self.max_u = 0.0
+        self.cols = {c: array.array("d") for c in _COLUMNS}
+
+    def __bool__(self) -> bool:
+        return self.n > 0
+
+    def __len__(self) -> int:
+        return self.n
+
+    def add(self, s: dict[str, Any]) -> None:
+        if self.n == 0:
+            self.trial = s["trial"]
+        if self.wrong is None and (s["trial"] != self.trial or s["t"] != self.n):
+            self.wrong = (s["trial"], s["t"])
+        for c in _COLUMNS:
+            v = s[c]
+            if isinstance(v, list):
+                self.cols[c].extend(float(x) for x in v)
+            else:
+                self.cols[c].append(float(v))
+        self.max_u = max(self.max_u, math.hypot(*s["u"]))
+        self.n += 1
+
+    def column(self, c: str, width: int) -> Tensor:
+        data = self.cols[c]
+        t = (
+            torch.frombuffer(data, dtype=torch.float64).clone()
+            if len(data)
+            else torch.zeros(0, dtype=torch.float64)
+        )
+        return t.reshape(self.n, width) if width > 1 else t
+
+
+def _trial(record: dict[str, Any], steps: _Steps, where: str, v_max: float, target_radius: float) -> Trial:
     k = record["trial"]
-    if len(steps) != record["steps"] or any(s["trial"] != k or s["t"] != t for t, s in enumerate(steps)):
+    if len(steps) != record["steps"] or (steps and (steps.trial != k or steps.wrong is not None)):
+        wrong = (
+            f"; the first out of place is trial {steps.wrong[0]}, step {steps.wrong[1]}"
+            if steps.wrong
+            else ""
+        )
         raise SessionError(
-            f"{where}: trial {k} says {record['steps']} steps, but the step lines before it are "
-            f"{[(s['trial'], s['t']) for s in steps][:5]}..."
+            f"{where}: trial {k} says {record['steps']} steps, but the {len(steps)} step lines before "
+            f"it are not its steps 0..{record['steps'] - 1}{wrong}"
         )
     if not steps:
         raise _SkipTrialError(f"{where}: trial {k} has no step (it started inside its target)")
-    for s in steps:
-        if math.hypot(*s["u"]) > MAX_COMMAND * v_max:
-            raise _SkipTrialError(f"{where}: trial {k}, step {s['t']}: |u| is above {MAX_COMMAND:g} x v_max")
-
-    def col(key: str) -> Tensor:
-        return torch.tensor([s[key] for s in steps], dtype=torch.float64).reshape(len(steps), -1)
-
+    if record["start"] == record["target"]:
+        raise _SkipTrialError(f"{where}: trial {k} starts at its target (no direction to reach in)")
+    if steps.max_u > MAX_COMMAND * v_max:
+        raise _SkipTrialError(f"{where}: trial {k}: |u| is above {MAX_COMMAND:g} x v_max")
     start = torch.tensor(record["start"], dtype=torch.float64)
-    pos = torch.cat([start[None], col("next_pos")])  # (T + 1, 2)
+    pos = torch.cat([start[None], steps.column("next_pos", 2)])  # (T + 1, 2)
     return Trial(
         index=k,
         steps=record["steps"],
@@ -334,15 +467,15 @@ def _trial(record: dict[str, Any], steps: list[dict[str, Any]], where: str, v_ma
         theta_deg=float(record["theta_deg"]),
         start=start,
         target=torch.tensor(record["target"], dtype=torch.float64),
-        time=col("time")[:, 0],
-        raw=col("raw"),
-        u=col("u"),
-        x=col("x"),
-        a=col("a"),
+        time=steps.column("time", 1),
+        raw=steps.column("raw", 2),
+        u=steps.column("u", 2),
+        x=steps.column("x", 2),
+        a=steps.column("a", 2),
         pos=pos,
-        reward=col("reward")[:, 0] if steps else torch.zeros(0, dtype=torch.float64),
+        reward=steps.column("reward", 1),
         block=int(record.get("block", 0)),
-        distortion=record.get("distortion") if isinstance(record.get("distortion"), dict) else None,
+        distortion=record.get("distortion"),
     )
 
 
@@ -375,16 +508,42 @@ def read_session(path: Path | str) -> Session:
     ``v_max``). Refused with a :class:`SessionError` naming the line: a foreign file, a bad header
     (format, version, ``env``), a line that is not JSON (NaN and Infinity are not JSON, nor are
     nesting too deep or a line over :data:`MAX_LINE` bytes), a record of the wrong shape, and a
-    trial index that repeats or goes back.
+    trial index that repeats or goes back, a trial of more than :data:`MAX_STEPS` steps.
+
+    Each file is read once: the last session read is kept, and returned again (its warnings
+    warned again) while the file is unchanged (same inode, size and modification time), so that
+    a config check and the run that follows share one reading.
     """
+    global _LAST
     path = Path(path)
-    if not path.is_file():
+    try:
+        st = path.stat()
+    except OSError:
+        st = None
+    if st is None or not path.is_file():
         raise SessionError(f"{path}: no such file")
+    key = (os.path.abspath(path), st.st_dev, st.st_ino, st.st_size, st.st_mtime_ns)
+    if _LAST is not None and _LAST[0] == key:
+        session = _LAST[1]
+    else:
+        _LAST = None  # the previous one is not held while this one is read
+        session = _read_session(path)
+        _LAST = (key, session)
+    for note in session.warnings:
+        warnings.warn(note, SessionWarning, stacklevel=2)
+    return dataclasses.replace(session, trials=list(session.trials), updates=list(session.updates))
+
+
+_LAST: tuple[tuple[Any, ...], Session] | None = None
+"""The last session read, with the identity of its file (:func:`read_session`)."""
+
+
+def _read_session(path: Path) -> Session:
     notes: list[str] = []
     trials: list[Trial] = []
     updates: list[dict[str, Any]] = []
     end: dict[str, Any] | None = None
-    pending: list[dict[str, Any]] = []
+    pending = _Steps()
     header: dict[str, Any] | None = None
     last_trial = -1  # the last trial index read
     skipping: Any = None  # the index of a malformed trial whose lines are being skipped
@@ -419,6 +578,7 @@ def read_session(path: Path | str) -> Session:
             if i == 1:
                 header = _check_header(record, where)
                 v_max = float(header["config"]["env"]["v_max"])
+                radius = float(header["config"]["env"]["target_radius"])
                 continue
             if not isinstance(record, dict) or "type" not in record:
                 raise SessionError(f"{where}: corrupt session file, a record without a type")
@@ -432,17 +592,28 @@ def read_session(path: Path | str) -> Session:
             try:
                 if kind in ("step", "trial"):
                     _check_keys(record, _STEP_KEYS if kind == "step" else _TRIAL_KEYS, where)
+                    if kind == "trial":
+                        _check_task(record, where)
+                        if record["steps"] > MAX_STEPS:
+                            raise SessionError(
+                                f"{where}: trial.steps={record['steps']} is out of range "
+                                f"(at most {MAX_STEPS})"
+                            )
                     if record["trial"] <= last_trial:
                         raise SessionError(
                             f"{where}: trial {record['trial']} comes after trial {last_trial} "
                             "(a repeated or out-of-order trial index)"
                         )
                 if kind == "step":
-                    pending.append(record)
+                    if len(pending) >= MAX_STEPS:
+                        raise SessionError(
+                            f"{where}: trial {record['trial']} has more than {MAX_STEPS} steps"
+                        )
+                    pending.add(record)
                 elif kind == "trial":
                     last_trial = record["trial"]
-                    steps, pending = pending, []
-                    trials.append(_trial(record, steps, where, v_max))
+                    steps, pending = pending, _Steps()
+                    trials.append(_trial(record, steps, where, v_max, radius))
                 elif kind == "update":
                     _check_keys(record, _UPDATE_KEYS, where)
                     updates.append(record)
@@ -453,7 +624,7 @@ def read_session(path: Path | str) -> Session:
                     raise SessionError(f"{where}: corrupt session file, unknown record type {kind!r}")
             except _SkipTrialError as err:
                 notes.append(f"skipped a malformed trial: {err}")
-                pending = []
+                pending = _Steps()
                 if kind == "step":
                     skipping = record["trial"]  # its other lines are skipped too
                 else:
@@ -461,7 +632,5 @@ def read_session(path: Path | str) -> Session:
     if header is None:
         raise SessionError(f"{path}: empty file, not a torchcoadapt session")
     if pending:
-        notes.append(f"{path}: skipped {len(pending)} steps of unfinished trial {pending[0]['trial']}")
-    for note in notes:
-        warnings.warn(note, SessionWarning, stacklevel=2)
+        notes.append(f"{path}: skipped {len(pending)} steps of unfinished trial {pending.trial}")
     return Session(path=path, header=header, trials=trials, updates=updates, end=end, warnings=notes)

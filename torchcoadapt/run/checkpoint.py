@@ -28,6 +28,8 @@ import dataclasses
 import hashlib
 import io
 import json
+import math
+import os
 import pickle
 import zipfile
 from dataclasses import dataclass, field
@@ -47,6 +49,9 @@ VERSION = 1
 FILENAME = CHECKPOINT_FILE
 MAX_HEADER = 512
 """Bytes read when looking for the header line; a longer first line is not a checkpoint."""
+MAX_BODY_SHARE = 0.5
+"""The largest checkpoint read: this share of the machine's memory (a larger one is refused from its
+header, before a byte of its body is read)."""
 RESUMABLE_KEYS = ("resume", "train.updates", "train.checkpoint_every", "log.progress")
 """Config keys that may differ between a checkpoint and the run resuming it; any other is refused."""
 SPLIT_TAGS = (
@@ -136,23 +141,48 @@ def _parse_header(path: Path, line: bytes) -> dict[str, str]:
     return fields
 
 
+def _memory_bytes() -> int:
+    try:
+        return int(os.sysconf("SC_PAGE_SIZE") * os.sysconf("SC_PHYS_PAGES"))
+    except (ValueError, OSError, AttributeError):  # pragma: no cover (no sysconf: no cap but the header's)
+        return 1 << 62
+
+
 def read_checkpoint(path: Path | str) -> dict[str, Any]:
     """The payload of a checkpoint file, after checking its header, length and sha256.
 
-    Raises :class:`CheckpointError` for a missing, foreign, truncated or corrupt file and for one
-    holding anything but tensors, numbers, strings and containers (``weights_only=True``).
+    The header line is read first (at most :data:`MAX_HEADER` bytes) and checked against the
+    file's size before any of the body is read; a body larger than :data:`MAX_BODY_SHARE` of the
+    machine's memory is refused from its header. Then the payload is checked field by field
+    (:func:`check_payload`): a correct hash over a wrong payload is refused too.
+
+    Raises :class:`CheckpointError` (one line naming the file and the field) for a missing,
+    foreign, truncated, oversized or corrupt file, for one holding anything but tensors, numbers,
+    strings and containers (``weights_only=True``), and for a payload of the wrong shape.
     """
     path = Path(path)
     if not path.is_file():
         raise CheckpointError(f"no checkpoint at {path}")
-    data = path.read_bytes()
-    end = data.find(b"\n", 0, MAX_HEADER)
-    fields = _parse_header(path, data[: end + 1] if end >= 0 else data[:MAX_HEADER])
-    body = data[end + 1 :]
-    size = int(fields["size"])
-    if len(body) < size:
-        raise CheckpointError(f"{path} is truncated: {len(body)} of {size} bytes after the header")
-    if len(body) > size or hashlib.sha256(body).hexdigest() != fields["sha256"]:
+    try:
+        with open(path, "rb") as f:
+            line = f.readline(MAX_HEADER)
+            fields = _parse_header(path, line)
+            size = int(fields["size"])
+            total = os.fstat(f.fileno()).st_size
+            after = total - len(line)
+            if after < size:
+                raise CheckpointError(f"{path} is truncated: {after} of {size} bytes after the header")
+            if after > size:
+                raise CheckpointError(f"{path} is corrupt: {after - size} bytes follow its {size}-byte body")
+            if size > MAX_BODY_SHARE * _memory_bytes():
+                raise CheckpointError(
+                    f"{path} says its body is {size} bytes, more than {MAX_BODY_SHARE:.0%} of this "
+                    "machine's memory; it is not read"
+                )
+            body = f.read(size)
+    except OSError as err:
+        raise CheckpointError(f"{path} cannot be read ({err.strerror or err})") from None
+    if len(body) != size or hashlib.sha256(body).hexdigest() != fields["sha256"]:
         raise CheckpointError(f"{path} is corrupt: its contents do not match the sha256 in its header")
     try:
         payload = torch.load(io.BytesIO(body), map_location="cpu", weights_only=True)
@@ -160,15 +190,66 @@ def read_checkpoint(path: Path | str) -> dict[str, Any]:
         lines = [ln.strip() for ln in str(err).splitlines() if "Unsupported global" in ln]
         why = lines[0] if lines else type(err).__name__
         raise CheckpointError(f"{path} holds objects that a safe load refuses ({why})") from None
-    except (RuntimeError, zipfile.BadZipFile, EOFError) as err:
-        raise CheckpointError(f"{path} is corrupt: torch.load failed ({err})") from None
-    required = {"format", "version", "config", "update", "policy", "human", "optimizer", "generator"}
-    if not isinstance(payload, dict) or payload.get("format") != FORMAT or not required <= set(payload):
-        missing = sorted(required - set(payload)) if isinstance(payload, dict) else sorted(required)
-        raise CheckpointError(f"{path} is not a torchcoadapt checkpoint (missing: {', '.join(missing)})")
+    except (RuntimeError, zipfile.BadZipFile, EOFError, ValueError, TypeError) as err:
+        why = " ".join(str(err).split())[:200]
+        raise CheckpointError(f"{path} is corrupt: torch.load failed ({why})") from None
+    check_payload(path, payload)
     if payload["update"] != int(fields["update"]):
         raise CheckpointError(f"{path} is corrupt: its header and its contents name different updates")
     return payload
+
+
+_REQUIRED = ("format", "version", "config", "update", "policy", "human", "optimizer", "generator")
+
+
+def _is_int(v: Any) -> bool:
+    return isinstance(v, int) and not isinstance(v, bool)
+
+
+def check_payload(path: Path | str, payload: Any) -> None:
+    """Refuse, in one line naming the field and what it must be, a payload that a run could not
+    continue from: the keys of :data:`_REQUIRED`, ``update`` a count, ``config`` a JSON object,
+    the modules' and optimiser's states mappings, the generator's state a byte tensor, each history
+    of :data:`HISTORIES` a float tensor of ``update`` rows, ``trial_steps`` and ``trials`` counts,
+    ``train_s`` finite seconds. :meth:`Checkpointer.encode` checks what it writes the same way."""
+
+    def bad(key: str, want: str, value: Any) -> CheckpointError:
+        shown = type(value).__name__ if isinstance(value, Tensor | dict | list) else repr(value)[:60]
+        return CheckpointError(f"{path} is corrupt: its {key} must be {want}, not {shown}")
+
+    if not isinstance(payload, dict) or payload.get("format") != FORMAT or not set(_REQUIRED) <= set(payload):
+        missing = sorted(set(_REQUIRED) - set(payload)) if isinstance(payload, dict) else list(_REQUIRED)
+        raise CheckpointError(f"{path} is not a torchcoadapt checkpoint (missing: {', '.join(missing)})")
+    update = payload["update"]
+    if not _is_int(update) or update < 0:
+        raise bad("update", "a count of updates (an integer >= 0)", update)
+    config = payload["config"]
+    try:
+        parsed = json.loads(config) if isinstance(config, str) else None
+    except ValueError:
+        parsed = None
+    if not isinstance(parsed, dict):
+        raise bad("config", "the run's config as a JSON object", config)
+    for key in ("policy", "human", "optimizer"):
+        if not isinstance(payload[key], dict):
+            raise bad(key, "a state dict (a mapping)", payload[key])
+    for key in ("generator", "torch_rng"):
+        value = payload.get(key, torch.empty(0, dtype=torch.uint8))
+        if not isinstance(value, Tensor) or value.dtype != torch.uint8 or value.dim() != 1:
+            raise bad(key, "a generator's state (a 1-d uint8 tensor)", value)
+    history = payload.get("history", {})
+    if not isinstance(history, dict) or set(history) != set(HISTORIES):
+        raise bad("history", f"a mapping of {', '.join(HISTORIES)}", history)
+    for key, h in history.items():
+        if not isinstance(h, Tensor) or not h.is_floating_point() or h.shape[:1] != (update,):
+            raise bad(f"history {key}", f"a float tensor of {update} rows (one an update)", h)
+    for key in ("trial_steps", "trials"):
+        value = payload.get(key, 0)
+        if not _is_int(value) or value < 0:
+            raise bad(key, "a count (an integer >= 0)", value)
+    train_s = payload.get("train_s", 0.0)
+    if isinstance(train_s, bool) or not isinstance(train_s, int | float) or not 0 <= train_s < math.inf:
+        raise bad("train_s", "seconds (a finite number >= 0)", train_s)
 
 
 class Checkpointer:
@@ -229,6 +310,7 @@ class Checkpointer:
             "trials": state.trials,
             "train_s": state.train_s,
         }
+        check_payload(self.path, payload)  # never write what read_checkpoint refuses
         return encode_checkpoint(payload)
 
     def restore(
@@ -274,9 +356,7 @@ class Checkpointer:
                 f"{path} is after {update} updates, past train.updates={self.cfg.train.updates}; "
                 f"pass train.updates={update} or more"
             )
-        history = payload.get("history", {})
-        if set(history) != set(HISTORIES) or any(h.shape[:1] != (update,) for h in history.values()):
-            raise CheckpointError(f"{path} is corrupt: its histories do not hold {update} updates")
+        history = payload["history"]  # its keys and rows were checked by read_checkpoint
         try:  # every shape was fixed by the config checked above; a failure here is a damaged file
             policy.load_state_dict(payload["policy"])
             human.load_state_dict(payload["human"])
@@ -284,8 +364,9 @@ class Checkpointer:
             generator.set_state(payload["generator"])
             if "torch_rng" in payload:
                 torch.set_rng_state(payload["torch_rng"])
-        except (RuntimeError, KeyError, ValueError, TypeError) as err:
-            raise CheckpointError(f"{path} does not fit this run: {err}") from None
+        except (RuntimeError, KeyError, ValueError, TypeError, AttributeError, IndexError) as err:
+            why = " ".join(str(err).split())[:300]
+            raise CheckpointError(f"{path} does not fit this run ({type(err).__name__}: {why})") from None
         self.last_update = update
         return RunState(
             update=update,

@@ -15,7 +15,9 @@ requeued and continues from that checkpoint (``resume=auto``).
 
 :func:`check_update` stops a run at the first non-finite reward, gradient or parameter, with a
 message naming the update, the quantity, the learners and the last good checkpoint, before the
-value can reach TensorBoard, ``summary.json`` or a checkpoint.
+value can reach TensorBoard, ``summary.json`` or a checkpoint. A finite value beyond float32's
+range (:data:`FLOAT32_MAX`; ``optim.lr=1e100`` makes one) is stopped the same way, where it is
+produced: TensorBoard records float32, and such a value could not be written.
 """
 
 from __future__ import annotations
@@ -33,10 +35,13 @@ from torch import Tensor, nn
 log = logging.getLogger("torchcoadapt.train")
 
 STOP_SIGNALS = (signal.SIGINT, signal.SIGTERM, signal.SIGUSR2)
+FLOAT32_MAX = float(torch.finfo(torch.float32).max)
+"""The largest magnitude a value logged to TensorBoard (float32) may have."""
 
 
 class NonFiniteError(RuntimeError):
-    """A NaN or infinity in a reward, gradient or parameter; the message names where."""
+    """A NaN, an infinity or a value beyond float32's range in a reward, gradient or parameter;
+    the message names where."""
 
 
 class SignalStop:
@@ -105,20 +110,33 @@ def exit_code(signal_name: str) -> int:
     return 128 + int(signal.Signals[signal_name])
 
 
+def _in_float32(x: Tensor) -> Tensor:
+    """Where ``x`` is finite and within float32's range (NaN compares false)."""
+    return x.detach().abs() <= FLOAT32_MAX
+
+
 def _bad(x: Tensor) -> list[int]:
-    """Indices along the leading dim (learners) that hold a non-finite value."""
-    bad = ~torch.isfinite(x.detach())
+    """Indices along the leading dim (learners) that hold a non-finite or out-of-range value."""
+    bad = ~_in_float32(x)
     return bad.reshape(x.shape[0], -1).any(1).nonzero().flatten().tolist() if x.dim() else [0]
 
 
 def check_finite(quantity: str, x: Tensor, update: int, last_checkpoint: str) -> None:
-    """Raise :class:`NonFiniteError` if ``x`` (leading dim ``P``) holds a NaN or an infinity."""
-    if bool(torch.isfinite(x.detach()).all()):
+    """Raise :class:`NonFiniteError` if ``x`` (leading dim ``P``) holds a NaN, an infinity or a
+    finite value beyond float32's range (|x| > :data:`FLOAT32_MAX`)."""
+    if bool(_in_float32(x).all()):
         return
     learners = _bad(x)
     shown = ", ".join(map(str, learners[:8])) + (", ..." if len(learners) > 8 else "")
+    values = x.detach()[~_in_float32(x)]
+    if bool(torch.isfinite(values).all()):
+        what = (
+            f"{quantity} beyond float32's range ({float(values.abs().max()):.3g}, |x| <= {FLOAT32_MAX:.3g})"
+        )
+    else:
+        what = f"non-finite {quantity}"
     raise NonFiniteError(
-        f"non-finite {quantity} at update {update} (learner(s) {shown}); the run stops here. "
+        f"{what} at update {update} (learner(s) {shown}); the run stops here. "
         f"Last good checkpoint: {last_checkpoint}"
     )
 
@@ -141,7 +159,7 @@ def check_update(
     tensors = [*rewards.values(), grad]
     tensors += [t for m in modules.values() for t in (*m.parameters(), *m.buffers()) if t.is_floating_point()]
     with torch.no_grad():  # one check of all (cat promotes to a common float type)
-        finite = bool(torch.cat([t.reshape(-1) for t in tensors]).isfinite().all())
+        finite = bool(_in_float32(torch.cat([t.reshape(-1) for t in tensors])).all())
     if finite:
         return  # one check of everything (one host sync an update); the named checks find what is not
     cleanup()  # something is not finite: the run stops here

@@ -15,10 +15,18 @@ checkpoint on disk has every event before it on disk too; it flushes the event f
 has nothing else to do (TensorBoard sees each update as it is logged).
 
 Nothing is lost when the training stops: at its end, on an error or on a signal, it hands over
-what it queued (an event goes with the first one logged :data:`HAND_OVER_S` or more after the last
-hand-over, a checkpoint at once), the pipe closes, and the writer writes everything before it
-exits. When the training is killed (SIGKILL), the writer still writes all that was handed over:
-only the events of at most :data:`HAND_OVER_S` of training can be lost, never a checkpoint.
+what it queued, the pipe closes, and the writer writes everything before it exits. **The bound in
+time**: a checkpoint is handed over at once; an event is queued at most :data:`HAND_OVER_S`
+(20 ms), whether or not more follows (a thread of the training hands the queue over when its
+oldest event has waited that long), so that a SIGKILL of the training loses only the events of
+its last :data:`HAND_OVER_S`, never a checkpoint: the writer still writes all that was handed over.
+
+**The lock**: the training holds the run directory's lock (:mod:`torchcoadapt.records.rundir`)
+and waits for its writer before the lock is released. A writer whose training was killed (its
+parent changed) takes the lock of a directory itself before it writes there again, and writes
+nothing more there when another process holds it (a resumption of the run); nor does it ever
+replace a checkpoint with one of an earlier update, so that a writer left behind (stopped, or
+stalled on a slow disk) can never roll a run back.
 
 The writer runs in a session of its own and ignores the signals of :data:`IGNORED`, so that a
 Ctrl-C, or the SIGTERM or SIGUSR2 that a job manager sends every process of a job, is the
@@ -39,6 +47,7 @@ import signal
 import struct
 import subprocess
 import sys
+import threading
 import time
 from pathlib import Path
 from types import TracebackType
@@ -109,6 +118,10 @@ class RunWriter:
         self._error: str | None = None  # the writer's own message, once it replied one
         self._queued: list[bytes] = []  # frames not yet written into the pipe
         self._handed = time.monotonic()  # when they last were
+        self._mutex = threading.Lock()  # the queue and the pipe, shared with the hand-over thread
+        self._due = threading.Condition(self._mutex)
+        self._timer: threading.Thread | None = None  # hands the queue over when it is due
+        self._broken: str | None = None  # the hand-over thread found the writer gone
         self.saved: int | None = None
         """The update of the last checkpoint the writer reported on disk."""
 
@@ -154,14 +167,25 @@ class RunWriter:
 
     def send(self, *message: Any, now: bool = False) -> None:
         """Hand ``message`` over: at once with ``now`` or when :data:`HAND_OVER_S` have passed
-        since the last hand-over, else with a later one (each write wakes the writer: some 50 us
-        of an update of 1 ms). Raises :class:`CheckpointError` if the writer has ended."""
-        self._queued.append(_frame(message))
-        if now or time.monotonic() - self._handed >= HAND_OVER_S:
-            self.hand_over()
+        since the last hand-over, else within :data:`HAND_OVER_S` from now, with a later message
+        or by the hand-over thread (each write wakes the writer: some 50 us of an update of 1 ms).
+        Raises :class:`CheckpointError` if the writer has ended."""
+        frame = _frame(message)
+        with self._mutex:
+            self._queued.append(frame)
+            if now or time.monotonic() - self._handed >= HAND_OVER_S:
+                self._hand_over()
+            elif len(self._queued) == 1:  # the first event queued: it is handed over by HAND_OVER_S
+                self._arm()
 
     def hand_over(self) -> None:
         """Write what is queued into the pipe."""
+        with self._mutex:
+            self._hand_over()
+
+    def _hand_over(self) -> None:
+        if self._broken is not None:
+            raise CheckpointError(self._broken)
         if not self._queued:
             return
         data, self._queued = b"".join(self._queued), []
@@ -169,7 +193,32 @@ class RunWriter:
         try:
             _write_all(self._out, data)
         except (BrokenPipeError, ValueError, OSError):
-            raise CheckpointError(self._ended()) from None
+            self._broken = self._ended()
+            raise CheckpointError(self._broken) from None
+
+    def _arm(self) -> None:
+        """Wake the hand-over thread (started at the first queued event)."""
+        if self._timer is None:
+            self._timer = threading.Thread(target=self._hand_over_when_due, name="hand-over", daemon=True)
+            self._timer.start()
+        self._due.notify()
+
+    def _hand_over_when_due(self) -> None:
+        """The hand-over thread: what is queued goes into the pipe :data:`HAND_OVER_S` after the
+        last hand-over at the latest, whether or not the training sends more."""
+        with self._mutex:
+            while not self._closed:
+                if not self._queued:
+                    self._due.wait()
+                    continue
+                left = self._handed + HAND_OVER_S - time.monotonic()
+                if left > 0:
+                    self._due.wait(left)
+                    continue
+                try:
+                    self._hand_over()
+                except CheckpointError:  # reported to the training at its next hand-over or wait
+                    return
 
     def events(self, log_dir: Path, purge_step: int | None = None) -> WriterEvents:
         """The run's TensorBoard event file in ``log_dir``, written by the writer."""
@@ -200,11 +249,13 @@ class RunWriter:
         then exits. Waits for it; raises :class:`CheckpointError` if something could not be written."""
         if self._closed:
             return
-        self._closed = True
         assert self.proc.stdin is not None and self.proc.stdout is not None
         error: str | None = None
         try:
-            self.hand_over()
+            with self._mutex:
+                self._closed = True
+                self._due.notify()
+                self._hand_over()
             self.proc.stdin.close()
             self.wait_saved()
             reply = self._reply(at_end=True)
@@ -278,13 +329,79 @@ class WriterEvents:
         self.writer.send("close_events")
 
 
-def serve(read_fd: int, write_fd: int) -> None:
+class _Orphan:
+    """A writer's guard against writing for a training that is gone (see the module docstring)."""
+
+    def __init__(self, parent: int) -> None:
+        self.parent = parent
+        self.held: dict[str, int | None] = {}  # directory -> the descriptor of its lock (None: refused)
+
+    def may_write(self, directory: Path) -> bool:
+        """Whether this writer may write in ``directory``: its training lives (and holds the
+        lock), or the training is gone and this writer took the lock itself."""
+        if os.getppid() == self.parent:
+            return True
+        key = os.path.abspath(directory)
+        if key not in self.held:
+            self.held[key] = _take_lock(key)
+            if self.held[key] is None:
+                print(
+                    f"the run's writer: {key} is held by another process (its run goes on there); "
+                    "what the killed training handed over last is not written",
+                    file=sys.stderr,
+                )
+        return self.held[key] is not None
+
+
+def _take_lock(directory: str) -> int | None:
+    try:
+        import fcntl
+    except ImportError:  # pragma: no cover (no flock: no lock to take)
+        return -1
+    try:
+        fd = os.open(directory, os.O_RDONLY)
+    except OSError:
+        return None
+    try:
+        fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+    except OSError:
+        os.close(fd)
+        return None
+    return fd
+
+
+def _update_on_disk(path: Path) -> int | None:
+    """The update in the header of the checkpoint at ``path`` (None: none, or not a checkpoint)."""
+    try:
+        with open(path, "rb") as f:
+            first = f.readline(512)
+    except OSError:
+        return None
+    for word in first.split()[2:3]:
+        if word.startswith(b"update=") and word[7:].isdigit():
+            return int(word[7:])
+    return None
+
+
+def _unencodable(kind: str, args: list[Any], err: Exception) -> str:
+    """The message of an event that cannot be encoded, naming its values beyond float32."""
+    if kind == "scalars" and isinstance(args[0], dict):
+        bad = [f"{k}={v!r}" for k, v in args[0].items() if not abs(v) <= 3.4028234663852886e38]
+        what = ", ".join(bad[:4]) or str(err)
+        return f"cannot write the scalars of step {args[1]}: {what} is beyond float32's range; the run stops"
+    return f"cannot write the {kind} event ({err}); the run stops here"
+
+
+def serve(read_fd: int, write_fd: int, parent: int | None = None) -> None:
     """The writer's loop: handle each frame read from ``read_fd`` in turn until its end, replying
     to checkpoints on ``write_fd``; flush the event file whenever no frame is waiting. An OSError
-    (a full disk) is replied as an error, and the writer stops."""
+    (a full disk) is replied as an error, and the writer stops. ``parent``: the training's pid;
+    once it is gone, the writer writes only where it holds the lock (:class:`_Orphan`), and
+    never a checkpoint older than the one on disk."""
     events: EventFile | None = None
     cleaned = False  # whether this writer removed what a killed earlier write left
     buf = bytearray()
+    guard = _Orphan(os.getppid() if parent is None else parent)
 
     def reply(*message: Any) -> None:
         _write_all(write_fd, _frame(message))
@@ -297,8 +414,12 @@ def serve(read_fd: int, write_fd: int) -> None:
             try:
                 if kind == "checkpoint":
                     path, data, update = args
-                    if events is not None:
+                    if events is not None and guard.may_write(events.path.parent):
                         events.flush()  # the events handed over before the checkpoint reach the disk first
+                    on_disk = _update_on_disk(Path(path))
+                    if not guard.may_write(Path(path).parent) or (on_disk is not None and on_disk > update):
+                        reply("saved", update)  # a later run has the directory: this one is not written
+                        continue
                     try:
                         write_encoded(Path(path), data, clean=not cleaned)
                     except CheckpointError as err:
@@ -314,17 +435,21 @@ def serve(read_fd: int, write_fd: int) -> None:
                         events.close()
                     events = None
                 elif kind in EVENT_KINDS:
-                    if events is not None:
-                        getattr(events, kind)(*args)
+                    if events is not None and guard.may_write(events.path.parent):
+                        try:
+                            getattr(events, kind)(*args)
+                        except (OverflowError, struct.error) as err:  # a value float32 cannot hold
+                            reply("error", _unencodable(kind, args, err))
+                            return
                 else:
                     raise ValueError(f"the writer was handed an unknown message {kind!r}")
             except OSError as err:
                 where = getattr(err, "filename", None) or (events.path if events is not None else "")
                 reply("error", f"cannot write {where} ({err.strerror or err}); the run stops here")
                 return
-        if events is not None:
+        if events is not None and guard.may_write(events.path.parent):
             events.flush()
-    if events is not None:
+    if events is not None and guard.may_write(events.path.parent):
         events.close()
 
 
