@@ -1,4 +1,5 @@
-"""The parameter-recovery study: ``python -m torchcoadapt.fit.recovery [reps=100] [seed=0]``.
+"""The parameter-recovery study: ``python -m torchcoadapt.fit.recovery [reps=100] [seed=0]``
+(and the model-choice study: ``... study=choice``).
 
 The project's adaptive human (:class:`~torchcoadapt.model.human_models.AdaptiveHuman`) is simulated
 ``reps`` times at each of a grid of known parameters (McDougle et al. 2015's two rates, the
@@ -87,6 +88,47 @@ def cell(protocol: str, name: str, reps: int, seed: int, starts: int = 16) -> di
             "flat_warnings": sum(bool(f.warnings) for f in fits)}  # fmt: skip
 
 
+def model_choice(
+    blocks: list[tuple[int, float, bool]], name: str, reps: int, seed: int, starts: int = 8
+) -> dict[str, float]:
+    """The share of ``reps`` sessions of the ``name`` human on ``blocks`` for which BIC (and AIC)
+    picks the model the human came from, between ``one_rate`` and ``two_rate``."""
+    which, truth = TRUTHS[name]
+    params = {k: torch.full((reps,), v, dtype=torch.float64) for k, v in truth.items()}
+    params["execution_deg"] = torch.full((reps,), EXECUTION_DEG, dtype=torch.float64)
+    params["state_deg"] = torch.zeros(reps, dtype=torch.float64)
+    data = replay(made_up(blocks, seed=seed), params, torch.Generator().manual_seed(seed))
+    g = torch.Generator().manual_seed(seed + 1)
+    one = fit_model(model("one_rate", False), data, starts, g, intervals=False)
+    two = fit_model(model("two_rate", False), data, starts, g, intervals=False)
+    picks_two_bic = torch.tensor([t.bic < o.bic for o, t in zip(one, two, strict=True)])
+    picks_two_aic = torch.tensor([t.aic < o.aic for o, t in zip(one, two, strict=True)])
+    want_two = which == "two_rate"
+    return {
+        "bic_correct": float((picks_two_bic == want_two).to(torch.float64).mean()),
+        "aic_correct": float((picks_two_aic == want_two).to(torch.float64).mean()),
+    }
+
+
+CHOICE_PROTOCOLS: dict[str, list[tuple[int, float, bool]]] = {
+    "abc (320 trials)": PROTOCOLS["abc"],
+    "washout (320 trials)": PROTOCOLS["washout"],
+    "adaptation only (100 trials)": [(20, 0.0, False), (80, 30.0, False)],
+}
+
+
+def choice_table(reps: int, seed: int) -> str:
+    """How often BIC and AIC pick the generating model (docs/fit.md's model-choice table)."""
+    lines = ["| protocol | truth | BIC picks it | AIC picks it |", "|---|---|---|---|"]
+    for label, blocks in CHOICE_PROTOCOLS.items():
+        for name in TRUTHS:
+            r = model_choice(blocks, name, reps, seed)
+            lines.append(
+                f"| {label} | {name} | {100 * r['bic_correct']:.0f} % | {100 * r['aic_correct']:.0f} % |"
+            )
+    return "\n".join(lines)
+
+
 def table(cells: list[dict[str, Any]]) -> str:
     """The markdown table of docs/fit.md."""
     lines = [
@@ -104,15 +146,25 @@ def table(cells: list[dict[str, Any]]) -> str:
 
 def main(argv: Sequence[str] | None = None) -> int:
     argv = sys.argv[1:] if argv is None else list(argv)
-    opts = {"reps": 100, "seed": 0, "protocols": "abc,washout,coadapt", "truths": ",".join(TRUTHS)}
+    opts = {
+        "reps": 100,
+        "seed": 0,
+        "protocols": "abc,washout,coadapt",
+        "truths": ",".join(TRUTHS),
+        "study": "recovery",
+    }
     for arg in argv:
         key, _, value = arg.partition("=")
         if key not in opts:
             print(f"error: unknown key {key!r}; allowed: {', '.join(opts)}", file=sys.stderr)
             return 2
-        opts[key] = value if key in ("protocols", "truths") else int(value)
+        opts[key] = value if key in ("protocols", "truths", "study") else int(value)
     torch.set_num_threads(1)
     t0 = time.perf_counter()
+    if opts["study"] == "choice":
+        print(choice_table(int(opts["reps"]), int(opts["seed"])))
+        print(f"\n{opts['reps']} sessions per row, seed {opts['seed']}, {time.perf_counter() - t0:.0f} s")
+        return 0
     cells = []
     for protocol in str(opts["protocols"]).split(","):
         for name in str(opts["truths"]).split(","):
