@@ -15,7 +15,8 @@ Hydra writes its records (``config.yaml``, ``hydra.yaml``, ``overrides.yaml``) i
 ``.hydra/.pending-<time>-<pid>/`` (the ``tca.hydra_subdir`` resolver). :func:`commit_records`
 moves them to ``.hydra/`` (a new run) or ``.hydra/resume-<time>/`` (a resumption) once the run
 was accepted; :func:`undo` removes them, and the directory itself only where this command created
-it, when a run is refused. A directory or record that came from the user is never removed.
+it, when a run is refused, with the job log Hydra started for the refused command. A directory,
+record or log that was there before the command is never removed.
 
 **The contract every app that writes follows** (:func:`claim_run`; the Hydra apps get the first
 three steps from :class:`ClaimRunDir` before Hydra writes, and :func:`claim_run` then reuses that
@@ -96,6 +97,8 @@ class Claim:
     """This command wrote :data:`MARKER`: :func:`undo` removes it."""
     parents: tuple[Path, ...] = ()
     """The parents this command created, innermost first: :func:`undo` removes each while empty."""
+    logs: frozenset[str] = frozenset()
+    """The ``*.log`` files in the directory when it was claimed (Hydra's job log comes after)."""
 
 
 _CLAIMS: dict[Path, Claim] = {}
@@ -224,7 +227,7 @@ def lock(run_dir: Path, created: bool = False, app: str | None = None, mark: boo
                 f"{run_dir} is in use by another running process (a run or a resume of it); wait "
                 "for it to end, or choose another directory"
             ) from None
-    claim = Claim(key, created, records_existed, fd)
+    claim = Claim(key, created, records_existed, fd, logs=frozenset(p.name for p in key.glob("*.log")))
     if app is not None:
         try:
             _mark(claim, Path(run_dir), app, mark)
@@ -334,6 +337,10 @@ def undo(run_dir: Path, subdir: Any) -> None:
     if c is not None and c.marked:
         (c.path / MARKER).unlink(missing_ok=True)
         c.marked = False
+    if c is not None:  # the job log Hydra started for this command
+        for log in c.path.glob("*.log"):
+            if log.name not in c.logs and log.is_file():
+                log.unlink(missing_ok=True)
     if _is_ours(subdir):
         shutil.rmtree(run_dir / subdir, ignore_errors=True)
         records = run_dir / RECORDS

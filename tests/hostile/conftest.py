@@ -1,0 +1,249 @@
+"""Fixtures of the hostile suite: run an app's ``main()`` in this process as its command line
+would, snapshot a tree and check that nothing in it was lost or changed, a finished run, a small
+session, and caps on memory and time for what a case runs."""
+
+from __future__ import annotations
+
+import contextlib
+import logging
+import os
+import resource
+import signal
+import sys
+from collections.abc import Callable, Iterator
+from pathlib import Path
+from typing import Any
+
+import pytest
+from session_files import write_session
+
+TINY = ("debug=smoke", "env.max_steps=12", "log.figure_every=0", "log.tensorboard=false")
+"""A training run of a second or less: 3 updates of smoke size, no figures, no TensorBoard."""
+
+Snapshot = dict[str, bytes]
+
+
+def _snapshot(root: Path) -> Snapshot:
+    out: Snapshot = {}
+    for p in sorted(root.rglob("*")):
+        if p.is_symlink():
+            out[str(p.relative_to(root))] = os.readlink(p).encode()
+        elif p.is_file():
+            out[str(p.relative_to(root))] = p.read_bytes()
+        elif p.is_dir():
+            out[str(p.relative_to(root)) + "/"] = b""
+    return out
+
+
+def _assert_kept(before: Snapshot, after: Snapshot) -> None:
+    for name, data in before.items():
+        assert name in after, f"{name} was removed"
+        if name.endswith(".log"):
+            assert after[name].startswith(data), f"{name} was rewritten"
+        else:
+            assert after[name] == data, f"{name} was changed"
+
+
+@pytest.fixture
+def snapshot() -> Callable[[Path], Snapshot]:
+    """``snapshot(root)``: every file and directory under ``root`` (relative path -> contents;
+    a link as its target, a directory as ``name/``)."""
+    return _snapshot
+
+
+@pytest.fixture
+def assert_kept() -> Callable[[Snapshot, Snapshot], None]:
+    """``assert_kept(before, after)``: nothing of ``before`` is lost or changed (a ``.log`` may grow)."""
+    return _assert_kept
+
+
+def _run_main(module: Any, args: tuple[str, ...], capsys: pytest.CaptureFixture[str]) -> tuple[int, str]:
+    saved_argv = sys.argv
+    root = logging.getLogger()
+    saved = (root.handlers[:], root.level)
+    sys.argv = [module.__name__, *args]
+    code: Any = 0
+    try:
+        try:
+            result = module.main()
+            code = result if isinstance(result, int) else 0
+        except SystemExit as err:
+            code = err.code if isinstance(err.code, int) else (0 if err.code is None else 1)
+    finally:
+        sys.argv = saved_argv
+        for handler in root.handlers:  # Hydra configured logging for its run: put it back
+            if handler not in saved[0]:
+                handler.close()
+        root.handlers[:] = saved[0]
+        root.setLevel(saved[1])
+    out = capsys.readouterr()
+    text = out.out + out.err
+    assert "Traceback" not in text, text
+    return code, text
+
+
+@pytest.fixture
+def cli(capsys: pytest.CaptureFixture[str]) -> Callable[..., tuple[int, str]]:
+    """``cli(module, *args)``: ``module.main()`` run as ``python -m <module> <args>`` would, in this
+    process; ``(exit status, stdout + stderr)``, asserting that no traceback was printed."""
+
+    def run(module: Any, *args: str) -> tuple[int, str]:
+        return _run_main(module, args, capsys)
+
+    return run
+
+
+def refused_in_one_line(code: int, text: str) -> None:
+    """Exit 2, and one line of error (Hydra's own log lines aside)."""
+    lines = [ln for ln in text.splitlines() if ln.strip()]
+    errors = [ln for ln in lines if "error" in ln.lower()]
+    assert code == 2, text
+    assert len(errors) == 1, text
+
+
+@pytest.fixture
+def one_line() -> Callable[[int, str], None]:
+    """``one_line(code, text)``: the command was refused with exit 2 and exactly one error line."""
+    return refused_in_one_line
+
+
+@pytest.fixture(scope="module")
+def train_app() -> Any:
+    from torchcoadapt import train as app
+
+    return app
+
+
+@pytest.fixture
+def finished(tmp_path: Path, train_app: Any, cli: Callable[..., tuple[int, str]]) -> Path:
+    """A finished CLI run (3 updates, a checkpoint, its .hydra records) under tmp_path/runs/."""
+    run_dir = tmp_path / "runs" / "r0"
+    code, text = cli(train_app, *TINY, f"hydra.run.dir={run_dir}")
+    assert code == 0, text
+    assert (run_dir / ".hydra" / "overrides.yaml").is_file()
+    (tmp_path / "runs" / "sibling").mkdir()
+    (tmp_path / "runs" / "sibling" / "data.txt").write_text("another run's data")
+    return run_dir
+
+
+@pytest.fixture
+def session(tmp_path: Path) -> Path:
+    """A small session: three trials of 3, 2 and 4 steps."""
+    return write_session(tmp_path / "session.jsonl", [[5.0, 3.0, 1.0], [2.0, 0.0], [1.0, 1.0, 1.0, 1.0]])
+
+
+MEMORY_CAP = 3 << 30
+"""The address space a capped case may use (torch's import alone maps about 1 GiB)."""
+
+
+@contextlib.contextmanager
+def _capped(seconds: float, memory: int = MEMORY_CAP) -> Iterator[None]:
+    old_as = resource.getrlimit(resource.RLIMIT_AS)
+    used = _address_space()
+    limit = used + memory if used else memory
+    if old_as[1] != resource.RLIM_INFINITY:
+        limit = min(limit, old_as[1])
+    resource.setrlimit(resource.RLIMIT_AS, (limit, old_as[1]))
+
+    def alarm(signum: int, frame: Any) -> None:
+        raise TimeoutError(f"a hostile case ran past its {seconds:g} s")
+
+    old_alarm = signal.signal(signal.SIGALRM, alarm)
+    signal.setitimer(signal.ITIMER_REAL, seconds)
+    try:
+        yield
+    finally:
+        signal.setitimer(signal.ITIMER_REAL, 0)
+        signal.signal(signal.SIGALRM, old_alarm)
+        resource.setrlimit(resource.RLIMIT_AS, old_as)
+
+
+def _address_space() -> int:
+    """This process's mapped bytes now (Linux), 0 where unknown."""
+    try:
+        pages = int(Path("/proc/self/statm").read_text().split()[0])
+    except (OSError, ValueError, IndexError):
+        return 0
+    return pages * os.sysconf("SC_PAGE_SIZE")
+
+
+@pytest.fixture
+def capped() -> Callable[..., contextlib.AbstractContextManager[None]]:
+    """``with capped(seconds):`` a block that may use :data:`MEMORY_CAP` more address space than
+    this process holds now (``RLIMIT_AS``: a blowup raises MemoryError) and ``seconds`` of wall
+    time (a hang raises TimeoutError)."""
+    return _capped
+
+
+# --- every app that writes, for the run-directory contract (tests/hostile/test_rundir.py) ---------
+
+
+class WritingApp:
+    """An app that writes a run directory: how to run it cheaply into ``out``, and an argument that
+    makes it refuse its command line."""
+
+    def __init__(
+        self, name: str, module: str, args: Callable[[Path, Path], list[str]], bad: list[str]
+    ) -> None:
+        self.name, self._module, self.args, self.bad = name, module, args, bad
+
+    def module(self) -> Any:
+        import importlib
+
+        return importlib.import_module(self._module)
+
+
+def _session_for(tmp: Path) -> Path:
+    path = tmp / "rec" / "session.jsonl"
+    if not path.exists():
+        write_session(path, [[5.0, 3.0, 1.0], [2.0, 0.0]])
+    return path
+
+
+WRITING_APPS = {
+    "train": WritingApp(
+        "train", "torchcoadapt.train", lambda t, o: [*TINY, f"hydra.run.dir={o}"], ["train.updates=0"]
+    ),
+    "play": WritingApp(
+        "play",
+        "torchcoadapt.play.cli",
+        lambda t, o: ["play.input=auto", "play.trials=2", f"hydra.run.dir={o}"],
+        ["play.trials=0"],
+    ),
+    "analyze": WritingApp(
+        "analyze",
+        "torchcoadapt.analyze",
+        lambda t, o: [f"session={_session_for(t)}", f"out={o}"],
+        ["block=0"],
+    ),
+}
+PENDING = {  # apps whose entry point does not claim its directory yet: the change each needs
+    "coadapt": "coadapt.main: with claim_run(run_dir, app='coadapt', outputs=('map.json',), records=...)",
+    "figures": "figures.main: with claim_run(out, app='figures', key='--out', mark=False)",
+    "estimator_study": "estimator_study.main: with claim_run(out, app='estimator_study', key='--out')",
+    "peers": "peers.main: with claim_run(out, app='peers', key='--out')",
+    "bench": "bench.main: the --out file's directory checked before any work",
+    "fit": "fit.app.main: with claim_run(out, app='fit', key='--out')",
+    "serve": "serve.__main__: lock(run_dir) -> claim_run(run_dir, app='serve', records=...)",
+}
+
+
+@pytest.fixture(
+    params=[
+        *WRITING_APPS,
+        *(
+            pytest.param(n, marks=pytest.mark.xfail(run=False, reason=f"pending: {w}"))
+            for n, w in PENDING.items()
+        ),
+    ]
+)
+def writing_app(
+    request: pytest.FixtureRequest, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> WritingApp:
+    """Each app that writes a directory (one test per app): the run-directory contract of
+    :mod:`torchcoadapt.records.rundir` is tested once for every one of them."""
+    if request.param == "play":
+        pytest.importorskip("pygame")
+        monkeypatch.setenv("SDL_VIDEODRIVER", "dummy")
+    _session_for(tmp_path)
+    return WRITING_APPS[request.param]
