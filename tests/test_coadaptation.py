@@ -118,9 +118,10 @@ def test_both_learning_shrinks_the_residual(make_cfg, tmp_path) -> None:
     )
     summary = train(cfg, tmp_path)
     curves = summary["curves"]
-    # as the trials met it: the first update's trials met neither learner's share, the next ones did
-    assert curves["task/residual_deg"][0] == pytest.approx(10.0)
-    assert curves["task/residual_deg"][1] < 10.0
+    # as the trials met them: the first update's trials met the machine at theta = 0 (its first
+    # step comes after them), while on the person's clock the human learned from trial to trial
+    assert curves["machine/compensation_deg"][0] == 0.0
+    assert curves["task/residual_deg"][0] < 10.0
     assert abs(summary["tail"]["task/residual_deg"]) < 2.0  # from 10 deg; SE ~0.3 deg here
     assert summary["tail"]["human/compensation_deg"] > 0.5  # both took a share
     assert summary["tail"]["machine/compensation_deg"] > 0.5

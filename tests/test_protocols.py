@@ -184,12 +184,13 @@ def test_blocks_switch_at_the_right_update_and_the_clamp_freezes_the_machine(mak
 
 
 def test_debug_smoke_cuts_a_protocols_blocks(make_cfg) -> None:
-    full = schedule_of(to_config(make_cfg("experiment=abc_human", smoke=False)))
-    smoke = schedule_of(to_config(make_cfg("experiment=abc_human")))
-    assert full.total == 215 and [b.length for b in full.blocks] == [10, 100, 5, 60, 40]
-    assert smoke.total == 10 and [b.params.clamp for b in smoke.blocks] == [
-        b.params.clamp for b in full.blocks
-    ]
+    full = schedule_of(to_config(make_cfg("experiment=abc_human", smoke=False)), None)
+    smoke = schedule_of(to_config(make_cfg("experiment=abc_human")), None)
+    # in trials (Smith et al. 2006), 5 to an update
+    assert full.total == 95 and [b.length for b in full.blocks] == [20, 200, 5, 150, 100]
+    # smoke: 4 trials an update, every block cut to 2 whole updates (B's 5 trials rounded up to 8)
+    assert smoke.total == 10 and [b.length for b in smoke.blocks] == [8, 8, 8, 8, 8]
+    assert [b.params.clamp for b in smoke.blocks] == [b.params.clamp for b in full.blocks]
 
 
 def test_drifts_follow_their_formulas_and_a_walk_its_seed() -> None:

@@ -1,25 +1,29 @@
 # @package _global_
-# A-B-clamp (Smith, Ghazizadeh & Shadmehr 2006) with the two-rate human and the machine (lr 0.1)
-# both learning; the machine learns nothing from the clamp's trials. The blocks of abc_human.
-# docs/protocols.md.
-# python -m torchcoadapt.train experiment=abc_both
+# A-B-clamp (the blocks of abc_human) with the two-rate human and the machine (lr 0.1) both
+# learning; the machine learns nothing from an update that holds clamp trials. docs/protocols.md.
+# python -m torchcoadapt.train experiment=abc_both   (the batch clock: train.timeline=batch)
 defaults:
   - override /human: adaptive
 
 optim:
   lr: 0.1
 schedule:
+  # Smith, Ghazizadeh & Shadmehr 2006 (PLoS Biol 4:e179): a long A (about 200 trials), a brief B,
+  # then error-clamp trials; B lasts until the net adaptation is back near 0, which this model's
+  # fast rate reaches in about 5 trials (the 20 of the paper are a force field's). The baseline and
+  # the second A (savings) are this project's.
   blocks:
-    - {updates: 10, bias_deg: 0}
-    - {updates: 100, bias_deg: 30}
-    - {updates: 5, bias_deg: -30}
-    - {updates: 60, clamp: true}
-    - {updates: 40, bias_deg: 30}
+    - {trials: 20, bias_deg: 0}
+    - {trials: 200, bias_deg: 30}
+    - {trials: 5, bias_deg: -30}
+    - {trials: 150, clamp: true}
+    - {trials: 100, bias_deg: 30}
 train:
-  trials_per_update: 20
+  timeline: person  # each trial in turn, the human learning after every one; batch: all N at once
+  trials_per_update: 5  # the machine steps every 5 trials; B's 5 trials are one update
   population: 32
 log:
   figure_every: 0
 hydra:
   run:
-    dir: outputs/protocols/abc_both
+    dir: ${tca.run_dir:${oc.select:resume,null},outputs/abc_both/${now:%Y-%m-%d}/${now:%H-%M-%S}}

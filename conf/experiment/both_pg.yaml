@@ -7,7 +7,7 @@ defaults:
 optim:
   lr: 0.1
 train:
-  timeline: batch  # or person: each pair's trials in turn, the human learning after every trial
+  timeline: person  # each pair's trials in turn, the human learning after every trial; batch: all N at once
   updates: 400
   trials_per_update: 20
   population: 32
@@ -15,4 +15,4 @@ log:
   figure_every: 0
 hydra:
   run:
-    dir: outputs/coadapt/${train.timeline}/both_pg
+    dir: ${tca.run_dir:${oc.select:resume,null},outputs/both_pg/${now:%Y-%m-%d}/${now:%H-%M-%S}}

@@ -1,6 +1,6 @@
 # @package _global_
-# Tracking a drifting twist: the rotation follows a sinusoid of 20 deg amplitude and a period of
-# 150 updates around 0, two periods long; the machine alone (the ideal human, rotation machine lr 0.1).
+# Tracking a drifting twist with the machine alone (the ideal human, rotation machine lr 0.1); the
+# blocks of drift_human. The ideal human does not learn: the clock changes only the order of the draws.
 # docs/protocols.md.
 # python -m torchcoadapt.train experiment=drift_machine
 defaults:
@@ -9,13 +9,17 @@ defaults:
 optim:
   lr: 0.1
 schedule:
+  # A sinusoidal drift of the twist, 20 deg amplitude, a period of 30 updates (600 trials), two
+  # periods; the twist steps once per update. No single study fixes these: the period is slow
+  # against the fast state (about 12 trials) and of the order of the slow one (100 trials).
   blocks:
-    - {updates: 300, bias_deg: 0, drift: {kind: sinusoid, amplitude: 20, period: 150}}
+    - {updates: 60, bias_deg: 0, drift: {kind: sinusoid, amplitude: 20, period: 30}}
 train:
+  timeline: person  # each trial in turn, the human learning after every one; batch: all N at once
   trials_per_update: 20
   population: 32
 log:
   figure_every: 0
 hydra:
   run:
-    dir: outputs/protocols/drift_machine
+    dir: ${tca.run_dir:${oc.select:resume,null},outputs/drift_machine/${now:%Y-%m-%d}/${now:%H-%M-%S}}

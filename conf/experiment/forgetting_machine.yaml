@@ -8,7 +8,7 @@ optim:
   lr: 0.1
   decay: 0.01
 train:
-  timeline: batch  # or person: each pair's trials in turn, the human learning after every trial
+  timeline: person  # each pair's trials in turn, the human learning after every trial; batch: all N at once
   updates: 400
   trials_per_update: 20
   population: 32
@@ -16,4 +16,4 @@ log:
   figure_every: 0
 hydra:
   run:
-    dir: outputs/coadapt/${train.timeline}/forgetting_machine
+    dir: ${tca.run_dir:${oc.select:resume,null},outputs/forgetting_machine/${now:%Y-%m-%d}/${now:%H-%M-%S}}

@@ -5,10 +5,10 @@ defaults:
   - override /human: ideal
 
 train:
-  timeline: batch  # or person: each pair's trials in turn, the human learning after every trial
+  timeline: batch  # the ideal human does not learn: the clock changes only the order of the draws
   updates: 100
   trials_per_update: 100
   population: 32
 hydra:
   run:
-    dir: outputs/coadapt/${train.timeline}/machine_alone
+    dir: ${tca.run_dir:${oc.select:resume,null},outputs/machine_alone/${now:%Y-%m-%d}/${now:%H-%M-%S}}

@@ -17,4 +17,4 @@ log:
   figure_every: 0
 hydra:
   run:
-    dir: outputs/protocols/mirror_linear
+    dir: ${tca.run_dir:${oc.select:resume,null},outputs/mirror_linear/${now:%Y-%m-%d}/${now:%H-%M-%S}}

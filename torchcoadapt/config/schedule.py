@@ -252,9 +252,10 @@ def parse_blocks(
     raw: Sequence[Any], env: TaskParams, seed: int = 0, max_block: int | None = None, per_update: int = 1
 ) -> Schedule:
     """The :class:`Schedule` of ``schedule.blocks`` over the task ``env`` (raises :class:`ConfigError`);
-    ``max_block`` cuts every block to at most that many updates (of ``per_update`` trials; a smoke
-    run of a protocol); ``per_update > 1``: the blocks count trials, an update ``per_update`` of them (a
-    block in updates lasts ``per_update`` times its length)."""
+    ``max_block`` cuts every block to at most that many updates (a block in trials: to that many
+    whole updates of ``per_update`` trials, rounded up, so that a smoke run of a protocol never
+    has a boundary inside an update); ``per_update > 1``: the blocks count trials, an update
+    ``per_update`` of them (a block in updates lasts ``per_update`` times its length)."""
     if not raw:
         block = Block(index=0, start=0, length=per_update, params=env, step=per_update)
         return Schedule((block,), per_update=per_update)
@@ -280,8 +281,10 @@ def parse_blocks(
             raise ConfigError(
                 f"{where}.{lengths[0]}={length!r} is not allowed: a block's length must be an integer >= 1"
             )
-        if max_block is not None:  # max_block updates: max_block * per_update trials
-            length = min(length, max_block * (per_update if lengths[0] == "trials" else 1))
+        if max_block is not None and lengths[0] == "trials":  # whole updates, at most max_block of them
+            length = min(-(-length // per_update), max_block) * per_update
+        elif max_block is not None:
+            length = min(length, max_block)
         changes = {k: v for k, v in item.items() if k in (*DISTORTION_KEYS, "distortion", "clamp")}
         if "clamp" in changes and not isinstance(changes["clamp"], bool):
             raise ConfigError(
