@@ -25,11 +25,10 @@ from typing import Protocol
 import torch
 from torch import Tensor, nn
 
-from torchcoadapt.engines.result import Rollout, assemble
-from torchcoadapt.model.estimators import StepSums
+from torchcoadapt.engines.result import Rollout
+from torchcoadapt.engines.step import TrialSums, take_step
 from torchcoadapt.model.humans import Human, Observation
-from torchcoadapt.model.noise import gaussian_pairs, trial_seeds
-from torchcoadapt.model.scores import parameter_size, per_trial_scores
+from torchcoadapt.model.noise import trial_seeds
 from torchcoadapt.model.task import ReachTask
 
 
@@ -60,64 +59,26 @@ def generic_rollout(
     state = task.reset(P, N, generator)
     start, target = state.pos, state.target  # (P, N, 2)
     human.begin(N, generator)
-    dtype, device = state.pos.dtype, state.pos.device
-    seeds = trial_seeds(generator, (P, N), device)  # (2, P, N): the policy's noise, eps_t = f(seeds, t)
-    D = parameter_size(policy)
-    psi = torch.zeros(P, N, D, dtype=dtype, device=device)  # (P, N, D)
-    ret = torch.zeros(P, N, dtype=dtype, device=device)  # (P, N)
-    reward_sum = torch.zeros(P, N, dtype=dtype, device=device)  # (P, N)
-    first_action = torch.zeros(P, N, 2, dtype=dtype, device=device)  # (P, N, 2)
-    path_length = torch.zeros(P, N, dtype=dtype, device=device)  # (P, N)
-    rows: list[Tensor] = []  # per step: (P, 1 + 4 D) sums over trials of rho, c rho, c^2 rho, c^2, c
+    seeds = trial_seeds(generator, (P, N), state.pos.device)  # (2, P, N): eps_t = f(seeds, t)
+    sums = TrialSums.zeros(policy, state, gamma, step_sums)  # psi (P, N, D), R (P, N), ...
     paths = [state.pos[0, :record].clone()] if record else []
-    discount = 1.0
     for t in range(task.params.max_steps):
         if t % check_every == 0 and bool(state.done.all()):
             break
         live = ~state.done  # (P, N)
         u = human(Observation(pos=state.pos, target=state.target, live=live), generator)  # (P, N, 2)
-        x = task.joystick(u)  # (P, N, 2)
-        a = policy.sample(x, gaussian_pairs(seeds, t, dtype))  # (P, N, 2)
-        score = per_trial_scores(policy, x, a) * live[..., None]  # (P, N, D)
-        psi += score
-        if t == 0:
-            first_action = task.shown(state, a)  # the first screen motion (straight on, if clamped)
-        prev = state.pos
-        state, r = task.step(state, a)  # r = 0 for ended trials
-        ret += discount * r
-        reward_sum += r
-        path_length += torch.linalg.vector_norm(state.pos - prev, dim=-1)
-        if step_sums:  # psi is the cumulated score c_t; an ended trial keeps its last one
-            rho = (discount * r)[..., None]  # (P, N, 1) gamma^t r_t
-            c2 = psi.square()  # (P, N, D)
-            rows.append(torch.cat([rho, psi * rho, c2 * rho, c2, psi], -1).sum(1))  # (P, 1 + 4 D)
+        step = take_step(task, policy, state, u, seeds, t)  # the step play takes too
+        sums.add(step)
+        state = step.state
         for hook in step_hooks:
-            hook(t, score, r, live)
-        discount *= gamma
+            hook(t, step.score, step.r, live)
         if record:
             paths.append(state.pos[0, :record].clone())
-    sums = None
-    if step_sums:
-        T = task.params.max_steps
-        table = torch.zeros(P, T, 1 + 4 * D, dtype=dtype, device=device)  # (P, T, 1 + 4 D)
-        if rows:
-            table[:, : len(rows)] = torch.stack(rows, 1)
-        # After the loop every trial has ended: rho = 0, and c keeps its last value.
-        table[:, len(rows) :, 1 + 2 * D :] = torch.cat([psi.square(), psi], -1).sum(1)[:, None]
-        sums = StepSums.from_table(table, N)
-    return assemble(
-        psi=psi,
-        ret=ret,
-        reward_sum=reward_sum,
-        steps=state.steps,
-        start=start,
-        target=target,
-        end_distance=torch.linalg.vector_norm(target - state.pos, dim=-1),
-        first_action=first_action,
-        path_length=path_length,
-        target_radius=task.params.target_radius,
+    return sums.rollout(
+        task,
+        start,
+        state,
         engine="generic",
-        step_sums=sums,
         paths=torch.stack(paths) if record else None,
         path_targets=target[0, :record].clone() if record else None,
     )

@@ -7,8 +7,6 @@ bundles them as the :class:`~torchcoadapt.learning.Learners` that the learning s
 
 from __future__ import annotations
 
-from collections.abc import Callable
-
 import torch
 from torch import Tensor
 
@@ -21,48 +19,11 @@ from torchcoadapt.model.replay import ReplayHuman
 from torchcoadapt.model.task import ReachTask, TaskParams
 from torchcoadapt.records.session import read_session
 
-HUMANS: dict[str, Callable[..., Human]] = {
-    "ideal": lambda cfg, population, v_max: IdealHuman(population, v_max),
-    "replay": lambda cfg, population, v_max: ReplayHuman(read_session(cfg.path), population, v_max, cfg.mode),
-    "noisy": lambda cfg, population, v_max: NoisyHuman(
-        population, v_max, cfg.planning_deg, cfg.execution_deg, cfg.signal_dependent
-    ),
-    "adaptive": lambda cfg, population, v_max, **per_learner: AdaptiveHuman(
-        population,
-        v_max,
-        **{
-            "a_fast": cfg.a_fast,
-            "b_fast": cfg.b_fast,
-            "a_slow": cfg.a_slow,
-            "b_slow": cfg.b_slow,
-            "single_rate": cfg.rates == "one",
-            "error_clip_deg": cfg.error_clip_deg,
-            "trial_mapping": cfg.trial_mapping,
-            "x0_deg": cfg.x0_deg,
-            "planning_deg": cfg.planning_deg,
-            "execution_deg": cfg.execution_deg,
-            "signal_dependent": cfg.signal_dependent,
-            **per_learner,
-        },
-    ),
-    "pg": lambda cfg, population, v_max, **per_learner: PGHuman(
-        population,
-        v_max,
-        **{
-            "sigma_deg": cfg.sigma_deg,
-            "lr": cfg.lr,
-            "decay": cfg.decay,
-            "baseline_rate": cfg.baseline_rate,
-            "phi0_deg": cfg.phi0_deg,
-            "planning_deg": cfg.planning_deg,
-            "execution_deg": cfg.execution_deg,
-            "signal_dependent": cfg.signal_dependent,
-            **per_learner,
-        },
-    ),
+HUMANS: dict[str, type[Human]] = {
+    cls.kind: cls for cls in (IdealHuman, NoisyHuman, AdaptiveHuman, PGHuman, ReplayHuman)
 }
-"""name -> builder ``(cfg, population, v_max, **per_learner)``; the learning humans take keyword
-overrides of their constructor (e.g. a rate of shape (P,)) on top of the config's values."""
+"""``human.name`` -> the class; each builds itself from its config, an instance of its
+``params_type`` (:meth:`~torchcoadapt.model.humans.Human.from_params`)."""
 
 
 def make_task(cfg: EnvConfig) -> ReachTask:
@@ -71,10 +32,17 @@ def make_task(cfg: EnvConfig) -> ReachTask:
 
 
 def make_human(cfg: HumanConfig, population: int, v_max: float, **per_learner: object) -> Human:
-    """The configured human; ``per_learner`` overrides constructor arguments of a learning human."""
-    if cfg.name not in HUMANS:
+    """The configured human, built from its config's fields (the fields of its parameters'
+    dataclass, timing included); ``per_learner`` overrides constructor arguments of a learning
+    human (e.g. a rate of shape (P,))."""
+    cls = HUMANS.get(cfg.name)
+    if cls is None:
         raise ConfigError(f"human={cfg.name!r} is not allowed: human must be one of {', '.join(HUMANS)}")
-    return HUMANS[cfg.name](cfg, population, v_max, **per_learner)
+    if not isinstance(cfg, cls.params_type):
+        raise ConfigError(f"human={cfg.name!r} needs a config of {cls.params_type.__name__}")
+    if cls is ReplayHuman:  # the recording is read here: records sit above the model
+        return ReplayHuman(read_session(cfg.path), population, v_max, cfg.mode, timing=cfg)  # type: ignore[attr-defined]
+    return cls.from_params(cfg, population, v_max, **per_learner)
 
 
 def make_policy(cfg: PolicyConfig, population: int) -> RotationPolicy | LinearPolicy:

@@ -33,22 +33,106 @@ same noise as the generic loop.
 Two clocks (``train.timeline``): on ``batch`` an update's ``N`` trials run at once and the human
 learns once per update (:meth:`learn`); on ``person`` the trials run one after another and the
 human learns after every trial (:meth:`learn_trial`, on that trial's (P, 1) outcome).
+
+Each human's constants live once, in its parameters' dataclass (:class:`NoisyHumanParams`,
+:class:`AdaptiveHumanParams`, :class:`PGHumanParams`, each extending the timing of
+:class:`~torchcoadapt.model.humans.HumanParams`): the constructors' defaults, the config schemas
+(``human.*``, which extend them), the YAML options and the native kernel's field table are
+derived from them.
 """
 
 from __future__ import annotations
 
 import math
+from dataclasses import dataclass, field, fields
+from enum import Enum
+from typing import Any
 
 import torch
 from torch import Tensor
 
 from torchcoadapt.model.estimators import reinforce
-from torchcoadapt.model.humans import Human, Observation, Outcome
+from torchcoadapt.model.humans import Human, HumanParams, Observation, Outcome
 from torchcoadapt.model.noise import gaussian, trial_seeds
 from torchcoadapt.model.task import unit
 
 Rate = float | Tensor
 """A parameter given for all learners at once (float) or per learner (tensor (P,))."""
+
+
+class TrialMapping(str, Enum):
+    """How the ``N`` parallel trials of an update drive a trial-by-trial human model."""
+
+    mean = "mean"
+    """One model trial per update, driven by the mean error of the ``N`` trials."""
+    sequential = "sequential"
+    """``N`` model trials per update in sequence, each driven by one trial's error (all ``N``
+    errors were made with the state at the start of the update)."""
+
+
+class Rates(str, Enum):
+    """The states of the state-space human."""
+
+    two = "two"
+    """Fast and slow states (Smith et al. 2006)."""
+    one = "one"
+    """The slow state alone (the fast one switched off): the single-rate model."""
+
+
+@dataclass
+class NoisyHumanParams(HumanParams):
+    """The ideal user's motor noise (van Beers 2009; Harris & Wolpert 1998), and its timing."""
+
+    planning_deg: float = field(default=1.0, metadata={"buffer": "planning_sd"})
+    """SD of the planning noise on the aim, drawn once per trial, degrees."""
+    execution_deg: float = field(default=3.0, metadata={"buffer": "execution_sd"})
+    """SD of the execution noise on the command's direction, drawn every step, degrees."""
+    signal_dependent: float = field(default=0.0, metadata={"buffer": "signal_k"})
+    """k of the signal-dependent noise: the speed is ``v_max (1 + k eps)``, eps ~ N(0, 1) per step."""
+
+
+@dataclass
+class AdaptiveHumanParams(NoisyHumanParams):
+    """The state-space user's rates: the visuomotor-rotation values of McDougle's simulations of
+    the two-rate model (Smith, Ghazizadeh & Shadmehr 2006); on a 10 deg twist it plateaus near
+    8.3 deg."""
+
+    rates: Rates = Rates.two
+    """two (fast + slow states) or one (the slow state alone, the single-rate model)."""
+    a_fast: float = field(default=0.92, metadata={"buffer": "a_fast"})
+    """Retention A_f of the fast state, per model trial."""
+    b_fast: float = field(default=0.10, metadata={"buffer": "b_fast"})
+    """Error sensitivity B_f of the fast state."""
+    a_slow: float = field(default=0.99, metadata={"buffer": "a_slow"})
+    """Retention A_s of the slow state (the single rate's A)."""
+    b_slow: float = field(default=0.035, metadata={"buffer": "b_slow"})
+    """Error sensitivity B_s of the slow state (the single rate's B)."""
+    error_clip_deg: float | None = field(default=None, metadata={"buffer": "error_clip"})
+    """Clip the error at +-this many degrees (implicit learning saturates near 6); null: no clip."""
+    trial_mapping: TrialMapping = TrialMapping.mean
+    """mean (one model trial per update) or sequential (N model trials per update)."""
+    x0_deg: float = 0.0
+    """Initial compensation, degrees, put in the slow state."""
+
+
+@dataclass
+class PGHumanParams(NoisyHumanParams):
+    """The reward-learning user's constants (its motor noise off by default)."""
+
+    planning_deg: float = field(default=0.0, metadata={"buffer": "planning_sd"})
+    execution_deg: float = field(default=0.0, metadata={"buffer": "execution_sd"})
+    sigma_deg: float = field(default=2.0, metadata={"buffer": "sigma"})
+    """SD of its exploration, the Gaussian aim perturbation drawn once per trial, degrees."""
+    lr: float = field(default=0.05, metadata={"buffer": "lr"})
+    """Its learning rate."""
+    decay: float = field(default=0.0, metadata={"buffer": "decay"})
+    """Its forgetting: phi is pulled toward 0 by this fraction each update (each trial on
+    train.timeline=person)."""
+    baseline_rate: float = field(default=0.1, metadata={"buffer": "baseline_rate"})
+    """train.timeline=person only: its per-trial baseline, a running mean of its returns,
+    b <- b + baseline_rate (R - b) (the first trial's return starts it)."""
+    phi0_deg: float = 0.0
+    """Initial aim offset, degrees."""
 
 
 def _per_learner(value: Rate, P: int, *, degrees: bool = False) -> Tensor:
@@ -76,6 +160,8 @@ class NoisyHuman(Human):
     With every SD 0 it is the ideal human, draw for draw (no noise is drawn at all).
     """
 
+    kind = "noisy"
+    params_type = NoisyHumanParams
     planning_sd: Tensor
     execution_sd: Tensor
     signal_k: Tensor
@@ -84,11 +170,13 @@ class NoisyHuman(Human):
         self,
         population: int = 1,
         v_max: float = 1.0,
-        planning_deg: Rate = 1.0,
-        execution_deg: Rate = 3.0,
-        signal_dependent: Rate = 0.0,
+        planning_deg: Rate = NoisyHumanParams.planning_deg,
+        execution_deg: Rate = NoisyHumanParams.execution_deg,
+        signal_dependent: Rate = NoisyHumanParams.signal_dependent,
+        *,
+        timing: HumanParams | None = None,
     ) -> None:
-        super().__init__(population, v_max)
+        super().__init__(population, v_max, timing)
         P = population
         self.register_buffer("planning_sd", _per_learner(planning_deg, P, degrees=True))  # (P,) rad
         self.register_buffer("execution_sd", _per_learner(execution_deg, P, degrees=True))  # (P,) rad
@@ -127,12 +215,19 @@ class NoisyHuman(Human):
         eta, _ = self.trial_noise(seeds)  # (P, N)
         return c + self.planning_sd[:, None] * eta
 
+    @classmethod
+    def from_params(cls, params: Any, population: int = 1, v_max: float = 1.0, **per_learner: Any) -> Human:
+        own = [f for f in cls.params_type.__dataclass_fields__ if f not in HumanParams.__dataclass_fields__]
+        kwargs = {name: getattr(params, name) for name in own}
+        return cls(population, v_max, timing=params, **{**kwargs, **per_learner})
+
     def begin(self, N: int, generator: torch.Generator) -> None:
         self._seeds = self.noise_seeds(N, generator)  # (2, P, N) or None
         self._t = 0
         self._plan = self.plan(N, self._seeds)  # (P, N)
+        super().begin(N, generator)  # the timing's hesitations, after the noise seeds
 
-    def forward(self, obs: Observation, generator: torch.Generator) -> Tensor:
+    def intend(self, obs: Observation, generator: torch.Generator) -> Tensor:
         if self._plan is None or self._plan.shape != obs.live.shape:
             raise RuntimeError("begin(N, generator) must be called before the trials of an update")
         direction = unit(obs.target - obs.pos)  # (P, N, 2)
@@ -174,8 +269,14 @@ class AdaptiveHuman(NoisyHuman):
 
     Under a constant twist ``r`` with no help, the fixed point of the ``mean`` model is
     ``c_ss = r S / (1 + S)``, ``S = B_f / (1 - A_f) + B_s / (1 - A_s)`` (:meth:`steady_state_deg`).
+    The defaults are :class:`AdaptiveHumanParams`'s; ``rates="one"`` (or ``single_rate``) switches
+    the fast state off.
     """
 
+    kind = "adaptive"
+    params_type = AdaptiveHumanParams
+    state = ("x_fast", "x_slow")
+    """The buffers its learning updates (the native kernel copies them back)."""
     a_fast: Tensor
     b_fast: Tensor
     a_slow: Tensor
@@ -189,24 +290,29 @@ class AdaptiveHuman(NoisyHuman):
         population: int = 1,
         v_max: float = 1.0,
         *,
-        a_fast: Rate = 0.92,
-        b_fast: Rate = 0.10,
-        a_slow: Rate = 0.99,
-        b_slow: Rate = 0.035,
+        rates: Rates | str = AdaptiveHumanParams.rates,
+        a_fast: Rate = AdaptiveHumanParams.a_fast,
+        b_fast: Rate = AdaptiveHumanParams.b_fast,
+        a_slow: Rate = AdaptiveHumanParams.a_slow,
+        b_slow: Rate = AdaptiveHumanParams.b_slow,
         single_rate: bool = False,
-        error_clip_deg: float | None = None,
-        trial_mapping: str = "mean",  # or a TrialMapping
-        x0_deg: Rate = 0.0,
-        planning_deg: Rate = 1.0,
-        execution_deg: Rate = 3.0,
-        signal_dependent: Rate = 0.0,
+        error_clip_deg: float | None = AdaptiveHumanParams.error_clip_deg,
+        trial_mapping: TrialMapping | str = AdaptiveHumanParams.trial_mapping,
+        x0_deg: Rate = AdaptiveHumanParams.x0_deg,
+        planning_deg: Rate = AdaptiveHumanParams.planning_deg,
+        execution_deg: Rate = AdaptiveHumanParams.execution_deg,
+        signal_dependent: Rate = AdaptiveHumanParams.signal_dependent,
+        timing: HumanParams | None = None,
     ) -> None:
-        super().__init__(population, v_max, planning_deg, execution_deg, signal_dependent)
+        super().__init__(population, v_max, planning_deg, execution_deg, signal_dependent, timing=timing)
         trial_mapping = str(getattr(trial_mapping, "value", trial_mapping))
         if trial_mapping not in ("mean", "sequential"):
             raise ValueError(f"trial_mapping must be mean or sequential, got {trial_mapping!r}")
+        rates = str(getattr(rates, "value", rates))
+        if rates not in ("one", "two"):
+            raise ValueError(f"rates must be one or two, got {rates!r}")
         P = population
-        off = 0.0 if single_rate else 1.0
+        off = 0.0 if single_rate or rates == "one" else 1.0
         self.register_buffer("a_fast", off * _per_learner(a_fast, P))  # (P,)
         self.register_buffer("b_fast", off * _per_learner(b_fast, P))  # (P,)
         self.register_buffer("a_slow", _per_learner(a_slow, P))  # (P,)
@@ -292,9 +398,14 @@ class PGHuman(NoisyHuman):
     ``decay`` are then per trial. ``b_k`` depends on trials before ``k`` only, so ``g_k`` stays
     unbiased.
 
-    Planning and execution noise (not learned from) may be added on top; both default to 0.
+    Planning and execution noise (not learned from) may be added on top; both default to 0
+    (:class:`PGHumanParams`).
     """
 
+    kind = "pg"
+    params_type = PGHumanParams
+    state = ("phi", "ret_baseline", "baseline_seen")
+    """The buffers its learning updates (the native kernel copies them back)."""
     phi: Tensor
     sigma: Tensor
     lr: Tensor
@@ -308,16 +419,17 @@ class PGHuman(NoisyHuman):
         population: int = 1,
         v_max: float = 1.0,
         *,
-        sigma_deg: Rate = 2.0,
-        lr: Rate = 0.05,
-        decay: Rate = 0.0,
-        baseline_rate: Rate = 0.1,
-        phi0_deg: Rate = 0.0,
-        planning_deg: Rate = 0.0,
-        execution_deg: Rate = 0.0,
-        signal_dependent: Rate = 0.0,
+        sigma_deg: Rate = PGHumanParams.sigma_deg,
+        lr: Rate = PGHumanParams.lr,
+        decay: Rate = PGHumanParams.decay,
+        baseline_rate: Rate = PGHumanParams.baseline_rate,
+        phi0_deg: Rate = PGHumanParams.phi0_deg,
+        planning_deg: Rate = PGHumanParams.planning_deg,
+        execution_deg: Rate = PGHumanParams.execution_deg,
+        signal_dependent: Rate = PGHumanParams.signal_dependent,
+        timing: HumanParams | None = None,
     ) -> None:
-        super().__init__(population, v_max, planning_deg, execution_deg, signal_dependent)
+        super().__init__(population, v_max, planning_deg, execution_deg, signal_dependent, timing=timing)
         P = population
         self.register_buffer("phi", _per_learner(phi0_deg, P, degrees=True))  # (P,) rad
         self.register_buffer("sigma", _per_learner(sigma_deg, P, degrees=True))  # (P,) rad
@@ -368,3 +480,27 @@ class PGHuman(NoisyHuman):
             self.phi = torch.where(valid, phi, self.phi)
             self.ret_baseline = torch.where(valid, b + self.baseline_rate * (R - b), self.ret_baseline)
             self.baseline_seen = self.baseline_seen | valid
+
+
+def parameter_buffers(params_type: type) -> tuple[str, ...]:
+    """The buffers that hold the constants ``params_type`` declares itself (not those of its
+    bases), in its fields' order: a field's ``buffer`` metadata names the buffer it fills."""
+    own = set(params_type.__annotations__)
+    return tuple(
+        f.metadata["buffer"] for f in fields(params_type) if f.name in own and "buffer" in f.metadata
+    )
+
+
+def kernel_fields() -> tuple[str, ...]:
+    """The columns of the native person's-clock kernel's human table (native_src/person.h, its
+    ``H_*`` indices): the adaptive human's constants, the motor noise's, the pg human's (the
+    noise it redeclares is listed once), then the state each learns. Derived from the
+    parameters' dataclasses."""
+    names = (
+        *parameter_buffers(AdaptiveHumanParams),
+        *parameter_buffers(NoisyHumanParams),
+        *parameter_buffers(PGHumanParams),
+        *AdaptiveHuman.state,
+        *PGHuman.state,
+    )
+    return tuple(dict.fromkeys(names))  # first occurrence kept, in order

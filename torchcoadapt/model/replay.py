@@ -24,27 +24,59 @@ held.
 
 from __future__ import annotations
 
+from dataclasses import dataclass
+from enum import Enum
 from typing import Any
 
 import torch
 from torch import Tensor
 
-from torchcoadapt.model.humans import Human, Observation
+from torchcoadapt.model.humans import Human, HumanParams, Observation
 from torchcoadapt.model.task import signed_angle, unit
+
+
+class ReplayMode(str, Enum):
+    """How a recorded command is replayed against a new trial's target."""
+
+    relative = "relative"
+    absolute = "absolute"
+
+
+@dataclass
+class ReplayHumanParams(HumanParams):
+    """A recorded person's session and how it is replayed (the recording holds the person's own
+    timing: the timing of :class:`HumanParams` comes on top of it)."""
+
+    path: str = ""
+    """The session.jsonl written by ``python -m torchcoadapt.play``."""
+    mode: ReplayMode = ReplayMode.relative
+    """relative: the recorded aim error and speed, applied to the new target direction;
+    absolute: the recorded command vector as it was."""
 
 
 class ReplayHuman(Human):
     """Replays the completed trials of a recorded session, open-loop (see the module docstring)."""
 
+    kind = "replay"
+    params_type = ReplayHumanParams
     speed: Tensor
     aim: Tensor
     command: Tensor
     length: Tensor
 
-    def __init__(self, session: Any, population: int = 1, v_max: float = 1.0, mode: str = "relative") -> None:
+    def __init__(
+        self,
+        session: Any,
+        population: int = 1,
+        v_max: float = 1.0,
+        mode: ReplayMode | str = ReplayHumanParams.mode,
+        *,
+        timing: HumanParams | None = None,
+    ) -> None:
         """``session``: a recorded session as :func:`torchcoadapt.records.session.read_session` reads it
         (its ``trials`` with ``steps``, ``u``, ``pos``, ``target``; its ``env`` with ``v_max``)."""
-        super().__init__(population, v_max)
+        super().__init__(population, v_max, timing)
+        mode = str(getattr(mode, "value", mode))
         if mode not in ("relative", "absolute"):
             raise ValueError(f"mode must be relative or absolute, got {mode!r}")
         self.mode = mode
@@ -117,8 +149,9 @@ class ReplayHuman(Human):
         self._set_position(self.replayed, N)
         self.replayed += N
         self._t = 0
+        super().begin(N, generator)
 
-    def forward(self, obs: Observation, generator: torch.Generator) -> Tensor:
+    def intend(self, obs: Observation, generator: torch.Generator) -> Tensor:
         t = min(self._t, self.aim.shape[1] - 1)
         self._t += 1
         idx = self._index.to(obs.pos.device)
