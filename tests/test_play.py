@@ -294,5 +294,6 @@ def test_cli_refuses_a_missing_gamepad_and_leaves_no_run_dir(pg, tmp_path, monke
         root.handlers[:] = saved[0]
         root.setLevel(saved[1])
     assert exit_info.value.code == 2
-    assert "no gamepad" in capsys.readouterr().out
+    err = capsys.readouterr().err
+    assert err.startswith("error: ") and "no gamepad" in err and len(err.strip().splitlines()) == 1
     assert not run_dir.exists()
