@@ -32,7 +32,7 @@ register_serve()
 def hydra_main(cfg: DictConfig) -> None:
     run_dir = Path(HydraConfig.get().runtime.output_dir)
     try:
-        lock(run_dir)
+        lock(run_dir, app="serve")  # claimed by ClaimRunDir before Hydra wrote: this is that claim
         config = to_study_config(cfg)
         run(config, run_dir)
     except (ConfigError, RunDirError) as err:

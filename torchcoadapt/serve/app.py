@@ -49,7 +49,7 @@ from torchcoadapt.run.events import EventFile
 from torchcoadapt.serve.config import SAFE, StudyConfig
 from torchcoadapt.serve.export import plain, write_session
 from torchcoadapt.serve.learner import ParticipantLearner, human_draws_noise, study_trials
-from torchcoadapt.serve.store import Store, sqlite_url
+from torchcoadapt.serve.store import Store, sqlite_url, token_hash
 
 log = logging.getLogger("torchcoadapt.serve")
 
@@ -215,6 +215,8 @@ class Study:
         self.timings: dict[str, list[float]] = {"ack_ms": [], "update_ms": []}
         self.max_command = MAX_COMMAND if cfg.play.input.value == "auto" else 1.0
         self.in_flight = 0
+        self.tokens: dict[str, str] = {}  # a token's hash -> its participant (the rows' lookups, once)
+        self.tabs: dict[str, str] = {}  # participant -> the tab that has the study
 
     def close(self) -> None:
         self.pool.shutdown(wait=True)
@@ -405,19 +407,22 @@ def build_app(study: Study) -> Starlette:
         except (ValueError, RecursionError):
             raise ApiError(400, "the body is not valid JSON") from None
 
-    def participant_of(request: Request) -> Any:
+    async def participant_of(request: Request) -> str:
         token = request.cookies.get(cookie, "")
         if not token or len(token) > 100:
             raise ApiError(401, "no participant: open the study's link")
-        row = study.store.participant_by_token(token)
-        if row is None:
-            raise ApiError(401, "no participant: open the study's link")
-        bucket = study.buckets.setdefault(
-            row.id, Bucket(study.cfg.serve.rate_per_s, study.cfg.serve.rate_burst)
-        )
-        if not bucket.take():
+        key = token_hash(token)
+        pid = study.tokens.get(key)
+        if pid is None:
+            row = await asyncio.to_thread(study.store.participant_by_token, token)
+            if row is None:
+                raise ApiError(401, "no participant: open the study's link")
+            pid = study.tokens[key] = row.id
+            study.tabs.setdefault(pid, row.tab)
+        rate = study.cfg.serve
+        if not study.buckets.setdefault(pid, Bucket(rate.rate_per_s, rate.rate_burst)).take():
             raise ApiError(429, "too many requests: slow down")
-        return row
+        return pid
 
     def tab_of(request: Request) -> str:
         tab = request.headers.get("x-tab", "")
@@ -476,32 +481,28 @@ def build_app(study: Study) -> Starlette:
         return response
 
     async def state(request: Request) -> Response:
-        row = participant_of(request)
+        pid = await participant_of(request)
         tab = tab_of(request)
-        if (
-            row.tab
-            and row.tab != tab
-            and not study.cfg.serve.takeover
-            and time.time() - row.last_contact < 30
-        ):
-            raise ApiError(409, "the study is open in another tab: close this one")
-        await asyncio.to_thread(study.store.touch, row.id, tab)
-        async with study.locks.setdefault(row.id, asyncio.Lock()):
-            learner = await _work(study.learner, row.id)
-        return _json({"participant": row.id, "page": study.page_config(), **study.progress(learner)})
+        if not study.cfg.serve.takeover:
+            row = await asyncio.to_thread(study.store.participant, pid)
+            if row.tab and row.tab != tab and time.time() - row.last_contact < 30:
+                raise ApiError(409, "the study is open in another tab: close this one")
+        study.tabs[pid] = tab  # a second tab takes over: the first one's trials are refused
+        await asyncio.to_thread(study.store.touch, pid, tab)
+        async with study.locks.setdefault(pid, asyncio.Lock()):
+            learner = await _work(study.learner, pid)
+        return _json({"participant": pid, "page": study.page_config(), **study.progress(learner)})
 
     async def submit(request: Request) -> Response:
         check_origin(request)
-        row = participant_of(request)
+        pid = await participant_of(request)
         tab = tab_of(request)
         body = await body_json(request)
         data = parse_trial(body, study.cfg.env.max_steps, study.max_command)
-        lock = study.locks.setdefault(row.id, asyncio.Lock())
-        async with lock:
-            current = study.store.participant(row.id)
-            if current is not None and current.tab and current.tab != tab:
+        async with study.locks.setdefault(pid, asyncio.Lock()):
+            if study.tabs.get(pid) and study.tabs[pid] != tab:
                 raise ApiError(409, "this study continues in another tab")
-            return _json(await _work(study.submit, row.id, data))
+            return _json(await _work(study.submit, pid, data))
 
     async def _work(fn: Any, *args: Any) -> Any:
         study.in_flight += 1

@@ -72,8 +72,9 @@ class ServeConfig:
     """A second tab takes the study over (the first one says so); false: the second is refused."""
     secure_cookie: bool = False
     """Mark the cookie Secure (behind a TLS reverse proxy)."""
-    workers: int = 2
-    """Threads that run trials' replays, learning steps and commits off the event loop."""
+    workers: int = 8
+    """Threads that run trials' replays and learning steps off the event loop and wait for their
+    commits (trials that wait together are committed together)."""
 
     def __post_init__(self) -> None:
         _require(bool(SAFE.match(self.study)), "serve.study", "1-64 of A-Z a-z 0-9 _ -", self.study)

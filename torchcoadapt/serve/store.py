@@ -20,10 +20,14 @@ transaction, committed before the page hears back (:meth:`Store.commit_trial`). 
 
 from __future__ import annotations
 
+import contextlib
 import hashlib
 import json
+import queue
+import threading
 import time
 from collections.abc import Iterator
+from concurrent.futures import Future
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -172,16 +176,28 @@ class Store:
     def __init__(self, url: str) -> None:
         self.url = url
         self.engine = make_engine(url)
+        self._adding = threading.Lock()
+        self._queue: queue.Queue[Any] = queue.Queue()
+        self._queue_lock = threading.Lock()
+        self._committer: threading.Thread | None = None
+        # SQLite has one writer at a time and makes a second one sleep and retry (its busy
+        # handler backs off by up to 100 ms): this process's writes take turns here instead.
+        self._writing: Any = threading.Lock() if url.startswith("sqlite") else contextlib.nullcontext()
         metadata.create_all(self.engine)
 
     def close(self) -> None:
+        with self._queue_lock:
+            if self._committer is not None and self._committer.is_alive():
+                self._queue.put(None)
+                self._committer.join(timeout=60)
+            self._committer = None
         self.engine.dispose()
 
     # -- the study
 
     def study_value(self, key: str, default: str) -> str:
         """``study[key]``, set to ``default`` the first time it is asked for (the first start wins)."""
-        with self.engine.begin() as conn:
+        with self._writing, self.engine.begin() as conn:
             row = conn.execute(select(study.c.value).where(study.c.key == key)).first()
             if row is not None:
                 return str(row[0])
@@ -212,29 +228,34 @@ class Store:
         self, pid: str, token: str, source: dict[str, str], theta_deg: float, cap: int
     ) -> int | None:
         """Add ``pid`` with the next number; None when the study is full or the id is taken."""
-        now = time.time()
-        with self.engine.begin() as conn:
-            n = int(conn.execute(select(func.count()).select_from(participants)).scalar_one())
-            if n >= cap:
-                return None
-            try:
-                with conn.begin_nested():
-                    conn.execute(
-                        insert(participants).values(
-                            id=pid, number=n, token_hash=token_hash(token), tab="", source=json.dumps(source),
-                            created=now, last_contact=now, next_trial=0, updates=0, theta_deg=theta_deg,
-                            completed=False,
-                        )
-                    )  # fmt: skip
-            except IntegrityError:
-                return None
-            return n
+        with self._adding:  # one at a time: the numbers are counted
+            for _ in range(5):
+                now = time.time()
+                with self._writing, self.engine.begin() as conn:
+                    n = int(conn.execute(select(func.count()).select_from(participants)).scalar_one())
+                    if n >= cap:
+                        return None
+                    if conn.execute(select(participants.c.id).where(participants.c.id == pid)).first():
+                        return None
+                    try:
+                        with conn.begin_nested():
+                            conn.execute(
+                                insert(participants).values(
+                                    id=pid, number=n, token_hash=token_hash(token), tab="",
+                                    source=json.dumps(source), created=now, last_contact=now, next_trial=0,
+                                    updates=0, theta_deg=theta_deg, completed=False,
+                                )
+                            )  # fmt: skip
+                    except IntegrityError:
+                        continue  # another process took the number (a shared PostgreSQL): count again
+                    return n
+            return None
 
     def touch(self, pid: str, tab: str | None = None) -> None:
         values: dict[str, Any] = {"last_contact": time.time()}
         if tab is not None:
             values["tab"] = tab
-        with self.engine.begin() as conn:
+        with self._writing, self.engine.begin() as conn:
             conn.execute(update(participants).where(participants.c.id == pid).values(**values))
 
     def all_participants(self) -> list[Any]:
@@ -250,19 +271,60 @@ class Store:
         update_row: dict[str, Any] | None,
     ) -> bool:
         """Insert the trial (and its update with the learner's state) and move the participant on,
-        in one transaction; False (nothing written) when the trial was committed before."""
-        with self.engine.begin() as conn:
+        in one transaction; False (nothing written) when the trial was committed before.
+
+        Returns once the transaction is durable. Trials that arrive together are committed together
+        (a group commit: one transaction, one sync of the log for all of them, each in a savepoint
+        of its own), so the sync's cost is shared when many participants play at once."""
+        done: Future[bool] = Future()
+        with self._queue_lock:
+            if self._committer is None or not self._committer.is_alive():
+                self._committer = threading.Thread(target=self._commit_loop, name="commit", daemon=True)
+                self._committer.start()
+            self._queue.put((row, participant, update_row, done))
+        return done.result()
+
+    def _commit_loop(self) -> None:
+        while True:
+            first = self._queue.get()
+            if first is None:
+                return
+            batch = [first]
+            while len(batch) < 64:
+                try:
+                    item = self._queue.get_nowait()
+                except queue.Empty:
+                    break
+                if item is None:
+                    self._queue.put(None)  # stop after this batch
+                    break
+                batch.append(item)
             try:
-                with conn.begin_nested():
-                    conn.execute(insert(trials).values(**row))
-            except IntegrityError:
-                return False
-            if update_row is not None:
-                conn.execute(insert(updates).values(**update_row))
-            conn.execute(
-                update(participants).where(participants.c.id == row["participant"]).values(**participant)
-            )
-        return True
+                results = self._commit_batch(batch)
+            except BaseException as err:  # the transaction rolled back: none of them is committed
+                for *_, done in batch:
+                    done.set_exception(err)
+                continue
+            for (*_, done), ok in zip(batch, results, strict=True):
+                done.set_result(ok)
+
+    def _commit_batch(self, batch: list[Any]) -> list[bool]:
+        results = []
+        with self._writing, self.engine.begin() as conn:
+            for row, participant, update_row, _ in batch:
+                try:
+                    with conn.begin_nested():
+                        conn.execute(insert(trials).values(**row))
+                except IntegrityError:
+                    results.append(False)
+                    continue
+                if update_row is not None:
+                    conn.execute(insert(updates).values(**update_row))
+                conn.execute(
+                    update(participants).where(participants.c.id == row["participant"]).values(**participant)
+                )
+                results.append(True)
+        return results
 
     def trials_of(self, pid: str, start: int = 0) -> list[TrialRow]:
         with self.engine.connect() as conn:

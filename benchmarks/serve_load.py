@@ -1,0 +1,224 @@
+"""The study server under load: ``python benchmarks/serve_load.py [--participants 200] [--seconds 60]``.
+
+Starts ``python -m torchcoadapt.serve`` (SQLite, one worker, loopback, TensorBoard events on) in a
+temporary folder and drives it with simulated participants as HTTP clients (httpx, one cookie jar
+each) from this process:
+
+1. **steady**: every participant plays at a person's pace, one trial every 1-2 s (uniform), for
+   ``--seconds``; ``N = 20`` trials to an update;
+2. **burst**: then every participant at once sends ``--burst`` trials back to back, retrying on
+   a refusal (429, 5xx) or a dropped connection as the page does; afterwards every acknowledged
+   trial must be in the database, and every trial sent acknowledged.
+
+The participants' hands are a pure-Python ideal aim (straight at the target; no torch here, so
+the clients cost the machine little) stepped by the server's own :class:`Stepper`. Prints the
+p50 and p99 of a trial's acknowledgement (request to answer, at the client) and of an update
+(the trial that completes one of N = 20), the server's CPU per participant (its CPU seconds over
+the steady phase's wall seconds, per participant), and the database's size per 1000 trials.
+"""
+
+from __future__ import annotations
+
+import argparse
+import asyncio
+import math
+import os
+import random
+import re
+import statistics
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import httpx
+
+ROOT = Path(__file__).resolve().parent.parent
+sys.path.insert(0, str(ROOT))
+
+from torchcoadapt.serve.sim import issued_from  # noqa: E402
+from torchcoadapt.serve.store import Store, sqlite_url  # noqa: E402
+from torchcoadapt.serve.trial import Stepper  # noqa: E402
+
+N = 20
+
+
+def cpu_seconds(pid: int) -> float:
+    fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
+    return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+
+
+def pct(xs: list[float], q: float) -> float:
+    xs = sorted(xs)
+    return xs[min(len(xs) - 1, int(q * len(xs)))] if xs else math.nan
+
+
+class Participant:
+    def __init__(self, base: str, pid: str) -> None:
+        limits = httpx.Limits(max_connections=1, max_keepalive_connections=1)
+        self.http = httpx.AsyncClient(base_url=base, timeout=60, limits=limits)
+        self.pid, self.tab = pid, f"tab{pid}"
+        self.state: dict = {}
+        self.t0 = 1.7e12
+        self.acked: set[int] = set()
+
+    async def join(self) -> None:
+        r = await self.http.get(f"/?participant={self.pid}")
+        assert r.status_code == 200, r.text
+        r = await self.http.get("/api/state", headers={"X-Tab": self.tab})
+        self.state = r.json()
+
+    def body(self) -> dict:
+        nxt = self.state["next"]
+        issued = issued_from(nxt, self.state["page"])
+        s = Stepper(issued, 0.5)
+        while not s.sim.done:
+            dx, dy = issued.target[0] - s.pos[0], issued.target[1] - s.pos[1]
+            n = math.hypot(dx, dy)
+            s.step((dx / n, dy / n))
+        T = s.sim.steps
+        b = {
+            "trial": nxt["index"], "raw": [list(r) for r in s.sim.raw], "t_ms": [50.0 * t for t in range(T)],
+            "t0": self.t0, "frames": [16.7 * f for f in range(3 * T)], "samples": 4 * T, "reach_ms": 50.0 * T,
+        }  # fmt: skip
+        self.t0 += 2000
+        return b
+
+    async def send(self, body: dict, lat: dict[str, list[float]], retries: int = 50) -> bool:
+        for attempt in range(retries):
+            started = time.perf_counter()
+            try:
+                r = await self.http.post("/api/trial", json=body, headers={"X-Tab": self.tab})
+            except httpx.HTTPError:
+                await asyncio.sleep(0.2 * (attempt + 1))
+                continue
+            took = (time.perf_counter() - started) * 1000
+            if r.status_code == 200:
+                answer = r.json()
+                lat["update" if answer.get("updated") else "ack"].append(took)
+                self.acked.add(body["trial"])
+                self.state = {**self.state, **answer}
+                return True
+            if r.status_code in (429, 500, 502, 503):
+                lat["refused"].append(r.status_code)
+                await asyncio.sleep(0.2 * (attempt + 1))
+                continue
+            raise RuntimeError(f"{self.pid}: {r.status_code} {r.text}")
+        return False
+
+
+async def drive(base: str, participants: int, seconds: float, burst: int, server_pid: int) -> dict:
+    people = [Participant(base, f"p{i:04d}") for i in range(participants)]
+    for i in range(0, participants, 20):  # join in groups (the server limits new participants a second)
+        await asyncio.gather(*(p.join() for p in people[i : i + 20]))
+    steady: dict[str, list[float]] = {"ack": [], "update": [], "refused": []}
+    rng = random.Random(0)
+    end = time.monotonic() + seconds
+    cpu0, wall0 = cpu_seconds(server_pid), time.monotonic()
+
+    async def pace(p: Participant) -> None:
+        await asyncio.sleep(rng.uniform(0, 2))
+        while time.monotonic() < end and p.state["next"] is not None:
+            await p.send(p.body(), steady)
+            await asyncio.sleep(rng.uniform(1, 2))
+
+    await asyncio.gather(*(pace(p) for p in people))
+    cpu1, wall1 = cpu_seconds(server_pid), time.monotonic()
+    steady_trials = len(steady["ack"]) + len(steady["update"])
+
+    bursty: dict[str, list[float]] = {"ack": [], "update": [], "refused": []}
+    sent = ok = 0
+
+    async def rush(p: Participant) -> tuple[int, int]:
+        s = a = 0
+        for _ in range(burst):
+            if p.state["next"] is None:
+                break
+            s += 1
+            a += await p.send(p.body(), bursty)
+        return s, a
+
+    t_burst = time.monotonic()
+    for s, a in await asyncio.gather(*(rush(p) for p in people)):
+        sent, ok = sent + s, ok + a
+    burst_s = time.monotonic() - t_burst
+    for p in people:
+        await p.http.aclose()
+    return {
+        "people": people, "steady": steady, "bursty": bursty, "steady_trials": steady_trials,
+        "cpu_s": cpu1 - cpu0, "wall_s": wall1 - wall0, "sent": sent, "ok": ok, "burst_s": burst_s,
+    }  # fmt: skip
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--participants", type=int, default=200)
+    ap.add_argument("--seconds", type=float, default=60.0)
+    ap.add_argument("--burst", type=int, default=5, help="trials each participant sends back to back")
+    args = ap.parse_args()
+    folder = Path(tempfile.mkdtemp(prefix="serve-load-")) / "study"
+    load0 = os.getloadavg()[0]
+    cmd = [
+        sys.executable, "-m", "torchcoadapt.serve", f"hydra.run.dir={folder}", "serve.port=0",
+        "play.input=auto", f"train.trials_per_update={N}", "serve.trials=100000",
+        f"serve.max_participants={args.participants + 10}", "serve.rate_per_s=50", "serve.rate_burst=100",
+        "log.progress=false", "hydra/job_logging=disabled", "hydra/hydra_logging=disabled",
+    ]  # fmt: skip
+    server = subprocess.Popen(cmd, cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    base = None
+    for line in server.stdout:  # type: ignore[union-attr]
+        m = re.match(r"participant URL: (\S+)/$", line.strip())
+        if m:
+            base = m.group(1)
+        if line.startswith("operator URL"):
+            break
+    if base is None:
+        server.kill()
+        sys.exit("the server did not start")
+    try:
+        r = asyncio.run(drive(base, args.participants, args.seconds, args.burst, server.pid))
+    finally:
+        server.terminate()
+        server.communicate(timeout=60)
+    store = Store(sqlite_url(folder / "study.sqlite"))
+    stored = {p: {t.trial for t in store.trials_of(p)} for p in store.iter_ids()}
+    lost = sum(len(p.acked - stored.get(p.pid, set())) for p in r["people"])
+    total = sum(len(v) for v in stored.values())
+    size = store.size_bytes() or 0
+    store.close()
+    s, b = r["steady"], r["bursty"]
+    cores = r["cpu_s"] / r["wall_s"]
+    print(
+        f"machine: {os.cpu_count()} CPU cores, load average {load0:.1f} before and {os.getloadavg()[0]:.1f} after "
+        f"(other work on the machine included); server: one process, SQLite WAL (synchronous=FULL), N = {N}"
+    )
+    print(
+        f"steady: {args.participants} participants, a trial every 1-2 s each, {r['wall_s']:.0f} s: "
+        f"{r['steady_trials']} trials ({r['steady_trials'] / r['wall_s']:.0f} per s), "
+        f"{len(s['update'])} updates, {len(s['refused'])} refusals retried"
+    )
+    print(f"  acknowledgement: p50 {pct(s['ack'], 0.5):.1f} ms, p99 {pct(s['ack'], 0.99):.1f} ms")
+    print(f"  update (N = {N}): p50 {pct(s['update'], 0.5):.1f} ms, p99 {pct(s['update'], 0.99):.1f} ms")
+    print(
+        f"  server CPU: {cores:.2f} cores in all, {1000 * cores / args.participants:.2f} ms of CPU "
+        f"per second per participant ({100 * cores / args.participants:.2f} % of a core)"
+    )
+    print(
+        f"burst: {args.participants} participants x {args.burst} trials back to back: {r['sent']} sent, "
+        f"{r['ok']} acknowledged in {r['burst_s']:.1f} s, {len(b['refused'])} refusals retried; "
+        f"ack p50 {pct(b['ack'] + b['update'], 0.5):.0f} ms, p99 {pct(b['ack'] + b['update'], 0.99):.0f} ms"
+    )
+    print(
+        f"  lost: {lost} acknowledged trials missing from the database; "
+        f"{r['sent'] - r['ok']} never acknowledged"
+    )
+    print(
+        f"database: {total} trials in {size / 1e6:.1f} MB (study.sqlite + WAL): "
+        f"{size / max(total, 1) * 1000 / 1e6:.2f} MB per 1000 trials"
+    )
+    print(f"(over {len(s['ack'])} acknowledgements; mean {statistics.mean(s['ack']):.1f} ms)")
+
+
+if __name__ == "__main__":
+    main()
