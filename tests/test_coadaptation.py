@@ -250,3 +250,37 @@ def test_map_cli_refuses_a_human_it_cannot_map(tmp_path) -> None:
     assert res.returncode == 2
     assert "adaptive_single" in res.stderr + res.stdout
     assert not (tmp_path / "run").exists()  # nothing half-written
+
+
+def test_the_loop_gain_is_taken_at_the_runs_own_N(make_cfg, monkeypatch) -> None:
+    """loop_gain_of measures G with the run's N and baseline: Table 1's estimate, its optimal
+    baseline from the same N trials, averaged over trials // N updates."""
+    from torchcoadapt.studies import theory
+
+    cfg = to_config(make_cfg("train.trials_per_update=20", "estimator.baseline=mean", smoke=False))
+    seen: dict[str, object] = {}
+    monkeypatch.setattr(theory, "loop_gain", lambda *a, **k: seen.update(k) or (2.0, 0.1))
+    theory.loop_gain_of(cfg, trials=400)
+    assert seen["N"] == 20 and seen["baseline"] == "mean" and seen["trials"] == 400
+
+
+def test_the_loop_gain_at_N_is_the_mean_of_the_per_update_estimates() -> None:
+    """With N given, G is minus the mean of the updates' g(+delta) - g(-delta) over 2 delta."""
+    from torchcoadapt.engines.chooser import rollout
+    from torchcoadapt.model.estimators import reinforce
+    from torchcoadapt.model.humans import IdealHuman
+    from torchcoadapt.model.policy import RotationPolicy
+    from torchcoadapt.model.task import ReachTask, TaskParams
+    from torchcoadapt.studies.theory import loop_gain
+
+    G, se = loop_gain(trials=200, N=20, seed=4)
+    g = []
+    for sign in (1, -1):
+        policy = RotationPolicy(-10.0 + 2.0 * sign, (0.1, 0.1), population=10)
+        batch = rollout(
+            ReachTask(TaskParams()), IdealHuman(10), policy, 20, 0.5, torch.Generator().manual_seed(4)
+        )
+        g.append(reinforce(batch.psi, batch.ret, "optimal").grad[:, 0])
+    want = -float((g[0] - g[1]).mean()) / (2 * math.radians(2.0))
+    assert abs(G - want) <= 1e-9 * abs(want)
+    assert se > 0

@@ -84,26 +84,54 @@ def loop_gain(
     trials: int = 16384,
     seed: int = 0,
     dtype: torch.dtype = torch.float64,
+    N: int | None = None,
+    baseline: str = "optimal",
 ) -> tuple[float, float]:
     """``G = -dE[g]/dtheta`` at the optimum, measured, and its standard error.
 
     Table 1's estimate ``g`` is taken for the ideal human with ``theta = -bias +- delta`` on the
     same random numbers (common random numbers); ``G = -(g(+delta) - g(-delta)) / (2 delta)``.
     The machine's per-update gain is ``alpha G``: ``c_m' = c_m + alpha G e`` for a small residual e.
+
+    ``N``: the estimate of each update is taken over ``N`` trials, its ``baseline`` from those same
+    ``N`` (as a run of ``train.trials_per_update = N`` takes it), and ``G`` is the mean over the
+    ``trials // N`` updates: the loop gain the learners have at that ``N``. Table 1's optimal
+    baseline taken from the same ``N`` trials it is applied to biases ``g`` toward 0 by a term of
+    order ``1 / N``, so ``G`` is lower at a small ``N`` (:func:`loop_gain_of` takes a run's).
+    ``None``: one estimate over all ``trials`` (the large-``N`` limit).
     """
+    n = trials if N is None else N
+    batches = max(1, trials // n)
     task = ReachTask(TaskParams(bias_deg=bias_deg)).to(dtype=dtype)
-    terms = []
+    grads = []
     for sign in (1, -1):
-        policy = RotationPolicy(-bias_deg + sign * delta_deg, sigma, population=1).to(dtype=dtype)
+        policy = RotationPolicy(-bias_deg + sign * delta_deg, sigma, population=batches).to(dtype=dtype)
         generator = torch.Generator().manual_seed(seed)  # the same trials and noise draws for both
-        batch = rollout(task, IdealHuman(1), policy, trials, gamma, generator)
-        b = reinforce(batch.psi, batch.ret, "optimal").baseline  # (1, 1)
-        terms.append((batch.psi[..., 0] * (batch.ret - b))[0])  # (N,) per-trial terms of g
-    diff = terms[0] - terms[1]  # (N,)
+        batch = rollout(task, IdealHuman(batches), policy, n, gamma, generator)  # (batches, n)
+        if N is None:  # one estimate: its per-trial terms, for the standard error
+            b = reinforce(batch.psi, batch.ret, baseline).baseline  # (1, 1)
+            grads.append((batch.psi[..., 0] * (batch.ret - b))[0])  # (n,) per-trial terms of g
+        else:
+            grads.append(reinforce(batch.psi, batch.ret, baseline).grad[:, 0])  # (batches,) one g an update
+    diff = grads[0] - grads[1]
     delta = math.radians(delta_deg)
     G = -float(diff.mean()) / (2 * delta)
-    se = float(diff.std()) / math.sqrt(trials) / (2 * delta)
+    se = float(diff.std()) / math.sqrt(diff.numel()) / (2 * delta)
     return G, se
+
+
+def loop_gain_of(cfg: Config, *, trials: int = 16384, seed: int = 0) -> tuple[float, float]:
+    """:func:`loop_gain` of a run's config: its twist, reward factor, policy noise, and its
+    estimator's baseline at its own ``N = train.trials_per_update`` (Table 1's estimator)."""
+    return loop_gain(
+        cfg.env.bias_deg,
+        cfg.estimator.gamma,
+        tuple(cfg.policy.sigma),  # type: ignore[arg-type]
+        trials=max(trials, cfg.train.trials_per_update),
+        seed=seed,
+        N=cfg.train.trials_per_update,
+        baseline=str(getattr(cfg.estimator.baseline, "value", cfg.estimator.baseline)),
+    )
 
 
 def stability_margin(retention: Tensor, gain: Tensor) -> Tensor:
