@@ -33,9 +33,10 @@ def test_hyperparameters_are_read_back_with_their_types(run: tuple[Path, dict]) 
     content = read_run(run_dir).PluginTagToContent(metadata.PLUGIN_NAME)
     start = metadata.parse_session_start_info_plugin_data(content[metadata.SESSION_START_INFO_TAG])
     hp = {k: v for k, v in start.hparams.items()}
-    assert hp["seed"].number_value == 3
+    assert hp["seed"].string_value == "3"  # an integer as its digits (a number shows as 3.0000)
     assert hp["optim.lr"].number_value == pytest.approx(0.05)
-    assert hp["train.trials_per_update"].number_value == 4
+    assert hp["train.trials_per_update"].string_value == "4"
+    assert hp["train.population"].string_value == "2"
     assert hp["human.name"].string_value == "ideal"
     assert hp["estimator.baseline"].string_value == "optimal"  # an enum, by its value
     assert hp["dtype"].string_value == "float64"
@@ -59,7 +60,8 @@ def test_the_experiment_leads_with_the_keys_a_user_varies_and_holds_every_humans
     assert {"optim.lr", "seed", "train.population", "human.name"} <= set(LEADING)
     # a sweep over human= shows every human's keys, whichever run's experiment TensorBoard reads
     assert {"human.b_slow", "human.sigma_deg", "human.path"} <= set(infos)
-    assert infos["seed"].type == api_pb2.DATA_TYPE_FLOAT64
+    assert infos["seed"].type == infos["train.population"].type == api_pb2.DATA_TYPE_STRING
+    assert infos["optim.lr"].type == api_pb2.DATA_TYPE_FLOAT64
     assert infos["human.name"].type == api_pb2.DATA_TYPE_STRING
     assert infos["log.tensorboard"].type == api_pb2.DATA_TYPE_BOOL
     assert [m.name.tag for m in experiment.metric_infos] == [
@@ -69,19 +71,24 @@ def test_the_experiment_leads_with_the_keys_a_user_varies_and_holds_every_humans
     assert [p for p in run_dir.iterdir() if p.is_dir()] == []
 
 
-def test_the_final_metrics_sort_after_the_machine_and_the_layout_opens_on_theta(
+def test_theta_and_its_band_sort_first_the_final_metrics_after_the_machine_and_the_layout_opens_on_theta(
     run: tuple[Path, dict],
 ) -> None:
     run_dir, _ = run
     acc = read_run(run_dir)
-    groups = sorted({tag.split("/")[0] for tag in acc.Tags()["scalars"]})
-    assert groups.index("summary") > groups.index("machine") > groups.index("human")
+    tags = sorted(acc.Tags()["scalars"])  # TensorBoard's order: by name, upper case first
+    assert tags[:3] == ["Theta/mean_deg", "Theta/mean_minus_sd_deg", "Theta/mean_plus_sd_deg"]
+    groups = sorted({tag.split("/")[0] for tag in tags})
+    assert groups[0] == "Theta" and groups.index("summary") > groups.index("machine") > groups.index("human")
     layout = layout_pb2.Layout()
     layout.ParseFromString(acc.Tensors("custom_scalars__config__")[0].tensor_proto.string_val[0])
     first = layout.category[0].chart[0]
-    assert first.margin.series[0].value == "machine/theta_deg"
+    assert first.margin.series[0].value == "Theta/mean_deg"
     lo, hi = first.margin.series[0].lower, first.margin.series[0].upper
     theta, lo_v, hi_v = (acc.Scalars(t)[-1].value for t in ("machine/theta_deg", lo, hi))
+    assert [e.value for e in acc.Scalars("Theta/mean_deg")] == [
+        e.value for e in acc.Scalars("machine/theta_deg")
+    ]
     std = acc.Scalars("machine/theta_deg_std")[-1].value
     assert lo_v == pytest.approx(theta - std) and hi_v == pytest.approx(theta + std)
     charts = [c.title for cat in layout.category for c in cat.chart]
@@ -107,18 +114,20 @@ def test_trajectory_pictures_draw_each_path_and_a_legend_for_start_path_and_targ
     import numpy as np
     import torch
 
-    from torchcoadapt.run.pictures import COLOURS, trajectory_picture
+    from torchcoadapt.run.pictures import COLOURS, LEGEND_PX, trajectory_picture
 
     x = torch.linspace(5, 60, 11, dtype=torch.float64)  # (T + 1,)
     paths = torch.stack([torch.stack([x, x], -1), torch.stack([x, 65 - x], -1)], 1)  # (T + 1, K = 2, 2)
     picture = trajectory_picture(paths, torch.tensor([[60.0, 60.0], [60.0, 5.0]]), 70.0, "update 0", size=300)
     img = np.asarray(picture.convert("RGB"))
-    assert img.shape == (318, 300, 3) and img.dtype.name == "uint8"
+    assert img.shape == (300 + LEGEND_PX, 300, 3) and img.dtype.name == "uint8"
     frame, legend = img[:300], img[300:]
     for colour in COLOURS[:2]:  # both paths drawn, each in its colour
         assert (frame == torch.tensor(colour).numpy()).all(-1).sum() > 50, colour
     dark = (legend.max(-1) < 100).sum()  # the legend's marks and words
     assert dark > 100 and (legend.min(-1) == 255).any()
+    rows = np.nonzero((img[:25].max(-1) < 100).any(1))[0]  # the title's rows
+    assert rows.max() - rows.min() + 1 >= 11  # readable at 100 % zoom (the bitmap font was 8 px tall)
 
 
 def test_the_pictures_png_decodes_to_the_picture_itself() -> None:

@@ -17,6 +17,7 @@ from tensorboard.backend.event_processing.event_file_loader import RawEventFileL
 from tensorboard.compat.proto.event_pb2 import Event, SessionLog
 
 from torchcoadapt.records.durable import CheckpointError
+from torchcoadapt.run.pictures import LEGEND_PX, SIZE
 from torchcoadapt.run.writer import RunWriter
 
 pytestmark = pytest.mark.skipif(not Path("/proc/self/stat").exists(), reason="needs Linux's /proc")
@@ -72,7 +73,7 @@ def test_what_the_writer_is_handed_is_on_disk_in_order_when_it_closes(tmp_path: 
     assert scalars[1][0] == 4 and scalars[1][1].keys() == {"task/trajectories"}
     assert scalars[2] == (4, {"machine/theta_deg": -2.5})
     image = read[3].summary.value[0].image
-    assert (image.width, image.height, image.colorspace) == (400, 418, 3)
+    assert (image.width, image.height, image.colorspace) == (SIZE, SIZE + LEGEND_PX, 3)
     assert image.encoded_image_string.startswith(b"\x89PNG\r\n\x1a\n")
 
 

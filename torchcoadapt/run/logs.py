@@ -2,11 +2,11 @@
 
 Tags are grouped by who they describe: ``machine/...`` (the policy and its estimator),
 ``human/...``, ``task/...`` (what the trials did). With a population, a tag is the mean over
-learners and ``<tag>_std`` the spread across them; for the tags of :data:`BANDS` also
-``<tag>_lo`` and ``<tag>_hi`` (mean -+ one spread), the band of the custom-scalars chart
-(:data:`LAYOUT`). The run's final metrics go to ``summary/<name>`` (the names of
-``summary.json``), which the HParams table shows beside the hyperparameters and which sorts
-after ``human/`` and ``machine/`` in the scalars tab.
+learners and ``<tag>_std`` the spread across them. theta is also written with its band (mean -+
+one spread) into the group ``Theta/`` (:data:`BANDS`), which TensorBoard shows first, and which
+the custom-scalars chart draws (:data:`LAYOUT`). The run's final metrics go to
+``summary/<name>`` (the names of ``summary.json``), which the HParams table shows beside the
+hyperparameters and which sorts after ``human/`` and ``machine/`` in the scalars tab.
 """
 
 from __future__ import annotations
@@ -31,13 +31,17 @@ from torchcoadapt.run.writer import RunWriter, WriterEvents
 
 METRICS = "summary/"
 """The prefix of the final metrics of the HParams entry (``summary/theta_deg``, ...)."""
-BANDS = ("machine/theta_deg",)
-"""Tags also written as a band ``<tag>_lo``, ``<tag>_hi`` (mean -+ the spread across learners)."""
+BANDS = {"machine/theta_deg": "Theta/"}
+"""Tags also written, with their band, into a group of their own that TensorBoard shows first:
+``Theta/mean_deg`` (the tag again), ``Theta/mean_minus_sd_deg`` and ``Theta/mean_plus_sd_deg``
+(mean -+ the spread across learners). TensorBoard sorts the groups of its Time Series and Scalars
+tabs by name, upper case before lower case, so ``Theta`` comes before ``human``, ``machine``,
+``summary`` and ``task``, and its three cards fill the first row."""
 LAYOUT: dict[str, dict[str, list[Any]]] = {
     "theta": {
         "theta (deg): mean over learners, band of one s.d.": [
             "Margin",
-            ["machine/theta_deg", "machine/theta_deg_lo", "machine/theta_deg_hi"],
+            ["Theta/mean_deg", "Theta/mean_minus_sd_deg", "Theta/mean_plus_sd_deg"],
         ],
     },
     "co-adaptation": {
@@ -118,10 +122,12 @@ class RunLogger:
         if self.writer is None:
             return
         values = dict(values)
-        for tag in BANDS:
+        for tag, group in BANDS.items():
+            if tag in values:
+                values[f"{group}mean_deg"] = values[tag]
             if tag in values and f"{tag}_std" in values:
-                values[f"{tag}_lo"] = values[tag] - values[f"{tag}_std"]
-                values[f"{tag}_hi"] = values[tag] + values[f"{tag}_std"]
+                values[f"{group}mean_minus_sd_deg"] = values[tag] - values[f"{tag}_std"]
+                values[f"{group}mean_plus_sd_deg"] = values[tag] + values[f"{tag}_std"]
         # a non-finite value is reported by the guards, never logged
         self.writer.scalars({tag: float(v) for tag, v in values.items() if math.isfinite(v)}, step)
 
@@ -152,8 +158,9 @@ class RunLogger:
         columns by "differs" first, then by name: so every run declares the same columns (its
         own keys and those of every human option, so that a sweep over ``human=`` shows all of
         them), with :data:`LEADING` marked as differing, and the metrics ``summary/<name>``.
-        Booleans stay booleans (``add_hparams`` turns them into numbers), enums are written by
-        their value, anything else that is not a number or a string by ``str``.
+        Booleans stay booleans (``add_hparams`` turns them into numbers), integers are written
+        as their digits (HParams shows a number with five digits: ``seed`` 0.0000, a population
+        of 32.000), enums by their value, anything else that is not a number or a string by ``str``.
         """
         if self.writer is None:
             return
@@ -165,7 +172,9 @@ class RunLogger:
                 value = value.value
             if isinstance(value, bool):
                 start.hparams[key].bool_value = value
-            elif isinstance(value, int | float):
+            elif isinstance(value, int):  # HParams shows a number with 5 digits (32.000): an integer as such
+                start.hparams[key].string_value = str(value)
+            elif isinstance(value, float):
                 start.hparams[key].number_value = value
             elif value is not None:
                 start.hparams[key].string_value = value if isinstance(value, str) else str(value)
@@ -214,9 +223,9 @@ def _data_type(value: Any) -> int:
 
     if isinstance(value, bool):
         return api_pb2.DATA_TYPE_BOOL
-    if isinstance(value, int | float) and not isinstance(value, Enum):
+    if isinstance(value, float) and not isinstance(value, Enum):
         return api_pb2.DATA_TYPE_FLOAT64
-    return api_pb2.DATA_TYPE_STRING
+    return api_pb2.DATA_TYPE_STRING  # an integer too: written as its digits
 
 
 def _schema_types() -> dict[str, int]:

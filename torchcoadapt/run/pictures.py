@@ -43,41 +43,57 @@ def png_bytes(picture: Image.Image) -> bytes:
     return b"".join(parts)
 
 
+SIZE = 300
+"""The pictures' width (and the frame's height with its title), pixels."""
+FONT_PX = 20
+"""The text's size in pixels: readable at 100 % zoom where TensorBoard shows the picture smallest,
+its Time Series card, which scales a picture to 215 pixels high (these 330 to two thirds: 13-pixel
+text); its Images tab shows it whole up to some 320 pixels wide."""
+
+
 @functools.cache
 def _font() -> Any:
-    """Pillow's bitmap font, loaded once (each drawing would load it again): on a palette image,
-    which has no antialiasing, it reads better than its default FreeType font, and renders a title
-    in 0.03 ms rather than 0.5 ms."""
+    """Pillow's own FreeType font (no font file needed) at :data:`FONT_PX`, loaded once: a palette
+    image draws it without antialiasing, which keeps the picture's dozen colours."""
     from PIL import ImageFont
 
-    return ImageFont.load_default_imagefont()
+    return ImageFont.load_default(size=FONT_PX)
 
 
 def _layout(screen: float, size: int) -> tuple[int, int, int, float]:
     """The pictures' title band, margin, frame side (pixels) and pixels per screen unit."""
-    top, margin = 22, 8
+    top, margin = FONT_PX + 12, 8
     side = size - top - margin
     return top, margin, side, side / screen
 
 
+LEGEND_PX = FONT_PX + 10
+"""The legend's band under the frame."""
+
+
 @functools.lru_cache(maxsize=4)
-def trajectory_background(screen: float, size: int = 400) -> Any:
+def trajectory_background(screen: float, size: int = SIZE) -> Any:
     """What every :func:`trajectory_picture` shares, drawn once: the screen's frame and the legend
-    under it (a dot is a start, a ring a target, a line the path moved)."""
+    under it (a dot is a start, a ring a target of radius 1, a line the path moved)."""
     from PIL import ImageDraw
 
     top, margin, side, _ = _layout(screen, size)
-    img = Image.new("P", (size, size + 18), "white")
+    img = Image.new("P", (size, size + LEGEND_PX), "white")
     draw = ImageDraw.Draw(img)
     draw.font = _font()
     draw.rectangle([(margin, top), (margin + side, top + side)], outline=(120, 120, 120))
-    y = size + 2
-    draw.ellipse([margin, y + 3, margin + 6, y + 9], fill=(60, 60, 60))
-    draw.text((margin + 10, y), "start", fill="black")
-    draw.ellipse([margin + 52, y + 1, margin + 62, y + 11], outline=(60, 60, 60), width=2)
-    draw.text((margin + 66, y), "target (radius 1)", fill="black")
-    draw.line([(margin + 180, y + 6), (margin + 200, y + 6)], fill=(60, 60, 60), width=2)
-    draw.text((margin + 204, y), "path of one trial", fill="black")
+    y, mid = size + 4, size + 4 + FONT_PX // 2 + 1  # the text's top, the symbols' centre line
+    x = margin
+    draw.ellipse([x, mid - 3, x + 6, mid + 3], fill=(60, 60, 60))
+    x += 10
+    draw.text((x, y), "start", fill="black")
+    x += int(draw.textlength("start")) + 14
+    draw.ellipse([x, mid - 5, x + 10, mid + 5], outline=(60, 60, 60), width=2)
+    x += 14
+    draw.text((x, y), "target", fill="black")
+    x += int(draw.textlength("target")) + 14
+    draw.line([(x, mid), (x + 20, mid)], fill=(60, 60, 60), width=2)
+    draw.text((x + 24, y), "path of a trial", fill="black")
     return img
 
 
@@ -86,7 +102,7 @@ def _nested(values: Any) -> Sequence[Any]:
     return values.tolist() if hasattr(values, "tolist") else values
 
 
-def trajectory_picture(paths: Any, targets: Any, screen: float, title: str, size: int = 400) -> Any:
+def trajectory_picture(paths: Any, targets: Any, screen: float, title: str, size: int = SIZE) -> Any:
     """A picture of a few trials (a Pillow image): ``paths`` (T + 1, K, 2), ``targets`` (K, 2).
 
     Each trial's path in its colour, a dot where it started, a ring of the target's radius 1 where
@@ -114,5 +130,5 @@ def trajectory_picture(paths: Any, targets: Any, screen: float, title: str, size
         sx, sy = points[0]
         draw.ellipse([sx - 3, sy - 3, sx + 3, sy + 3], fill=colour)
         draw.ellipse([tx - r_target, ty - r_target, tx + r_target, ty + r_target], outline=colour, width=2)
-    draw.text((margin, 4), title, fill="black")
+    draw.text((margin, 5), title, fill="black")
     return img
