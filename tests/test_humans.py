@@ -323,3 +323,73 @@ def test_make_human_moves_with_the_task(make_cfg) -> None:
     )
     human.learn(batch.outcome())
     assert human.x_slow.dtype == torch.float32
+
+
+# --- each constant once: the parameters' dataclasses ----------------------------------------------
+
+
+def test_every_human_yaml_lists_only_what_differs_from_its_schemas_defaults() -> None:
+    """conf/human/*.yaml start from the schema, i.e. from the parameters' dataclass: a value
+    written there that equals the dataclass's default is a second copy of that constant."""
+    import dataclasses
+
+    import yaml
+
+    from torchcoadapt import conf_dir
+    from torchcoadapt.config.schema import SCHEMAS
+
+    schemas = {name: cls for group, name, cls in SCHEMAS if group == "human"}
+    files = sorted((conf_dir() / "human").glob("*.yaml"))
+    assert {f.stem for f in files} >= {
+        "ideal",
+        "noisy",
+        "adaptive",
+        "adaptive_single",
+        "pg",
+        "replay",
+        "person",
+    }
+    for path in files:
+        doc = yaml.safe_load(path.read_text())
+        (default,) = doc.pop("defaults")
+        schema = schemas[default.split("/")[-1].split("@")[0]]
+        values = {f.name: f.default for f in dataclasses.fields(schema)}
+        assert doc.pop("name") == values["name"] == schema.name, path
+        for key, value in doc.items():
+            current = getattr(values[key], "value", values[key])
+            assert value != current, f"{path.name}: {key}={value} repeats the default of {schema.__name__}"
+
+
+def test_a_human_built_from_its_config_has_its_dataclass_defaults(make_cfg) -> None:
+    from torchcoadapt.model.human_models import AdaptiveHumanParams, PGHumanParams
+
+    human = make_human(to_config(make_cfg("human=adaptive")).human, 2, 1.0)
+    a = AdaptiveHumanParams()
+    for name in ("a_fast", "b_fast", "a_slow", "b_slow"):
+        assert human.get_buffer(name).tolist() == [getattr(a, name)] * 2
+    pg = make_human(to_config(make_cfg("human=pg")).human, 1, 1.0)
+    assert pg.lr.tolist() == [PGHumanParams().lr] and pg.planning_sd.tolist() == [0.0]
+    single = make_human(to_config(make_cfg("human=adaptive_single")).human, 1, 1.0)
+    assert single.a_fast.tolist() == [0.0] and single.b_slow.tolist() == [0.15]
+    overridden = make_human(to_config(make_cfg("human=adaptive")).human, 2, 1.0, b_slow=f64(0.1, 0.2))
+    assert overridden.b_slow.tolist() == [0.1, 0.2]  # a per-learner value on top of the config
+
+
+def test_the_kernels_human_table_is_derived_in_the_c_kernels_order() -> None:
+    """native.HUMAN_FIELDS comes from the dataclasses; its order must be the H_* enum of rollout.c."""
+    import re
+    from pathlib import Path
+
+    from torchcoadapt.engines.native import HUMAN_FIELDS
+
+    source = (Path(__file__).parents[1] / "torchcoadapt/engines/native_src/rollout.c").read_text()
+    enum = re.search(r"enum \{ (H_AF[^}]*)HUM_ \}", source, re.S)
+    assert enum is not None
+    names = [n.strip() for n in enum.group(1).split(",") if n.strip()]
+    c_names = {
+        "H_AF": "a_fast", "H_BF": "b_fast", "H_AS": "a_slow", "H_BS": "b_slow", "H_CLIP": "error_clip",
+        "H_PLAN": "planning_sd", "H_EXEC": "execution_sd", "H_SIGNAL": "signal_k", "H_SIGMA": "sigma",
+        "H_LR": "lr", "H_DECAY": "decay", "H_RATE": "baseline_rate", "H_XF": "x_fast", "H_XS": "x_slow",
+        "H_PHI": "phi", "H_BASE": "ret_baseline", "H_SEEN": "baseline_seen",
+    }  # fmt: skip
+    assert tuple(c_names[n] for n in names) == HUMAN_FIELDS

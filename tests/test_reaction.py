@@ -123,3 +123,37 @@ def test_a_session_steered_by_a_person_model_commands_nothing_before_it(tmp_path
         assert bool((speed[:5] == 0).all())  # 240 ms: 5 steps at 20 Hz
         assert speed[5:7].tolist() == pytest.approx([1 / 3, 2 / 3])  # the ramp of 100 ms: 2 steps
         torch.testing.assert_close(speed[7:], torch.ones_like(speed[7:]))  # then v_max (no speed noise)
+
+
+@pytest.mark.parametrize("gamma", [0.5, 0.9])
+def test_returns_count_only_the_steps_with_a_command(gamma: float) -> None:
+    """R = sum over the steps with a command of gamma^n r_t, n the commanded steps before t: the
+    reaction's and a hesitation's steps add nothing and do not advance the discount."""
+    task = ReachTask(TaskParams()).to(dtype=torch.float64)
+    timing = HumanParams(reaction_ms=200.0, pause_prob=0.5, pause_ms=150.0, pause_window_ms=300.0)
+    human = IdealHuman(3, timing=timing)
+    policy = RotationPolicy(2.0, population=3).to(dtype=torch.float64)
+    seen: list[tuple[torch.Tensor, torch.Tensor]] = []
+    original = human.forward
+
+    def forward(obs: Observation, generator: torch.Generator) -> torch.Tensor:
+        u = original(obs, generator)
+        seen.append((u.clone(), obs.live.clone()))
+        return u
+
+    human.forward = forward  # type: ignore[method-assign]
+    rewards: list[torch.Tensor] = []
+    batch = generic_rollout(
+        task, human, policy, 5, gamma, torch.Generator().manual_seed(8),
+        step_hooks=[lambda t, score, r, live: rewards.append(r.clone())],
+    )  # fmt: skip
+    expected = torch.zeros(3, 5, dtype=torch.float64)
+    for p in range(3):
+        for k in range(5):
+            n = 0
+            for (u, live), r in zip(seen, rewards, strict=True):
+                if bool(live[p, k]) and bool((u[p, k] != 0).any()):
+                    expected[p, k] += gamma**n * float(r[p, k])
+                    n += 1
+    assert any(bool((u == 0).all(-1).any()) for u, _ in seen[2:])  # a hesitation happened
+    torch.testing.assert_close(batch.ret, expected, rtol=1e-12, atol=1e-12)

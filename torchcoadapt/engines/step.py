@@ -11,8 +11,17 @@ One step (:func:`take_step`), given the intended command ``u_t`` (P, N, 2)::
 
 and what the trials keep of it (:class:`TrialSums`)::
 
-    psi += score_t,   R += gamma^t r_t,   sum r_t,   path length += |p_t - p_{t-1}|
+    psi += score_t,   R += gamma^n_t r_t [x_t != 0],   sum r_t,   path length += |p_t - p_{t-1}|
     the first screen motion (t = 0), and with step_sums G(PO)MDP's per-step rows
+
+**Returns count the steps with a command.** ``n_t`` is the number of steps before ``t`` in which
+the trial's command ``x`` was not 0, and a step without a command adds nothing to the return. Such
+a step (a person's reaction time, a hesitation, no key held) has no score (the mean action
+``M(theta) x`` is 0 whatever theta) and, with the machine's isotropic noise, a reward of mean 0:
+left in, it only adds variance, and its discount shrinks every later reward's weight. Left out,
+the estimate stays unbiased and its scale does not depend on the reaction time. For a human who
+commands from the first step (every human without a timing: the engines that write the ideal
+human out assume it) ``n_t = t``: the paper's ``R = sum_t gamma^t r_t``, bit for bit.
 """
 
 from __future__ import annotations
@@ -69,7 +78,7 @@ class TrialSums:
     path_length: Tensor  # (P, N)
     first_action: Tensor  # (P, N, 2)
     step_sums: bool = False
-    discount: float = 1.0
+    discount: Tensor | None = None  # (P, N) float64 gamma^n_t (None: 1 for every trial)
     rows: list[Tensor] = field(default_factory=list)  # per step: (P, 1 + 4 D)
 
     @staticmethod
@@ -92,14 +101,18 @@ class TrialSums:
         self.psi += step.score
         if step.shown is not None:
             self.first_action = step.shown
-        self.ret += self.discount * step.r
+        if self.discount is None:
+            self.discount = torch.ones(step.r.shape, dtype=torch.float64, device=step.r.device)  # (P, N)
+        commanded = (step.x != 0).any(-1)  # (P, N): the step had a command
+        rho = torch.where(commanded, step.r * self.discount.to(step.r.dtype), 0.0)  # (P, N) gamma^n_t r_t
+        self.ret += rho
         self.reward_sum += step.r
         self.path_length += torch.linalg.vector_norm(step.state.pos - step.before.pos, dim=-1)
         if self.step_sums:  # psi is the cumulated score c_t; an ended trial keeps its last one
-            rho = (self.discount * step.r)[..., None]  # (P, N, 1) gamma^t r_t
             c2 = self.psi.square()  # (P, N, D)
-            self.rows.append(torch.cat([rho, self.psi * rho, c2 * rho, c2, self.psi], -1).sum(1))
-        self.discount *= self.gamma
+            rho1 = rho[..., None]  # (P, N, 1)
+            self.rows.append(torch.cat([rho1, self.psi * rho1, c2 * rho1, c2, self.psi], -1).sum(1))
+        self.discount = torch.where(commanded, self.discount * self.gamma, self.discount)
 
     def table(self, T: int) -> StepSums:
         """G(PO)MDP's per-step sums of the steps taken, for ``T`` steps in all."""
