@@ -137,17 +137,37 @@ def _two(t: Tensor) -> Tensor:
     return torch.cat([torch.zeros_like(t), t], 1) if t.shape[1] == 1 else t
 
 
+def geometric_spectrum(a: Tensor, N: int, L: int) -> Tensor:
+    """The DFT of length ``L`` of ``h[j] = a^j`` (``j < N``, 0 after), (..., L // 2 + 1) complex:
+    ``H[k] = (1 - q^N) / (1 - q)``, ``q = a exp(-2 pi i k / L)``, in closed form (no FFT of ``h``,
+    and a cheap backward pass). ``H[0]``, where ``q = a`` may be 1, is ``-expm1(N log1p(-d)) / d``
+    with ``d = 1 - a``, exact as ``a -> 1`` (and ``N`` at ``a = 1``)."""
+    k = torch.arange(L // 2 + 1, dtype=torch.float64, device=a.device)
+    w = torch.polar(torch.ones_like(k), -2 * math.pi * k / L)  # (F,) complex, no gradient
+    wN = torch.polar(torch.ones_like(k), -2 * math.pi * ((N * k) % L) / L)  # w^N
+    aN = a.clamp_min(0.0) ** N  # real: a^N
+    H = (1 - aN[..., None] * wN) / (1 - a[..., None] * w)
+    d = (1 - a).clamp_min(1e-300)
+    h0 = -torch.expm1(N * torch.log1p(-d)) / d  # (...,) the geometric sum, sum_j a^j
+    return torch.cat([h0[..., None].to(torch.complex128), H[..., 1:]], -1)
+
+
 def states(a: Tensor, b: Tensor, e: Tensor) -> Tensor:
-    """The noise-free states' sum ``1^T x[n]`` (S, N) driven by ``e`` (S, N) from ``x[0] = 0``,
+    """The noise-free states' sum ``1^T x[n]`` (S, N) driven by the errors ``e`` (P, N) of ``P``
+    participants (row ``i`` of ``a``, ``b`` (S, 2) is participant ``i % P``) from ``x[0] = 0``,
     all trials at once (FFT convolution): ``x_i[n] = b_i sum_{k < n} a_i^(n-1-k) e[k]``."""
     a, b = _two(a), _two(b)
-    S, N = e.shape
+    e = torch.as_tensor(e, dtype=torch.float64)
+    e = e[None] if e.dim() == 1 else e
+    P, N = e.shape
+    S = a.shape[0]
     L = 1 << (2 * N - 1).bit_length()
-    j = torch.arange(N, dtype=torch.float64, device=e.device)
-    # a^j = exp(j log a); a = 0 (an empty state) gives 0^0 = 1 at j = 0 and 0 after.
-    h = torch.exp(j * torch.log(a.clamp_min(1e-300))[..., None])  # (S, 2, N)
-    conv = torch.fft.irfft(torch.fft.rfft(e[:, None], L) * torch.fft.rfft(h, L), L)[..., :N]  # (S, 2, N)
-    x = (b[..., None] * conv).sum(1)  # (S, N): the states after trial n, i.e. x[n + 1]
+    with torch.no_grad():
+        E = torch.fft.rfft(e, L)  # (P, F): the data's spectrum, no gradient needed
+    starts = S // P
+    H = geometric_spectrum(a.reshape(starts, P, 2), N, L)  # (starts, P, 2, F)
+    conv = torch.fft.irfft(E[None, :, None] * H, L)[..., :N]  # (starts, P, 2, N)
+    x = (b.reshape(starts, P, 2, 1) * conv).sum(2).reshape(S, N)  # the states after trial n: x[n + 1]
     return torch.cat([torch.zeros(S, 1, dtype=x.dtype, device=x.device), x[:, :-1]], 1)
 
 
@@ -157,9 +177,12 @@ def deterministic_loglik(
     """:func:`kalman_loglik` with no state noise (``q = 0``), every trial at once."""
     S = a.shape[0]
     y = torch.as_tensor(y, dtype=torch.float64)
-    observed = torch.ones_like(y, dtype=torch.bool) if mask is None else mask
-    m = _rows(observed.to(torch.float64), S).t()  # (S, N)
-    yy = _rows(torch.where(observed, y, 0.0), S).t()
-    c = states(a, b, _rows(torch.as_tensor(e), S).t())  # (S, N)
+    y = y[None] if y.dim() == 1 else y
+    observed = torch.ones_like(y, dtype=torch.bool) if mask is None else mask.reshape(y.shape)
+    P, N = y.shape
+    m = observed.to(torch.float64)  # (P, N)
+    yy = torch.where(observed, y, 0.0)
+    c = states(a, b, e).reshape(S // P, P, N)
     v = (yy - c) * m
-    return -0.5 * (m.sum(1) * (LOG_2PI + torch.log(r)) + (v * v).sum(1) / r)
+    n = m.sum(1).repeat(S // P)
+    return -0.5 * (n * (LOG_2PI + torch.log(r)) + (v * v).sum(2).reshape(S) / r)
