@@ -361,6 +361,11 @@ def main(argv: Sequence[str] | None = None) -> int:
     except OSError as err:
         print(f"error: cannot read or write ({err.strerror or err}): {err.filename or ''}", file=sys.stderr)
         return 2
+    except Exception as err:  # a failure of the fit itself: one line, not a traceback
+        print(
+            f"error: the fit failed ({type(err).__name__}: {str(err).splitlines()[0][:200]})", file=sys.stderr
+        )
+        return 1
     finally:
         torch.set_num_threads(threads)
     print(result["_summary"])

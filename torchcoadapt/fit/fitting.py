@@ -272,6 +272,12 @@ def wald(fit: Fit, H: Tensor) -> None:
     warn, naming the flat direction, where it is near-singular."""
     model = fit.model
     H = 0.5 * (H + H.T)
+    if not bool(torch.isfinite(H).all()):
+        fit.warnings.append(f"{model.name}: the Hessian is not finite at the optimum; no Wald intervals")
+        fit.ci95 = {k: [None, None] for k in model.free}
+        fit.ci95.update({k: [v, v] for k, v in model.fixed.items()})
+        fit.se_z = [None] * model.k
+        return
     evals, evecs = torch.linalg.eigh(H)
     lo, hi = float(evals[0]), float(evals[-1])
     fit.condition = math.inf if lo <= 0 else hi / lo

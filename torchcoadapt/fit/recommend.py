@@ -84,6 +84,13 @@ def _choose(
         fine = float(p_stable[i]) >= p and math.isfinite(float(trials[i]))
         if fine and (best is None or float(trials[i]) < float(trials[best])):
             best = i
+    reached = best is not None
+    if best is None:  # no rate reaches the level: the stable one that ends closest to it
+        final = mean[:, -1].abs()
+        for i in range(len(grid)):
+            fine = float(p_stable[i]) >= p and math.isfinite(float(final[i]))
+            if fine and (best is None or float(final[i]) < float(final[best])):
+                best = i
     rows = [
         {
             "lr": grid[i],
@@ -92,7 +99,12 @@ def _choose(
         }
         for i in range(len(grid))
     ]
-    return {"optim_lr": None if best is None else grid[best], "grid": rows, "level_deg": level}
+    return {
+        "optim_lr": None if best is None else grid[best],
+        "reached_level": reached,
+        "grid": rows,
+        "level_deg": level,
+    }
 
 
 def theory(population: dict[str, Tensor], s: Setting, grid: list[float], G: float) -> dict[str, Any]:
@@ -190,7 +202,10 @@ def simulate(
 def recommend(
     population: dict[str, Tensor], s: Setting, *, seed: int = 0, simulate_draws: int = 64
 ) -> dict[str, Any]:
-    """Both predictions; ``optim_lr`` is the simulation's (the theory's is beside it)."""
+    """Both predictions; ``optim_lr`` is the simulation's (the theory's is beside it: it leaves out
+    the noise of the machine's gradient estimate, and can recommend a rate the noisy loop does
+    not survive). Where no rate brings the mean residual under the level, the stable rate that
+    ends closest to it is given, with ``reached_level`` false."""
     grid = lr_grid(s.session_lr)
     G, _ = loop_gain(abs(s.bias_deg) or 10.0, s.gamma, s.sigma, trials=4096, seed=seed)
     D = int(population["b_slow"].shape[0])
@@ -198,8 +213,9 @@ def recommend(
     th = theory(population, s, grid, G)
     sim = simulate({k: v[keep] for k, v in population.items()}, s, grid, seed=seed)
     out: dict[str, Any] = {
-        "optim_lr": sim["optim_lr"] if sim["optim_lr"] is not None else th["optim_lr"],
-        "by": "simulation" if sim["optim_lr"] is not None else "theory",
+        "optim_lr": sim["optim_lr"],
+        "by": "simulation",
+        "reached_level": sim["reached_level"],
         "theory_optim_lr": th["optim_lr"],
         "simulation_optim_lr": sim["optim_lr"],
         "level_deg": s.level_deg,

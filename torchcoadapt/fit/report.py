@@ -116,14 +116,17 @@ def figures(out: Path, observed: dict[str, Any], rec: dict[str, Any] | None) -> 
             res = rec[key]  # (L, D, T)
             every = rec["trials_per_update"] if key == "_simulation_residual" else 1
             t = torch.arange(1, res.shape[-1] + 1) * every
-            for lr, colour in ((rec["session_lr"], "C0"), (rec["optim_lr"], "C1")):
+            rates = [(rec["session_lr"], "C0", "session's")]
+            if rec["optim_lr"] != rec["session_lr"]:
+                rates.append((rec["optim_lr"], "C1", "recommended"))
+            for lr, colour, who in rates:
                 if lr is None or lr <= 0:
                     continue
                 i = min(range(len(grid)), key=lambda j: abs(math.log(grid[j] / lr)))
                 r = res[i].clamp(-1e3, 1e3)
                 med = r.mean(0)
                 name = "simulated" if key == "_simulation_residual" else "theory"
-                a2.plot(t, med, style, color=colour, lw=1.2, label=f"{name}, lr {grid[i]:.3g}")
+                a2.plot(t, med, style, color=colour, lw=1.2, label=f"{name}, {who} lr {grid[i]:.3g}")
                 if key == "_simulation_residual":
                     lo, hi = r.quantile(0.1, 0), r.quantile(0.9, 0)
                     a2.fill_between(t, lo, hi, color=colour, alpha=0.15)
@@ -173,9 +176,14 @@ def summary(result: dict[str, Any]) -> str:
         lines.append("")
         lr = rec["optim_lr"]
         lines.append(
-            f"recommendation: optim.lr={lr:.4g} ({rec['by']}; theory {_num(rec['theory_optim_lr'])}, "
-            f"simulation {_num(rec['simulation_optim_lr'])}) to bring the residual under "
-            f"{rec['level_deg']:g} deg in the fewest trials, stable with probability >= {rec['stable']:g}"
+            f"recommendation: optim.lr={lr:.4g} (by simulation; the linear theory says "
+            f"{_num(rec['theory_optim_lr'])}): "
+            + (
+                f"brings the mean residual under {rec['level_deg']:g} deg in the fewest trials"
+                if rec.get("reached_level")
+                else f"no rate brings the mean residual under {rec['level_deg']:g} deg; this one ends closest"
+            )
+            + f", pairs stable with probability >= {rec['stable']:g}"
             if lr is not None
             else "recommendation: no rate on the grid met the level and the stability asked for"
         )
