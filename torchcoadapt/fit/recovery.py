@@ -113,7 +113,8 @@ def model_choice(
 CHOICE_PROTOCOLS: dict[str, list[tuple[int, float, bool]]] = {
     "abc (320 trials)": PROTOCOLS["abc"],
     "washout (320 trials)": PROTOCOLS["washout"],
-    "adaptation only (100 trials)": [(20, 0.0, False), (80, 30.0, False)],
+    "adaptation only, 30 deg (100 trials)": [(20, 0.0, False), (80, 30.0, False)],
+    "adaptation only, 10 deg (60 trials)": [(10, 0.0, False), (50, 10.0, False)],
 }
 
 
