@@ -15,8 +15,9 @@ Hydra writes its records (``config.yaml``, ``hydra.yaml``, ``overrides.yaml``) i
 ``.hydra/.pending-<time>-<pid>/`` (the ``tca.hydra_subdir`` resolver). :func:`commit_records`
 moves them to ``.hydra/`` (a new run) or ``.hydra/resume-<time>/`` (a resumption) once the run
 was accepted; :func:`undo` removes them, and the directory itself only where this command created
-it, when a run is refused, with the job log Hydra started for the refused command. A directory,
-record or log that was there before the command is never removed.
+it, when a run is refused (in a directory no app had written, the job log Hydra started for the
+refused command too; in a run's own directory that log stays, telling why). A directory, record
+or log that was there before the command is never removed.
 
 **The contract every app that writes follows** (:func:`claim_run`; the Hydra apps get the first
 three steps from :class:`ClaimRunDir` before Hydra writes, and :func:`claim_run` then reuses that
@@ -334,11 +335,10 @@ def undo(run_dir: Path, subdir: Any) -> None:
         shutil.rmtree(c.path, ignore_errors=True)
         _remove_empty(c.parents)
         return
-    if c is not None and c.marked:
+    if c is not None and c.marked:  # a directory no app had written: it is left as it was found
         (c.path / MARKER).unlink(missing_ok=True)
         c.marked = False
-    if c is not None:  # the job log Hydra started for this command
-        for log in c.path.glob("*.log"):
+        for log in c.path.glob("*.log"):  # the job log Hydra started for this command
             if log.name not in c.logs and log.is_file():
                 log.unlink(missing_ok=True)
     if _is_ours(subdir):
