@@ -94,10 +94,7 @@ def numpy_update(
     P = theta.shape[0]
     B = P * N
     lo, hi = c.object_radius, c.screen - c.object_radius
-    start = lo + rng.random((2, B), dtype=dtype) * (c.screen - 2 * c.object_radius)  # (2, B)
-    goal = c.target_radius + rng.random((2, B), dtype=dtype) * (c.screen - 2 * c.target_radius)
-    px, py = start[0], start[1]
-    tx, ty = goal[0], goal[1]
+    (px, py), (tx, ty) = _numpy_starts_and_targets(rng, B, dtype, c)  # (B,) each
     dist = np.hypot(tx - px, ty - py)  # (n,) for the n trials of the current batch
     done = dist <= c.target_radius
     steps = np.zeros(B, dtype=np.int64)
@@ -147,12 +144,26 @@ def numpy_update(
         px, py, dist = nx, ny, ndist
         discount *= dtype.type(c.gamma)
     psi_all[index], ret_all[index], steps_all[index] = psi, ret, steps
-    psi, ret = psi_all.reshape(P, N), ret_all.reshape(P, N)
+    g = _numpy_estimate(psi_all.reshape(P, N), ret_all.reshape(P, N))
+    return theta + dtype.type(c.lr) * g, int(steps_all.sum())
+
+
+def _numpy_starts_and_targets(
+    rng: np.random.Generator, B: int, dtype: np.dtype, c: Paper
+) -> tuple[np.ndarray, np.ndarray]:
+    """``B`` starts and targets, uniform on the screen, (2, B) each (in that order from ``rng``)."""
+    start = c.object_radius + rng.random((2, B), dtype=dtype) * (c.screen - 2 * c.object_radius)
+    goal = c.target_radius + rng.random((2, B), dtype=dtype) * (c.screen - 2 * c.target_radius)
+    return start, goal
+
+
+def _numpy_estimate(psi: np.ndarray, ret: np.ndarray) -> np.ndarray:
+    """REINFORCE with the optimal baseline (Table 1) of each learner's trials, ``(P, N)`` -> ``(P,)``."""
+    tiny = np.finfo(psi.dtype).tiny
     w = psi * psi
     den = w.mean(1)  # (P,)
     base = np.where(den > 0, (w * ret).mean(1) / np.maximum(den, tiny), 0)  # optimal baseline
-    g = (psi * (ret - base[:, None])).mean(1)
-    return theta + dtype.type(c.lr) * g, int(steps_all.sum())
+    return (psi * (ret - base[:, None])).mean(1)
 
 
 def naive_update(theta: list[float], N: int, rnd: random.Random, c: Paper) -> tuple[list[float], int]:
@@ -479,6 +490,44 @@ def numpy_rate(P: int, N: int, updates: int, dtype: type = np.float64, repeats: 
     return statistics.median(rates)
 
 
+def _command(N: int, updates: int) -> list[str]:
+    """The headline's training command at ``N`` trials per update: one learner, the ideal human."""
+    return ["human=ideal", "train.population=1", f"train.trials_per_update={N}", f"train.updates={updates}"]
+
+
+def _size_row(N: int, updates: int, timeout: float, runs: int) -> dict[str, Any]:
+    """The command at ``N`` trials, idle and beside a busy core, each against the numpy reference
+    taken right after each run."""
+
+    def reference() -> float:
+        return numpy_rate(1, N, updates, repeats=2)
+
+    idle = time_train_median(_command(N, updates), timeout, runs, reference=reference)
+    with BusyCore():
+        busy = time_train_median(_command(N, updates), timeout, runs, reference=reference)
+    return {"trials_per_update": N, "idle": idle, "numpy": idle["reference"], "busy": busy,
+            "numpy_busy": busy["reference"]}  # fmt: skip
+
+
+def _no_compiler_rows(
+    sizes: tuple[int, ...], updates: int, timeout: float, runs: int
+) -> list[dict[str, Any]]:
+    """Without a C compiler: the native engine's fallback (eager), from an empty kernel cache."""
+    rows = []
+    with tempfile.TemporaryDirectory() as cache:
+        env = {"CC": "no-such-c-compiler", "TORCHCOADAPT_CACHE": cache}
+        for N in sizes:
+            run = time_train_median(
+                _command(N, updates),
+                timeout,
+                runs,
+                env,
+                reference=lambda N=N: numpy_rate(1, N, updates, repeats=2),
+            )
+            rows.append({"trials_per_update": N, "run": run, "numpy": run["reference"]})
+    return rows
+
+
 def headline(
     timeout: float, updates: int = HEADLINE_UPDATES, sizes: tuple[int, ...] = HEADLINE_SIZES, runs: int = 5
 ) -> dict[str, Any]:
@@ -495,33 +544,10 @@ def headline(
     runs ``runs`` times, its figures the medians (:func:`time_train_median`,
     :func:`time_train_alternating`).
     """
-    rows = []
-    for N in sizes:
-        overrides = [
-            "human=ideal",
-            "train.population=1",
-            f"train.trials_per_update={N}",
-            f"train.updates={updates}",
-        ]
-
-        def reference(N: int = N) -> float:  # the numpy reference, right after each run
-            return numpy_rate(1, N, updates, repeats=2)
-
-        idle = time_train_median(overrides, timeout, runs, reference=reference)
-        with BusyCore():
-            busy = time_train_median(overrides, timeout, runs, reference=reference)
-        rows.append(
-            {"trials_per_update": N, "idle": idle, "numpy": idle["reference"], "busy": busy,
-             "numpy_busy": busy["reference"]}
-        )  # fmt: skip
+    rows = [_size_row(N, updates, timeout, runs) for N in sizes]
     # Logging's share: the 16-trial command with its default logging and with none, in turn, more
     # often than the others (2 runs + 3): it is the difference of two runs of some 30 ms of training.
-    logged_16 = [
-        "human=ideal",
-        "train.population=1",
-        "train.trials_per_update=16",
-        f"train.updates={updates}",
-    ]
+    logged_16 = _command(16, updates)
     logged, quiet = time_train_alternating(
         [logged_16, [*logged_16, "log.tensorboard=false", "log.figure_every=0", "train.checkpoint_every=0"]],
         timeout, 2 * runs + 3,
@@ -532,21 +558,7 @@ def headline(
         with BusyCore():
             commands[name]["busy"] = time_train_median(overrides, timeout, runs)
     smoke = time_train_median(["debug=smoke"], timeout, runs)
-    # Without a C compiler: the native engine's fallback (eager), from an empty kernel cache.
-    no_compiler = []
-    with tempfile.TemporaryDirectory() as cache:
-        env = {"CC": "no-such-c-compiler", "TORCHCOADAPT_CACHE": cache}
-        for N in (sizes[0], sizes[-1]):
-            overrides = [
-                "human=ideal",
-                "train.population=1",
-                f"train.trials_per_update={N}",
-                f"train.updates={updates}",
-            ]
-            run = time_train_median(
-                overrides, timeout, runs, env, reference=lambda N=N: numpy_rate(1, N, updates, repeats=2)
-            )
-            no_compiler.append({"trials_per_update": N, "run": run, "numpy": run["reference"]})
+    no_compiler = _no_compiler_rows((sizes[0], sizes[-1]), updates, timeout, runs)
     return {
         "updates": updates,
         "runs": runs,
@@ -613,6 +625,39 @@ def environment() -> dict[str, Any]:
     }
 
 
+def measure_cell(batch: int, dtype: str, device: str, args: argparse.Namespace) -> list[dict[str, Any]]:
+    """Every method at one batch size, dtype and device, timed in turn; one printed row each."""
+    methods = methods_for(batch, dtype, args.engines, device, args)
+    for m in methods:
+        first_update(m)
+    for _ in range(args.repeats):
+        for m in methods:
+            m.rates.append(measure_once(m, args.min_time))
+    ref = {m.name: statistics.median(m.rates) for m in methods}
+    rows = []
+    for m in methods:
+        rate = ref[m.name]
+        rows.append(
+            {
+                "batch": batch,
+                "dtype": dtype,
+                "device": device,
+                "method": m.name,
+                "trials_timed": m.trials,
+                "trial_steps_per_s": rate,
+                "rates": m.rates,
+                "vs_numpy": rate / ref["numpy"] if "numpy" in ref else None,
+                "vs_naive": rate / ref["naive"] if "naive" in ref else None,
+                "first_update_s": m.first_s,
+                "rss_peak_mb": m.rss_peak_mb,
+                "rss_delta_mb": m.rss_delta_mb,
+                "cuda_peak_mb": m.cuda_peak_mb,
+            }
+        )
+        print(_row(rows[-1]), flush=True)
+    return rows
+
+
 def run(args: argparse.Namespace) -> dict[str, Any]:
     """Measure everything the arguments ask for; returns the JSON document."""
     if args.threads:
@@ -624,33 +669,7 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
     if args.headline_only:
         cells, args.headline = [], True
     for batch, dtype, device in cells:
-        methods = methods_for(batch, dtype, args.engines, device, args)
-        for m in methods:
-            first_update(m)
-        for _ in range(args.repeats):
-            for m in methods:
-                m.rates.append(measure_once(m, args.min_time))
-        ref = {m.name: statistics.median(m.rates) for m in methods}
-        for m in methods:
-            rate = ref[m.name]
-            results.append(
-                {
-                    "batch": batch,
-                    "dtype": dtype,
-                    "device": device,
-                    "method": m.name,
-                    "trials_timed": m.trials,
-                    "trial_steps_per_s": rate,
-                    "rates": m.rates,
-                    "vs_numpy": rate / ref["numpy"] if "numpy" in ref else None,
-                    "vs_naive": rate / ref["naive"] if "naive" in ref else None,
-                    "first_update_s": m.first_s,
-                    "rss_peak_mb": m.rss_peak_mb,
-                    "rss_delta_mb": m.rss_delta_mb,
-                    "cuda_peak_mb": m.cuda_peak_mb,
-                }
-            )
-            print(_row(results[-1]), flush=True)
+        results += measure_cell(batch, dtype, device, args)
     head = headline(args.train_timeout, runs=args.headline_runs) if args.headline else None
     if head is not None:
         print_headline(head)
@@ -694,6 +713,31 @@ def _row(r: dict[str, Any]) -> str:
         f"{r['batch']:>7} {r['dtype']:>7} {r['method']:>22} {r['trial_steps_per_s']:14.3g}"
         f" {ratio(r['vs_numpy'])} {ratio(r['vs_naive'])} {r['first_update_s']:6.2f} {rss}"
     )
+
+
+def _settle(args: argparse.Namespace, p: argparse.ArgumentParser) -> None:
+    """The defaults that depend on other options (``--quick``), then the range checks (a refusal
+    exits in one line)."""
+    if args.engines is None:  # torch.compile's first calls take minutes: a quick run leaves it out
+        args.engines = [e.value for e in Engine if not (args.quick and e == Engine.compiled)]
+    if args.quick:
+        args.sizes, args.repeats, args.min_time, args.naive_trials = [16, 64], 1, 0.0, 16
+        args.headline = False
+        args.train = [f"{o} debug=smoke log.tensorboard=false" for o in args.train[:1]]
+    for key, value, ok, allowed in [
+        ("--sizes", args.sizes, all(b >= 2 for b in args.sizes), "integers >= 2"),
+        ("--trials", args.trials, args.trials >= 2, "an integer >= 2"),
+        ("--repeats", args.repeats, args.repeats >= 1, "an integer >= 1"),
+        ("--headline-runs", args.headline_runs, args.headline_runs >= 1, "an integer >= 1"),
+        ("--min-time", args.min_time, args.min_time >= 0, ">= 0"),
+        ("--naive-trials", args.naive_trials, args.naive_trials >= 0, "an integer >= 0"),
+        ("--threads", args.threads, args.threads >= 0, "an integer >= 0"),
+    ]:
+        if not ok:
+            p.error(f"{key}={value} is not allowed: {key} must be {allowed}")
+    for b in args.sizes:
+        if b % min(b, args.trials):
+            p.error(f"--sizes: {b} is not a multiple of --trials {args.trials}")
 
 
 def parse(argv: list[str]) -> argparse.Namespace:
@@ -754,26 +798,7 @@ def parse(argv: list[str]) -> argparse.Namespace:
     p.add_argument("--quick", action="store_true", help="a reduced run for tests: tiny sizes, one repeat")
     p.add_argument("--out", type=Path, default=Path("outputs/bench.json"), help="where the JSON goes")
     args = p.parse_args(argv)
-    if args.engines is None:  # torch.compile's first calls take minutes: a quick run leaves it out
-        args.engines = [e.value for e in Engine if not (args.quick and e == Engine.compiled)]
-    if args.quick:
-        args.sizes, args.repeats, args.min_time, args.naive_trials = [16, 64], 1, 0.0, 16
-        args.headline = False
-        args.train = [f"{o} debug=smoke log.tensorboard=false" for o in args.train[:1]]
-    for key, value, ok, allowed in [
-        ("--sizes", args.sizes, all(b >= 2 for b in args.sizes), "integers >= 2"),
-        ("--trials", args.trials, args.trials >= 2, "an integer >= 2"),
-        ("--repeats", args.repeats, args.repeats >= 1, "an integer >= 1"),
-        ("--headline-runs", args.headline_runs, args.headline_runs >= 1, "an integer >= 1"),
-        ("--min-time", args.min_time, args.min_time >= 0, ">= 0"),
-        ("--naive-trials", args.naive_trials, args.naive_trials >= 0, "an integer >= 0"),
-        ("--threads", args.threads, args.threads >= 0, "an integer >= 0"),
-    ]:
-        if not ok:
-            p.error(f"{key}={value} is not allowed: {key} must be {allowed}")
-    for b in args.sizes:
-        if b % min(b, args.trials):
-            p.error(f"--sizes: {b} is not a multiple of --trials {args.trials}")
+    _settle(args, p)
     args.argv = argv
     return args
 
