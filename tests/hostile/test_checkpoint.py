@@ -158,9 +158,12 @@ def test_a_foreign_8_gb_file_is_refused_from_its_first_line(tmp_path: Path, capp
         ck.read_checkpoint(path)
 
 
-def test_a_header_claiming_more_than_memory_is_refused_before_reading(tmp_path: Path, capped: Any) -> None:
+def test_a_header_claiming_more_than_memory_is_refused_before_reading(
+    tmp_path: Path, capped: Any, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    monkeypatch.setattr(ck, "_memory_bytes", lambda: 1 << 20)  # a machine of 1 MiB
     path = tmp_path / ck.FILENAME
-    size = 1 << 45  # 32 TiB, the file as long as its header says (sparse)
+    size = 4 << 20  # the file as long as its header says (sparse)
     line = f"{ck.FORMAT} {ck.VERSION} update=1 size={size} sha256={'0' * 64}\n".encode()
     with open(path, "wb") as f:
         f.write(line)

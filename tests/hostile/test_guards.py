@@ -53,7 +53,10 @@ def test_sigterm_ends_an_until_converged_update_within_seconds(tmp_path: Path, o
     ctx = multiprocessing.get_context("fork")
     child = ctx.Process(target=_until_converged_child, args=(str(tmp_path / "run"),))
     child.start()
-    time.sleep(1.5)  # inside the first update: 10 million trials would take hours
+    deadline = time.monotonic() + 60  # the run directory is made as the run starts (its handlers set)
+    while not (tmp_path / "run").exists() and time.monotonic() < deadline:
+        time.sleep(0.01)
+    time.sleep(1.0)  # inside the first update: 10 million trials would take hours
     t0 = time.monotonic()
     os.kill(child.pid, signal.SIGTERM)  # type: ignore[arg-type]
     child.join(20)
