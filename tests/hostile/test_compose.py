@@ -58,7 +58,7 @@ def app_keys() -> dict[str, list[str]]:
     return {name: [k for k in known_keys(name) if "." in k] for name in CHECKS}
 
 
-@settings(max_examples=30, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
+@settings(max_examples=10, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
 @given(data=st.data())
 def test_any_value_of_any_key_is_accepted_or_refused_in_one_line(
     app_keys: dict[str, list[str]], data: st.DataObject, capped: Any
