@@ -224,3 +224,18 @@ def test_the_writer_refuses_a_message_it_does_not_know(tmp_path: Path) -> None:
         serve(read, replies_w)
     for fd in (read, replies_r, replies_w):
         os.close(fd)
+
+
+def test_a_value_float32_cannot_hold_stops_the_run_naming_it(tmp_path: Path) -> None:
+    """The writer died packing a scalar beyond float32's range ("writer ended unexpectedly"); now
+    its message names the value and the run stops in one line."""
+    writer = RunWriter.start()
+    events = writer.events(tmp_path)
+    events.scalars({"machine/theta_deg": 1e300}, 7)
+    writer.checkpoint(tmp_path / "checkpoint.pt", b"data", 7)
+    with pytest.raises(
+        CheckpointError, match=r"scalars of step 7: machine/theta_deg=1e\+300 is beyond float32"
+    ):
+        writer.wait_saved()
+    with pytest.raises(CheckpointError):
+        writer.close()

@@ -267,6 +267,8 @@ class RunWriter:
             if not self.proc.stdin.closed:
                 self.proc.stdin.close()
             self.proc.wait()
+        if error is None and self._error is not None:  # its message, already raised at a wait, stands
+            error = self._error
         if error is None and self.proc.returncode != 0:  # killed: not all it was handed may be on disk
             error = self._ended()
         self.proc.stdout.close()
