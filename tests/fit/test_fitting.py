@@ -135,3 +135,10 @@ def test_recovery_with_a_learning_machine() -> None:
     for key, r in result["params"].items():
         assert abs(r["coverage"] - 0.95) <= 3 * se, (key, r)
     assert COADAPT["lr"] > 0
+
+
+def test_model_choice_fails_where_the_session_is_too_short() -> None:
+    """The limit docs/fit.md states: 60 trials of a 10-degree twist do not show McDougle's two time
+    scales, and BIC picks the one-rate model for most such sessions."""
+    r = model_choice([(10, 0.0, False), (50, 10.0, False)], "mcdougle", reps=12, seed=3)
+    assert r["bic_correct"] <= 0.5, r

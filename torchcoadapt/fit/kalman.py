@@ -147,7 +147,7 @@ def geometric_spectrum(a: Tensor, N: int, L: int) -> Tensor:
     wN = torch.polar(torch.ones_like(k), -2 * math.pi * ((N * k) % L) / L)  # w^N
     aN = a.clamp_min(0.0) ** N  # real: a^N
     H = (1 - aN[..., None] * wN) / (1 - a[..., None] * w)
-    d = (1 - a).clamp_min(1e-12)  # a finite derivative where a = 1 (h0 = N to 1e-10)
+    d = (1 - a).clamp(1e-12, 1 - 1e-12)  # finite derivatives at a = 1 (h0 = N to 1e-10) and a = 0
     h0 = -torch.expm1(N * torch.log1p(-d)) / d  # (...,) the geometric sum, sum_j a^j
     return torch.cat([h0[..., None].to(torch.complex128), H[..., 1:]], -1)
 
