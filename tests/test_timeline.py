@@ -27,6 +27,7 @@ from torchcoadapt.model.policy import RotationPolicy
 from torchcoadapt.model.task import ReachTask, TaskParams
 from torchcoadapt.play import play
 from torchcoadapt.run import checkpoint as ck
+from torchcoadapt.run.metrics import circular_mean_deg
 from torchcoadapt.studies.theory import (
     boundary_machine_lr,
     fixed_point,
@@ -129,9 +130,12 @@ def test_play_steered_by_the_model_follows_training_on_the_person_timeline(tmp_p
         tmp_path / "train",
     )
     theta_play = [*session["curves"]["theta_deg"][N::N], session["theta_deg"]]  # after each update
-    human_play = session["curves"]["human_deg"][N::N]  # after updates 1 .. U-1
+    # the human as each trial met it (before learning from it); training logs its mean over each
+    # update's N trials, on the circle
+    met = torch.tensor(session["curves"]["human_deg"], dtype=torch.float64)[: N * U].reshape(U, N)
+    human_play = circular_mean_deg(met, 1).tolist()
     assert theta_play == pytest.approx(trained["curves"]["theta_deg_mean"], abs=1e-9)
-    assert human_play == pytest.approx(trained["curves"]["human/compensation_deg"][:-1], abs=1e-9)
+    assert human_play == pytest.approx(trained["curves"]["human/compensation_deg"], abs=1e-9)
     assert abs(human_play[-1]) > 1.0  # the model did learn, trial by trial
 
 
