@@ -236,7 +236,7 @@ SMOKE: dict[str, Any] = {
 32 evaluation states; of PPO's defaults, a rollout of 256 steps (not 2,048) to fit the cap."""
 
 
-def build_parser() -> argparse.ArgumentParser:
+def build_parser() -> ArgumentParser:
     p = ArgumentParser(
         prog="python -m torchcoadapt.peers",
         examples=[
@@ -270,10 +270,7 @@ def build_parser() -> argparse.ArgumentParser:
 def parse(argv: Sequence[str] | None) -> tuple[argparse.Namespace, dict[str, int], Config]:
     """The options, the step caps and the task's config; a refusal exits in one line (status 2)."""
     parser = build_parser()
-    args, overrides = parser.parse_known_args(argv)
-    bad = [o for o in overrides if o.startswith("-")]
-    if bad:
-        parser.error(f"unrecognized arguments: {' '.join(bad)}")
+    args, overrides = parser.parse_with_overrides(argv)
     args.overrides = overrides
     args.smoke = "debug=smoke" in overrides
     small = SMOKE if args.smoke else {"seeds": 3, "eval_states": 256, "eval_every": 1000}

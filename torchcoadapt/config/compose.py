@@ -363,7 +363,7 @@ class ArgumentParser(argparse.ArgumentParser):
             for arg in rest:
                 key = arg.partition("=")[0].lstrip("+~")
                 if key.split(".")[0] not in top and key.split(".")[0] != "hydra":
-                    close = did_you_mean(key, self._own_keys()) or did_you_mean(key, known)
+                    close = did_you_mean(key, [*self._own_keys(), *known])
                     fail(
                         f"unknown key {key}{close}; this command's own keys are"
                         f" {', '.join(self._own_keys())}, every other key is the training config's"
