@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import importlib.util
 import os
+import re
 import shutil
 import subprocess
 import sys
@@ -85,7 +86,7 @@ def test_every_commands_smoke_form_leaves_the_checkout_clean(clone: Path) -> Non
     assert (clone / "outputs" / "coadapt" / "figures" / "coadapt_map_adaptive.png").is_file()
     assert out["train --help"].startswith("python -m torchcoadapt.train")
     if "play, analyze" in out:
-        assert " 1 update, " in out["play, analyze"] and "1 updates" not in out["play, analyze"]
+        assert re.search(r" 1 update[,:;]", out["play, analyze"]) and "1 updates" not in out["play, analyze"]
 
 
 def test_the_commands_not_run_above_write_under_outputs_by_default() -> None:
