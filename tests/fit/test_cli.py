@@ -149,3 +149,19 @@ def test_the_command_a_user_runs(tmp_path: Path) -> None:
     bad = run_cli("torchcoadapt.fit", f"session={tmp_path / 'missing.jsonl'}")
     assert bad.returncode == 2
     assert bad.stderr.strip().startswith("error: ") and len(bad.stderr.strip().splitlines()) == 1
+
+
+def test_a_folder_of_participants_like_an_online_export(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    """``serve export`` writes ``<out>/<participant>/session.jsonl``: every one is fitted, in one batch."""
+    export = tmp_path / "export"
+    simulated(export / "p1" / "session.jsonl", TWO_RATE, seed=1)
+    simulated(export / "p2" / "session.jsonl", TWO_RATE, seed=2)
+    assert main([f"session={export}", "starts=4", "bootstrap=5", "recommend=false", "figures=false"]) == 0
+    result = json.loads((export / "fit" / "fit.json").read_text())
+    assert result["participants"] == 2 and len(result["per_participant"]) == 2
+    assert result["models"]["two_rate"]["n_trials"] == 640
+    each = [p["models"]["two_rate"]["params"]["b_fast"] for p in result["per_participant"]]
+    assert result["models"]["two_rate"]["params"]["b_fast"] == pytest.approx(sum(each) / 2)
+    capsys.readouterr()
