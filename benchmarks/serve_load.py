@@ -110,8 +110,9 @@ class Participant:
 
 async def drive(base: str, participants: int, seconds: float, burst: int, server_pid: int) -> dict:
     people = [Participant(base, f"p{i:04d}") for i in range(participants)]
-    for i in range(0, participants, 20):  # join in groups (the server limits new participants a second)
+    for i in range(0, participants, 20):  # join in groups: the server takes 20 new participants a second
         await asyncio.gather(*(p.join() for p in people[i : i + 20]))
+        await asyncio.sleep(1.0)
     steady: dict[str, list[float]] = {"ack": [], "update": [], "refused": []}
     rng = random.Random(0)
     end = time.monotonic() + seconds
@@ -176,8 +177,12 @@ def main() -> None:
     if base is None:
         server.kill()
         sys.exit("the server did not start")
+    token = line.strip().split("token=", 1)[1]
     try:
         r = asyncio.run(drive(base, args.participants, args.seconds, args.burst, server.pid))
+        inside = httpx.get(
+            f"{base}/api/operator/timings", headers={"Authorization": f"Bearer {token}"}
+        ).json()
     finally:
         server.terminate()
         server.communicate(timeout=60)
@@ -190,8 +195,8 @@ def main() -> None:
     s, b = r["steady"], r["bursty"]
     cores = r["cpu_s"] / r["wall_s"]
     print(
-        f"machine: {os.cpu_count()} CPU cores, load average {load0:.1f} before and {os.getloadavg()[0]:.1f} after "
-        f"(other work on the machine included); server: one process, SQLite WAL (synchronous=FULL), N = {N}"
+        f"machine: {os.cpu_count()} CPU cores, load average {load0:.1f} before and {os.getloadavg()[0]:.1f} "
+        f"after (other work on the machine included); server: one process, SQLite WAL (sync FULL), N = {N}"
     )
     print(
         f"steady: {args.participants} participants, a trial every 1-2 s each, {r['wall_s']:.0f} s: "
@@ -218,6 +223,11 @@ def main() -> None:
         f"{size / max(total, 1) * 1000 / 1e6:.2f} MB per 1000 trials"
     )
     print(f"(over {len(s['ack'])} acknowledgements; mean {statistics.mean(s['ack']):.1f} ms)")
+    print(
+        "inside the server (a valid trial's replay, learning and commit; steady and burst together): "
+        f"trial p50 {inside['ack_ms']['p50']:.1f} ms, p99 {inside['ack_ms']['p99']:.1f} ms; "
+        f"update p50 {inside['update_ms']['p50']:.1f} ms, p99 {inside['update_ms']['p99']:.1f} ms"
+    )
 
 
 if __name__ == "__main__":

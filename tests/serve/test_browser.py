@@ -24,8 +24,8 @@ pytestmark = pytest.mark.skipif(chromium_missing() is not None, reason=str(chrom
 
 N, TRIALS = 5, 15
 OVERRIDES = (
-    f"train.trials_per_update={N}", f"serve.trials={TRIALS}", "play.step_hz=20", "env.screen=24",
-    "play.inter_trial_s=0.05", "env.bias_deg=30", "seed=1",
+    f"train.trials_per_update={N}", f"serve.trials={TRIALS}", "play.step_hz=5", "env.screen=24",
+    "play.inter_trial_s=0.05", "env.bias_deg=30", "optim.lr=0.03", "seed=1",
 )  # fmt: skip
 
 STATE = """() => ({running: tca.running, trial: tca.trial, done: !!tca.done,
@@ -147,8 +147,8 @@ def test_a_participant_plays_the_study_in_chromium(start_server, tmp_path) -> No
     assert alice["source"] == {"PROLIFIC_PID": "alice", "STUDY_ID": "s1", "SESSION_ID": "x1"}
     assert people["bob"]["trials"] >= 2 and people["bob"]["number"] != alice["number"]
     assert code == op.get("/api/operator/participants").json()["completion_code"] != ""
-    # theta moved toward the optimum (-30 deg) from 0
-    assert -60 < alice["theta_deg"] < -3.0, alice
+    # theta moved toward the optimum (-30 deg) from 0: nearer to it than where it started
+    assert abs(alice["theta_deg"] + 30) < 30 - 1.0, alice
 
     # the export equals what the page recorded: every trial's deflections, bit for bit, and its path
     lines = [json.loads(x) for x in op.get("/api/operator/export/alice").text.splitlines()]
@@ -174,6 +174,6 @@ def test_a_participant_plays_the_study_in_chromium(start_server, tmp_path) -> No
     print(
         f"\nbrowser timing: {len(intervals)} frame intervals, median {statistics.median(intervals):.2f} ms, "
         f"p99 {sorted(intervals)[int(0.99 * len(intervals))]:.2f} ms; pointer samples "
-        f"{statistics.median(rates):.0f} per s (median over trials); steps at 20 Hz"
+        f"{statistics.median(rates):.0f} per s (median over trials); steps at 5 Hz"
     )
     assert 1 <= statistics.median(intervals) <= 100

@@ -48,7 +48,10 @@ def run(cfg: object, run_dir: Path) -> None:
 
     from torchcoadapt.serve.app import Study, build_app
 
-    torch.set_num_threads(1)
+    torch.set_num_threads(1)  # each learner's tensors are tiny: one thread, no pool to wake
+    # The event loop waits for the interpreter's lock while a worker replays a trial: hand it
+    # over every 1 ms instead of every 5 ms (an acknowledgement's latency, under load).
+    sys.setswitchinterval(0.001)
     try:
         study = Study(cfg, run_dir)  # type: ignore[arg-type]
     except Exception as err:  # a database that cannot be opened: one line, not a traceback

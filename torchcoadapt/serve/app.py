@@ -551,6 +551,19 @@ def build_app(study: Study) -> Starlette:
         operator_ok(request)
         return _json({"theta": await asyncio.to_thread(study.store.theta_curves)})
 
+    async def operator_timings(request: Request) -> Response:
+        """The server's own time per trial (receipt of a valid trial to its commit), milliseconds."""
+        operator_ok(request)
+        out = {}
+        for key, values in study.timings.items():
+            xs = sorted(values)
+            out[key] = {
+                "n": len(xs),
+                "p50": xs[len(xs) // 2] if xs else None,
+                "p99": xs[min(len(xs) - 1, int(0.99 * len(xs)))] if xs else None,
+            }
+        return _json(out)
+
     async def operator_export(request: Request) -> Response:
         operator_ok(request)
         pid = request.path_params["pid"]
@@ -584,6 +597,7 @@ def build_app(study: Study) -> Starlette:
         Route("/api/operator/participants", operator_participants, methods=["GET"]),
         Route("/api/operator/theta", operator_theta, methods=["GET"]),
         Route("/api/operator/export/{pid}", operator_export, methods=["GET"]),
+        Route("/api/operator/timings", operator_timings, methods=["GET"]),
         Route("/healthz", health, methods=["GET"]),
         Mount("/static", app=StaticFiles(directory=STATIC), name="static"),
     ]
