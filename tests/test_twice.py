@@ -185,3 +185,17 @@ def test_latest_full_reads_the_older_layouts_too(tmp_path) -> None:
         "both_pg": tmp_path / "coadapt/batch/both_pg",
     }
     assert found.missing == ("drift_human",)
+
+
+def test_latest_full_takes_the_runs_of_one_timeline(tmp_path) -> None:
+    made = {}
+    for stamp, timeline in (("10-00-00", "person"), ("11-00-00", "batch")):
+        run_dir = tmp_path / "both_pg" / "2026-01-01" / stamp
+        (run_dir / ".hydra").mkdir(parents=True)
+        (run_dir / ".hydra" / "config.yaml").write_text(f"train:\n  timeline: {timeline}\n")
+        (run_dir / "summary.json").write_text("{}")
+        os.utime(run_dir / "summary.json", (1000 + len(made), 1000 + len(made)))
+        made[timeline] = run_dir
+    for timeline, run_dir in made.items():
+        assert latest_full(tmp_path, ["both_pg"], timeline=timeline).runs["both_pg"].path == run_dir
+    assert latest_full(tmp_path, ["both_pg"]).runs["both_pg"].path == made["batch"]  # the latest of any

@@ -2,8 +2,8 @@
 
 Takes the latest full run of each co-adaptation experiment (``human_alone``, ``machine_alone``,
 ``both_adaptive``, ``both_pg``, ``forgetting_machine``: ``python -m torchcoadapt.train
-experiment=<name>``, each into a directory of its own below ``outputs/<name>/``) made on
-``train.timeline`` (``--timeline``, default batch), and the latest full map of each human
+experiment=<name>``, each into a directory of its own below ``outputs/<name>/``) made on each
+``train.timeline`` (batch, person; ``--timeline`` picks one), and the latest full map of each human
 (``map_<human>/``: ``python -m torchcoadapt.coadapt``), says which runs it used, writes
 ``coadapt_*.png`` into ``--out`` (default ``outputs/coadapt/figures``; the figures of
 docs/coadaptation.md: ``--out docs/figures``), with the suffix ``_person`` for runs on a person's
@@ -21,7 +21,7 @@ from pathlib import Path
 from typing import Any
 
 from torchcoadapt import conf_dir
-from torchcoadapt.config.compose import ArgumentParser, fail, freeze_imports
+from torchcoadapt.config.compose import ArgumentParser, fail, freeze_imports, plural
 from torchcoadapt.config.schema import register, to_config
 from torchcoadapt.studies.coadapt_figures import EXPERIMENTS, make_figures
 from torchcoadapt.studies.runs import Gathered, Run, latest_full
@@ -90,14 +90,14 @@ def parse(argv: Sequence[str] | None) -> argparse.Namespace:
         "--timeline",
         choices=["batch", "person"],
         default=None,
-        help="train.timeline of the runs (default: batch, or the name of RUNS_DIR when it is one)",
+        help="train.timeline of the runs (default: each that has runs; RUNS_DIR's name when it is one)",
     )
     parser.add_argument("--smoke", action="store_true", help="take smoke runs (debug=smoke) too")
     args = parser.parse_args(argv)
     args.runs = args.runs_dir or args.runs
     args.out = args.figures_dir or args.out
-    if args.timeline is None:
-        args.timeline = args.runs.name if args.runs.name in ("batch", "person") else "batch"
+    if args.timeline is None and args.runs.name in ("batch", "person"):  # an older layout's RUNS_DIR
+        args.timeline = args.runs.name
     if not args.runs.is_dir():
         fail(f"--runs {args.runs} is not a directory: give the directory the runs are under")
     return args
@@ -114,30 +114,40 @@ def _said(what: str, found: Gathered, smoke: bool) -> None:
         print(f"  {what} {name}: none{'' if smoke else ' full'}{note}")
 
 
-def main(argv: Sequence[str] | None = None) -> int:
-    args = parse(argv)
-    runs = latest_full(args.runs, EXPERIMENTS, timeline=args.timeline, smoke=args.smoke)
-    maps = latest_full(
-        args.runs, map_names(args.runs), timeline=args.timeline, smoke=args.smoke, marker="map.json"
-    )
-    if not runs.runs and not maps.runs:
-        aside = sum(runs.smoke_skipped.values()) + sum(maps.smoke_skipped.values())
-        fail(
-            f"no full run of the co-adaptation experiments or maps on train.timeline={args.timeline} under"
-            f" {args.runs}"
-            + (f" ({aside} smoke runs left aside: --smoke takes them)" if aside else "")
-            + ": run python -m torchcoadapt.train experiment=<name> or python -m torchcoadapt.coadapt"
-        )
-    print(f"runs used (train.timeline={args.timeline}{', smoke runs included' if args.smoke else ''}):")
+def _draw(args: argparse.Namespace, timeline: str, runs: Gathered, maps: Gathered) -> None:
+    """One timeline's figures and table, after the runs it used."""
+    print(f"runs used (train.timeline={timeline}{', smoke runs included' if args.smoke else ''}):")
     _said("experiment", runs, args.smoke)
     _said("map", maps, args.smoke)
     map_files = [run.path / "map.json" for run in maps.runs.values()]
     paths = {name: run.path for name, run in runs.runs.items()}
-    for path in make_figures(paths, args.out, map_files, timeline=args.timeline):
+    for path in make_figures(paths, args.out, map_files, timeline=timeline):
         print(f"wrote {path}")
     if runs.runs:
         G = next((run.summary("map.json")["loop_gain_G"] for run in maps.runs.values()), 2.0)
         print(report(runs.runs, G))
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    args = parse(argv)
+    found = {}
+    for timeline in [args.timeline] if args.timeline else ["batch", "person"]:
+        runs = latest_full(args.runs, EXPERIMENTS, timeline=timeline, smoke=args.smoke)
+        maps = latest_full(
+            args.runs, map_names(args.runs), timeline=timeline, smoke=args.smoke, marker="map.json"
+        )
+        found[timeline] = (runs, maps)
+    drawn = {t: rm for t, rm in found.items() if rm[0].runs or rm[1].runs}
+    if not drawn:
+        aside = sum(sum(g.smoke_skipped.values()) for rm in found.values() for g in rm)
+        on = " or ".join(found)
+        fail(
+            f"no full run of the co-adaptation experiments or maps on train.timeline={on} under {args.runs}"
+            + (f" ({plural(aside, 'smoke run')} left aside: --smoke takes them)" if aside else "")
+            + ": run python -m torchcoadapt.train experiment=<name> or python -m torchcoadapt.coadapt"
+        )
+    for timeline, (runs, maps) in drawn.items():
+        _draw(args, timeline, runs, maps)
     return 0
 
 
