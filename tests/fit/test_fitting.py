@@ -129,9 +129,10 @@ def test_recovery_coverage_of_the_wald_intervals() -> None:
 
 @pytest.mark.slow
 def test_recovery_with_a_learning_machine() -> None:
-    """Co-adaptation (the machine learning while the person does), 40 repetitions, seed 1."""
-    result = cell("coadapt", "mcdougle", reps=40, seed=1)
-    se = math.sqrt(0.95 * 0.05 / 40)
+    """Co-adaptation (the machine learning while the person does): the study's cell, 100
+    repetitions, seed 0, within 3 standard errors of 95 %."""
+    result = cell("coadapt", "mcdougle", reps=100, seed=0)
+    se = math.sqrt(0.95 * 0.05 / 100)
     for key, r in result["params"].items():
         assert abs(r["coverage"] - 0.95) <= 3 * se, (key, r)
     assert COADAPT["lr"] > 0
