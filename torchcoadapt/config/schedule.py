@@ -371,13 +371,13 @@ def _refuse_straddles(schedule: Schedule, timeline: str, straddle: bool) -> None
         )
         if timeline == "batch":
             raise ConfigError(
-                f"{what} is not allowed on train.timeline=batch: the {N} trials of an update"
+                f"{what}: not allowed on train.timeline=batch, where the {N} trials of an update"
                 f" (train.trials_per_update) run at once under one task; give it in updates, make"
                 f" its length a multiple of {N} trials, or use train.timeline=person"
             )
         if not straddle:
             raise ConfigError(
-                f"{what} is not allowed here: this program runs an update's {N} trials under one"
+                f"{what}: not allowed here, this program runs an update's {N} trials under one"
                 f" task; make its length a multiple of {N} trials (train.trials_per_update)"
             )
 
