@@ -229,11 +229,12 @@ SMOKE: dict[str, Any] = {
     "seeds": 1,
     "eval_states": 32,
     "eval_every": 100,
-    "caps": {"reinforce": 400, "ppo": 256, "sac": 200},
-    "library": {"ppo": {"n_steps": 256}},
+    "caps": {"reinforce": 400, "ppo": 128, "sac": 150},
+    "library": {"ppo": {"n_steps": 128}},
 }
 """What ``debug=smoke`` changes: of the options left at their defaults, one seed, small caps and
-32 evaluation states; of PPO's defaults, a rollout of 256 steps (not 2,048) to fit the cap."""
+32 evaluation states (SAC's first 100 steps are its default ``learning_starts``: 50 gradient steps
+follow); of PPO's defaults, a rollout of 128 steps (not 2,048) to fit the cap."""
 
 
 def build_parser() -> ArgumentParser:
