@@ -62,7 +62,7 @@ STRADDLE = "schedule.blocks=[{trials:30,bias_deg:30},{trials:10,clamp:true}]"
 
 def test_the_batch_clock_refuses_a_boundary_inside_an_update() -> None:
     cfg = _cfg("train.timeline=batch", STRADDLE)
-    with pytest.raises(ConfigError, match=r"ends at trial 30, inside update 1 .* train\.timeline=batch"):
+    with pytest.raises(ConfigError, match=r"inside update 1: not allowed on train\.timeline=batch"):
         schedule_of(cfg, None)
     drift = "schedule.blocks=[{trials:40,bias_deg:0,drift:{kind:ramp,to:5}}]"
     with pytest.raises(ConfigError, match="drifts every trial"):
