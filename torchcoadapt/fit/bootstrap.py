@@ -3,7 +3,8 @@
 Each participant's fitted model is simulated ``B`` times in one batched call of the project's
 simulator (:func:`~torchcoadapt.fit.simulate.replay`: the session's starts, targets, twists,
 clamps and the machine's recorded ``theta``), and the ``B`` simulated sessions are refitted in
-one batch of rows (two starts each: the fitted values and one drawn start). The draws give
+one batch of rows, each started at the fitted values (the usual start of a parametric
+bootstrap's refit: the draws lie around the fit). The draws give
 percentile intervals and the population the recommendation is made for.
 """
 
@@ -30,12 +31,7 @@ def bootstrap(
     sim = replay(person.protocol, truth, generator)
     observed = torch.isfinite(person.y)[None].expand(draws, -1)  # the session's missing hand directions
     data = Data(y=sim.y, e=sim.e, mask=observed.clone())
-    spread = float(person.y[torch.isfinite(person.y)].std())
-    z0 = torch.cat([fit.z[None].expand(draws, -1), model.starts(draws + 1, generator, max(spread, 0.5))[1:]])
-    z, ll, _ = fit_rows(model, data, z0)
-    ll = torch.where(torch.isfinite(ll), ll, -torch.inf).reshape(2, draws)
-    best = ll.argmax(0)  # (draws,)
-    zb = z.reshape(2, draws, model.k)[best, torch.arange(draws)]
+    zb, _, _ = fit_rows(model, data, fit.z[None].expand(draws, -1).clone())  # each refit from the fit
     p = model.params(zb)
     out = {k: p[k].detach() for k in PARAM_KEYS}
     summary: dict[str, Any] = {"draws": draws, "ci95": {}, "se": {}, "bias": {}}
