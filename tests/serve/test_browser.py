@@ -25,7 +25,7 @@ pytestmark = pytest.mark.skipif(chromium_missing() is not None, reason=str(chrom
 N, TRIALS = 5, 15
 OVERRIDES = (
     f"train.trials_per_update={N}", f"serve.trials={TRIALS}", "play.step_hz=5", "env.screen=24",
-    "play.inter_trial_s=0.05", "env.bias_deg=30", "optim.lr=0.03", "seed=1",
+    "play.inter_trial_s=0.05", "env.bias_deg=30", "optim.lr=0.03", "serve.preview_s=1.0", "seed=1",
 )  # fmt: skip
 
 STATE = """() => ({running: tca.running, trial: tca.trial, done: !!tca.done,
