@@ -4,7 +4,7 @@ Each participant's fitted model is simulated ``B`` times in one batched call of 
 simulator (:func:`~torchcoadapt.fit.simulate.replay`: the session's starts, targets, twists,
 clamps and the machine's recorded ``theta``), and the ``B`` simulated sessions are refitted in
 one batch of rows, each started at the fitted values (the usual start of a parametric
-bootstrap's refit: the draws lie around the fit). The draws give
+bootstrap's refit: the draws lie around the fit), pulled off a flat boundary. The draws give
 percentile intervals and the population the recommendation is made for.
 """
 
@@ -31,7 +31,10 @@ def bootstrap(
     sim = replay(person.protocol, truth, generator)
     observed = torch.isfinite(person.y)[None].expand(draws, -1)  # the session's missing hand directions
     data = Data(y=sim.y, e=sim.e, mask=observed.clone())
-    zb, _, _ = fit_rows(model, data, fit.z[None].expand(draws, -1).clone())  # each refit from the fit
+    # Each refit starts at the fit, pulled off a flat boundary (a retention at 1: |z| > 5) so that
+    # a draw can leave it: a start on the ridge itself would keep every draw there.
+    start = fit.z.clamp(-5.0, 5.0)
+    zb, _, _ = fit_rows(model, data, start[None].expand(draws, -1).clone())
     p = model.params(zb)
     out = {k: p[k].detach() for k in PARAM_KEYS}
     summary: dict[str, Any] = {"draws": draws, "ci95": {}, "se": {}, "bias": {}}
