@@ -14,6 +14,7 @@ from conftest import run_cli
 from torchcoadapt.config.schema import to_config
 from torchcoadapt.run import checkpoint as ck
 from torchcoadapt.run.checkpoint import CheckpointError, read_checkpoint, write_checkpoint
+from torchcoadapt.run.metrics import circular_mean_deg
 from torchcoadapt.train import train
 
 # A run of a few cheap updates: short trials, no figures, no TensorBoard unless asked.
@@ -165,7 +166,10 @@ def test_resuming_a_finished_run_changes_nothing_it_computed(finished_run: Path,
     payload = read_checkpoint(finished_run / ck.FILENAME)
     summary = train(to_config(make_cfg(*FAST, f"resume={finished_run}")), finished_run)
     assert summary["updates"] == 4
-    assert summary["theta_deg_per_learner"] == torch.rad2deg(payload["policy"]["theta"]).tolist()
+    # the machine the last update's trials met, and the circular mean of its state after that step
+    assert summary["theta_deg_per_learner"] == payload["history"]["theta_deg"][-1].tolist()
+    after = torch.rad2deg(payload["policy"]["theta"])
+    assert summary["theta_deg_after"] == pytest.approx(float(circular_mean_deg(after)), abs=1e-12)
 
 
 def test_cli_refuses_a_corrupt_checkpoint_and_leaves_the_run_as_it_was(finished_run: Path) -> None:

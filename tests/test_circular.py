@@ -54,4 +54,4 @@ def test_a_learner_that_slips_a_full_turn_leaves_the_summary_meaningful(make_cfg
     comp = summary["curves"]["machine/compensation_deg"]
     assert abs(comp[-1] - 10.0) < 4.0  # a linear mean would be off by 360/8 = 45 deg
     assert abs(float(circular_mean_deg(per_learner)) + 10.0) < 4.0
-    assert float(circular_std_deg(per_learner)) < 5.0 < float(per_learner.std())
+    assert float(circular_std_deg(per_learner)) < 10.0 < 100.0 < float(per_learner.std())

@@ -63,8 +63,10 @@ def test_cli_smoke_run_writes_summary_hydra_record_and_events(tmp_path: Path) ->
         assert tag in tags["scalars"], tag
         assert len(acc.Scalars(tag)) == 3
     assert "task/trajectories" in tags["images"]
-    last = acc.Scalars("machine/theta_deg_after")[-1].value  # the state after the last step
-    assert last == pytest.approx(summary["theta_deg"], abs=1e-4)
+    met = acc.Scalars("machine/theta_deg")[-1].value  # the machine the last update's trials met
+    after = acc.Scalars("machine/theta_deg_after")[-1].value  # and its state after the last step
+    assert met == pytest.approx(summary["theta_deg"], abs=1e-4)
+    assert after == pytest.approx(summary["theta_deg_after"], abs=1e-4) and after != met
 
 
 HEAVY_MODULES = ("sympy", "torch._dynamo", "matplotlib", "torch.utils.tensorboard")

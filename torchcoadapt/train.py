@@ -32,7 +32,7 @@ from tqdm import tqdm
 from torchcoadapt import STARTED, conf_dir
 from torchcoadapt.config.compose import checked, compose_training, freeze_imports
 from torchcoadapt.config.schedule import Schedule, cli_updates, run_length, schedule_of
-from torchcoadapt.config.schema import Config, ConfigError, register, to_config
+from torchcoadapt.config.schema import Config, ConfigError, PolicyName, register, to_config
 from torchcoadapt.learning import Learners, learning_step
 from torchcoadapt.learning.factory import make_learners
 from torchcoadapt.model.policy import machine_angle_deg
@@ -87,7 +87,9 @@ def train(
     if cfg is None or (isinstance(cfg, Sequence) and not isinstance(cfg, str)):
         cfg = compose_training(list(cfg or []))
     cfg = to_config(cfg)
-    schedule = schedule_of(cfg, cli_updates)  # refused, if it is, before the run directory is made
+    schedule = schedule_of(
+        cfg, cli_updates, straddle=True
+    )  # refused, if it is, before the run directory is made
     temporary = run_dir is None
     run_dir = Path(tempfile.mkdtemp(prefix="torchcoadapt-")) if run_dir is None else Path(run_dir)
     # The run's files are written by a second process: the one the program started as it began
@@ -170,8 +172,10 @@ def _update(
     params = schedule.params_at(update)
     if schedule.given:
         learners.task.configure(params)  # this update's block (and drift step)
+    tasks = schedule.tasks_of_update(update) if schedule.given else None  # each trial's, on a person's clock
+    record = FIGURE_TRIALS if fig_now else 0
     upd = learning_step(
-        learners, record=FIGURE_TRIALS if fig_now else 0, adapt=not params.clamp, stop=lambda: stop.requested
+        learners, record=record, adapt=not params.clamp, stop=lambda: stop.requested, tasks=tasks
     )
     assert upd is not None  # simulated trials always complete the update
     batch, est = upd.batch, upd.est  # est: (P, D)
@@ -181,8 +185,11 @@ def _update(
     rewards = {"reward": batch.reward, "return": batch.ret}
     check_update(update, rewards, est.grad, parts, life.ckpt.describe_last, life.close)
     state.trial_steps += upd.trial_steps
-    theta_deg = machine_angle_deg(learners.policy)  # (P,) theta, or the linear machine's nearest rotation
-    state.history["theta_deg"].append(theta_deg.cpu())
+    theta_deg = machine_angle_deg(
+        learners.policy
+    )  # (P,) after the step: theta, or the linear machine's nearest rotation
+    met = upd.met.theta_deg if upd.met is not None else theta_deg  # (P,) the theta this update's trials met
+    state.history["theta_deg"].append(met.detach().cpu())
     state.history["grad"].append(est.grad[:, 0].detach().cpu())
     human_deg = learners.human.compensation_deg.to(theta_deg)
     values = update_scalars(learners, upd, theta_deg, human_deg, params.bias_deg)
@@ -193,7 +200,7 @@ def _update(
     for tag, value in zip(SPLIT_TAGS, row.unbind(0), strict=True):  # (1,) each
         state.history[tag].append(value)
     if fig_now and batch.paths is not None and batch.path_targets is not None:
-        title = f"update {update}: theta = {float(theta_deg[0]):.2f} deg"
+        title = f"update {update}: theta = {float(met[0]):.2f} deg"
         life.logger.trajectories(
             "task/trajectories", batch.paths, batch.path_targets, cfg.env.screen, title, update
         )
@@ -282,17 +289,15 @@ def _main(cfg: DictConfig) -> None:
             log.warning("interrupted before the first checkpoint: nothing to resume, the run is not kept")
             undo(run_dir, records)
         sys.exit(130)
-    _report(summary, run_dir)
+    _report(summary, run_dir, config)
 
 
-def _report(summary: dict[str, Any], run_dir: Path) -> None:
-    """The run's last console line; a stopped run exits with its signal's code."""
+def _report(summary: dict[str, Any], run_dir: Path, cfg: Config) -> None:
+    """The run's last console line, naming the quantity the run is about; a stopped run exits with
+    its signal's code."""
     log.info(
-        "final theta = %.3f deg (tail mean %.3f, optimum %.1f) after %d updates"
-        " of %d trials x %d learners, %.1f s",
-        summary["theta_deg"],
-        summary["theta_deg_tail"],
-        summary["optimum_deg"],
+        "%s after %d updates of %d trials x %d learners, %.1f s",
+        headline(summary, cfg),
         summary["updates"],
         summary["trials_per_update"],
         summary["population"],
@@ -301,6 +306,27 @@ def _report(summary: dict[str, Any], run_dir: Path) -> None:
     if summary["interrupted"]:
         log.warning("stopped by %s; continue with: resume=%s", summary["signal"], run_dir)
         sys.exit(exit_code(summary["signal"]))
+
+
+def headline(summary: dict[str, Any], cfg: Config) -> str:
+    """What the run was for, in its tail means (the last 10 % of updates, as their trials met them):
+    the direction error for a linear machine, the human's compensation where only the human
+    learned (``optim.lr=0``), the residual twist where both learned, else the machine's theta."""
+    tail = summary["tail"]
+    human, machine = tail["human/compensation_deg"], tail["machine/compensation_deg"]
+    human_learned = any(abs(v) > 0 for v in summary["curves"]["human/compensation_deg"])
+    if cfg.policy.name == PolicyName.linear:
+        error = tail["task/direction_error_deg"]
+        return f"direction error {error:.2f} deg (tail mean; a machine that undoes the distortion: 0)"
+    if human_learned and cfg.optim.lr == 0:
+        return f"human's compensation {human:.2f} deg (tail mean; the machine is frozen)"
+    if human_learned:
+        residual = tail["task/residual_deg"]
+        return f"residual {residual:.2f} deg (tail mean; human {human:.2f}, machine {machine:.2f})"
+    return (
+        f"final theta = {summary['theta_deg']:.3f} deg (tail mean {summary['theta_deg_tail']:.3f},"
+        f" optimum {summary['optimum_deg']:.1f})"
+    )
 
 
 class _CallableModule(types.ModuleType):

@@ -10,9 +10,9 @@ from torchcoadapt.config.schedule import Schedule
 from torchcoadapt.config.schema import Config
 from torchcoadapt.learning import Learners
 from torchcoadapt.model.distortion import linear_optimum, rotation_optimum_of
-from torchcoadapt.model.policy import LinearPolicy
+from torchcoadapt.model.policy import LinearPolicy, machine_angle_deg
 from torchcoadapt.run.checkpoint import SPLIT_TAGS, RunState
-from torchcoadapt.run.metrics import scheduled_keys
+from torchcoadapt.run.metrics import circular_mean_deg, circular_std_deg, scheduled_keys, wrap_deg
 
 
 def build_summary(
@@ -23,18 +23,25 @@ def build_summary(
     engines: dict[str, int],
     signal: str | None,
 ) -> dict[str, Any]:
-    """The summary of a run after ``state.update`` updates (fewer than its length after a signal):
-    the final and tail (last 10 % of updates) theta, every update's curves, the engines that ran,
-    the blocks of a schedule, the linear machine's matrix. ``signal``: the one that stopped it."""
+    """The summary of a run after ``state.update`` updates (fewer than its length after a signal).
+
+    Every figure describes the trials as they were met: ``theta_deg`` is the machine the last
+    update's trials met (its state after that update's step is ``theta_deg_after``), the tail the
+    last 10 % of updates, the curves every update's. Angles are summarised on the circle (wrapped to
+    (-180, 180]: a learner that slipped a full turn is where it was); the histories keep the
+    unwrapped values. Also: the engines that ran, the blocks of a schedule, the linear machine's
+    matrix. ``signal``: the one that stopped the run."""
     U, P = state.update, cfg.train.population
-    thetas = torch.stack(state.history["theta_deg"])  # (U, P)
+    thetas = torch.stack(state.history["theta_deg"]).double()  # (U, P), as met
     grads = torch.stack(state.history["grad"])  # (U, P)
     tail = thetas[-max(1, U // 10) :]  # the last 10 % of updates
     split = {tag: [float(v) for v in state.history[tag]] for tag in SPLIT_TAGS}  # tag -> (U,) floats
+    after = machine_angle_deg(learners.policy).detach().double().cpu()  # (P,)
     summary: dict[str, Any] = {
-        "theta_deg": float(thetas[-1].mean()),
-        "theta_deg_tail": float(tail.mean()),
-        "theta_deg_per_learner": thetas[-1].tolist(),
+        "theta_deg": float(circular_mean_deg(thetas[-1])),
+        "theta_deg_tail": float(circular_mean_deg(tail)),
+        "theta_deg_per_learner": thetas[-1].tolist(),  # unwrapped, as the history
+        "theta_deg_after": float(circular_mean_deg(after)),
         "optimum_deg": rotation_optimum_of(learners.task.params),
         "theta0_deg": cfg.policy.theta0_deg,
         "updates": U,
@@ -48,8 +55,8 @@ def build_summary(
         "seed": cfg.seed,
         "interrupted": signal is not None,
         "curves": {
-            "theta_deg_mean": thetas.mean(1).tolist(),
-            "theta_deg_std": (thetas.std(1) if P > 1 else torch.zeros(U)).tolist(),
+            "theta_deg_mean": circular_mean_deg(thetas, 1).tolist(),
+            "theta_deg_std": circular_std_deg(thetas, 1).tolist(),
             "grad_mean": grads.mean(1).tolist(),
             **split,
         },
@@ -77,7 +84,7 @@ def final_metrics(summary: dict[str, Any], last: dict[str, float]) -> dict[str, 
     return {
         "theta_deg": summary["theta_deg"],
         "theta_deg_tail": summary["theta_deg_tail"],
-        "error_deg": abs(summary["theta_deg_tail"] - summary["optimum_deg"]),
+        "error_deg": abs(float(wrap_deg(torch.tensor(summary["theta_deg_tail"] - summary["optimum_deg"])))),
         "success": last["task/success"],
         "return": last["task/return"],
         "train_s": summary["train_s"],
