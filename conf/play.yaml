@@ -2,25 +2,34 @@
 # The groups mean what they mean in training (env.bias_deg, policy.*, estimator.*, optim.lr);
 # of train only trials_per_update and timeline are used; human steers only with play.input=auto.
 # Every key of play is documented in torchcoadapt/config/schema.py (PlayConfig) and docs/play.md.
+# The learning defaults below (estimator, its gamma, N, the learning rate, the session's length)
+# were chosen on 100 simulated participants with a person's timing (human=person) playing this
+# session: docs/play.md, "Play's defaults", reproduced by python benchmarks/participants.py.
+# Every front end that puts a person in the loop takes them from here.
 defaults:
   - play_config
   - env: paper
   - human: ideal
   - policy: rotation
-  - estimator: reinforce
+  - estimator: gpomdp
   - optim: sgd
   - _self_
   - debug: null  # debug=smoke: updates of 4 trials
   - override hydra/help: play
 
+estimator:
+  gamma: 0.3  # the first steps after the reaction carry the signal (docs/play.md)
+
+optim:
+  lr: 0.12
+
 train:
-  trials_per_update: 10
+  trials_per_update: 20
   timeline: person  # a person learns after every trial; the machine after every trials_per_update
 
 play:
   input: keyboard
   adapt: true
-  trials: 150
   step_hz: 20.0
   window_px: 700
   overlay: false

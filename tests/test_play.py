@@ -27,6 +27,12 @@ def pg(monkeypatch):
     return pytest.importorskip("pygame")
 
 
+def table1_cfg(*overrides: str):
+    """play's shrunk config with the paper's estimator and rate (Table 1: REINFORCE, gamma 0.5, lr 0.1), whose
+    updates _check_updates recomputes from the recorded steps."""
+    return play_cfg("estimator=reinforce", "estimator.gamma=0.5", "optim.lr=0.1", *overrides)
+
+
 def _direction(frame) -> tuple[float, float]:
     d = frame.target - frame.pos
     n = float(torch.linalg.vector_norm(d))
@@ -51,6 +57,13 @@ def _check_motion(session, sigma: float = 0.1) -> None:
         assert tr.reached and dist[-1] <= 1.0 and bool((dist[:-1] > 1.0).all())
 
 
+def _return(tr, gamma: float) -> torch.Tensor:
+    """sum over the steps with a command of gamma^n r_t, n the commanded steps before t."""
+    commanded = (tr.x != 0).any(-1)  # (T,)
+    n = torch.cumsum(commanded.long(), 0) - commanded.long()  # (T,)
+    return (tr.reward * gamma ** n.double() * commanded).sum()
+
+
 def _check_updates(session, n: int, gamma: float = 0.5, applied: bool = True) -> None:
     """An update after every n trials, its g recomputed from the recorded steps as Table 1 says."""
     trials, updates = session.trials, session.updates
@@ -65,9 +78,9 @@ def _check_updates(session, n: int, gamma: float = 0.5, applied: bool = True) ->
                 for tr in batch
             ]
         )  # (N,)
-        ret = torch.stack(
-            [(tr.reward * gamma ** torch.arange(tr.steps, dtype=f64)).sum() for tr in batch]
-        )  # (N,)
+        # The return counts the steps with a command: a step with x = 0 adds nothing and does not
+        # advance the discount (n: the commanded steps before it).
+        ret = torch.stack([_return(tr, gamma) for tr in batch])  # (N,)
         g = reinforce(psi.reshape(1, n, 1), ret.reshape(1, n)).grad  # (1, 1)
         assert up["grad"] == pytest.approx(g[0].tolist(), rel=1e-9)
         assert up["applied"] is applied
@@ -100,7 +113,7 @@ def test_keyboard_session_moves_reaches_updates_and_records(pg, tmp_path):
             pg.event.post(pg.event.Event(pg.KEYDOWN, key=key))
         held = set(want)
 
-    summary = play(play_cfg("play.input=keyboard", "play.instructions=true"), tmp_path, on_frame=steer)
+    summary = play(table1_cfg("play.input=keyboard", "play.instructions=true"), tmp_path, on_frame=steer)
     s = read_session(tmp_path / "session.jsonl")
     assert (
         started
@@ -159,7 +172,7 @@ def test_gamepad_axes_give_a_proportional_command_past_the_dead_zone(pg, tmp_pat
         pg.event.post(pg.event.Event(pg.JOYAXISMOTION, joy=0, instance_id=0, axis=0, value=deflection * dx))
         pg.event.post(pg.event.Event(pg.JOYAXISMOTION, joy=0, instance_id=0, axis=1, value=-deflection * dy))
 
-    cfg = play_cfg("play.input=gamepad", "play.full_speed=false", "play.deadzone=0.15", "env.v_max=2.0")
+    cfg = table1_cfg("play.input=gamepad", "play.full_speed=false", "play.deadzone=0.15", "env.v_max=2.0")
     play(cfg, tmp_path, source=GamepadInput(pg, (0, 1)), on_frame=stick)
     s = read_session(tmp_path / "session.jsonl")
     first = s.trials[0]
@@ -176,7 +189,7 @@ def test_gamepad_axes_give_a_proportional_command_past_the_dead_zone(pg, tmp_pat
 def test_frozen_machine_logs_estimates_but_keeps_theta(pg, tmp_path):
     from torchcoadapt.play import play
 
-    summary = play(play_cfg("play.input=auto", "play.adapt=false", "policy.theta0_deg=3"), tmp_path)
+    summary = play(table1_cfg("play.input=auto", "play.adapt=false", "policy.theta0_deg=3"), tmp_path)
     s = read_session(tmp_path / "session.jsonl")
     assert [tr.theta_deg for tr in s.trials] == pytest.approx([3.0] * 4)
     assert summary["theta_deg"] == pytest.approx(3.0)
@@ -297,3 +310,23 @@ def test_cli_refuses_a_missing_gamepad_and_leaves_no_run_dir(pg, tmp_path, monke
     err = capsys.readouterr().err
     assert err.startswith("error: ") and "no gamepad" in err and len(err.strip().splitlines()) == 1
     assert not run_dir.exists()
+
+
+def test_the_console_says_what_the_session_is_for_and_where_theta_ended(pg, tmp_path):
+    from pathlib import Path
+
+    from torchcoadapt.play.cli import closing_line, purpose
+
+    cfg = to_play_config(play_cfg("play.input=auto", "human=person", "estimator=gpomdp"))
+    line = purpose(cfg)
+    assert line.startswith("play: 4 reaches by the human model human=noisy with a 10 deg twist")
+    assert "the machine learns theta by gpomdp every 2 trials" in line
+    frozen = to_play_config(play_cfg("play.input=keyboard", "play.adapt=false"))
+    assert "a person (keyboard)" in purpose(frozen) and "frozen at theta=0 deg (the control" in purpose(
+        frozen
+    )
+    summary = {"trials": 4, "reason": "completed", "updates": 2, "theta_deg": -9.25, "optimum_deg": -10.0}
+    assert closing_line(cfg, summary, Path("run")) == (
+        "4 trials (completed), 2 updates: the machine's theta -9.25 deg, 0.75 deg from the optimum -10.0; "
+        "session: run/session.jsonl"
+    )

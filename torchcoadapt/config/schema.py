@@ -884,8 +884,9 @@ class PlayConfig:
     gamepad (an analog stick), or auto (the configured human model steers: demos and checks)."""
     adapt: bool = True
     """false: the machine is frozen at policy.theta0_deg (the control condition)."""
-    trials: int = 150
-    """The session ends after this many completed trials (or on Escape / window close)."""
+    trials: int = 400
+    """The session ends after this many completed trials (or on Escape / window close); 400 was
+    chosen on simulated participants with a person's timing (docs/play.md)."""
     step_hz: float = 20.0
     """Task steps per wall-clock second; 0 runs unpaced, as fast as possible (auto input, checks)."""
     window_px: int = 700
