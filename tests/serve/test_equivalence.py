@@ -87,7 +87,7 @@ def test_the_native_kernels_training_agrees_too(make_study) -> None:
 
 def test_train_itself_on_the_person_timeline(make_study, tmp_path) -> None:
     """The same, against ``torchcoadapt.train.train`` (what ``python -m torchcoadapt.train
-    train.timeline=person train.population=1`` runs), its θ after every update."""
+    train.timeline=person train.population=1`` runs): the θ each update's trials met, and after."""
     from conftest import ROOT  # noqa: F401
     from hydra import compose, initialize_config_dir
 
@@ -112,4 +112,7 @@ def test_train_itself_on_the_person_timeline(make_study, tmp_path) -> None:
             ],
         )  # fmt: skip
     trained = train(to_config(tcfg), tmp_path / "train")
-    assert thetas == pytest.approx(trained["curves"]["theta_deg_mean"], abs=1e-9)
+    # train's curve is theta as each update's trials met it; theta_deg_after, after the last step
+    met = [study.cfg.policy.theta0_deg, *thetas[:-1]]
+    assert met == pytest.approx(trained["curves"]["theta_deg_mean"], abs=1e-9)
+    assert thetas[-1] == pytest.approx(trained["theta_deg_after"], abs=1e-9)
