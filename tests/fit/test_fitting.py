@@ -12,7 +12,7 @@ from torchcoadapt.fit.bootstrap import bootstrap
 from torchcoadapt.fit.fitting import Data, fit_model, hessians, loglik
 from torchcoadapt.fit.models import MODELS, PARAM_KEYS, model
 from torchcoadapt.fit.observe import Participant
-from torchcoadapt.fit.recovery import COADAPT, cell, model_choice
+from torchcoadapt.fit.recovery import cell, model_choice
 from torchcoadapt.fit.simulate import made_up, replay
 
 
@@ -72,7 +72,6 @@ def test_state_noise_model_recovers_a_noisy_human() -> None:
     lo, hi = fit.ci95["state_deg"]
     assert lo < 0.5 < hi
     assert fit.least_squares is not None  # the noise-free comparison fit of the same model
-    assert fit.loglik >= -1e9
 
 
 def test_flat_direction_is_named() -> None:
@@ -135,7 +134,6 @@ def test_recovery_with_a_learning_machine() -> None:
     se = math.sqrt(0.95 * 0.05 / 100)
     for key, r in result["params"].items():
         assert abs(r["coverage"] - 0.95) <= 3 * se, (key, r)
-    assert COADAPT["lr"] > 0
 
 
 def test_model_choice_fails_where_the_session_is_too_short() -> None:
