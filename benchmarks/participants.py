@@ -17,7 +17,9 @@ draw (tests/test_participants.py checks a session against a one-participant popu
 as well, one seed each, about 20 s a session.
 
 ``--population P`` participants (default 100) for each of ``--seeds`` population seeds (default
-1); ``--rows defaults`` plays conf/play.yaml's defaults alone; ``--rows grid`` (default) the grid.
+1); ``--rows defaults`` plays conf/play.yaml's defaults alone; ``--rows grid`` (default) the grid;
+``--rows 8`` (or ``0,4``) rows of it. ``--snr``: each estimator's per-trial signal-to-noise ratio
+around the optimum (:func:`signal_to_noise`), the reason for gamma 0.3.
 """
 
 from __future__ import annotations
@@ -34,7 +36,7 @@ import torch
 
 from torchcoadapt import conf_dir
 from torchcoadapt.config.schema import PlaySessionConfig, register, to_play_config
-from torchcoadapt.learning import learning_step
+from torchcoadapt.learning import estimate, learning_step
 from torchcoadapt.learning.factory import make_learners
 from torchcoadapt.model.policy import machine_angle_deg
 
@@ -140,6 +142,26 @@ GRID = [
 """The rows of the table in docs/play.md, in the order they were measured."""
 
 
+def signal_to_noise(
+    estimator: str, gamma: float, population: int = 200, N: int = 20
+) -> tuple[float, float, float]:
+    """The per-trial signal-to-noise ratio ``k^2 / s^2`` of an estimator around the optimum, with
+    ``k`` the slope of the expected gradient between theta = -13 and -7 deg (per radian) and ``s``
+    one trial's standard deviation of it (``population`` updates of ``N`` trials at each end)."""
+    cfg = play_config(f"estimator={estimator}", f"estimator.gamma={gamma:g}", f"train.trials_per_update={N}")
+    cfg.train.engine = type(cfg.train.engine)("generic")
+    means, sds = [], []
+    for theta in (-13.0, -7.0):
+        cfg.policy.theta0_deg = theta
+        learners = make_learners(cfg, population=population, seed=1)
+        g = estimate(cfg.estimator, learners.simulate()).grad[:, 0]  # (P,)
+        means.append(float(g.mean()))
+        sds.append(float(g.std()))
+    k = (means[0] - means[1]) / math.radians(6.0)
+    s = math.sqrt(N) * (sds[0] + sds[1]) / 2
+    return k, s, k * k / (s * s)
+
+
 def defaults_row() -> Row:
     """conf/play.yaml's defaults as a row."""
     cfg = play_config()
@@ -153,11 +175,18 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--seeds", type=int, default=1, help="population seeds per row")
     parser.add_argument("--rows", default="grid", help="grid, defaults, or row numbers of the grid, e.g. 0,4")
     parser.add_argument("--sessions", type=int, default=0, help="sessions of play itself per row")
+    parser.add_argument("--snr", action="store_true", help="print each estimator's signal-to-noise ratio")
     parser.add_argument(
         "overrides", nargs="*", help="further overrides of play's config, e.g. env.bias_deg=20"
     )
     args = parser.parse_args(argv)
     torch.set_num_threads(1)
+    if args.snr:
+        print("| estimator | gamma | k (per rad) | s (one trial) | k^2 / s^2 |\n|---|---|---|---|---|")
+        for est, gamma in [("gpomdp", g) for g in (0.0, 0.1, 0.2, 0.3, 0.5, 0.7)] + [("reinforce", 0.5)]:
+            k, s, ratio = signal_to_noise(est, gamma)
+            print(f"| {est} | {gamma:g} | {k:.3f} | {s:.3f} | {ratio:.2f} |", flush=True)
+        return 0
     if args.rows in ("grid", "defaults"):
         rows = GRID if args.rows == "grid" else [defaults_row()]
     else:
