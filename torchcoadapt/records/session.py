@@ -70,10 +70,6 @@ class SessionWriter:
 
     def __init__(self, path: Path | str, config: dict[str, Any], meta: dict[str, Any] | None = None) -> None:
         self.path = Path(path)
-        self.path.parent.mkdir(parents=True, exist_ok=True)
-        self._file = open(self.path, "x", encoding="utf-8")  # noqa: SIM115 (held open for the session)
-        self._pending: list[str] = []
-        self.trials = 0
         header = {
             "format": FORMAT,
             "version": VERSION,
@@ -82,6 +78,11 @@ class SessionWriter:
             "config": config,
             "meta": meta or {},
         }
+        _check_header(header, f"{self.path}, line 1")  # never write a header its reader refuses
+        self.path.parent.mkdir(parents=True, exist_ok=True)
+        self._file = open(self.path, "x", encoding="utf-8")  # noqa: SIM115 (held open for the session)
+        self._pending: list[str] = []
+        self.trials = 0
         self._write([header])
 
     def _write(self, records: list[dict[str, Any]]) -> None:
