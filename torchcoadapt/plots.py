@@ -7,13 +7,13 @@ one standard deviation across them from update 0 (the start ``theta0``), with th
 
 from __future__ import annotations
 
-import json
 import sys
 from pathlib import Path
 from typing import Any
 
-from torchcoadapt.config.compose import ArgumentParser, freeze_imports
+from torchcoadapt.config.compose import ArgumentParser, fail, freeze_imports
 from torchcoadapt.config.schedule import shade_blocks
+from torchcoadapt.records.documents import DocumentError, read_summary
 
 
 def theta_figure(summary: dict[str, Any]) -> Any:
@@ -70,12 +70,18 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--out", type=Path, default=None, help="PNG to write (default: <run dir>/theta.png)")
     args = parser.parse_args(argv)
     path = args.run_dir / "summary.json"
+    out = args.out or args.run_dir / "theta.png"
+    if out.is_dir() or out.suffix.lower() != ".png":  # checked before any work
+        fail(f"--out {out} is not allowed: --out must name a .png file (not a directory)")
+    if out.parent.exists() and not out.parent.is_dir():
+        fail(f"--out {out} is not allowed: {out.parent} is a file, not a directory")
     try:
-        summary = json.loads(path.read_text())
-        out = plot_theta(summary, args.out or args.run_dir / "theta.png")
-    except (OSError, json.JSONDecodeError, KeyError, TypeError) as err:
-        print(f"error: cannot plot {path}: {type(err).__name__}: {err}", file=sys.stderr)
-        return 2
+        summary = read_summary(path, require=("population",), curves=("theta_deg_mean", "theta_deg_std"))
+        out = plot_theta(summary, out)
+    except DocumentError as err:
+        fail(str(err))
+    except OSError as err:
+        fail(f"cannot write {out} ({err.strerror or err})")
     print(out)
     return 0
 

@@ -23,6 +23,8 @@ from typing import Any
 
 from torchcoadapt.config.compose import ArgumentParser, fail, freeze_imports
 from torchcoadapt.config.schedule import shade_blocks
+from torchcoadapt.records.documents import DocumentError, read_summary
+from torchcoadapt.records.rundir import RunDirError, claim_run
 from torchcoadapt.run.logs import write_json_atomic
 from torchcoadapt.studies.plotting import pyplot, save_png
 from torchcoadapt.studies.runs import latest_full
@@ -34,6 +36,10 @@ RUNS = {
     "washout": ("washout_human", "washout_both"),
 }
 """protocol -> the experiments (conf/experiment/) it compares."""
+
+
+CURVES = ("human/compensation_deg", "machine/compensation_deg", "task/direction_error_deg")
+"""The curves every protocol's summary must hold (read with :func:`read_summary`)."""
 
 
 def curve(summary: dict[str, Any], tag: str) -> list[float]:
@@ -225,12 +231,24 @@ def main(argv: Sequence[str] | None = None) -> int:
         )
     print("runs used:", *found.lines(), sep="\n  ")
     results: dict[str, Any] = {}
-    for protocol, names in RUNS.items():
-        summaries = {name: found.runs[name].summary() for name in names}
-        results[protocol] = {name: NUMBERS[protocol](s) for name, s in summaries.items()}
-        print(draw(protocol, summaries, args.out))
-    results["runs"] = {name: str(run.path) for name, run in found.runs.items()}
-    write_json_atomic(args.out / "protocols.json", results)
+    try:  # the run-directory contract (torchcoadapt.records.rundir); every summary read and checked first
+        with claim_run(args.out, app="protocols", key="--out", mark=False) as run:
+            read = {
+                name: read_summary(
+                    found.runs[name].path / "summary.json", require=("updates",), curves=CURVES, finals=CURVES
+                )
+                for names in RUNS.values()
+                for name in names
+            }
+            run.accept()
+            for protocol, names in RUNS.items():
+                summaries = {name: read[name] for name in names}
+                results[protocol] = {name: NUMBERS[protocol](s) for name, s in summaries.items()}
+                print(draw(protocol, summaries, run.path))
+            results["runs"] = {name: str(r.path) for name, r in found.runs.items()}
+            write_json_atomic(run.path / "protocols.json", results)
+    except (RunDirError, DocumentError) as err:
+        fail(str(err))
     for protocol in RUNS:
         print(f"\n{protocol}")
         for name, numbers in results[protocol].items():

@@ -720,9 +720,12 @@ def memory_parts(cfg: Config) -> list[tuple[str, int]]:
     P, N = cfg.train.population, cfg.train.trials_per_update
     blocks, walks = _blocks_length(cfg)
     updates = blocks or cfg.train.updates
-    parts = [(f"train.updates={updates} of histories", updates * HISTORY_TAGS * (8 * P + BYTES_PER_HISTORY))]
-    if walks:
-        parts.append((f"schedule.blocks' random walks of {walks} updates", walks * BYTES_PER_WALK_STEP))
+    parts = (
+        [(f"schedule.blocks' random walks of {walks} updates", walks * BYTES_PER_WALK_STEP)] if walks else []
+    )
+    parts.append(
+        (f"train.updates={updates} of histories", updates * HISTORY_TAGS * (8 * P + BYTES_PER_HISTORY))
+    )
     m = getattr(cfg, "map", None)
     if m is not None:
         rows = len(range(len(m.machine_lr))[m.chunk :: m.chunks])
