@@ -121,7 +121,9 @@ def test_play_steered_by_the_model_follows_training_on_the_person_timeline(tmp_p
 
     N, U, seed = 4, 4, 2
     # The full screen: a trial that starts inside its target (which play draws again) is rare.
-    same = ("human=adaptive", "env.screen=70", f"train.trials_per_update={N}", f"seed={seed}")
+    # play's learning defaults (conf/play.yaml) are not training's: both get the same ones here
+    same = ("human=adaptive", "env.screen=70", f"train.trials_per_update={N}", f"seed={seed}",
+            "estimator=reinforce", "estimator.gamma=0.5", "optim.lr=0.1")  # fmt: skip
     session = play(play_cfg("play.input=auto", f"play.trials={N * U}", *same), tmp_path / "play")
     cfg = play_cfg(*same)
     assert cfg.train.timeline == "person"  # a session's clock
@@ -129,7 +131,8 @@ def test_play_steered_by_the_model_follows_training_on_the_person_timeline(tmp_p
         to_config(_train_cfg(*same, "train.timeline=person", "train.population=1", f"train.updates={U}")),
         tmp_path / "train",
     )
-    theta_play = [*session["curves"]["theta_deg"][N::N], session["theta_deg"]]  # after each update
+    theta_play = session["curves"]["theta_deg"][::N]  # as each update's trials met it, as training logs it
+    assert session["theta_deg"] != theta_play[-1]  # the last update moved it too
     # the human as each trial met it (before learning from it); training logs its mean over each
     # update's N trials, on the circle
     met = torch.tensor(session["curves"]["human_deg"], dtype=torch.float64)[: N * U].reshape(U, N)
