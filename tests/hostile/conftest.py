@@ -224,7 +224,8 @@ PENDING = {  # apps whose entry point does not claim its directory yet: the chan
     "peers": "peers.main: with claim_run(out, app='peers', key='--out')",
     "bench": "bench.main: the --out file's directory checked before any work",
     "fit": "fit.app.main: with claim_run(out, app='fit', key='--out')",
-    "serve": "serve.__main__: lock(run_dir) -> claim_run(run_dir, app='serve', records=...)",
+    "serve": "serve claims its folder (ClaimRunDir, lock(app='serve')); a study serves until a signal: "
+    "its contract case needs a command that ends (debug=smoke with a time limit)",
 }
 
 
