@@ -34,5 +34,10 @@ hydra:
   sweep:  # the chunks of a map split into jobs (map.chunks, map.chunk), gathered by map.gather=<dir>
     dir: outputs/coadapt/${train.timeline}/chunks_${human.name}/${now:%Y-%m-%d_%H-%M-%S}
     subdir: ${hydra.job.num}_${hydra.job.override_dirname}
+  # Hydra's records wait in .hydra/.pending-* until the map is accepted (torchcoadapt.records.rundir)
+  output_subdir: ${tca.hydra_subdir:null,${now:%Y-%m-%d_%H-%M-%S},${oc.select:hydra.runtime.output_dir,null}}
   job:
     chdir: false
+  callbacks:
+    run_dir:  # claim and lock the run directory before Hydra writes
+      _target_: torchcoadapt.records.rundir.ClaimRunDir

@@ -23,10 +23,8 @@ The theory it is compared with (the linearised loop, its fixed points and stabil
 
 from __future__ import annotations
 
-import json
 import logging
 import math
-import shutil
 import time
 from pathlib import Path
 from typing import Any
@@ -42,6 +40,8 @@ from torchcoadapt.config.compose import checked, fail, freeze_imports
 from torchcoadapt.config.schema import CoadaptConfig, ConfigError, Timeline, register, to_config
 from torchcoadapt.learning import Learners, learning_step
 from torchcoadapt.learning.factory import make_learners
+from torchcoadapt.records.documents import DocumentError, read_map
+from torchcoadapt.records.rundir import RunDirError, claim_run
 from torchcoadapt.run.logs import write_json_atomic
 from torchcoadapt.studies.coadapt_figures import make_figures
 from torchcoadapt.studies.theory import boundary_machine_lr, loop_gain, person_boundary_machine_lr
@@ -221,7 +221,7 @@ def gather_maps(sweep_dir: Path) -> dict[str, Any]:
     chunks of different maps (any setting other than :data:`PER_CHUNK` differs).
     """
     found = sorted(sweep_dir.glob("*/map.json"))
-    parts = [json.loads(p.read_text()) for p in found]
+    parts = [read_map(p) for p in found]
     parts = [p for p in parts if "chunk" in p]
     if not parts:
         raise ConfigError(f"map.gather={sweep_dir}: no chunk's map.json in its job directories")
@@ -316,23 +316,11 @@ def _check(cfg: DictConfig) -> CoadaptConfig:
 register()
 
 
-def _prepare(cfg: DictConfig, run_dir: Path) -> tuple[CoadaptConfig, dict[str, Any] | None]:
-    """The validated config and, with ``map.gather``, the gathered map; a refusal exits in one line
-    (status 2), leaving nothing behind but what was there: a map already in ``run_dir`` is kept."""
-    try:
-        if (run_dir / "map.json").exists():
-            raise ConfigError(
-                f"{run_dir} already holds a map.json: a map is never overwritten; give another"
-                " hydra.run.dir, or move that one away"
-            )
-        config = to_config(cfg, CoadaptConfig)
-        assert isinstance(config, CoadaptConfig)
-        gathered = gather_maps(Path(config.map.gather)) if config.map.gather else None
-    except ConfigError as err:
-        if run_dir.is_dir() and {p.name for p in run_dir.iterdir()} <= {".hydra", "coadapt.log"}:
-            shutil.rmtree(run_dir, ignore_errors=True)  # nothing but Hydra's records of a refused run
-        fail(str(err))
-    return config, gathered
+def _prepare(cfg: DictConfig) -> tuple[CoadaptConfig, dict[str, Any] | None]:
+    """The validated config and, with ``map.gather``, the gathered map (raises ConfigError)."""
+    config = to_config(cfg, CoadaptConfig)
+    assert isinstance(config, CoadaptConfig)
+    return config, gather_maps(Path(config.map.gather)) if config.map.gather else None
 
 
 def _announce(config: CoadaptConfig) -> None:
@@ -352,9 +340,21 @@ def _announce(config: CoadaptConfig) -> None:
 @checked("coadapt", _check)
 @hydra.main(version_base="1.3", config_path=str(conf_dir()), config_name="coadapt")
 def main(cfg: DictConfig) -> None:
+    """Claim the map's directory (never another app's run, never a map already there), validate,
+    then compute or gather the map; a refusal is one line (exit 2) and removes only what this
+    command made."""
     hydra_cfg = HydraConfig.get()
     run_dir = Path(hydra_cfg.runtime.output_dir)
-    config, gathered = _prepare(cfg, run_dir)
+    try:
+        with claim_run(run_dir, app="coadapt", outputs=("map.json",), records=hydra_cfg.output_subdir) as run:
+            config, gathered = _prepare(cfg)
+            run.accept()
+            _make_map(config, gathered, run_dir, hydra_cfg.runtime.choices.get("debug") == "smoke")
+    except (ConfigError, RunDirError, DocumentError) as err:
+        fail(str(err))
+
+
+def _make_map(config: CoadaptConfig, gathered: dict[str, Any] | None, run_dir: Path, smoke: bool) -> None:
     m = config.map
     if gathered is None:
         # The map's per-step tensors are small: one thread avoids the oversubscription that slows
@@ -373,7 +373,6 @@ def main(cfg: DictConfig) -> None:
         summary["loop_gain_G"],
         summary["loop_gain_G_se"],
     )
-    smoke = hydra_cfg.runtime.choices.get("debug") == "smoke"
     figures = run_dir if smoke else Path(m.figures_dir)  # a smoke map's figure replaces no other
     if m.figures_dir and m.chunks == 1:  # a chunk's rows are drawn with the whole map, after the gather
         for path in make_figures({}, figures, maps=[run_dir / "map.json"]):

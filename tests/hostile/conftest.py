@@ -210,6 +210,12 @@ WRITING_APPS = {
         lambda t, o: ["play.input=auto", "play.trials=2", f"hydra.run.dir={o}"],
         ["play.trials=0"],
     ),
+    "coadapt": WritingApp(
+        "coadapt",
+        "torchcoadapt.coadapt",
+        lambda t, o: ["debug=smoke", f"hydra.run.dir={o}"],
+        ["map.learners=0"],
+    ),
     "analyze": WritingApp(
         "analyze",
         "torchcoadapt.analyze",
@@ -218,7 +224,6 @@ WRITING_APPS = {
     ),
 }
 PENDING = {  # apps whose entry point does not claim its directory yet: the change each needs
-    "coadapt": "coadapt.main: with claim_run(run_dir, app='coadapt', outputs=('map.json',), records=...)",
     "figures": "figures.main: with claim_run(out, app='figures', key='--out', mark=False)",
     "estimator_study": "estimator_study.main: with claim_run(out, app='estimator_study', key='--out')",
     "peers": "peers.main: with claim_run(out, app='peers', key='--out')",

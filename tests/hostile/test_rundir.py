@@ -337,3 +337,26 @@ def test_every_app_refused_leaves_a_users_directory_as_it_was(
         code, text = cli(writing_app.module(), *writing_app.args(tmp_path, out), *writing_app.bad)
         assert code == 2, text
         assert snapshot(tmp_path) == before, f"{writing_app.name} changed {out}"
+
+
+def test_a_refused_gather_leaves_a_users_directory_and_a_second_map_overwrites_nothing(
+    tmp_path: Path, cli: Cli, snapshot: Any
+) -> None:
+    """The two coadapt cases of the adversarial pass: ``map.gather=/nonexistent hydra.run.dir=u``
+    deleted u/ and the notes in it; a second map into the same directory replaced map.json."""
+    from torchcoadapt import coadapt
+
+    user = tmp_path / "u"
+    (user / ".hydra").mkdir(parents=True)
+    (user / ".hydra" / "notes.txt").write_text("notes\n")
+    before = snapshot(tmp_path)
+    code, text = cli(coadapt, f"map.gather={tmp_path / 'nonexistent'}", f"hydra.run.dir={user}")
+    assert code == 2 and "map.gather" in text, text
+    assert snapshot(tmp_path) == before
+    run = tmp_path / "map"
+    code, text = cli(coadapt, "debug=smoke", f"hydra.run.dir={run}")
+    assert code == 0, text
+    first = (run / "map.json").read_bytes()
+    code, text = cli(coadapt, "debug=smoke", f"hydra.run.dir={run}")
+    assert code == 2 and "map.json" in text, text
+    assert (run / "map.json").read_bytes() == first

@@ -8,7 +8,7 @@ import sys
 
 import httpx
 import pytest
-from conftest import ROOT
+from .conftest import ROOT
 
 
 def _run(*args: str) -> subprocess.CompletedProcess:

@@ -12,7 +12,7 @@ import signal
 import threading
 
 import httpx
-from conftest import client_of, join, play_all
+from .conftest import client_of, join, play_all
 
 from torchcoadapt.serve.sim import SimParticipant, issued_from
 from torchcoadapt.serve.store import Store, sqlite_url

@@ -8,7 +8,7 @@ import json
 import math
 
 import pytest
-from conftest import client_of, join
+from .conftest import client_of, join
 from hypothesis import given
 from hypothesis import strategies as st
 

@@ -17,7 +17,7 @@ import subprocess
 
 import pytest
 import torch
-from conftest import CHROMIUM, CHROMIUM_ARGS, chromium_missing
+from .conftest import CHROMIUM, CHROMIUM_ARGS, chromium_missing
 
 from torchcoadapt.model.noise import gaussian, uniforms
 from torchcoadapt.serve.app import STATIC

@@ -15,7 +15,7 @@ import subprocess
 import sys
 
 import pytest
-from conftest import PG_URL_ENV, ROOT, client_of, join, play_all
+from .conftest import PG_URL_ENV, ROOT, client_of, join, play_all
 from sqlalchemy import create_engine, text
 
 from torchcoadapt.records.session import read_session
@@ -189,7 +189,7 @@ def test_export_writes_plays_session_format(make_study, database, tmp_path) -> N
     assert drawn.returncode == 0, drawn.stderr
     analysis = json.loads((tmp_path / "analysis" / "analysis.json").read_text())
     assert analysis["theta_deg_final"] == pytest.approx(study.learner("e").theta_deg, abs=1e-9)
-    from conftest import study_cfg
+    from .conftest import study_cfg
 
     from torchcoadapt.learning.factory import make_human
     from torchcoadapt.model.replay import ReplayHuman
