@@ -183,8 +183,8 @@ def test_pg_human_alone_learns_to_compensate(make_cfg, tmp_path) -> None:
         "log.figure_every=0",
     )
     summary = train(cfg, tmp_path)
-    curve = summary["curves"]["human/compensation_deg"]
-    assert curve[0] > 0.5  # learns in the right direction from the first update
+    curve = summary["curves"]["human/compensation_deg"]  # as each update's trials met it
+    assert curve[0] == 0.0 and curve[1] > 0.5  # learns in the right direction from the first update
     assert sum(curve[-5:]) / 5 == pytest.approx(BIAS, abs=1.5)
     assert summary["theta_deg"] == 0.0
 

@@ -175,9 +175,10 @@ def test_blocks_switch_at_the_right_update_and_the_clamp_freezes_the_machine(mak
         (3, 5, True),
         (5, 8, False),
     ]
-    theta = s["curves"]["theta_deg_mean"]
-    assert theta[3] == theta[2] and theta[4] == theta[2]  # no machine step from clamped trials
-    assert theta[5] != theta[4]
+    theta = s["curves"]["theta_deg_mean"]  # the machine each update's trials met: before its step
+    assert theta[3] != theta[2]  # update 2 stepped
+    assert theta[5] == theta[4] == theta[3]  # no machine step from the clamped updates 3 and 4
+    assert theta[6] != theta[5]  # update 5 stepped again
     on_disk = json.loads((tmp_path / "run" / "summary.json").read_text())
     assert on_disk["blocks"] == s["blocks"] and "task/direction_error_deg" in on_disk["tail"]
     assert plot_theta(on_disk, tmp_path / "theta.png").stat().st_size > 0  # the blocks shaded
