@@ -25,6 +25,13 @@ STARTED = time.perf_counter()
 
 __version__ = "0.1.0"
 
+# A program (python -m torchcoadapt.<app>) ends in one line whatever stops it, Ctrl-C during
+# ``import torch`` included (torchcoadapt.records.entry; light: no torch).
+from torchcoadapt.records import entry as _entry  # noqa: E402
+
+if _entry.is_program():
+    _entry.install_hook()
+
 
 def conf_dir() -> Path:
     """The ``conf/`` directory: shipped inside the wheel, or beside the package in a checkout."""
@@ -75,7 +82,9 @@ def __getattr__(name: str) -> Any:
     if name == "train":  # the training module is callable: torchcoadapt.train(cfg) -> summary
         return importlib.import_module("torchcoadapt.train")
     if name in _EXPORTS:
-        value = getattr(importlib.import_module(_EXPORTS[name]), "compose_training" if name == "compose" else name)
+        value = getattr(
+            importlib.import_module(_EXPORTS[name]), "compose_training" if name == "compose" else name
+        )
         globals()[name] = value
         return value
     raise AttributeError(f"module 'torchcoadapt' has no attribute {name!r}")

@@ -40,6 +40,7 @@ from torchcoadapt.config.compose import (
 )
 from torchcoadapt.config.schedule import blocks_of_trials, shade_blocks
 from torchcoadapt.model.task import signed_angle
+from torchcoadapt.records.entry import run_app
 from torchcoadapt.records.rundir import RunDirError, claim_run
 from torchcoadapt.records.session import Session, SessionError, SessionWarning, Trial, read_session
 from torchcoadapt.run.logs import write_json_atomic
@@ -353,4 +354,4 @@ def main(argv: Sequence[str] | None = None) -> int:
 
 if __name__ == "__main__":
     freeze_imports()
-    sys.exit(main())
+    sys.exit(run_app("analyze", main))

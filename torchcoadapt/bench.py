@@ -55,6 +55,7 @@ from torchcoadapt.engines.native import available as native_available
 from torchcoadapt.learning import Learners, learning_step
 from torchcoadapt.learning.factory import make_learners
 from torchcoadapt.model.task import TaskParams
+from torchcoadapt.records.entry import run_app
 from torchcoadapt.run.logs import write_json_atomic
 
 SIZES = (16, 1024, 65536)
@@ -814,4 +815,4 @@ def main(argv: list[str] | None = None) -> None:
 
 if __name__ == "__main__":
     freeze_imports()
-    main()
+    sys.exit(run_app("bench", main))

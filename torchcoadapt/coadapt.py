@@ -25,6 +25,7 @@ from __future__ import annotations
 
 import logging
 import math
+import sys
 import time
 from pathlib import Path
 from typing import Any
@@ -41,6 +42,7 @@ from torchcoadapt.config.schema import CoadaptConfig, ConfigError, Timeline, reg
 from torchcoadapt.learning import Learners, learning_step
 from torchcoadapt.learning.factory import make_learners
 from torchcoadapt.records.documents import DocumentError, read_map
+from torchcoadapt.records.entry import run_app
 from torchcoadapt.records.rundir import RunDirError, claim_run
 from torchcoadapt.run.logs import write_json_atomic
 from torchcoadapt.studies.coadapt_figures import make_figures
@@ -381,4 +383,4 @@ def _make_map(config: CoadaptConfig, gathered: dict[str, Any] | None, run_dir: P
 
 if __name__ == "__main__":
     freeze_imports()
-    main()
+    sys.exit(run_app("coadapt", main))

@@ -23,6 +23,7 @@ from typing import Any
 from torchcoadapt import conf_dir
 from torchcoadapt.config.compose import ArgumentParser, fail, freeze_imports, plural
 from torchcoadapt.config.schema import register, to_config
+from torchcoadapt.records.entry import run_app
 from torchcoadapt.studies.coadapt_figures import EXPERIMENTS, make_figures
 from torchcoadapt.studies.runs import Gathered, Run, latest_full
 from torchcoadapt.studies.theory import fixed_point, loop_states
@@ -153,4 +154,4 @@ def main(argv: Sequence[str] | None = None) -> int:
 
 if __name__ == "__main__":
     freeze_imports()
-    sys.exit(main())
+    sys.exit(run_app("coadapt_figures", main))

@@ -52,6 +52,7 @@ from torchcoadapt.config.schema import Config, ConfigError, EstimatorName
 from torchcoadapt.engines.chooser import rollout
 from torchcoadapt.learning.factory import make_generator, make_human, make_policy, make_task
 from torchcoadapt.model.estimators import BASELINES, Baseline, Estimate, enac, gpomdp, reinforce
+from torchcoadapt.records.entry import run_app
 from torchcoadapt.run.logs import write_json_atomic
 from torchcoadapt.studies.curves import learning_curves
 from torchcoadapt.studies.plotting import pyplot, save_png
@@ -353,4 +354,4 @@ def main(argv: Sequence[str] | None = None) -> int:
 
 if __name__ == "__main__":
     freeze_imports()
-    sys.exit(main())
+    sys.exit(run_app("estimator_study", main))

@@ -36,6 +36,7 @@ from torchcoadapt.config.compose import (
     names_option,
 )
 from torchcoadapt.config.schema import Config, ConfigError
+from torchcoadapt.records.entry import run_app
 from torchcoadapt.run.logs import write_json_atomic
 from torchcoadapt.studies.curves import Curves, learning_curves
 from torchcoadapt.studies.plotting import pyplot, save_png
@@ -290,4 +291,4 @@ def main(argv: Sequence[str] | None = None) -> int:
 
 if __name__ == "__main__":
     freeze_imports()
-    sys.exit(main())
+    sys.exit(run_app("figures", main))

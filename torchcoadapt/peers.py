@@ -43,6 +43,7 @@ from torchcoadapt.learning import learning_step
 from torchcoadapt.learning.factory import make_learners
 from torchcoadapt.model.task import signed_angle
 from torchcoadapt.records.durable import write_atomic
+from torchcoadapt.records.entry import run_app
 from torchcoadapt.run.logs import write_json_atomic
 
 log = logging.getLogger("torchcoadapt.peers")
@@ -375,4 +376,4 @@ def main(argv: Sequence[str] | None = None) -> int:
 
 if __name__ == "__main__":
     freeze_imports()
-    sys.exit(main())
+    sys.exit(run_app("peers", main))

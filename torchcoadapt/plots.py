@@ -14,6 +14,7 @@ from typing import Any
 from torchcoadapt.config.compose import ArgumentParser, fail, freeze_imports
 from torchcoadapt.config.schedule import shade_blocks
 from torchcoadapt.records.documents import DocumentError, read_summary
+from torchcoadapt.records.entry import run_app
 
 
 def theta_figure(summary: dict[str, Any]) -> Any:
@@ -88,4 +89,4 @@ def main(argv: list[str] | None = None) -> int:
 
 if __name__ == "__main__":
     freeze_imports()
-    sys.exit(main())
+    sys.exit(run_app("plots", main))

@@ -24,6 +24,7 @@ from typing import Any
 from torchcoadapt.config.compose import ArgumentParser, fail, freeze_imports
 from torchcoadapt.config.schedule import shade_blocks
 from torchcoadapt.records.documents import DocumentError, read_summary
+from torchcoadapt.records.entry import run_app
 from torchcoadapt.records.rundir import RunDirError, claim_run
 from torchcoadapt.run.logs import write_json_atomic
 from torchcoadapt.studies.plotting import pyplot, save_png
@@ -261,4 +262,4 @@ def main(argv: Sequence[str] | None = None) -> int:
 
 if __name__ == "__main__":
     freeze_imports()
-    sys.exit(main())
+    sys.exit(run_app("protocols", main))

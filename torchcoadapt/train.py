@@ -36,6 +36,7 @@ from torchcoadapt.config.schema import Config, ConfigError, PolicyName, register
 from torchcoadapt.learning import Learners, learning_step
 from torchcoadapt.learning.factory import make_learners
 from torchcoadapt.model.policy import machine_angle_deg
+from torchcoadapt.records.entry import run_app
 from torchcoadapt.records.rundir import (
     RESUME_AUTO,
     RunDirError,
@@ -261,7 +262,7 @@ def _main(cfg: DictConfig) -> None:
         commit_records(run_dir, records)
 
     try:
-        lock(run_dir)  # held since the run started (multirun jobs: taken here)
+        lock(run_dir, app="train")  # held since the run started (multirun jobs: taken here)
         resuming = resume_dir(cfg.resume, run_dir) is not None  # resume=auto: the run's own command again
         config = to_config(resume_config(cfg.resume) if resuming and cfg.resume != RESUME_AUTO else cfg)
         log.info("run directory: %s", run_dir)
@@ -343,4 +344,4 @@ sys.modules[__name__].__class__ = _CallableModule
 if __name__ == "__main__":
     freeze_imports()
     RunWriter.prestart()  # its start-up (some 60 ms) beside Hydra's composition, not the training
-    main()
+    sys.exit(run_app("train", main))

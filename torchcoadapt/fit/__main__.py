@@ -4,7 +4,8 @@ import sys
 
 from torchcoadapt.config.compose import freeze_imports
 from torchcoadapt.fit.app import main
+from torchcoadapt.records.entry import run_app
 
 if __name__ == "__main__":
     freeze_imports()
-    sys.exit(main())
+    sys.exit(run_app("fit", main))

@@ -40,6 +40,8 @@ KNOWN = 2
 """The exit status of a known failure (a bad value or file)."""
 UNEXPECTED = 1
 """The exit status of an unexpected exception (its traceback is in a log file)."""
+BROKEN_PIPE = 141
+"""The exit status when the output's reader went away (128 + SIGPIPE, as a shell reports it)."""
 
 
 def _say(line: str) -> None:
@@ -103,6 +105,10 @@ def run_app(app: str, main: Callable[[], Any], *, known: Sequence[type[BaseExcep
     except KeyboardInterrupt:
         _say(f"interrupted (Ctrl-C): torchcoadapt.{app} stopped")
         return INTERRUPTED
+    except BrokenPipeError:  # the reader went away (| head): nothing to tell it
+        with contextlib.suppress(OSError):
+            os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
+        return BROKEN_PIPE
     except BaseException as err:
         if is_known(err, known):
             where = f" ({err.filename})" if isinstance(err, OSError) and err.filename else ""

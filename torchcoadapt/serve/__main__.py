@@ -19,6 +19,7 @@ from omegaconf import DictConfig
 from torchcoadapt import conf_dir
 from torchcoadapt.config.compose import checked, fail
 from torchcoadapt.config.schema import ConfigError, did_you_mean
+from torchcoadapt.records.entry import run_app
 from torchcoadapt.records.rundir import RunDirError, lock, release
 from torchcoadapt.serve.config import register_serve, to_study_config
 
@@ -156,4 +157,4 @@ def main() -> None:
 
 
 if __name__ == "__main__":
-    main()
+    sys.exit(run_app("serve", main))
