@@ -201,10 +201,17 @@ class StepSums:
 
     @staticmethod
     def of(
-        score: Tensor, r: Tensor, gamma: float, live: Tensor | None = None, T: int | None = None
+        score: Tensor,
+        r: Tensor,
+        gamma: float,
+        live: Tensor | None = None,
+        T: int | None = None,
+        discount: Tensor | None = None,
     ) -> StepSums:
         """The sums of full per-step tensors ``score`` (P, N, T', D), ``r`` (P, N, T'), ``live``
-        (P, N, T'), padded with the ended trials' last values to ``T >= T'`` steps."""
+        (P, N, T'), padded with the ended trials' last values to ``T >= T'`` steps. ``discount``
+        (P, N, T'): each step's factor on its reward (default ``gamma^t``; a step without a command
+        has 0 and does not advance the discount, as in :class:`~torchcoadapt.engines.step.TrialSums`)."""
         if score.dim() != 4 or r.shape != score.shape[:3]:
             raise ValueError(
                 f"expected score (P, N, T, D) and r (P, N, T), got {tuple(score.shape)} and {tuple(r.shape)}"
@@ -219,7 +226,10 @@ class StepSums:
         if T_in < T:  # after the last step every trial holds its last cumulated score, and rho = 0
             c = torch.cat([c, c[:, :, -1:].expand(P, N, T - T_in, D)], 2)  # (P, N, T, D)
             r = torch.cat([r, r.new_zeros(P, N, T - T_in)], 2)  # (P, N, T)
-        rho = r * gamma ** torch.arange(T, dtype=r.dtype, device=r.device)  # (P, N, T)
+        if discount is None:
+            rho = r * gamma ** torch.arange(T, dtype=r.dtype, device=r.device)  # (P, N, T)
+        else:
+            rho = r * torch.cat([discount.to(r), r.new_zeros(P, N, T - T_in)], 2)  # (P, N, T)
         return StepSums(
             rho=rho.sum(1),
             c_rho=(c * rho[..., None]).sum(1),

@@ -125,6 +125,9 @@ class Simulated:
     a: list[tuple[float, float]]
     pos: list[tuple[float, float]]  # T + 1: before each step, and after the last
     reward: list[float]
+    discount: list[
+        float
+    ]  # each step's factor on its reward: gamma^(commanded steps before), 0 without a command
     ret: float
     path_length: float
     first_shown: tuple[float, float]
@@ -145,7 +148,9 @@ class Stepper:
         self.lo, self.hi = e["object_radius"], e["screen"] - e["object_radius"]
         self.pos = (float(issued.start[0]), float(issued.start[1]))
         self.t, self.discount = 0, 1.0
-        self.sim = Simulated([], [], [], [], [self.pos], [], 0.0, 0.0, (0.0, 0.0), issued.empty, issued.empty)
+        self.sim = Simulated(
+            [], [], [], [], [self.pos], [], [], 0.0, 0.0, (0.0, 0.0), issued.empty, issued.empty
+        )
 
     def step(self, raw: tuple[float, float]) -> Simulated:
         i, e, c, sim = self.i, self.i.env, self.i.control, self.sim
@@ -182,8 +187,13 @@ class Stepper:
         sim.x.append(x)
         sim.a.append(a)
         sim.reward.append(r)
-        sim.ret += self.discount * r
-        self.discount *= self.gamma
+        # the return counts the steps with a command (engines.step.TrialSums, as play and training):
+        # a step without one (a reaction time, a pause) adds nothing and does not advance the discount
+        commanded = x[0] != 0.0 or x[1] != 0.0
+        sim.discount.append(self.discount if commanded else 0.0)
+        sim.ret += sim.discount[-1] * r
+        if commanded:
+            self.discount *= self.gamma
         sim.path_length += travel
         self.pos = (nx, ny)
         sim.pos.append(self.pos)
@@ -224,9 +234,11 @@ def to_rollout(
         x, a = t(sim.x).reshape(1, T, 2), t(sim.a).reshape(1, T, 2)
         score = per_trial_scores(policy, x, a).reshape(1, 1, T, D)  # each step's grad log pi
         rewards = t(sim.reward).reshape(1, 1, T)
+        discounts = t(sim.discount).reshape(1, 1, T)
     else:
         score = torch.zeros(1, 1, 0, D, dtype=dtype, device=device)
         rewards = torch.zeros(1, 1, 0, dtype=dtype, device=device)
+        discounts = torch.zeros(1, 1, 0, dtype=dtype, device=device)
     end = t(sim.pos[-1]).reshape(1, 1, 2)
     return assemble(
         psi=score.sum(2),
@@ -240,5 +252,7 @@ def to_rollout(
         path_length=t(sim.path_length).reshape(1, 1),
         target_radius=issued.env["target_radius"],
         engine="person",
-        step_sums=StepSums.of(score, rewards, gamma, T=issued.env["max_steps"]) if step_sums else None,
+        step_sums=StepSums.of(score, rewards, gamma, T=issued.env["max_steps"], discount=discounts)
+        if step_sums
+        else None,
     )
