@@ -142,8 +142,9 @@ def test_machine_forgetting_is_geometric(make_cfg, tmp_path) -> None:
         "log.tensorboard=false",
     )
     summary = train(cfg, tmp_path)
-    expected = [-10 * 0.9**n for n in range(1, 5)]
+    expected = [-10 * 0.9**n for n in range(4)]  # the machine each update's trials met: before its step
     assert summary["curves"]["theta_deg_mean"] == pytest.approx(expected, rel=1e-9)
+    assert summary["theta_deg_after"] == pytest.approx(-10 * 0.9**4, rel=1e-9)
 
 
 @pytest.mark.parametrize("name", EXPERIMENTS)

@@ -35,7 +35,8 @@ def test_round_trip_keeps_every_step_and_record(tmp_path):
 
 def test_writer_flushes_each_trial_and_keeps_unfinished_steps_out(tmp_path):
     path = tmp_path / "s.jsonl"
-    w = SessionWriter(path, config={"env": {}})
+    env = {"bias_deg": 10, "screen": 70, "target_radius": 1, "object_radius": 0.5, "v_max": 1, "dt": 1}
+    w = SessionWriter(path, config={"env": {**env, "max_steps": 200}})
     w.step(0, 0, 0.0, (1, 0), (1, 0), (1, 0), (1, 0), (5, 5), (6, 5), (9, 5), 1.0)
     assert len(path.read_text().splitlines()) == 1  # only the header: the step waits for its trial
     w.end_trial(
@@ -47,7 +48,7 @@ def test_writer_flushes_each_trial_and_keeps_unfinished_steps_out(tmp_path):
     types = [json.loads(line).get("type") for line in path.read_text().splitlines()]
     assert types == [None, "step", "trial", "end"]
     with pytest.raises(FileExistsError):
-        SessionWriter(path, config={})
+        SessionWriter(path, config={"env": {**env, "max_steps": 200}})
 
 
 def test_truncated_last_line_is_skipped_with_a_warning(tmp_path):

@@ -72,7 +72,7 @@ def test_coadapt_twice_smoke_before_full_and_coadapt_figures_takes_the_latest_fu
         assert "(smoke)" not in out
     assert (tmp_path / "outputs/coadapt/figures/coadapt_map_adaptive.png").is_file()
     again = run(tmp_path, "torchcoadapt.coadapt", *SMALL_MAP, f"hydra.run.dir={every[-1].parent}")
-    assert "already holds a map.json" in refused(again)
+    assert "already holds map.json" in refused(again)
     assert json.loads(every[-1].read_text())["updates"] == 3  # the map there is kept
 
 

@@ -751,9 +751,8 @@ def parse(argv: list[str]) -> argparse.Namespace:
         ],
     )
     p.add_argument("--sizes", type=int, nargs="+", default=list(SIZES), help="total batch sizes P x N")
-    p.add_argument(
-        "--dtypes", nargs="+", default=["float32", "float64"], choices=[d.value for d in Dtype], help="dtypes"
-    )
+    dtypes = [d.value for d in Dtype]
+    p.add_argument("--dtypes", nargs="+", default=["float32", "float64"], choices=dtypes, help="dtypes")
     p.add_argument(
         "--engines",
         nargs="+",
@@ -791,9 +790,7 @@ def parse(argv: list[str]) -> argparse.Namespace:
         default=True,
         help="time the training command itself at 16, 1024, 65536 trials, idle and with a busy core",
     )
-    p.add_argument(
-        "--headline-runs", type=int, default=5, help="runs of each headline command (their medians)"
-    )
+    p.add_argument("--headline-runs", type=int, default=5, help="runs of each headline command (medians)")
     p.add_argument("--headline-only", action="store_true", help="the headline alone (no engine table)")
     p.add_argument("--no-cuda", action="store_true", help="skip CUDA even when a device is present")
     p.add_argument("--quick", action="store_true", help="a reduced run for tests: tiny sizes, one repeat")

@@ -228,17 +228,42 @@ def run(args: dict[str, Any]) -> dict[str, Any]:
     created = check_out(out)  # before any work
     people = observe.read(source, args["aim_steps"], args["min_trials"])
     data = observe.data_of(people)
-    names = args["models"].split(",")
-    models: dict[str, Model] = {n: model(n, args["state_noise"]) for n in names}
-    largest = max(m.k for m in models.values())
+    models: dict[str, Model] = {n: model(n, args["state_noise"]) for n in args["models"].split(",")}
+    _check_counts(people, max(m.k for m in models.values()))
+    generator = torch.Generator().manual_seed(args["seed"])
+    fits = {n: fit_model(m, data, args["starts"], generator) for n, m in models.items()}
+    chosen, evidence = choose(fits)
+    result = _result(args, source, people, data, fits, chosen, evidence)
+    best = fits[chosen]
+    population = _population(args, people, best, generator, result)
+    rec = _recommendation(args, people, best, population, result)
+    result["seconds"] = time.perf_counter() - t0
+    text = _write(
+        out, created, args, result, _observed(best[0], people[0], data) if args["figures"] else None, rec
+    )
+    result["_summary"] = text
+    result["_out"] = str(out)
+    return result
+
+
+def _check_counts(people: list[observe.Participant], largest: int) -> None:
+    """Refuse a participant with fewer than 5 observed trials per parameter of the largest model."""
     for p in people:
         n_obs = int(torch.isfinite(p.y).sum())
         if n_obs < 5 * largest:
             raise FitInputError(f"{p.path}: {n_obs} trials; {largest} parameters need at least {5 * largest}")
-    generator = torch.Generator().manual_seed(args["seed"])
-    fits = {n: fit_model(m, data, args["starts"], generator) for n, m in models.items()}
-    chosen, evidence = choose(fits)
-    warnings = [w for p in people for w in p.warnings]
+
+
+def _result(
+    args: dict[str, Any],
+    source: Path,
+    people: list[observe.Participant],
+    data: Any,
+    fits: dict[str, Any],
+    chosen: str,
+    evidence: Any,
+) -> dict[str, Any]:
+    """``fit.json``'s record of the models fitted, before the bootstrap and the recommendation."""
     result: dict[str, Any] = {
         "app": report.APP,
         "source": str(source),
@@ -249,68 +274,95 @@ def run(args: dict[str, Any]) -> dict[str, Any]:
             f"initial hand direction relative to the target, mean over the first {args['aim_steps']} "
             "step(s) with a command; input: the error of the first screen motion (0 under a clamp)"
         ),
-        "options": {k: v for k, v in args.items()},
+        "options": dict(args),
         "models": {n: _record(fs) for n, fs in fits.items()},
         "chosen": chosen,
         "evidence": evidence,
-        "warnings": warnings,
+        "warnings": [w for p in people for w in p.warnings],
     }
     if len(people) > 1:
         result["per_participant"] = [
             {"session": str(p.path), "models": {n: fs[i].record() for n, fs in fits.items()}}
             for i, p in enumerate(people)
         ]
-    best = fits[chosen]
-    population: dict[str, torch.Tensor] | None = None
-    if args["bootstrap"] > 0:
-        draws, summaries = [], []
-        for i, p in enumerate(people):
-            d, s = bootstrap(best[i], p, args["bootstrap"], generator)
-            draws.append(d)
-            summaries.append(s)
-        population = {k: torch.cat([d[k] for d in draws]) for k in PARAM_KEYS}
-        result["bootstrap"] = (
-            summaries[0] if len(people) == 1 else {"draws": args["bootstrap"], "per_participant": summaries}
-        )
-        if len(people) > 1:
-            result["bootstrap"]["ci95"] = summaries[0]["ci95"]
-            result["bootstrap"]["bias"] = summaries[0]["bias"]
-    else:
-        population = {k: torch.tensor([f.params[k] for f in best], dtype=torch.float64) for k in PARAM_KEYS}
-    rec: dict[str, Any] | None = None
-    first = people[0]
-    if args["recommend"]:
-        from torchcoadapt.fit import recommend
+    return result
 
-        cfg = first.config
-        bias = float(cfg.get("env", {}).get("bias_deg", 10.0))
-        if abs(bias) < observe.MIN_PERTURBATION_DEG:
-            bias = float(first.protocol.bias_deg.abs().max())
-        setting = recommend.Setting(
-            bias_deg=bias,
-            trials_per_update=int(cfg.get("train", {}).get("trials_per_update", 10)),
-            gamma=float(cfg.get("estimator", {}).get("gamma", 0.5)),
-            sigma=first.protocol.sigma,
-            decay=float(cfg.get("optim", {}).get("decay", 0.0)),
-            session_lr=float(cfg.get("optim", {}).get("lr", 0.1)),
-            theta0_deg=float(cfg.get("policy", {}).get("theta0_deg", 0.0)),
-            horizon=args["horizon"] or first.N,
-            level_deg=args["level_deg"],
-            stable=args["stable"],
-        )
-        rec = recommend.recommend(population, setting, seed=args["seed"])
-        if rec["optim_lr"] is not None:
-            rec["train_command"] = _train_command(best[0], rec["optim_lr"], cfg)
-        result["recommendation"] = {k: v for k, v in rec.items() if not k.startswith("_")}
-    else:
+
+def _population(
+    args: dict[str, Any],
+    people: list[observe.Participant],
+    best: list[Fit],
+    generator: torch.Generator,
+    result: dict[str, Any],
+) -> dict[str, torch.Tensor]:
+    """The fitted humans as a population: the bootstrap's draws (recorded in ``result``), or the
+    participants' fits themselves without a bootstrap."""
+    if args["bootstrap"] <= 0:
+        return {k: torch.tensor([f.params[k] for f in best], dtype=torch.float64) for k in PARAM_KEYS}
+    draws, summaries = [], []
+    for i, p in enumerate(people):
+        d, s = bootstrap(best[i], p, args["bootstrap"], generator)
+        draws.append(d)
+        summaries.append(s)
+    result["bootstrap"] = (
+        summaries[0] if len(people) == 1 else {"draws": args["bootstrap"], "per_participant": summaries}
+    )
+    if len(people) > 1:
+        result["bootstrap"]["ci95"] = summaries[0]["ci95"]
+        result["bootstrap"]["bias"] = summaries[0]["bias"]
+    return {k: torch.cat([d[k] for d in draws]) for k in PARAM_KEYS}
+
+
+def _recommendation(
+    args: dict[str, Any],
+    people: list[observe.Participant],
+    best: list[Fit],
+    population: dict[str, torch.Tensor],
+    result: dict[str, Any],
+) -> dict[str, Any] | None:
+    """The machine's learning rate for the fitted population (recorded in ``result``)."""
+    if not args["recommend"]:
         result["recommendation"] = {"optim_lr": None, "by": "not asked (recommend=false)"}
-    result["seconds"] = time.perf_counter() - t0
+        return None
+    from torchcoadapt.fit import recommend
+
+    first = people[0]
+    cfg = first.config
+    bias = float(cfg.get("env", {}).get("bias_deg", 10.0))
+    if abs(bias) < observe.MIN_PERTURBATION_DEG:
+        bias = float(first.protocol.bias_deg.abs().max())
+    setting = recommend.Setting(
+        bias_deg=bias,
+        trials_per_update=int(cfg.get("train", {}).get("trials_per_update", 10)),
+        gamma=float(cfg.get("estimator", {}).get("gamma", 0.5)),
+        sigma=first.protocol.sigma,
+        decay=float(cfg.get("optim", {}).get("decay", 0.0)),
+        session_lr=float(cfg.get("optim", {}).get("lr", 0.1)),
+        theta0_deg=float(cfg.get("policy", {}).get("theta0_deg", 0.0)),
+        horizon=args["horizon"] or first.N,
+        level_deg=args["level_deg"],
+        stable=args["stable"],
+    )
+    rec = recommend.recommend(population, setting, seed=args["seed"])
+    if rec["optim_lr"] is not None:
+        rec["train_command"] = _train_command(best[0], rec["optim_lr"], cfg)
+    result["recommendation"] = {k: v for k, v in rec.items() if not k.startswith("_")}
+    return rec
+
+
+def _write(
+    out: Path,
+    created: bool,
+    args: dict[str, Any],
+    result: dict[str, Any],
+    observed: dict[str, Any] | None,
+    rec: dict[str, Any] | None,
+) -> str:
+    """Write the figures, ``summary.txt`` and ``fit.json`` (each atomically); the summary's text. A
+    failure removes only the empty folder this fit made."""
     try:
         out.mkdir(parents=True, exist_ok=True)
-        figs: list[str] = []
-        if args["figures"]:
-            figs = report.figures(out, _observed(best[0], first, data), rec)
-        result["figures"] = figs
+        result["figures"] = report.figures(out, observed, rec) if observed is not None else []
         text = report.summary(result)
         report.write_atomic(out / "summary.txt", (text + "\n").encode())
         report.write_json(out / "fit.json", result)
@@ -318,9 +370,7 @@ def run(args: dict[str, Any]) -> dict[str, Any]:
         if created and out.is_dir() and not any(out.iterdir()):
             out.rmdir()  # only the empty folder this fit made
         raise
-    result["_summary"] = text
-    result["_out"] = str(out)
-    return result
+    return text
 
 
 def _observed(fit: Fit, person: observe.Participant, data: Any) -> dict[str, Any]:

@@ -4,33 +4,18 @@ from __future__ import annotations
 
 import json
 import math
-import os
-import tempfile
 from pathlib import Path
 from typing import Any
 
 import torch
 
+from torchcoadapt.records.durable import write_atomic
+from torchcoadapt.studies.plotting import pyplot, save_png
+
 APP = "torchcoadapt.fit"
 """``fit.json``'s ``app``: how a later fit knows a folder as an earlier fit's."""
 FILES = ("fit.json", "summary.txt", "fit.png", "residuals.png", "recommendation.png")
 """Everything a fit writes into its folder (a later fit replaces these and nothing else)."""
-
-
-def write_atomic(path: Path, data: bytes) -> None:
-    """Write ``data`` to ``path`` through a temporary file in the same folder and a rename: the
-    file is either the old one, absent, or whole."""
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    try:
-        with os.fdopen(fd, "wb") as f:
-            f.write(data)
-            f.flush()
-            os.fsync(f.fileno())
-        os.chmod(tmp, 0o644)
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
 
 
 def _clean(obj: Any) -> Any:
@@ -49,30 +34,22 @@ def write_json(path: Path, data: dict[str, Any]) -> None:
 
 
 def save_figure(fig: Any, path: Path) -> None:
-    from matplotlib import pyplot as plt
-
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".png")
-    os.close(fd)
-    try:
-        fig.savefig(tmp, dpi=110)
-        os.chmod(tmp, 0o644)
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
-    finally:
-        plt.close(fig)
+    """Save ``fig`` as a PNG atomically (:func:`~torchcoadapt.studies.plotting.save_png`), then close it."""
+    save_png(fig, path, dpi=110)
 
 
 def figures(out: Path, observed: dict[str, Any], rec: dict[str, Any] | None) -> list[str]:
     """``fit.png`` (observed hand directions against the chosen model's one-step predictions with
     their 95 % band), ``residuals.png`` and ``recommendation.png`` (the predicted co-adaptation
     curves beside the person's observed one)."""
-    import matplotlib
+    plt = pyplot()
+    written = [_fit_figure(plt, out, observed), _residuals_figure(plt, out, observed)]
+    if rec is not None:
+        written.append(_recommendation_figure(plt, out, observed, rec))
+    return written
 
-    matplotlib.use("Agg")
-    from matplotlib import pyplot as plt
 
+def _fit_figure(plt: Any, out: Path, observed: dict[str, Any]) -> str:
     n = observed["trial"]
     y, mean, sd = observed["y"], observed["mean"], observed["sd"]
     fig, ax = plt.subplots(figsize=(8, 4))
@@ -84,8 +61,11 @@ def figures(out: Path, observed: dict[str, Any], rec: dict[str, Any] | None) -> 
     ax.legend(fontsize=7, loc="best")
     fig.tight_layout()
     save_figure(fig, out / "fit.png")
-    written = ["fit.png"]
+    return "fit.png"
 
+
+def _residuals_figure(plt: Any, out: Path, observed: dict[str, Any]) -> str:
+    n, y, mean, sd = observed["trial"], observed["y"], observed["mean"], observed["sd"]
     fig, (a1, a2) = plt.subplots(1, 2, figsize=(9, 3.5))
     z = (y - mean) / sd
     a1.plot(n, z, ".", ms=3)
@@ -99,45 +79,46 @@ def figures(out: Path, observed: dict[str, Any], rec: dict[str, Any] | None) -> 
     a2.legend(fontsize=7)
     fig.tight_layout()
     save_figure(fig, out / "residuals.png")
-    written.append("residuals.png")
+    return "residuals.png"
 
-    if rec is not None:
-        fig, (a1, a2) = plt.subplots(1, 2, figsize=(10, 4), sharey=True)
-        a1.plot(n, observed["e"], ".", ms=3, color="0.5", label="seen error (observed)")
-        k = 10
-        smooth = torch.tensor([float(observed["e"][max(0, i - k + 1) : i + 1].mean()) for i in range(len(n))])
-        a1.plot(n, smooth, color="k", lw=1.2, label=f"its moving mean of {k}")
-        a1.axhline(rec["level_deg"], color="C2", ls=":", lw=1)
-        a1.axhline(-rec["level_deg"], color="C2", ls=":", lw=1)
-        a1.set(xlabel="trial", ylabel="residual (degrees)", title=f"the person, lr {rec['session_lr']:g}")
-        a1.legend(fontsize=7)
-        grid = rec["_grid"]
-        for key, style in (("_simulation_residual", "-"), ("_theory_residual", "--")):
-            res = rec[key]  # (L, D, T)
-            every = rec["trials_per_update"] if key == "_simulation_residual" else 1
-            t = torch.arange(1, res.shape[-1] + 1) * every
-            rates = [(rec["session_lr"], "C0", "session's")]
-            if rec["optim_lr"] != rec["session_lr"]:
-                rates.append((rec["optim_lr"], "C1", "recommended"))
-            for lr, colour, who in rates:
-                if lr is None or lr <= 0:
-                    continue
-                i = min(range(len(grid)), key=lambda j: abs(math.log(grid[j] / lr)))
-                r = res[i].clamp(-1e3, 1e3)
-                med = r.mean(0)
-                name = "simulated" if key == "_simulation_residual" else "theory"
-                a2.plot(t, med, style, color=colour, lw=1.2, label=f"{name}, {who} lr {grid[i]:.3g}")
-                if key == "_simulation_residual":
-                    lo, hi = r.quantile(0.1, 0), r.quantile(0.9, 0)
-                    a2.fill_between(t, lo, hi, color=colour, alpha=0.15)
-        a2.axhline(rec["level_deg"], color="C2", ls=":", lw=1)
-        a2.axhline(-rec["level_deg"], color="C2", ls=":", lw=1)
-        a2.set(xlabel="trial", title="predicted for the fitted population (mean, 10-90 %)")
-        a2.legend(fontsize=7)
-        fig.tight_layout()
-        save_figure(fig, out / "recommendation.png")
-        written.append("recommendation.png")
-    return written
+
+def _recommendation_figure(plt: Any, out: Path, observed: dict[str, Any], rec: dict[str, Any]) -> str:
+    n = observed["trial"]
+    fig, (a1, a2) = plt.subplots(1, 2, figsize=(10, 4), sharey=True)
+    a1.plot(n, observed["e"], ".", ms=3, color="0.5", label="seen error (observed)")
+    k = 10
+    smooth = torch.tensor([float(observed["e"][max(0, i - k + 1) : i + 1].mean()) for i in range(len(n))])
+    a1.plot(n, smooth, color="k", lw=1.2, label=f"its moving mean of {k}")
+    a1.axhline(rec["level_deg"], color="C2", ls=":", lw=1)
+    a1.axhline(-rec["level_deg"], color="C2", ls=":", lw=1)
+    a1.set(xlabel="trial", ylabel="residual (degrees)", title=f"the person, lr {rec['session_lr']:g}")
+    a1.legend(fontsize=7)
+    grid = rec["_grid"]
+    for key, style in (("_simulation_residual", "-"), ("_theory_residual", "--")):
+        res = rec[key]  # (L, D, T)
+        every = rec["trials_per_update"] if key == "_simulation_residual" else 1
+        t = torch.arange(1, res.shape[-1] + 1) * every
+        rates = [(rec["session_lr"], "C0", "session's")]
+        if rec["optim_lr"] != rec["session_lr"]:
+            rates.append((rec["optim_lr"], "C1", "recommended"))
+        for lr, colour, who in rates:
+            if lr is None or lr <= 0:
+                continue
+            i = min(range(len(grid)), key=lambda j: abs(math.log(grid[j] / lr)))
+            r = res[i].clamp(-1e3, 1e3)
+            med = r.mean(0)
+            name = "simulated" if key == "_simulation_residual" else "theory"
+            a2.plot(t, med, style, color=colour, lw=1.2, label=f"{name}, {who} lr {grid[i]:.3g}")
+            if key == "_simulation_residual":
+                lo, hi = r.quantile(0.1, 0), r.quantile(0.9, 0)
+                a2.fill_between(t, lo, hi, color=colour, alpha=0.15)
+    a2.axhline(rec["level_deg"], color="C2", ls=":", lw=1)
+    a2.axhline(-rec["level_deg"], color="C2", ls=":", lw=1)
+    a2.set(xlabel="trial", title="predicted for the fitted population (mean, 10-90 %)")
+    a2.legend(fontsize=7)
+    fig.tight_layout()
+    save_figure(fig, out / "recommendation.png")
+    return "recommendation.png"
 
 
 def summary(result: dict[str, Any]) -> str:
