@@ -25,9 +25,9 @@ def _quoted_refusals() -> list[tuple[str, str, str]]:
         for block in re.findall(r"```text\n(.*?)```", page.read_text(), re.S):
             lines = block.splitlines()
             for i, line in enumerate(lines):
-                if line.startswith("$ python -m torchcoadapt.") and i + 1 < len(lines):
-                    if lines[i + 1].startswith("error: "):
-                        found.append((page.relative_to(ROOT).as_posix(), line[2:], lines[i + 1]))
+                quoted = lines[i + 1] if i + 1 < len(lines) else ""
+                if line.startswith("$ python -m torchcoadapt.") and quoted.startswith("error: "):
+                    found.append((page.relative_to(ROOT).as_posix(), line[2:], quoted))
     return found
 
 

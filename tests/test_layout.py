@@ -5,8 +5,9 @@ from __future__ import annotations
 
 import importlib.util
 import sys
-import tomllib
 from pathlib import Path
+
+import tomllib
 
 ROOT = Path(__file__).resolve().parent.parent
 PACKAGE = ROOT / "torchcoadapt"
@@ -15,8 +16,11 @@ LIMIT = 60
 
 
 def _layers() -> list[str]:
-    contracts = tomllib.loads((ROOT / "pyproject.toml").read_text())["tool"]["importlinter"]["contracts"]
-    return next(c for c in contracts if c["type"] == "layers" and "no app imports another" in c["name"])["layers"]
+    pyproject = tomllib.loads((ROOT / "pyproject.toml").read_text())
+    contracts = pyproject["tool"]["importlinter"]["contracts"]
+    return next(c for c in contracts if c["type"] == "layers" and "no app imports another" in c["name"])[
+        "layers"
+    ]
 
 
 def test_every_app_is_an_independent_member_of_the_apps_layer() -> None:
@@ -31,7 +35,8 @@ def test_every_app_is_an_independent_member_of_the_apps_layer() -> None:
 
 
 def test_no_function_of_the_apps_or_the_run_layer_is_longer_than_60_lines() -> None:
-    spec = importlib.util.spec_from_file_location("longest_functions", ROOT / "scripts" / "longest_functions.py")
+    script = ROOT / "scripts" / "longest_functions.py"
+    spec = importlib.util.spec_from_file_location("longest_functions", script)
     assert spec is not None and spec.loader is not None
     module = importlib.util.module_from_spec(spec)
     sys.modules["longest_functions"] = module

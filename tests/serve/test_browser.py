@@ -18,6 +18,7 @@ import time
 
 import httpx
 import pytest
+
 from .conftest import CHROMIUM, CHROMIUM_ARGS, chromium_missing
 
 pytestmark = pytest.mark.skipif(chromium_missing() is not None, reason=str(chromium_missing()))

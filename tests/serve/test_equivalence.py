@@ -15,13 +15,14 @@ in the last bits, hence the tolerance 1e-9 deg, as play's own test against train
 from __future__ import annotations
 
 import pytest
-from .conftest import client_of, join, play_all, study_cfg
 
 from torchcoadapt.config.schema import to_config
 from torchcoadapt.learning.factory import make_learners
 from torchcoadapt.learning.step import learning_step
 from torchcoadapt.model.policy import machine_angle_deg
 from torchcoadapt.serve.sim import SimParticipant
+
+from .conftest import client_of, join, play_all, study_cfg
 
 N, U = 5, 4
 
@@ -88,11 +89,12 @@ def test_the_native_kernels_training_agrees_too(make_study) -> None:
 def test_train_itself_on_the_person_timeline(make_study, tmp_path) -> None:
     """The same, against ``torchcoadapt.train.train`` (what ``python -m torchcoadapt.train
     train.timeline=person train.population=1`` runs): the θ each update's trials met, and after."""
-    from .conftest import ROOT  # noqa: F401
     from hydra import compose, initialize_config_dir
 
     from torchcoadapt import conf_dir
     from torchcoadapt.train import train
+
+    from .conftest import ROOT  # noqa: F401
 
     same = ("human=adaptive", f"train.trials_per_update={N}", "seed=7")
     study = make_study(*same, "play.input=auto", f"serve.trials={N * U}")

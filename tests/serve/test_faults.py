@@ -12,10 +12,11 @@ import signal
 import threading
 
 import httpx
-from .conftest import client_of, join, play_all
 
 from torchcoadapt.serve.sim import SimParticipant, issued_from
 from torchcoadapt.serve.store import Store, sqlite_url
+
+from .conftest import client_of, join, play_all
 
 N, TRIALS = 5, 30
 STUDY = (

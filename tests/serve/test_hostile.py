@@ -8,12 +8,13 @@ import json
 import math
 
 import pytest
-from .conftest import client_of, join
 from hypothesis import given
 from hypothesis import strategies as st
 
 from torchcoadapt.serve.app import ApiError, parse_trial
 from torchcoadapt.serve.sim import SimParticipant, issued_from
+
+from .conftest import client_of, join
 
 LEAKS = ("Traceback", 'File "', ".py", "/work", "/tmp", "/root", "site-packages", "sqlalchemy", "torch")
 STUDY = ("play.input=mouse", "train.trials_per_update=2", "serve.trials=4", "env.screen=20")

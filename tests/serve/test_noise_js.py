@@ -17,11 +17,12 @@ import subprocess
 
 import pytest
 import torch
-from .conftest import CHROMIUM, CHROMIUM_ARGS, chromium_missing
 
 from torchcoadapt.model.noise import gaussian, uniforms
 from torchcoadapt.serve.app import STATIC
 from torchcoadapt.serve.trial import Issued, Stepper, gaussian_pair, hash32, uniform_pair
+
+from .conftest import CHROMIUM, CHROMIUM_ARGS, chromium_missing
 
 NOISE_JS = STATIC / "noise.js"
 EPS = 2.0**-52

@@ -15,12 +15,13 @@ import subprocess
 import sys
 
 import pytest
-from .conftest import PG_URL_ENV, ROOT, client_of, join, play_all
 from sqlalchemy import create_engine, text
 
 from torchcoadapt.records.session import read_session
 from torchcoadapt.serve.sim import SimParticipant, issued_from
 from torchcoadapt.serve.store import Store
+
+from .conftest import PG_URL_ENV, ROOT, client_of, join, play_all
 
 N, TRIALS = 4, 12
 STUDY = (
@@ -189,10 +190,10 @@ def test_export_writes_plays_session_format(make_study, database, tmp_path) -> N
     assert drawn.returncode == 0, drawn.stderr
     analysis = json.loads((tmp_path / "analysis" / "analysis.json").read_text())
     assert analysis["theta_deg_final"] == pytest.approx(study.learner("e").theta_deg, abs=1e-9)
-    from .conftest import study_cfg
-
     from torchcoadapt.learning.factory import make_human
     from torchcoadapt.model.replay import ReplayHuman
+
+    from .conftest import study_cfg
 
     cfg = study_cfg("human=replay", f"human.path={path}")  # the config's check reads the session
     assert isinstance(make_human(cfg.human, 1, cfg.env.v_max), ReplayHuman)
