@@ -52,6 +52,7 @@ def clone(tmp_path_factory: pytest.TempPathFactory) -> Path:
     return where
 
 
+@pytest.mark.slow  # over 10 s: pytest -m slow (CI runs it)
 def test_every_commands_smoke_form_leaves_the_checkout_clean(clone: Path) -> None:
     chains = dict(CHAINS)
     if importlib.util.find_spec("pygame") is None:

@@ -117,6 +117,7 @@ def test_every_app_runs_every_estimator(app: str, name: str, until: bool, tmp_pa
 ENGINES = ("generic", "eager", "compiled", "native")
 
 
+@pytest.mark.slow  # over 10 s: pytest -m slow (CI runs it)
 @pytest.mark.parametrize("dtype", [torch.float64])
 def test_every_engine_keeps_the_generic_loops_step_sums(dtype: torch.dtype) -> None:
     """G(PO)MDP's per-step sums (and so its estimate) from every engine agree with the generic

@@ -48,6 +48,7 @@ SMALL_MAP = (
 )
 
 
+@pytest.mark.slow  # over 10 s: pytest -m slow (CI runs it)
 def test_coadapt_twice_smoke_before_full_and_coadapt_figures_takes_the_latest_full_map(tmp_path) -> None:
     first = ok(run(tmp_path, "torchcoadapt.coadapt", "debug=smoke"))
     ok(run(tmp_path, "torchcoadapt.coadapt", "debug=smoke"))
@@ -97,6 +98,7 @@ def test_a_smoke_form_runs_twice_each_run_its_own_directory(tmp_path, command) -
             q.is_dir() for q in p.iterdir())]) == 2  # fmt: skip
 
 
+@pytest.mark.slow  # over 10 s: pytest -m slow (CI runs it)
 def test_plots_and_analyze_twice_on_one_run(tmp_path) -> None:
     ok(run(tmp_path, "torchcoadapt.train", "debug=smoke"))
     (run_dir,) = tmp_path.glob("outputs/20*/*")

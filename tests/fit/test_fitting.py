@@ -62,6 +62,7 @@ def test_the_fit_is_a_maximum_of_the_likelihood() -> None:
     assert fit.agree >= 2  # several starts end at the same optimum
 
 
+@pytest.mark.slow  # over 10 s: pytest -m slow (CI runs it)
 def test_state_noise_model_recovers_a_noisy_human() -> None:
     """Albert & Shadmehr's model: a human with state noise, its state noise found within its interval."""
     truth = {**TWO_RATE, "state_deg": 0.5}
@@ -74,6 +75,7 @@ def test_state_noise_model_recovers_a_noisy_human() -> None:
     assert fit.least_squares is not None  # the noise-free comparison fit of the same model
 
 
+@pytest.mark.slow  # over 10 s: pytest -m slow (CI runs it)
 def test_flat_direction_is_named() -> None:
     """A human without state noise fitted with it: the state noise is flat at 0 and is named."""
     data = _people(TWO_RATE, 1)

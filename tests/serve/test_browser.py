@@ -86,6 +86,7 @@ def _log(page) -> dict[int, dict]:
     return {e["body"]["trial"]: e for e in page.evaluate("() => tca.log")}
 
 
+@pytest.mark.slow  # over 10 s: pytest -m slow (CI runs it)
 def test_a_participant_plays_the_study_in_chromium(start_server, tmp_path) -> None:
     from playwright.sync_api import sync_playwright
 
