@@ -13,7 +13,6 @@ import dataclasses
 import math
 import time
 from collections.abc import Callable
-from enum import Enum
 from pathlib import Path
 from typing import Any
 
@@ -40,24 +39,11 @@ from torchcoadapt.play.inputs import (
     make_source,
 )
 from torchcoadapt.play.view import Frame, Screen
-from torchcoadapt.records.session import SessionWriter
+from torchcoadapt.records.session import SessionWriter, plain
 from torchcoadapt.run.logs import RunLogger, flatten, write_json_atomic
 from torchcoadapt.run.metrics import schedule_scalars, update_scalars
 
 BLOCK = 10  # trials in the "first" and "last" blocks of the summary
-
-
-def plain(obj: Any) -> Any:
-    """A dataclass as JSON-ready dicts, lists and scalars (enums by their value)."""
-    if dataclasses.is_dataclass(obj):
-        return {f.name: plain(getattr(obj, f.name)) for f in dataclasses.fields(obj)}
-    if isinstance(obj, Enum):
-        return obj.value
-    if isinstance(obj, list | tuple):
-        return [plain(v) for v in obj]
-    if isinstance(obj, dict):
-        return {k: plain(v) for k, v in obj.items()}
-    return obj
 
 
 def new_trial(task: ReachTask, generator: torch.Generator) -> TaskState:

@@ -41,6 +41,7 @@ import os
 import warnings
 from collections.abc import Iterator
 from dataclasses import dataclass, field
+from enum import Enum
 from pathlib import Path
 from typing import Any, BinaryIO
 
@@ -51,6 +52,19 @@ from torchcoadapt import __version__
 
 FORMAT = "torchcoadapt.records.session"
 VERSION = 1
+
+
+def plain(obj: Any) -> Any:
+    """A dataclass as JSON-ready dicts, lists and scalars (enums by their value)."""
+    if dataclasses.is_dataclass(obj) and not isinstance(obj, type):
+        return {f.name: plain(getattr(obj, f.name)) for f in dataclasses.fields(obj)}
+    if isinstance(obj, Enum):
+        return obj.value
+    if isinstance(obj, list | tuple):
+        return [plain(v) for v in obj]
+    if isinstance(obj, dict):
+        return {k: plain(v) for k, v in obj.items()}
+    return obj
 
 
 class SessionError(ValueError):

@@ -44,10 +44,10 @@ from starlette.routing import Mount, Route
 from starlette.staticfiles import StaticFiles
 
 from torchcoadapt.config.schedule import schedule_of
-from torchcoadapt.records.session import MAX_COMMAND
+from torchcoadapt.records.session import MAX_COMMAND, plain
 from torchcoadapt.run.events import EventFile
 from torchcoadapt.serve.config import SAFE, StudyConfig
-from torchcoadapt.serve.export import plain, write_session
+from torchcoadapt.serve.export import write_session
 from torchcoadapt.serve.learner import ParticipantLearner, human_draws_noise, study_trials
 from torchcoadapt.serve.store import Store, sqlite_url, token_hash
 

@@ -9,26 +9,12 @@ learnt from. ``time`` is seconds since the participant's first trial began, on t
 from __future__ import annotations
 
 import dataclasses
-from enum import Enum
 from pathlib import Path
 from typing import Any
 
 from torchcoadapt.records.session import SessionWriter
 from torchcoadapt.serve.store import Store, TrialRow
 from torchcoadapt.serve.trial import Issued, Simulated, simulate
-
-
-def plain(obj: Any) -> Any:
-    """A dataclass as JSON-ready dicts, lists and scalars (enums by their value)."""
-    if dataclasses.is_dataclass(obj) and not isinstance(obj, type):
-        return {f.name: plain(getattr(obj, f.name)) for f in dataclasses.fields(obj)}
-    if isinstance(obj, Enum):
-        return obj.value
-    if isinstance(obj, list | tuple):
-        return [plain(v) for v in obj]
-    if isinstance(obj, dict):
-        return {k: plain(v) for k, v in obj.items()}
-    return obj
 
 
 def issued_of(record: dict[str, Any]) -> Issued:
