@@ -17,7 +17,7 @@ from torchcoadapt import conf_dir
 from torchcoadapt.coadapt import gather_maps, run_map
 from torchcoadapt.config.schema import CoadaptConfig, ConfigError, to_config
 from torchcoadapt.run.logs import write_json_atomic
-from torchcoadapt.studies.theory import boundary_machine_lr, stability_margin
+from torchcoadapt.studies.theory import boundary_machine_lr, loop_gain, stability_margin
 from torchcoadapt.train import train
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -101,6 +101,10 @@ def test_a_pair_beyond_the_boundary_diverges_and_is_reported(make_cfg, tmp_path)
     assert unstable["residual_deg"] is None and unstable["human_share"] is None
     assert any("machine lr 1.6" in m and "diverged" in m for m in out["messages"])
     assert out["boundary_machine_lr"][0] == pytest.approx((1 - 0.6 / 1.99) / out["loop_gain_G"] * 2)
+    # the boundary's G is the machine's at the map's own N (16 trials an update), and map.json says so
+    assert out["loop_gain_of"] == {"N": 16, "trials": 256, "estimator": "reinforce", "baseline": "optimal"}
+    assert out["loop_gain_G"] == loop_gain(trials=256, N=16, seed=cfg.seed)[0]
+    assert out["loop_gain_G"] != loop_gain(trials=256, seed=cfg.seed)[0]  # not the one-estimate G
     for curve in out["curves"].values():
         assert np.isfinite(np.array(curve)).all()
     write_json_atomic(tmp_path / "map.json", out)  # raises on NaN
@@ -258,11 +262,14 @@ def test_the_loop_gain_is_taken_at_the_runs_own_N(make_cfg, monkeypatch) -> None
     baseline from the same N trials, averaged over trials // N updates."""
     from torchcoadapt.studies import theory
 
-    cfg = to_config(make_cfg("train.trials_per_update=20", "estimator.baseline=mean", smoke=False))
+    cfg = to_config(
+        make_cfg("estimator=gpomdp", "train.trials_per_update=20", "estimator.baseline=mean", smoke=False)
+    )
     seen: dict[str, object] = {}
     monkeypatch.setattr(theory, "loop_gain", lambda *a, **k: seen.update(k) or (2.0, 0.1))
     theory.loop_gain_of(cfg, trials=400)
     assert seen["N"] == 20 and seen["baseline"] == "mean" and seen["trials"] == 400
+    assert seen["estimator"] == "gpomdp"
 
 
 def test_the_loop_gain_at_N_is_the_mean_of_the_per_update_estimates() -> None:

@@ -46,7 +46,7 @@ from torchcoadapt.records.entry import run_app
 from torchcoadapt.records.rundir import RunDirError, claim_run
 from torchcoadapt.run.logs import write_json_atomic
 from torchcoadapt.studies.coadapt_figures import make_figures
-from torchcoadapt.studies.theory import boundary_machine_lr, loop_gain, person_boundary_machine_lr
+from torchcoadapt.studies.theory import boundary_machine_lr, loop_gain_of, person_boundary_machine_lr
 
 log = logging.getLogger("torchcoadapt.coadapt")
 
@@ -152,9 +152,8 @@ def run_map(cfg: CoadaptConfig, *, progress: bool = False) -> dict[str, Any]:
     t0 = time.perf_counter()
     h_hist, m_hist, diverged_at = _train_pairs(cfg, learners, progress)
     elapsed = time.perf_counter() - t0
-    G, G_se = loop_gain(
-        bias, cfg.estimator.gamma, tuple(cfg.policy.sigma), trials=m.gain_trials, seed=cfg.seed
-    )
+    # The gain the machine has at the run's own N: its estimator and baseline over N trials an update.
+    G, G_se = loop_gain_of(cfg, trials=m.gain_trials, seed=cfg.seed)
     cells = _cell_metrics(h_hist, m_hist, diverged_at, n_lr, n_rate, L, bias, m.compensated)
     return {
         "human": cfg.human.name,
@@ -171,6 +170,12 @@ def run_map(cfg: CoadaptConfig, *, progress: bool = False) -> dict[str, Any]:
         "compensated": m.compensated,
         "loop_gain_G": G,
         "loop_gain_G_se": G_se,
+        "loop_gain_of": {  # how G was measured: the mean of trials // N estimates of N trials each
+            "N": N,
+            "trials": max(m.gain_trials, N),
+            "estimator": cfg.estimator.name.value,
+            "baseline": cfg.estimator.baseline.value,
+        },
         **_boundaries(cfg, G),
         "cells": cells,
         "messages": _messages(cells, machine_lr, list(m.human_rate), L, m.divergence_deg),
@@ -368,12 +373,13 @@ def _make_map(config: CoadaptConfig, gathered: dict[str, Any] | None, run_dir: P
     if line := diverged_line(summary):
         log.warning("%s", line)
     log.info(
-        "wrote %s (%.0f s%s; G = %.3f +- %.3f)",
+        "wrote %s (%.0f s%s; G = %.3f +- %.3f at N = %s)",
         run_dir / "map.json",
         summary["map_s"],
         f", the longest of {len(summary['chunks_map_s'])} chunks" if gathered else "",
         summary["loop_gain_G"],
         summary["loop_gain_G_se"],
+        summary.get("loop_gain_of", {}).get("N", "all"),
     )
     figures = run_dir if smoke else Path(m.figures_dir)  # a smoke map's figure replaces no other
     if m.figures_dir and m.chunks == 1:  # a chunk's rows are drawn with the whole map, after the gather

@@ -157,7 +157,7 @@ def map_figure(m: dict[str, Any], path: Path) -> Path:
         f"human={m['human']}, timeline={m.get('timeline', 'batch')}: {m['learners_per_cell']} pairs "
         f"per cell, {m['updates']} updates of "
         f"{m['trials_per_update']} trials; x: diverged (|residual| > {m['divergence_deg']:g} deg); "
-        f"G = {G:.2f}",
+        f"G = {G:.2f}" + (f" at N = {m['loop_gain_of']['N']}" if "loop_gain_of" in m else ""),
         fontsize=9,
     )
     fig.tight_layout()

@@ -67,9 +67,10 @@ import math
 import torch
 from torch import Tensor
 
-from torchcoadapt.config.schema import Config, Timeline
+from torchcoadapt.config.schema import Config, EstimatorConfig, EstimatorName, Timeline
 from torchcoadapt.engines.chooser import rollout
-from torchcoadapt.model.estimators import reinforce
+from torchcoadapt.learning.step import estimate, needs_step_sums
+from torchcoadapt.model.estimators import Baseline, reinforce
 from torchcoadapt.model.humans import IdealHuman
 from torchcoadapt.model.policy import RotationPolicy
 from torchcoadapt.model.task import ReachTask, TaskParams
@@ -86,6 +87,7 @@ def loop_gain(
     dtype: torch.dtype = torch.float64,
     N: int | None = None,
     baseline: str = "optimal",
+    estimator: str = "reinforce",
 ) -> tuple[float, float]:
     """``G = -dE[g]/dtheta`` at the optimum, measured, and its standard error.
 
@@ -98,8 +100,14 @@ def loop_gain(
     ``trials // N`` updates: the loop gain the learners have at that ``N``. Table 1's optimal
     baseline taken from the same ``N`` trials it is applied to biases ``g`` toward 0 by a term of
     order ``1 / N``, so ``G`` is lower at a small ``N`` (:func:`loop_gain_of` takes a run's).
-    ``None``: one estimate over all ``trials`` (the large-``N`` limit).
+    ``None``: one estimate over all ``trials`` (the large-``N`` limit; Table 1's estimator only).
+
+    ``estimator``: the machine's direction of ``estimator=<name>`` (``reinforce``, ``gpomdp``, ``enac``:
+    :func:`torchcoadapt.learning.step.estimate`), so that ``G`` is that estimator's at that ``N``.
     """
+    if N is None and estimator != "reinforce":
+        raise ValueError(f"loop_gain: estimator={estimator} needs N (one estimate per N trials)")
+    how = EstimatorConfig(name=EstimatorName(estimator), gamma=gamma, baseline=Baseline(baseline))
     n = trials if N is None else N
     batches = max(1, trials // n)
     task = ReachTask(TaskParams(bias_deg=bias_deg)).to(dtype=dtype)
@@ -107,12 +115,14 @@ def loop_gain(
     for sign in (1, -1):
         policy = RotationPolicy(-bias_deg + sign * delta_deg, sigma, population=batches).to(dtype=dtype)
         generator = torch.Generator().manual_seed(seed)  # the same trials and noise draws for both
-        batch = rollout(task, IdealHuman(batches), policy, n, gamma, generator)  # (batches, n)
+        batch = rollout(
+            task, IdealHuman(batches), policy, n, gamma, generator, step_sums=needs_step_sums(how)
+        )  # (batches, n)
         if N is None:  # one estimate: its per-trial terms, for the standard error
             b = reinforce(batch.psi, batch.ret, baseline).baseline  # (1, 1)
             grads.append((batch.psi[..., 0] * (batch.ret - b))[0])  # (n,) per-trial terms of g
         else:
-            grads.append(reinforce(batch.psi, batch.ret, baseline).grad[:, 0])  # (batches,) one g an update
+            grads.append(estimate(how, batch).direction[:, 0])  # (batches,) one step's direction an update
     diff = grads[0] - grads[1]
     delta = math.radians(delta_deg)
     G = -float(diff.mean()) / (2 * delta)
@@ -122,7 +132,8 @@ def loop_gain(
 
 def loop_gain_of(cfg: Config, *, trials: int = 16384, seed: int = 0) -> tuple[float, float]:
     """:func:`loop_gain` of a run's config: its twist, reward factor, policy noise, and its
-    estimator's baseline at its own ``N = train.trials_per_update`` (Table 1's estimator)."""
+    estimator and baseline at its own ``N = train.trials_per_update``, from ``trials // N``
+    updates. (``estimator.until_converged``, whose N varies, is measured at its first chunk's N.)"""
     return loop_gain(
         cfg.env.bias_deg,
         cfg.estimator.gamma,
@@ -131,6 +142,7 @@ def loop_gain_of(cfg: Config, *, trials: int = 16384, seed: int = 0) -> tuple[fl
         seed=seed,
         N=cfg.train.trials_per_update,
         baseline=str(getattr(cfg.estimator.baseline, "value", cfg.estimator.baseline)),
+        estimator=str(getattr(cfg.estimator.name, "value", cfg.estimator.name)),
     )
 
 
