@@ -39,9 +39,11 @@ from typing import Any
 import numpy as np
 import torch
 
-from torchcoadapt.config.compose import ArgumentParser, freeze_imports
+from torchcoadapt.config.compose import ArgumentParser, fail, freeze_imports
 from torchcoadapt.config.schema import (
+    BYTES_PER_TRIAL,
     Config,
+    ConfigError,
     Dtype,
     Engine,
     EstimatorConfig,
@@ -50,16 +52,20 @@ from torchcoadapt.config.schema import (
     OptimConfig,
     PolicyConfig,
     TrainConfig,
+    check_allocation,
 )
 from torchcoadapt.engines.native import available as native_available
 from torchcoadapt.learning import Learners, learning_step
 from torchcoadapt.learning.factory import make_learners
 from torchcoadapt.model.task import TaskParams
 from torchcoadapt.records.entry import run_app
+from torchcoadapt.records.rundir import RunDirError, claim_run
 from torchcoadapt.run.logs import write_json_atomic
 
 SIZES = (16, 1024, 65536)
 CUDA_SIZE = 2**20
+MAX_SECONDS = 86400.0
+"""Longest ``--min-time`` or ``--train-timeout`` accepted (a day): beyond it a run would never end."""
 TRIALS = 64
 """Trials per learner ``N``; a batch of ``B`` trials is ``P = B / N`` learners (one learner below N)."""
 
@@ -730,7 +736,18 @@ def _settle(args: argparse.Namespace, p: argparse.ArgumentParser) -> None:
         ("--trials", args.trials, args.trials >= 2, "an integer >= 2"),
         ("--repeats", args.repeats, args.repeats >= 1, "an integer >= 1"),
         ("--headline-runs", args.headline_runs, args.headline_runs >= 1, "an integer >= 1"),
-        ("--min-time", args.min_time, args.min_time >= 0, ">= 0"),
+        (
+            "--min-time",
+            args.min_time,
+            0 <= args.min_time <= MAX_SECONDS,
+            f"a number of seconds in [0, {MAX_SECONDS:g}]",
+        ),
+        (
+            "--train-timeout",
+            args.train_timeout,
+            0 < args.train_timeout <= MAX_SECONDS,
+            f"a number of seconds in (0, {MAX_SECONDS:g}]",
+        ),
         ("--naive-trials", args.naive_trials, args.naive_trials >= 0, "an integer >= 0"),
         ("--threads", args.threads, args.threads >= 0, "an integer >= 0"),
     ]:
@@ -739,6 +756,13 @@ def _settle(args: argparse.Namespace, p: argparse.ArgumentParser) -> None:
     for b in args.sizes:
         if b % min(b, args.trials):
             p.error(f"--sizes: {b} is not a multiple of --trials {args.trials}")
+    try:  # every batch is allocated at once by each method timed: refused before any is
+        for b in args.sizes:
+            check_allocation(f"--sizes {b}", b * BYTES_PER_TRIAL)
+    except ConfigError as err:
+        p.error(str(err))
+    if args.out.is_dir():
+        p.error(f"--out {args.out} is a directory: --out must name the JSON file to write")
 
 
 def parse(argv: list[str]) -> argparse.Namespace:
@@ -804,9 +828,13 @@ def parse(argv: list[str]) -> argparse.Namespace:
 def main(argv: list[str] | None = None) -> None:
     argv = sys.argv[1:] if argv is None else argv
     args = parse(argv)
-    print(HEADER, flush=True)
-    doc = run(args)
-    write_json_atomic(args.out, doc)
+    try:  # the --out file's directory (the run-directory contract), claimed before any work
+        with claim_run(args.out.parent, app="bench", key="--out", mark=False):
+            print(HEADER, flush=True)
+            doc = run(args)
+            write_json_atomic(args.out, doc)
+    except RunDirError as err:
+        fail(str(err))
     print(f"wrote {args.out}")
 
 

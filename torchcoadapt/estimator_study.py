@@ -52,7 +52,9 @@ from torchcoadapt.config.schema import Config, ConfigError, EstimatorName
 from torchcoadapt.engines.chooser import rollout
 from torchcoadapt.learning.factory import make_generator, make_human, make_policy, make_task
 from torchcoadapt.model.estimators import BASELINES, Baseline, Estimate, enac, gpomdp, reinforce
+from torchcoadapt.records.durable import write_atomic
 from torchcoadapt.records.entry import run_app
+from torchcoadapt.records.rundir import RunDirError, claim_run
 from torchcoadapt.run.logs import write_json_atomic
 from torchcoadapt.studies.curves import learning_curves
 from torchcoadapt.studies.plotting import pyplot, save_png
@@ -329,10 +331,7 @@ def run_study(cfg: Config, a: StudyArgs, out: Path, log: Callable[[str], None] =
     data["wall_s"] = time.perf_counter() - t0
     out.mkdir(parents=True, exist_ok=True)
     write_json_atomic(out / "study.json", data)
-    md = tables(data)
-    tmp = out / ".study.md.tmp"
-    tmp.write_text(md)
-    tmp.replace(out / "study.md")
+    write_atomic(out / "study.md", tables(data).encode())
     save_png(study_figure(data), out / "estimators.png")
     return data
 
@@ -344,9 +343,20 @@ def main(argv: Sequence[str] | None = None) -> int:
     except ConfigError as err:
         fail(str(err))
     torch.set_num_threads(a.threads)
-    out = a.out or default_out("estimator_study")
-    print(f"estimator study ({', '.join(a.parts)}) -> {out}")
-    data = run_study(cfg, a, out)
+    try:  # the run-directory contract (torchcoadapt.records.rundir): claimed, or refused in one line
+        with claim_run(
+            a.out or default_out("estimator_study"),
+            app="estimator_study",
+            key="--out",
+            outputs=("study.json",),
+            unique=a.out is None,
+        ) as run:
+            run.accept()
+            out = run.path
+            print(f"estimator study ({', '.join(a.parts)}) -> {out}")
+            data = run_study(cfg, a, out)
+    except RunDirError as err:
+        fail(str(err))
     print(tables(data))
     print(f"{out / 'estimators.png'}\ndone in {data['wall_s']:.1f} s")
     return 0

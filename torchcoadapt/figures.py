@@ -35,8 +35,9 @@ from torchcoadapt.config.compose import (
     int_option,
     names_option,
 )
-from torchcoadapt.config.schema import Config, ConfigError
+from torchcoadapt.config.schema import MAX_MAGNITUDE, MIN_SIGMA, Config, ConfigError
 from torchcoadapt.records.entry import run_app
+from torchcoadapt.records.rundir import RunDirError, claim_run
 from torchcoadapt.run.logs import write_json_atomic
 from torchcoadapt.studies.curves import Curves, learning_curves
 from torchcoadapt.studies.plotting import pyplot, save_png
@@ -93,7 +94,9 @@ def build_parser() -> ArgumentParser:
     )
     p.add_argument(
         "--sigmas",
-        type=floats_option("sigmas", lambda v: v > 0, "> 0"),
+        type=floats_option(
+            "sigmas", lambda v: MIN_SIGMA <= v <= MAX_MAGNITUDE, f"in [{MIN_SIGMA:g}, {MAX_MAGNITUDE:g}]"
+        ),
         default=",".join(f"{g:g}" for g in SIGMAS),
         help="Fig. 5's sigmas",
     )
@@ -225,6 +228,20 @@ def _describe(cfg: Config) -> str:
     )
 
 
+def sweeps(cfg: Config, args: Args) -> dict[str, tuple[str, dict[str, Config]]]:
+    """Fig. 4's and Fig. 5's configs, by figure: ``(label, {value: config})``, every one validated
+    (a :class:`ConfigError` in one line) before anything is run."""
+    vary = {
+        "4": ("gamma", args.gammas, lambda v: replace(cfg, estimator=replace(cfg.estimator, gamma=v))),
+        "5": ("sigma", args.sigmas, lambda v: replace(cfg, policy=replace(cfg.policy, sigma=[v, v]))),
+    }
+    return {
+        fig: (label, {f"{v:g}": make(v) for v in values})
+        for fig, (label, values, make) in vary.items()
+        if fig in args.figs
+    }
+
+
 def make_figures(cfg: Config, args: Args, out: Path, log: Callable[[str], None] = print) -> dict[str, Any]:
     """Run what ``args.figs`` need, write the PNGs and ``figures.json`` in ``out``; return the data."""
     optimum = -cfg.env.bias_deg
@@ -237,17 +254,11 @@ def make_figures(cfg: Config, args: Args, out: Path, log: Callable[[str], None] 
         log(f"{what}: {time.perf_counter() - t:.1f} s")
         return curves
 
-    sweeps = {
-        "4": ("gamma", args.gammas, lambda v: replace(cfg, estimator=replace(cfg.estimator, gamma=v))),
-        "5": ("sigma", args.sigmas, lambda v: replace(cfg, policy=replace(cfg.policy, sigma=[v, v]))),
-    }
-    for fig in ("4", "5"):
-        if fig not in args.figs:
-            continue
-        label, values, vary = sweeps[fig]
-        records = {}
-        for v in values:
-            records[f"{v:g}"] = curve_record(run(vary(v), f"fig {fig}, {label} = {v:g}"), optimum)
+    for fig, (label, configs) in sweeps(cfg, args).items():
+        records = {
+            value: curve_record(run(c, f"fig {fig}, {label} = {value}"), optimum)
+            for value, c in configs.items()
+        }
         title = f"Fig. {fig}: effect of {label} ({_describe(cfg)})"
         save_png(sweep_figure(records, label, title, optimum), out / f"fig{fig}.png")
         data[f"fig{fig}"] = records
@@ -275,12 +286,24 @@ def main(argv: Sequence[str] | None = None) -> int:
     args = parse_args(argv)
     try:
         cfg = compose_training(args.overrides)
+        sweeps(cfg, args)  # every swept value checked before the directory is claimed
     except ConfigError as err:
         fail(str(err))
     torch.set_num_threads(args.threads)
-    out = args.out or default_out("figures")
-    print(f"figures {', '.join(args.figs)} -> {out} ({_describe(cfg)})")
-    data = make_figures(cfg, args, out)
+    try:  # the run-directory contract (torchcoadapt.records.rundir); a figures folder is shared: no marker
+        with claim_run(
+            args.out or default_out("figures"),
+            app="figures",
+            key="--out",
+            mark=False,
+            unique=args.out is None,
+        ) as run:
+            run.accept()
+            out = run.path
+            print(f"figures {', '.join(args.figs)} -> {out} ({_describe(cfg)})")
+            data = make_figures(cfg, args, out)
+    except RunDirError as err:
+        fail(str(err))
     for name in sorted(p.name for p in out.glob("fig*.png")):
         print(out / name)
     print(f"done in {data['wall_s']:.1f} s")

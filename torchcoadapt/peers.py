@@ -44,6 +44,7 @@ from torchcoadapt.learning.factory import make_learners
 from torchcoadapt.model.task import signed_angle
 from torchcoadapt.records.durable import write_atomic
 from torchcoadapt.records.entry import run_app
+from torchcoadapt.records.rundir import RunDirError, claim_run
 from torchcoadapt.run.logs import write_json_atomic
 
 log = logging.getLogger("torchcoadapt.peers")
@@ -67,7 +68,7 @@ class Evaluator:
         # gym needs the [peers] extra (gymnasium), imported only when used
         from torchcoadapt.gym import TrialBatch
 
-        batch = TrialBatch(cfg, K, observe_positions)
+        batch = TrialBatch(cfg, K, observe_positions, what="--eval-states")
         batch.seed(EVAL_SEED)
         obs = batch.reset_all()  # (K, obs_dim)
         s = batch.state
@@ -297,9 +298,10 @@ def parse(argv: Sequence[str] | None) -> tuple[argparse.Namespace, dict[str, int
                 raise ConfigError(
                     "--agents ppo/sac need Stable-Baselines3: pip install -e '.[peers]'"
                 ) from None
-        from torchcoadapt.gym import compose
+        from torchcoadapt.gym import check_trials, compose
 
         cfg = compose(overrides)
+        check_trials(f"--eval-states={args.eval_states}", args.eval_states, cfg)
     except ConfigError as err:  # a refused option or override: one line, nothing written
         fail(str(err))
     return args, caps, cfg
@@ -353,7 +355,25 @@ def main(argv: Sequence[str] | None = None) -> int:
     args, caps, cfg = parse(argv)
     torch.set_num_threads(args.threads)
     out = args.out or Path("outputs/peers") / datetime.now().strftime("%Y-%m-%d_%H-%M-%S")
-    results = run_all(args, caps, cfg)
+    try:  # the run-directory contract (torchcoadapt.records.rundir): claimed, or refused in one line
+        with claim_run(
+            out, app="peers", key="--out", outputs=("results.json",), unique=args.out is None
+        ) as run:
+            run.accept()
+            write_results(run.path, args, caps, run_all(args, caps, cfg), argv)
+    except RunDirError as err:
+        fail(str(err))
+    return 0
+
+
+def write_results(
+    out: Path,
+    args: argparse.Namespace,
+    caps: dict[str, int],
+    results: list[Result],
+    argv: Sequence[str] | None,
+) -> None:
+    """``results.json`` (every run) and ``results.md`` (the table) in ``out``."""
     rows = summarize(results)
     table = markdown_table(rows, caps)
     write_json_atomic(
@@ -371,7 +391,6 @@ def main(argv: Sequence[str] | None = None) -> int:
     )
     write_atomic(out / "results.md", (table + "\n").encode())
     log.info("results in %s\n%s", out, table)
-    return 0
 
 
 if __name__ == "__main__":

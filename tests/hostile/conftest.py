@@ -222,12 +222,51 @@ WRITING_APPS = {
         lambda t, o: [f"session={_session_for(t)}", f"out={o}"],
         ["block=0"],
     ),
+    "figures": WritingApp(
+        "figures", "torchcoadapt.figures", lambda t, o: ["fig=6", "debug=smoke", f"out={o}"], ["sigmas=inf"]
+    ),
+    "estimator_study": WritingApp(
+        "estimator_study",
+        "torchcoadapt.estimator_study",
+        lambda t, o: ["part=fixed", "repeats=2", "debug=smoke", f"out={o}"],
+        ["repeats=1"],
+    ),
+    "peers": WritingApp(
+        "peers",
+        "torchcoadapt.peers",
+        lambda t, o: [
+            "--agents",
+            "reinforce",
+            "--seeds",
+            "1",
+            "--max-steps",
+            "50",
+            "--eval-states",
+            "8",
+            "--no-progress",
+            "--out",
+            str(o),
+            "human=ideal",
+            "train.trials_per_update=4",
+        ],
+        ["--seeds", "0"],
+    ),
+    "bench": WritingApp(  # bench writes one file: its directory is claimed
+        "bench",
+        "torchcoadapt.bench",
+        lambda t, o: [
+            "--quick",
+            "--no-cuda",
+            "--engines",
+            "generic",
+            "--train",
+            "--out",
+            str(o / "bench.json"),
+        ],
+        ["--trials", "1"],
+    ),
 }
 PENDING = {  # apps whose entry point does not claim its directory yet: the change each needs
-    "figures": "figures.main: with claim_run(out, app='figures', key='--out', mark=False)",
-    "estimator_study": "estimator_study.main: with claim_run(out, app='estimator_study', key='--out')",
-    "peers": "peers.main: with claim_run(out, app='peers', key='--out')",
-    "bench": "bench.main: the --out file's directory checked before any work",
     "fit": "fit.app.main: with claim_run(out, app='fit', key='--out')",
     "serve": "serve claims its folder (ClaimRunDir, lock(app='serve')); a study serves until a signal: "
     "its contract case needs a command that ends (debug=smoke with a time limit)",
