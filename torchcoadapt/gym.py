@@ -11,7 +11,8 @@ environment, so an agent from any library co-adapts with it exactly as this proj
 
 Action
     The screen velocity ``a = [v_xs, v_ys]`` (units/s), a ``Box(-v_max, v_max, (2,), float32)``;
-    an action outside the box is clipped to it (the joystick's full deflection per axis).
+    an action outside the box is clipped to it (the joystick's full deflection per axis); one that
+    is not finite (NaN, +-inf) raises ``ValueError``.
 Observation
     The joystick velocity ``x_t = R(gamma_bias) u_t`` the human produced this step,
     ``Box(-2 v_max, 2 v_max, (2,))`` (clipped to it). With ``observe_positions=True`` also the
@@ -35,6 +36,8 @@ discounted by ``estimator.gamma``.
 :class:`ReachVectorEnv` serves ``num_envs`` trials from **one** batched task (``P = 1``,
 ``N = num_envs``) through Gymnasium's vector API, with next-step autoreset (Gymnasium's
 default): the step after a trial ended resets that trial, ignores its action and returns reward 0.
+A ``num_envs`` whose trials cannot fit in memory is refused (:class:`ConfigError`, a ``ValueError``)
+before anything is allocated.
 """
 
 from __future__ import annotations
@@ -52,7 +55,7 @@ from omegaconf import DictConfig
 from torch import Tensor
 
 from torchcoadapt.config.compose import compose_checked
-from torchcoadapt.config.schema import Config, ConfigError, to_config
+from torchcoadapt.config.schema import BYTES_PER_TRIAL, Config, ConfigError, check_allocation, to_config
 from torchcoadapt.learning import learn_human
 from torchcoadapt.learning.factory import make_human, make_task
 from torchcoadapt.model.humans import Observation, Outcome
@@ -92,10 +95,18 @@ def action_space(cfg: Config, dtype: type = np.float32) -> spaces.Box:
     return spaces.Box(-v, v, shape=(2,), dtype=dtype)
 
 
-class TrialBatch:
-    """``N`` trials of one learner (``P = 1``) stepped by external actions; shared by both envs."""
+def check_trials(what: str, N: int, cfg: Config) -> None:
+    """Refuse (:class:`ConfigError`, one line naming ``what``, the setting that asks for them) ``N``
+    trials that cannot fit in the memory of the config's device, before anything is allocated."""
+    check_allocation(what, N * BYTES_PER_TRIAL, cfg.torch_device)
 
-    def __init__(self, cfg: Config, N: int, observe_positions: bool = False) -> None:
+
+class TrialBatch:
+    """``N`` trials of one learner (``P = 1``) stepped by external actions; shared by both envs.
+    ``what``: the setting that chose ``N``, named if ``N`` trials cannot fit in memory."""
+
+    def __init__(self, cfg: Config, N: int, observe_positions: bool = False, what: str = "num_envs") -> None:
+        check_trials(f"{what}={N}", N, cfg)
         self.cfg = cfg
         self.N = N
         self.observe_positions = observe_positions
@@ -173,9 +184,14 @@ class TrialBatch:
         """
         s = self.state
         assert s is not None
-        clipped = np.clip(
-            np.asarray(action, dtype=np.float64).reshape(self.N, 2), -self.cfg.env.v_max, self.cfg.env.v_max
-        )
+        given = np.asarray(action, dtype=np.float64).reshape(self.N, 2)
+        if not np.isfinite(given).all():
+            bad = given[~np.isfinite(given).all(axis=1)][0].tolist()
+            raise ValueError(
+                f"action {bad} is not allowed: an action must be two finite numbers, the screen "
+                f"velocity (clipped to [-{self.cfg.env.v_max:g}, {self.cfg.env.v_max:g}] per axis)"
+            )
+        clipped = np.clip(given, -self.cfg.env.v_max, self.cfg.env.v_max)
         a = torch.as_tensor(clipped, dtype=self.dtype, device=self.device)[None]  # (1, N, 2)
         live = ~s.done  # (1, N)
         first = live & (s.steps == 0)
@@ -266,8 +282,9 @@ class ReachVectorEnv(VectorEnv):
         overrides: Sequence[str] = (),
         observe_positions: bool = False,
     ) -> None:
-        if num_envs < 1:
-            raise ValueError(f"num_envs must be >= 1, got {num_envs}")
+        if isinstance(num_envs, bool) or not isinstance(num_envs, int | np.integer) or num_envs < 1:
+            raise ValueError(f"num_envs={num_envs!r} is not allowed: num_envs must be an integer >= 1")
+        num_envs = int(num_envs)
         self.cfg = _config(cfg, overrides)
         self.num_envs = num_envs
         self.batch = TrialBatch(self.cfg, num_envs, observe_positions)

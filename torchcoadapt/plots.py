@@ -15,6 +15,7 @@ from torchcoadapt.config.compose import ArgumentParser, fail, freeze_imports
 from torchcoadapt.config.schedule import shade_blocks
 from torchcoadapt.records.documents import DocumentError, read_summary
 from torchcoadapt.records.entry import run_app
+from torchcoadapt.records.rundir import owner
 
 
 def theta_figure(summary: dict[str, Any]) -> Any:
@@ -68,7 +69,12 @@ def main(argv: list[str] | None = None) -> int:
         ],
     )
     parser.add_argument("run_dir", type=Path, help="a run directory holding summary.json")
-    parser.add_argument("--out", type=Path, default=None, help="PNG to write (default: <run dir>/theta.png)")
+    parser.add_argument(
+        "--out",
+        type=Path,
+        default=None,
+        help="the PNG file to write (default: <run dir>/theta.png); a directory is refused",
+    )
     args = parser.parse_args(argv)
     path = args.run_dir / "summary.json"
     out = args.out or args.run_dir / "theta.png"
@@ -76,6 +82,12 @@ def main(argv: list[str] | None = None) -> int:
         fail(f"--out {out} is not allowed: --out must name a .png file (not a directory)")
     if out.parent.exists() and not out.parent.is_dir():
         fail(f"--out {out} is not allowed: {out.parent} is a file, not a directory")
+    holder = owner(out.parent) if out.parent.is_dir() else None
+    if holder not in (None, "train"):  # beside a training run's summary (the default), or among figures
+        fail(
+            f"--out {out} is not allowed: {out.parent} holds a {holder} run; plots writes into no "
+            "other app's run"
+        )
     try:
         summary = read_summary(path, require=("population",), curves=("theta_deg_mean", "theta_deg_std"))
         out = plot_theta(summary, out)
