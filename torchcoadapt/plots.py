@@ -7,6 +7,7 @@ one standard deviation across them from update 0 (the start ``theta0``), with th
 
 from __future__ import annotations
 
+import math
 import sys
 from pathlib import Path
 from typing import Any
@@ -46,6 +47,19 @@ def theta_figure(summary: dict[str, Any]) -> Any:
     ax.xaxis.set_major_locator(MaxNLocator(integer=True))  # updates are whole numbers
     fig.tight_layout()
     return fig
+
+
+def checked(summary: dict[str, Any], path: Path | str = "summary.json") -> dict[str, Any]:
+    """``summary`` if it holds what :func:`theta_figure` draws besides its curves (the optimum, a
+    start that is a number), else :class:`DocumentError`."""
+    if "schedule/bias_deg" not in summary["curves"] and "optimum_deg" not in summary:
+        raise DocumentError(
+            f"{path}: the summary has no 'optimum_deg' (a training run's summary was expected)"
+        )
+    start = summary.get("theta0_deg", 0.0)
+    if isinstance(start, bool) or not isinstance(start, int | float) or not math.isfinite(start):
+        raise DocumentError(f"{path}: theta0_deg should be a finite number, got {str(start)[:40]!r}")
+    return summary
 
 
 def plot_theta(summary: dict[str, Any], out: Path) -> Path:
@@ -90,6 +104,7 @@ def main(argv: list[str] | None = None) -> int:
         )
     try:
         summary = read_summary(path, require=("population",), curves=("theta_deg_mean", "theta_deg_std"))
+        summary = checked(summary, path)
         out = plot_theta(summary, out)
     except DocumentError as err:
         fail(str(err))
