@@ -5,12 +5,15 @@ Targets (issue 27, a 2-core machine): a 500-trial session fitted with the two-ra
 wall-clock seconds (best of ``--repeat`` runs) for the two-rate model with execution noise only
 (``state_noise=false``, the default) and with Albert & Shadmehr's state noise too
 (``state_noise=true``), and the command a user runs, end to end (a subprocess: imports included).
-One torch thread, as the command uses.
+One torch thread, as the command uses. The state-noise model's filter is the C kernel where a
+compiler is here (torchcoadapt/fit/ckalman.py); ``TORCHCOADAPT_FIT_TORCH=1`` measures the torch
+filter instead. The load average is printed beside the figures: the machine may be shared.
 """
 
 from __future__ import annotations
 
 import argparse
+import os
 import subprocess
 import sys
 import tempfile
@@ -19,14 +22,12 @@ from pathlib import Path
 
 import torch
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
-
-from tests.fit.conftest import TWO_RATE, write_session
+from torchcoadapt.fit import ckalman
 from torchcoadapt.fit.bootstrap import bootstrap
 from torchcoadapt.fit.fitting import fit_model
 from torchcoadapt.fit.models import model
 from torchcoadapt.fit.observe import Participant
-from torchcoadapt.fit.simulate import made_up, replay
+from torchcoadapt.fit.simulate import TWO_RATE, made_up, replay, write_session
 
 BLOCKS = [(50, 0.0, False), (300, 30.0, False), (30, -30.0, False), (120, 0.0, True)]
 """A 500-trial A-B-clamp session."""
@@ -55,6 +56,10 @@ def main() -> None:
     data = replay(protocol, truth, torch.Generator().manual_seed(0))
     person = Participant(path=Path("bench"), y=data.y[0], e=data.e[0], protocol=protocol, config={})
     print(f"500-trial A-B-clamp session of the two-rate human; torch {torch.__version__}, 1 thread")
+    where = (
+        "C kernel" if ckalman.available() else f"torch loop ({ckalman._FAILED or 'TORCHCOADAPT_FIT_TORCH'})"
+    )
+    print(f"  Kalman filter: {where}; load average {os.getloadavg()[0]:.2f} on {os.cpu_count()} cores")
     for state_noise in (False, True):
         m = model("two_rate", state_noise)
         label = "state_noise=" + str(state_noise).lower()
@@ -74,6 +79,7 @@ def main() -> None:
             wall = time.perf_counter() - t
             assert done.returncode == 0, done.stderr
             print(f"  the command: python -m torchcoadapt.fit session=... {' '.join(extra)}: {wall:.1f} s")
+    print(f"  load average after: {os.getloadavg()[0]:.2f}")
 
 
 if __name__ == "__main__":

@@ -45,8 +45,12 @@ def test_batched_hessians_equal_each_participants_own() -> None:
     z = z + 0.05 * torch.randn(3, m.k, generator=torch.Generator().manual_seed(2), dtype=torch.float64)
     H = hessians(m, z, data)
     for i in range(3):
-        one = torch.autograd.functional.hessian(lambda zz, i=i: -loglik(m, zz[None], data.subset(i))[0], z[i])
-        assert torch.allclose(H[i], one, rtol=1e-7, atol=1e-6)
+        # the torch filter, differentiated twice by autograd (the batch's may be the C filter's
+        # gradient differenced: within 1e-7 of the largest entry)
+        one = torch.autograd.functional.hessian(
+            lambda zz, i=i: -loglik(m, zz[None], data.subset(i), eager=True)[0], z[i]
+        )
+        assert torch.allclose(H[i], one, rtol=1e-7, atol=1e-7 * float(one.abs().max()))
 
 
 def test_the_fit_is_a_maximum_of_the_likelihood() -> None:

@@ -1,5 +1,6 @@
 """The likelihood against a second implementation (statsmodels' state-space model) and against
-the noise-free convolution."""
+the noise-free convolution, through both filters: the C kernel (with its forward-mode gradient)
+and the torch loop."""
 
 from __future__ import annotations
 
@@ -7,7 +8,18 @@ import numpy as np
 import pytest
 import torch
 
-from torchcoadapt.fit.kalman import deterministic_loglik, kalman_loglik, kalman_predict, states
+from torchcoadapt.fit import ckalman
+from torchcoadapt.fit.kalman import deterministic_loglik, filter_eager, kalman_loglik, kalman_predict, states
+
+
+@pytest.fixture(autouse=True, params=["c", "torch"])
+def filter_in(request: pytest.FixtureRequest, monkeypatch: pytest.MonkeyPatch) -> str:
+    """Every test runs through the C filter (where a compiler is here) and the torch one."""
+    if request.param == "torch":
+        monkeypatch.setenv("TORCHCOADAPT_FIT_TORCH", "1")
+    elif ckalman.load() is None:
+        pytest.skip(f"no C filter here: {ckalman._FAILED}")
+    return str(request.param)
 
 
 def _data(N: int, seed: int) -> tuple[torch.Tensor, torch.Tensor]:
@@ -113,3 +125,25 @@ def test_states_follow_the_two_rate_equations_written_out() -> None:
                                   torch.tensor([2.0]), e * 0, e)  # fmt: skip
     assert torch.allclose(mean[0], got, atol=1e-10)
     assert torch.allclose(var[0], torch.full_like(var[0], 2.0))
+
+
+def test_the_gradient_equals_autograd_through_the_torch_loop(filter_in: str) -> None:
+    """The C kernel's forward-mode derivatives against autograd through the torch filter."""
+    P, N = 2, 150
+    data = [_data(N, seed=20 + s) for s in range(P)]
+    y, e = torch.stack([d[0] for d in data]), torch.stack([d[1] for d in data])
+    mask = torch.ones(P, N, dtype=torch.bool)
+    mask[0, [3, 4, 90]] = False
+    g = torch.Generator().manual_seed(4)
+    a = torch.tensor([[0.6, 0.97], [0.0, 0.99], [0.9, 1.0], [0.3, 0.8]], dtype=torch.float64)
+    b = torch.tensor([[0.2, 0.05], [0.0, 0.1], [0.1, 0.02], [0.3, 0.2]], dtype=torch.float64)
+    q = 0.2 * torch.rand(4, 2, generator=g, dtype=torch.float64)
+    q[1, 0] = 0.0
+    r = torch.tensor([1.0, 2.0, 0.5, 4.0], dtype=torch.float64)
+    grads = []
+    for run in (kalman_loglik, lambda *t: filter_eager(*t)[0]):
+        leaves = [t.clone().requires_grad_(True) for t in (a, b, q, r)]
+        ll = run(*leaves, y, e, mask)
+        grads.append(torch.autograd.grad(ll.sum(), leaves))
+    for ours, theirs in zip(*grads, strict=True):
+        assert torch.allclose(ours, theirs, rtol=1e-9, atol=1e-9), (ours - theirs).abs().max()

@@ -258,13 +258,33 @@ retention, log for a rate or a noise, so that an interval stays inside the const
 def hessians(model: Model, z: Tensor, data: Data) -> Tensor:
     """The Hessians (P, k, k) of the participants' negative log-likelihoods at their ``z`` (P, k),
     by autograd twice: the rows are independent, so one backward pass per coordinate gives that
-    row of every participant's Hessian."""
+    row of every participant's Hessian. Where the filter runs in C (differentiable once), the
+    Hessian is the central difference of the exact gradient instead, with steps of
+    :data:`HESSIAN_STEP` in every coordinate, all in one batch."""
+    if model.state_noise and kalman.in_c(z):
+        return _differenced_hessians(model, z, data)
     zz = z.detach().clone().requires_grad_(True)
     with torch.enable_grad():
         nll = -loglik(model, zz, data, eager=model.state_noise).sum()
         (g,) = torch.autograd.grad(nll, zz, create_graph=True)
         rows = [torch.autograd.grad(g[:, j].sum(), zz, retain_graph=True)[0] for j in range(model.k)]
     return torch.stack(rows, 1).detach()  # (P, k, k): row j of each Hessian
+
+
+HESSIAN_STEP = 1e-4
+"""The step of the central differences of the gradient (unconstrained coordinates, of order 1):
+truncation error about ``1e-8`` of the third derivative, rounding about ``1e-9`` of the gradient."""
+
+
+def _differenced_hessians(model: Model, z: Tensor, data: Data) -> Tensor:
+    P, k = z.shape
+    h = HESSIAN_STEP
+    shifts = torch.cat([torch.eye(k, dtype=z.dtype), -torch.eye(k, dtype=z.dtype)]) * h  # (2k, k)
+    rows = (z.detach()[None] + shifts[:, None]).reshape(2 * k * P, k)  # row c * P + i: participant i
+    _, g = _value_grad(lambda zz: -loglik(model, zz, data), rows)
+    g = g.reshape(2, k, P, k)
+    # (P, k, k): row j is the derivative of the gradient along z_j
+    return ((g[0] - g[1]) / (2 * h)).permute(1, 0, 2).contiguous()
 
 
 def wald(fit: Fit, H: Tensor) -> None:

@@ -30,6 +30,8 @@ import warnings
 import torch
 from torch import Tensor
 
+from torchcoadapt.fit import ckalman
+
 LOG_2PI = math.log(2 * math.pi)
 
 
@@ -99,8 +101,15 @@ def kalman_loglik(
     ``r`` (S,); ``y``, ``e`` (P, N) or (N,), degrees, shared by the ``S / P`` starts of each
     participant; ``mask`` (P, N) bool, where ``y`` was observed (default: everywhere).
     """
-    ll, _, _ = kalman_predict(a, b, q, r, y, e, mask)
-    return ll
+    a, b, q = (_two(t) for t in (a, b, q))
+    if not in_c(a):
+        ll, _, _ = kalman_predict(a, b, q, r, y, e, mask)
+        return ll
+    S = a.shape[0]
+    m = torch.ones_like(torch.as_tensor(y, dtype=torch.float64)) if mask is None else mask.to(torch.float64)
+    y0 = torch.where(m > 0, torch.as_tensor(y, dtype=torch.float64), 0.0)
+    rows = (_rows(y0, S), _rows(torch.as_tensor(e), S), _rows(m, S))
+    return ckalman.KalmanFunction.apply(a, b, q, r.to(torch.float64), *rows)
 
 
 def filter_eager(
@@ -126,9 +135,19 @@ def kalman_predict(
     S = a.shape[0]
     m = torch.ones_like(torch.as_tensor(y, dtype=torch.float64)) if mask is None else mask.to(torch.float64)
     y0 = torch.where(m > 0, torch.as_tensor(y, dtype=torch.float64), 0.0)
+    rows = (_rows(y0, S), _rows(torch.as_tensor(e), S), _rows(m, S))
+    if not eager and in_c(a):
+        ll = ckalman.KalmanFunction.apply(a, b, q, r, *rows)
+        _, _, mean, var = ckalman.run(a, b, q, r, *rows, predictions=True)
+        return ll, mean.t(), var.t()  # type: ignore[union-attr]
     run = _filter_eager if eager else _filter_scripted
-    ll, mean, var = run(a, b, q, r, _rows(y0, S), _rows(torch.as_tensor(e), S), _rows(m, S))
+    ll, mean, var = run(a, b, q, r, *rows)
     return ll, mean.t(), var.t()
+
+
+def in_c(a: Tensor) -> bool:
+    """Whether the filter of rows ``a`` runs in C (:mod:`~torchcoadapt.fit.ckalman`: CPU, a compiler)."""
+    return a.device.type == "cpu" and ckalman.available()
 
 
 def _two(t: Tensor) -> Tensor:
