@@ -20,11 +20,31 @@ from session_files import write_session
 TINY = ("debug=smoke", "env.max_steps=12", "log.figure_every=0", "log.tensorboard=false")
 """A training run of a second or less: 3 updates of smoke size, no figures, no TensorBoard."""
 
-Snapshot = dict[str, bytes]
+
+class Snapshot(dict[str, bytes]):
+    """A tree's files (relative path -> contents). Comparing an older snapshot with a newer one
+    that lost or changed a file counts as data lost (:data:`COUNTS`), whatever the test does next."""
+
+    made = 0
+
+    def __init__(self) -> None:
+        super().__init__()
+        Snapshot.made += 1
+        self.serial = Snapshot.made
+
+    def __eq__(self, other: object) -> bool:
+        same = dict.__eq__(self, other)
+        if same is False and isinstance(other, Snapshot):
+            older, newer = (self, other) if self.serial < other.serial else (other, self)
+            if any(newer.get(name) != data for name, data in older.items()):
+                count("data_lost")
+        return same
+
+    __hash__ = None  # type: ignore[assignment]
 
 
 def _snapshot(root: Path) -> Snapshot:
-    out: Snapshot = {}
+    out = Snapshot()
     for p in sorted(root.rglob("*")):
         if p.is_symlink():
             out[str(p.relative_to(root))] = os.readlink(p).encode()
@@ -37,11 +57,101 @@ def _snapshot(root: Path) -> Snapshot:
 
 def _assert_kept(before: Snapshot, after: Snapshot) -> None:
     for name, data in before.items():
+        kept = name in after and (
+            after[name].startswith(data) if name.endswith(".log") else after[name] == data
+        )
+        if not kept:
+            count("data_lost")
         assert name in after, f"{name} was removed"
         if name.endswith(".log"):
             assert after[name].startswith(data), f"{name} was rewritten"
         else:
             assert after[name] == data, f"{name} was changed"
+
+
+# --- the counts of the hostile suite: inputs tried, tracebacks, hangs, memory blowups, data lost ---
+
+KINDS = {
+    "inputs": "inputs tried",
+    "tracebacks": "tracebacks",
+    "hangs": "hangs",
+    "blowups": "memory blowups",
+    "data_lost": "data lost",
+}
+"""What the suite's closing line counts (``pytest tests/hostile`` prints it after the tests)."""
+COUNTS: dict[str, int] = {}
+"""The running test's counts: ``commands`` (an app's command line run by :func:`cli` outside a
+Hypothesis example), ``examples`` (Hypothesis examples), and the failures of :data:`KINDS`."""
+TOTALS: dict[str, int] = dict.fromkeys(KINDS, 0)
+"""The session's totals (summed from every test's report, so that they add up under xdist too)."""
+_IN_EXAMPLE: list[bool] = [False]
+
+
+def count(kind: str) -> None:
+    """One more ``kind`` in the running test (``commands`` inside a Hypothesis example are the example)."""
+    if kind == "commands" and _IN_EXAMPLE[0]:
+        return
+    COUNTS[kind] = COUNTS.get(kind, 0) + 1
+
+
+@pytest.hookimpl(wrapper=True)
+def pytest_runtest_call(item: pytest.Item) -> Iterator[None]:
+    """Count the inputs a test tries: each Hypothesis example, each command line, else the test's one case."""
+    COUNTS.clear()
+    given = getattr(getattr(item, "obj", None), "hypothesis", None)
+    inner = getattr(given, "inner_test", None)
+    if inner is not None:
+
+        def example(*args: Any, **kwargs: Any) -> Any:
+            count("examples")
+            _IN_EXAMPLE[0] = True
+            try:
+                return inner(*args, **kwargs)
+            finally:
+                _IN_EXAMPLE[0] = False
+
+        given.inner_test = example
+    try:
+        return (yield)
+    finally:
+        if inner is not None:
+            given.inner_test = inner
+
+
+@pytest.hookimpl(wrapper=True)
+def pytest_runtest_makereport(item: pytest.Item, call: pytest.CallInfo[None]) -> Iterator[pytest.TestReport]:
+    """The call's counts join its report (``user_properties`` travel from xdist's workers): an
+    exception that escaped the test unasserted (not an assertion, a hang or a blowup, which are
+    counted where they happen) is a traceback a user would have seen."""
+    report = yield
+    if call.when == "call":
+        counts = dict(COUNTS)
+        counts["inputs"] = max(1, counts.pop("commands", 0) + counts.pop("examples", 0))
+        err = call.excinfo.value if call.excinfo is not None else None
+        escaped = (
+            report.failed
+            and err is not None
+            and not isinstance(err, AssertionError | TimeoutError | MemoryError)
+        )
+        if escaped and not any(counts.get(k) for k in ("tracebacks", "hangs", "blowups")):
+            counts["tracebacks"] = counts.get("tracebacks", 0) + 1
+        report.user_properties.append(("hostile_counts", {k: counts.get(k, 0) for k in KINDS}))
+        COUNTS.clear()
+    return report
+
+
+def pytest_runtest_logreport(report: pytest.TestReport) -> None:
+    for name, value in report.user_properties:
+        if name == "hostile_counts" and report.when == "call":
+            for kind in KINDS:
+                TOTALS[kind] += int(value.get(kind, 0))
+
+
+def pytest_terminal_summary(terminalreporter: Any) -> None:
+    if TOTALS["inputs"]:
+        terminalreporter.write_line(
+            "hostile suite: " + ", ".join(f"{TOTALS[k]} {what}" for k, what in KINDS.items())
+        )
 
 
 @pytest.fixture
@@ -78,6 +188,9 @@ def _run_main(module: Any, args: tuple[str, ...], capsys: pytest.CaptureFixture[
         root.setLevel(saved[1])
     out = capsys.readouterr()
     text = out.out + out.err
+    count("commands")
+    if "Traceback" in text:
+        count("tracebacks")
     assert "Traceback" not in text, text
     return code, text
 
@@ -152,6 +265,12 @@ def _capped(seconds: float, memory: int = MEMORY_CAP) -> Iterator[None]:
     signal.setitimer(signal.ITIMER_REAL, seconds)
     try:
         yield
+    except TimeoutError:
+        count("hangs")
+        raise
+    except MemoryError:
+        count("blowups")
+        raise
     finally:
         signal.setitimer(signal.ITIMER_REAL, 0)
         signal.signal(signal.SIGALRM, old_alarm)
