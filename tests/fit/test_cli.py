@@ -118,9 +118,15 @@ def test_refuses_non_finite_values(tmp_path: Path, capsys: pytest.CaptureFixture
 def test_refuses_a_foreign_output_folder(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
     session = simulated(tmp_path / "run" / "session.jsonl", TWO_RATE)
     (tmp_path / "run" / "summary.json").write_text("{}")
-    # out= the play run's own folder (it holds its session and summary): refused before any work
-    assert "not empty" in _refused(capsys, f"session={session}", f"out={tmp_path / 'run'}")
+    # out= the play run's own folder (it holds its session and summary): refused before any work,
+    # naming the app whose run it is (the run-directory contract), and left as it was
+    assert "holds a play run" in _refused(capsys, f"session={session}", f"out={tmp_path / 'run'}")
     assert sorted(p.name for p in (tmp_path / "run").iterdir()) == ["session.jsonl", "summary.json"]
+    # a user's folder that no app wrote: refused unless empty, and left without a marker
+    (tmp_path / "notes").mkdir()
+    (tmp_path / "notes" / "todo.txt").write_text("x")
+    assert "not empty" in _refused(capsys, f"session={session}", f"out={tmp_path / 'notes'}")
+    assert [p.name for p in (tmp_path / "notes").iterdir()] == ["todo.txt"]
     (tmp_path / "file").write_text("x")
     assert "is a file" in _refused(capsys, f"session={session}", f"out={tmp_path / 'file'}")
 

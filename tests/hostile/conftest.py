@@ -384,9 +384,11 @@ WRITING_APPS = {
         ],
         ["--trials", "1"],
     ),
+    "fit": WritingApp(
+        "fit", "torchcoadapt.fit.app", lambda t, o: [f"session={_session_for(t)}", f"out={o}"], ["starts=0"]
+    ),
 }
 PENDING = {  # apps whose entry point does not claim its directory yet: the change each needs
-    "fit": "fit.app.main: with claim_run(out, app='fit', key='--out')",
     "serve": "serve claims its folder (ClaimRunDir, lock(app='serve')); a study serves until a signal: "
     "its contract case needs a command that ends (debug=smoke with a time limit)",
 }

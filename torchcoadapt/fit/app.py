@@ -29,6 +29,7 @@ from torchcoadapt.fit.fitting import Fit, choose, fit_model
 from torchcoadapt.fit.kalman import kalman_predict
 from torchcoadapt.fit.models import MODELS, PARAM_KEYS, Model, model
 from torchcoadapt.fit.observe import FitInputError
+from torchcoadapt.records.rundir import claim_run
 
 DEFAULTS: dict[str, Any] = {
     "models": "one_rate,two_rate",
@@ -46,7 +47,7 @@ DEFAULTS: dict[str, Any] = {
 }
 HELP = {
     "session": "(required) a session.jsonl, or a folder of them (one participant each)",
-    "out": "<session dir>/fit (refused: a file, or a non-empty folder that is not an earlier fit's)",
+    "out": "<session dir>/fit (refused: a file, another app's run, a non-empty folder not an earlier fit's)",
     "models": f"comma-separated, of {', '.join(MODELS)} (default {DEFAULTS['models']})",
     "starts": "starts of the maximum-likelihood search per model (16)",
     "bootstrap": "parametric bootstrap draws of the chosen model (200; 0: none)",
@@ -150,10 +151,9 @@ def help_text() -> str:
     return help_page(f"{USAGE}\n\n{__doc__}", keys, examples)
 
 
-def check_out(out: Path) -> bool:
-    """Refuse an ``out`` the fit must not write into; True when the fit creates it."""
-    if out.exists() and not out.is_dir():
-        raise FitInputError(f"out={out} is a file; out must be a folder (it is created if missing)")
+def check_out(out: Path) -> None:
+    """Refuse an ``out`` the fit must not write into: a non-empty folder (hidden files aside) that
+    is not an earlier fit's."""
     if out.is_dir():
         entries = [p for p in out.iterdir() if not p.name.startswith(".")]
         if entries:
@@ -173,8 +173,6 @@ def check_out(out: Path) -> bool:
                     f"out={out} is not empty and is not an earlier fit's folder (it holds {what}): "
                     "choose another out="
                 )
-        return False
-    return True
 
 
 def _record(fits: list[Fit]) -> dict[str, Any]:
@@ -225,22 +223,25 @@ def run(args: dict[str, Any]) -> dict[str, Any]:
     source = Path(args["session"])
     default_out = (source if source.is_dir() else source.parent) / "fit"
     out = Path(args["out"]) if "out" in args else default_out
-    created = check_out(out)  # before any work
-    people = observe.read(source, args["aim_steps"], args["min_trials"])
-    data = observe.data_of(people)
-    models: dict[str, Model] = {n: model(n, args["state_noise"]) for n in args["models"].split(",")}
-    _check_counts(people, max(m.k for m in models.values()))
-    generator = torch.Generator().manual_seed(args["seed"])
-    fits = {n: fit_model(m, data, args["starts"], generator) for n, m in models.items()}
-    chosen, evidence = choose(fits)
-    result = _result(args, source, people, data, fits, chosen, evidence)
-    best = fits[chosen]
-    population = _population(args, people, best, generator, result)
-    rec = _recommendation(args, people, best, population, result)
-    result["seconds"] = time.perf_counter() - t0
-    text = _write(
-        out, created, args, result, _observed(best[0], people[0], data) if args["figures"] else None, rec
-    )
+    # The run-directory contract (torchcoadapt.records.rundir): claimed and locked before any work;
+    # another app's run, a file or a folder held by another process is refused in one line, and a
+    # refused or failed fit removes only what it made (the folder, where it created it).
+    with claim_run(out, app="fit", key="out"):
+        check_out(out)
+        people = observe.read(source, args["aim_steps"], args["min_trials"])
+        data = observe.data_of(people)
+        models: dict[str, Model] = {n: model(n, args["state_noise"]) for n in args["models"].split(",")}
+        _check_counts(people, max(m.k for m in models.values()))
+        generator = torch.Generator().manual_seed(args["seed"])
+        fits = {n: fit_model(m, data, args["starts"], generator) for n, m in models.items()}
+        chosen, evidence = choose(fits)
+        result = _result(args, source, people, data, fits, chosen, evidence)
+        best = fits[chosen]
+        population = _population(args, people, best, generator, result)
+        rec = _recommendation(args, people, best, population, result)
+        result["seconds"] = time.perf_counter() - t0
+        observed = _observed(best[0], people[0], data) if args["figures"] else None
+        text = _write(out, args, result, observed, rec)
     result["_summary"] = text
     result["_out"] = str(out)
     return result
@@ -352,24 +353,17 @@ def _recommendation(
 
 def _write(
     out: Path,
-    created: bool,
     args: dict[str, Any],
     result: dict[str, Any],
     observed: dict[str, Any] | None,
     rec: dict[str, Any] | None,
 ) -> str:
-    """Write the figures, ``summary.txt`` and ``fit.json`` (each atomically); the summary's text. A
-    failure removes only the empty folder this fit made."""
-    try:
-        out.mkdir(parents=True, exist_ok=True)
-        result["figures"] = report.figures(out, observed, rec) if observed is not None else []
-        text = report.summary(result)
-        report.write_atomic(out / "summary.txt", (text + "\n").encode())
-        report.write_json(out / "fit.json", result)
-    except BaseException:
-        if created and out.is_dir() and not any(out.iterdir()):
-            out.rmdir()  # only the empty folder this fit made
-        raise
+    """Write the figures, ``summary.txt`` and ``fit.json`` (each atomically) into the claimed
+    ``out``; the summary's text."""
+    result["figures"] = report.figures(out, observed, rec) if observed is not None else []
+    text = report.summary(result)
+    report.write_atomic(out / "summary.txt", (text + "\n").encode())
+    report.write_json(out / "fit.json", result)
     return text
 
 

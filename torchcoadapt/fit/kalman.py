@@ -15,8 +15,11 @@ computes is the exact likelihood of the hand directions (the distribution of ``e
 ``y[n]`` is the machine's and the screen's, free of the human's parameters).
 
 :func:`kalman_loglik` runs the filter for ``S`` rows at once (every start and every participant
-in one batch): the loop over trials is sequential, each step a few element-wise operations on
-(S,) tensors, compiled with TorchScript so that autograd differentiates it quickly.
+in one batch). Where a C compiler is here the pass runs in C and brings its gradient along
+(:mod:`~torchcoadapt.fit.ckalman`, about a millisecond for 16 rows of 500 trials); otherwise it is
+the torch loop below, sequential over trials, each step a few element-wise operations on (S,)
+tensors, compiled with TorchScript and differentiated by autograd (about 0.1 s). Both compute
+the same recursion in the same order of operations.
 :func:`deterministic_loglik` is the same likelihood without state noise (``q = 0``: the states
 are a deterministic function of the inputs), computed for all trials at once by an FFT
 convolution; it equals :func:`kalman_loglik` at ``q = 0`` (tests/fit/test_kalman.py).
