@@ -22,7 +22,10 @@ hydra:
     chdir: false
     config:
       override_dirname:
-        exclude_keys: [resume]  # a sweep's job directories are named by what they compute
+        # A sweep's job directories are named by what they compute, not by how far it goes: the keys
+        # a resume may change (torchcoadapt.run.checkpoint.RESUMABLE_KEYS) are left out, so that
+        # `-m resume=auto ... train.updates=<more>` continues each job in its own directory.
+        exclude_keys: [resume, train.updates, train.checkpoint_every, log.progress]
   callbacks:
     run_dir:  # claim and lock the run directory before Hydra writes (torchcoadapt.records.rundir)
       _target_: torchcoadapt.records.rundir.ClaimRunDir

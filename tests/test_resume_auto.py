@@ -48,11 +48,9 @@ def test_each_job_of_a_multirun_resumes_its_own_directory(tmp_path: Path) -> Non
     first = run_cli("torchcoadapt.train", *args)
     assert first.returncode == 0, first.stderr[-2000:]
     jobs = sorted(p for p in sweep.iterdir() if p.is_dir())
-    # resume=auto is not part of a job's name: a requeued job finds the same directory
-    assert [p.name for p in jobs] == [
-        f"{n}_debug=smoke,env.max_steps=15,log.figure_every=0,seed={n},train.checkpoint_every=3,train.updates=3"
-        for n in (0, 1)
-    ]
+    # resume=auto is not part of a job's name (nor how far it goes): a requeued job finds the same directory
+    names = [f"{n}_debug=smoke,env.max_steps=15,log.figure_every=0,seed={n}" for n in (0, 1)]
+    assert [p.name for p in jobs] == names
     summaries = [json.loads((job / "summary.json").read_text()) for job in jobs]
     again = run_cli("torchcoadapt.train", *args)  # as a requeued array does: the same command
     assert again.returncode == 0, again.stderr[-2000:]

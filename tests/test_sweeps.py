@@ -57,8 +57,8 @@ def test_two_job_sweep_through_submitit_local(tmp_path: Path) -> None:
     assert proc.returncode == 0, proc.stderr[-2000:]
     jobs = sorted(p.name for p in sweep.iterdir() if p.is_dir() and not p.name.startswith("."))
     assert jobs == [
-        "0_debug=smoke,log.figure_every=0,seed=0,train.updates=1",
-        "1_debug=smoke,log.figure_every=0,seed=1,train.updates=1",
+        "0_debug=smoke,log.figure_every=0,seed=0",  # train.updates says how far, not what: left out
+        "1_debug=smoke,log.figure_every=0,seed=1",
     ]
     seeds = []
     for job in jobs:

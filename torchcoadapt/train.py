@@ -54,7 +54,7 @@ from torchcoadapt.run.logs import (
     write_json_atomic,
 )
 from torchcoadapt.run.metrics import schedule_scalars, update_scalars
-from torchcoadapt.run.summary import build_summary, final_metrics
+from torchcoadapt.run.summary import build_summary, final_metrics, same_run
 from torchcoadapt.run.threads import one_torch_thread
 from torchcoadapt.run.writer import RunWriter
 
@@ -110,17 +110,20 @@ def _train(
     # With a schedule the run's length is the blocks' total: the checkpoint knows it as train.updates.
     run_cfg = cfg if cfg.train.updates == U else replace(cfg, train=replace(cfg.train, updates=U))
     with RunLife(run_dir, run_cfg, learners, writer, ready=ready) as life:
-        engines: dict[str, int] = {}  # the engine that ran -> updates it ran
+        engines = life.state.engines  # the engine that ran -> updates it ran (checkpointed)
         last = _loop(cfg, schedule, learners, life, engines, U)
         life.stop.restore()
         life.save_last()
         summary = build_summary(cfg, learners, life.state, schedule, engines, life.stop.name)
-        if not life.stop.requested and life.state.update > life.start:  # once per run
+        if not life.stop.requested and life.recorded is None:  # once per run, also if killed before it
             metrics = final_metrics(summary, last)
             life.logger.hparams(flatten(dataclasses.asdict(cfg)), metrics, step=life.state.update)
         life.close()  # the events and the checkpoint are on disk before the summary is
-    summary["wall_s"] = time.perf_counter() - STARTED
-    write_json_atomic(run_dir / "summary.json", summary)
+    if life.recorded is not None and same_run(life.recorded, summary):
+        summary = life.recorded  # resumed at its recorded end: the summary stays as it was written
+    else:
+        summary["wall_s"] = time.perf_counter() - STARTED
+        write_json_atomic(run_dir / "summary.json", summary)
     life.stop.forward()  # a job manager's handler (submitit requeues on SIGUSR2), now that all is saved
     return summary
 
@@ -132,7 +135,7 @@ def _loop(
 
     The run's last checkpoint is written after the loop, outside the training clock, as a run with
     ``checkpoint_every=0`` writes its only one."""
-    state, values = life.state, {}
+    state, values = life.state, life.state.last
     bar = tqdm(
         range(state.update, U),
         desc="train",
@@ -144,7 +147,7 @@ def _loop(
     learners.prepare()  # the engine is loaded (built once) before the clock starts
     t0 = time.perf_counter()
     for update in bar:
-        values = _update(cfg, schedule, learners, life, engines, update, U)
+        values = state.last = _update(cfg, schedule, learners, life, engines, update, U)
         bar.set_postfix(theta_deg=f"{values['machine/theta_deg']:.2f}")
         state.update = update + 1
         if (life.ckpt.due(state.update) and state.update < U) or life.stop.requested:
@@ -153,7 +156,8 @@ def _loop(
             life.save()
         if life.stop.requested:
             break
-    state.train_s += time.perf_counter() - t0
+    if state.update > life.start:  # a run resumed at its end adds no time
+        state.train_s += time.perf_counter() - t0
     return values
 
 

@@ -19,7 +19,9 @@ What the payload holds (all that the next update depends on): the update index (
 completed, also the next TensorBoard step), the policy's and the human's ``state_dict`` (a learning
 human keeps its state in buffers), the optimiser's ``state_dict``, the run's ``torch.Generator``
 state and the global torch CPU RNG state, the per-update histories ``summary.json`` is built from,
-the live trial-steps and training seconds so far, and the validated config as JSON.
+the live trial-steps and training seconds so far, the engines that ran (engine -> updates), the
+last update's scalars (the HParams entry's metrics, written at the run's end: also when a run
+killed after its last checkpoint is resumed there), and the validated config as JSON.
 """
 
 from __future__ import annotations
@@ -83,6 +85,11 @@ class RunState:
     """Trials simulated so far, summed over learners (more than updates x N when until-converged)."""
     train_s: float = 0.0
     """Seconds spent in the update loop so far, over every session of the run."""
+    engines: dict[str, int] = field(default_factory=dict)
+    """The engines that ran the updates so far: engine -> updates it ran (``summary.json``'s engines)."""
+    last: dict[str, float] = field(default_factory=dict)
+    """The scalars of the last update completed (its ``task/success`` and ``task/return`` are the
+    HParams entry's)."""
 
 
 def config_dict(cfg: Config) -> dict[str, Any]:
@@ -211,7 +218,9 @@ def check_payload(path: Path | str, payload: Any) -> None:
     continue from: the keys of :data:`_REQUIRED`, ``update`` a count, ``config`` a JSON object,
     the modules' and optimiser's states mappings, the generator's state a byte tensor, each history
     of :data:`HISTORIES` a float tensor of ``update`` rows, ``trial_steps`` and ``trials`` counts,
-    ``train_s`` finite seconds. :meth:`Checkpointer.encode` checks what it writes the same way."""
+    ``train_s`` finite seconds, ``engines`` engine names -> counts of at most ``update`` updates in
+    all, ``last`` tag names -> numbers (both optional: absent in checkpoints of earlier versions).
+    :meth:`Checkpointer.encode` checks what it writes the same way."""
 
     def bad(key: str, want: str, value: Any) -> CheckpointError:
         shown = type(value).__name__ if isinstance(value, Tensor | dict | list) else repr(value)[:60]
@@ -250,6 +259,20 @@ def check_payload(path: Path | str, payload: Any) -> None:
     train_s = payload.get("train_s", 0.0)
     if isinstance(train_s, bool) or not isinstance(train_s, int | float) or not 0 <= train_s < math.inf:
         raise bad("train_s", "seconds (a finite number >= 0)", train_s)
+    engines = payload.get("engines", {})
+    if (
+        not isinstance(engines, dict)
+        or not all(isinstance(k, str) and _is_int(v) and v >= 0 for k, v in engines.items())
+        or sum(engines.values()) > update
+    ):
+        raise bad(
+            "engines", f"a mapping of engine names to counts of updates, {update} at most in all", engines
+        )
+    last = payload.get("last", {})
+    if not isinstance(last, dict) or not all(
+        isinstance(k, str) and isinstance(v, float | int) and not isinstance(v, bool) for k, v in last.items()
+    ):
+        raise bad("last", "a mapping of the last update's tags to numbers", last)
 
 
 class Checkpointer:
@@ -309,6 +332,8 @@ class Checkpointer:
             "trial_steps": state.trial_steps,
             "trials": state.trials,
             "train_s": state.train_s,
+            "engines": dict(state.engines),
+            "last": {k: float(v) for k, v in state.last.items()},
         }
         check_payload(self.path, payload)  # never write what read_checkpoint refuses
         return encode_checkpoint(payload)
@@ -374,4 +399,6 @@ class Checkpointer:
             trial_steps=int(payload.get("trial_steps", 0)),
             trials=int(payload.get("trials", 0)),
             train_s=float(payload.get("train_s", 0.0)),
+            engines=dict(payload.get("engines", {})),
+            last={k: float(v) for k, v in payload.get("last", {}).items()},
         )

@@ -49,9 +49,16 @@ class EventFile:
         process writes the file for it); this one's by default."""
         log_dir.mkdir(parents=True, exist_ok=True)
         pid = os.getpid() if pid is None else pid
-        name = f"events.out.tfevents.{int(time.time()):010d}.{socket.gethostname()}.{pid}.0"
-        self.path = log_dir / name
-        self._file = open(self.path, "wb")  # noqa: SIM115 (held for the run's life, closed by close())
+        stem = f"events.out.tfevents.{int(time.time()):010d}.{socket.gethostname()}.{pid}"
+        for n in range(1000):  # a resume in the same process and second: the next number, never the same file
+            self.path = log_dir / f"{stem}.{n}"
+            try:
+                self._file = open(self.path, "xb")  # noqa: SIM115 (held for the run's life, closed by close())
+                break
+            except FileExistsError:
+                continue
+        else:
+            raise FileExistsError(f"{log_dir} holds 1000 event files named {stem}.*")
         self._event(b"\x1a" + _length_delimited(b"brain.Event:2"))  # file_version (3)
         if purge_step is not None:  # session_log (7): SessionLog(status=START)
             self._event(b"\x3a\x02\x08\x01", purge_step)

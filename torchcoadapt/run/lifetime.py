@@ -26,6 +26,7 @@ from torchcoadapt.records.rundir import resume_dir
 from torchcoadapt.run.checkpoint import Checkpointer, RunState
 from torchcoadapt.run.guards import SignalStop
 from torchcoadapt.run.logs import RunLogger
+from torchcoadapt.run.summary import recorded_summary
 from torchcoadapt.run.writer import RunWriter
 
 log = logging.getLogger("torchcoadapt.train")
@@ -39,6 +40,10 @@ class RunLife:
     With ``cfg.resume`` the learners are restored from the directory's checkpoint (refused, if it
     is, before anything in the directory changes); otherwise a checkpoint already there is
     refused. ``ready`` is called once that is settled, before the logger opens its files.
+
+    A run resumed at its end whose ``summary.json`` records that end (:attr:`recorded`) has
+    nothing to add: no event file is opened (a new one would hide, from TensorBoard, the HParams
+    metrics logged at the last step), and the caller keeps the summary as it is.
     """
 
     def __init__(
@@ -62,10 +67,17 @@ class RunLife:
             self.ckpt.refuse_existing()
         self.start = self.state.update
         """The update this process started at (0, or the resumed checkpoint's)."""
+        at_end = resume is not None and self.state.update == cfg.train.updates
+        self.recorded = recorded_summary(self.run_dir, self.state.update) if at_end else None
+        """The run's ``summary.json``, where the run is resumed at the end that summary records
+        (its HParams entry was written before it); None otherwise."""
         if ready is not None:
             ready()
-        purge = self.state.update or None
-        self.logger = RunLogger(self.run_dir, enabled=cfg.log.tensorboard, purge_step=purge, writer=writer)
+        # A new run's file starts a session at 0, a resumed run's at its checkpoint: TensorBoard takes
+        # every start after its first for a restart and hides the earlier events at steps >= it.
+        purge = self.state.update
+        logging_on = cfg.log.tensorboard and self.recorded is None
+        self.logger = RunLogger(self.run_dir, enabled=logging_on, purge_step=purge, writer=writer)
         self.stop = SignalStop().install()
         self._closed = False
 

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import json
+from pathlib import Path
 from typing import Any
 
 import torch
@@ -30,7 +32,11 @@ def build_summary(
     last 10 % of updates, the curves every update's. Angles are summarised on the circle (wrapped to
     (-180, 180]: a learner that slipped a full turn is where it was); the histories keep the
     unwrapped values. Also: the engines that ran, the blocks of a schedule, the linear machine's
-    matrix. ``signal``: the one that stopped the run."""
+    matrix. ``signal``: the one that stopped the run.
+
+    Everything comes from the config, the learners and ``state`` (which the checkpoint holds: the
+    engines too), so that the summary of a run resumed at its end is the one it wrote then; only
+    ``wall_s``, added by the caller, is the process's own."""
     U, P = state.update, cfg.train.population
     thetas = torch.stack(state.history["theta_deg"]).double()  # (U, P), as met
     grads = torch.stack(state.history["grad"])  # (U, P)
@@ -42,7 +48,10 @@ def build_summary(
         "theta_deg_tail": float(circular_mean_deg(tail)),
         "theta_deg_per_learner": thetas[-1].tolist(),  # unwrapped, as the history
         "theta_deg_after": float(circular_mean_deg(after)),
-        "optimum_deg": rotation_optimum_of(learners.task.params),
+        # the task the last update met (a schedule's last block, or drift step): also where no update ran
+        "optimum_deg": rotation_optimum_of(
+            schedule.params_at(U - 1) if schedule.given else learners.task.params
+        ),
         "theta0_deg": cfg.policy.theta0_deg,
         "updates": U,
         "population": P,
@@ -88,4 +97,39 @@ def final_metrics(summary: dict[str, Any], last: dict[str, float]) -> dict[str, 
         "success": last["task/success"],
         "return": last["task/return"],
         "train_s": summary["train_s"],
+    }
+
+
+PROCESS_KEYS = ("wall_s",)
+"""The keys of ``summary.json`` that describe the process that wrote it, not the run: the
+seconds from the program's start to the summary."""
+MAX_SUMMARY_BYTES = 1 << 30
+"""The largest ``summary.json`` read back (a larger one is written again, from the checkpoint)."""
+
+
+def recorded_summary(run_dir: Path, update: int) -> dict[str, Any] | None:
+    """The ``summary.json`` in ``run_dir`` where it records the run's end after ``update`` updates
+    (not interrupted): the run then wrote its HParams entry too, before the summary. None where it
+    does not (none, another length, a signal's, unreadable): a run resumed at its end then writes
+    both."""
+    path = Path(run_dir) / "summary.json"
+    try:
+        if path.stat().st_size > MAX_SUMMARY_BYTES:
+            return None
+        data = json.loads(path.read_bytes())
+    except (OSError, ValueError):
+        return None
+    if not isinstance(data, dict) or data.get("interrupted") is not False:
+        return None
+    updates = data.get("updates")
+    return data if isinstance(updates, int) and not isinstance(updates, bool) and updates == update else None
+
+
+def same_run(written: dict[str, Any], summary: dict[str, Any]) -> bool:
+    """Whether a ``summary.json`` read back says what ``summary`` says of the run (as JSON: floats
+    round-trip exactly), apart from :data:`PROCESS_KEYS`."""
+    now = json.loads(json.dumps(summary))
+    drop = set(PROCESS_KEYS)
+    return {k: v for k, v in written.items() if k not in drop} == {
+        k: v for k, v in now.items() if k not in drop
     }
