@@ -346,7 +346,7 @@ def test_an_internal_error_tells_nothing(client, study, monkeypatch) -> None:
     def broken(*args, **kwargs):
         raise RuntimeError("secret detail at /work/main/torchcoadapt/serve/store.py line 1")
 
-    monkeypatch.setattr(study.store, "commit_trial", broken)
+    monkeypatch.setattr(study.store, "commit", broken)
     data = clean(post(client, body(client)), 500)
     assert data["error"] == "internal error"
     monkeypatch.undo()

@@ -134,17 +134,17 @@ def test_the_completion_code_only_after_the_last_trial_is_committed(
     assert "completion" not in last and not last["done"]
     s = client.get("/api/state", headers={"X-Tab": sim.tab}).json()
     body = sim.play(issued_from(s["next"], s["page"]))
-    real = study.store.commit_trial
+    real = study.store.commit
 
     def fail(*args, **kwargs):
         raise OSError("disk full")
 
-    monkeypatch.setattr(study.store, "commit_trial", fail)
+    monkeypatch.setattr(study.store, "commit", fail)
     r = client.post("/api/trial", json=body, headers={"X-Tab": sim.tab})
     assert r.status_code == 500 and "completion" not in r.text and study.completion_code not in r.text
     s = client.get("/api/state", headers={"X-Tab": sim.tab}).json()
     assert not s["done"] and "completion" not in s
-    monkeypatch.setattr(study.store, "commit_trial", real)
+    monkeypatch.setattr(study.store, "commit", real)
     r = client.post("/api/trial", json=body, headers={"X-Tab": sim.tab}).json()
     assert r["done"] and r["completion"]["code"] == study.completion_code
 

@@ -28,6 +28,7 @@ import secrets
 import tempfile
 import threading
 import time
+from collections import deque
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 from importlib import resources
@@ -50,6 +51,7 @@ from torchcoadapt.serve.config import SAFE, StudyConfig
 from torchcoadapt.serve.export import write_session
 from torchcoadapt.serve.learner import ParticipantLearner, human_draws_noise, study_trials
 from torchcoadapt.serve.store import Store, sqlite_url, token_hash
+from torchcoadapt.serve.trial import Issued, Simulated
 
 log = logging.getLogger("torchcoadapt.serve")
 
@@ -212,7 +214,10 @@ class Study:
         self.pool = ThreadPoolExecutor(max_workers=cfg.serve.workers, thread_name_prefix="learner")
         self.guard = threading.Lock()  # the learners' cache, between worker threads
         self.new_ids = Bucket(20.0, 100)  # participants made per second, all clients together
-        self.timings: dict[str, list[float]] = {"ack_ms": [], "update_ms": []}
+        self.timings: dict[str, deque[float]] = {  # the latest trials' (the operator's timings)
+            "ack_ms": deque(maxlen=100_000),
+            "update_ms": deque(maxlen=100_000),
+        }
         self.max_command = MAX_COMMAND if cfg.play.input.value == "auto" else 1.0
         self.in_flight = 0
         self.tokens: dict[str, str] = {}  # a token's hash -> its participant (the rows' lookups, once)
@@ -256,10 +261,29 @@ class Study:
         with self.guard:
             self.learners.pop(pid, None)
 
-    def submit(self, pid: str, data: TrialIn) -> dict[str, Any]:
-        """Replay, learn and commit one trial (a worker thread); the page's acknowledgement."""
+    async def work(self, fn: Any, *args: Any) -> Any:
+        """``fn(*args)`` on a worker thread, off the event loop."""
+        self.in_flight += 1
+        try:
+            return await asyncio.get_running_loop().run_in_executor(self.pool, fn, *args)
+        finally:
+            self.in_flight -= 1
+
+    async def learner_of(self, pid: str) -> ParticipantLearner:
+        """The participant's learner: cached, else rebuilt from the database on a worker thread."""
+        learner = self.learners.get(pid)
+        return learner if learner is not None else await self.work(self.learner, pid)
+
+    async def submit(self, pid: str, data: TrialIn) -> dict[str, Any]:
+        """Replay, learn and commit one trial; the page's acknowledgement (the caller holds the
+        participant's lock).
+
+        On the event loop: the replay (a fraction of a millisecond) and, for a trial that does not
+        complete an update, the learner's bookkeeping. A trial that completes an update has its
+        learning step (and the learner's state) on a worker thread. The commit is the committer
+        thread's (:meth:`Store.commit`, a group commit); the answer waits for it."""
         started = time.perf_counter()
-        learner = self.learner(pid)
+        learner = await self.learner_of(pid)
         if data.trial < learner.next:  # sent again (a reload, a lost acknowledgement): the first copy stays
             return self.progress(learner, ack=data.trial, duplicate=True)
         if learner.done:
@@ -273,53 +297,69 @@ class Study:
         except ValueError as err:
             raise ApiError(422, str(err)) from None
         try:
-            record, state = learner.accept(sim)
-            row = {
-                "participant": pid,
-                "trial": issued.index,
-                "issued": json.dumps({**issued.public(), "env": issued.env, "control": issued.control}),
-                "raw": json.dumps([list(r) for r in data.raw]),
-                "t_ms": json.dumps(data.t_ms),
-                "frames": json.dumps(data.frames),
-                "samples": data.samples,
-                "t0": data.t0,
-                "steps": sim.steps,
-                "reached": sim.reached,
-                "ret": sim.ret,
-                "reach_s": data.reach_ms / 1000.0,
-                "theta_deg": issued.theta_deg,
-                "block": issued.block,
-                "received": time.time(),
-            }
-            participant = {
-                "next_trial": learner.next,
-                "updates": learner.updates,
-                "theta_deg": learner.theta_deg,
-                "completed": learner.done,
-                "last_contact": time.time(),
-            }
-            update_row = None
-            if record is not None and state is not None:
-                update_row = {
-                    "participant": pid,
-                    "update": record["update"],
-                    "after_trial": record["after_trial"],
-                    "record": json.dumps(record),
-                    "state": state,
-                }
-            if not self.store.commit_trial(row, participant, update_row):
+            if learner.completes_update:
+                record, state = await self.work(learner.accept, sim)
+            else:
+                record, state = learner.accept(sim)
+            row, participant, update_row = self.rows(pid, issued, data, sim, learner, record, state)
+            if not await asyncio.wrap_future(self.store.commit(row, participant, update_row)):
                 raise RuntimeError("the trial was committed by another request")
         except BaseException:
             self.forget(pid)  # the learner ran ahead of the database: rebuilt on the next request
             raise
-        self.log_events(pid, issued.index, sim, record, learner)
+        self.log_events(pid, issued.index, sim, record)
         took = (time.perf_counter() - started) * 1000
         self.timings["update_ms" if record is not None else "ack_ms"].append(took)
         return self.progress(learner, ack=issued.index, updated=record is not None)
 
-    def log_events(
-        self, pid: str, k: int, sim: Any, record: dict[str, Any] | None, learner: ParticipantLearner
-    ) -> None:
+    def rows(
+        self,
+        pid: str,
+        issued: Issued,
+        data: TrialIn,
+        sim: Simulated,
+        learner: ParticipantLearner,
+        record: dict[str, Any] | None,
+        state: bytes | None,
+    ) -> tuple[dict[str, Any], dict[str, Any], dict[str, Any] | None]:
+        """The trial's row, the participant's new values and the update's row (or None)."""
+        now = time.time()
+        row = {
+            "participant": pid,
+            "trial": issued.index,
+            "issued": json.dumps({**issued.public(), "env": issued.env, "control": issued.control}),
+            "raw": json.dumps([list(r) for r in data.raw]),
+            "t_ms": json.dumps(data.t_ms),
+            "frames": json.dumps(data.frames),
+            "samples": data.samples,
+            "t0": data.t0,
+            "steps": sim.steps,
+            "reached": sim.reached,
+            "ret": sim.ret,
+            "reach_s": data.reach_ms / 1000.0,
+            "theta_deg": issued.theta_deg,
+            "block": issued.block,
+            "received": now,
+        }
+        participant = {
+            "next_trial": learner.next,
+            "updates": learner.updates,
+            "theta_deg": learner.theta_deg,
+            "completed": learner.done,
+            "last_contact": now,
+        }
+        update_row = None
+        if record is not None and state is not None:
+            update_row = {
+                "participant": pid,
+                "update": record["update"],
+                "after_trial": record["after_trial"],
+                "record": json.dumps(record),
+                "state": state,
+            }
+        return row, participant, update_row
+
+    def log_events(self, pid: str, k: int, sim: Simulated, record: dict[str, Any] | None) -> None:
         if not self.cfg.log.tensorboard:
             return
         ev = self.events.get(pid)
@@ -490,7 +530,7 @@ def build_app(study: Study) -> Starlette:
         study.tabs[pid] = tab  # a second tab takes over: the first one's trials are refused
         await asyncio.to_thread(study.store.touch, pid, tab)
         async with study.locks.setdefault(pid, asyncio.Lock()):
-            learner = await _work(study.learner, pid)
+            learner = await study.learner_of(pid)
         return _json({"participant": pid, "page": study.page_config(), **study.progress(learner)})
 
     async def submit(request: Request) -> Response:
@@ -502,14 +542,7 @@ def build_app(study: Study) -> Starlette:
         async with study.locks.setdefault(pid, asyncio.Lock()):
             if study.tabs.get(pid) and study.tabs[pid] != tab:
                 raise ApiError(409, "this study continues in another tab")
-            return _json(await _work(study.submit, pid, data))
-
-    async def _work(fn: Any, *args: Any) -> Any:
-        study.in_flight += 1
-        try:
-            return await asyncio.get_running_loop().run_in_executor(study.pool, fn, *args)
-        finally:
-            study.in_flight -= 1
+            return _json(await study.submit(pid, data))
 
     def operator_ok(request: Request) -> None:
         header = request.headers.get("authorization", "")

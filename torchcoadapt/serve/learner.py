@@ -8,10 +8,14 @@ does, per trial ``k``, what ``play`` does:
    person's clock in its order (the start and target, a simulated human's noise seeds where the
    configured human draws them, the policy's noise seeds). A trial that starts inside its target
    is issued too, as training simulates it (it has no step: the page sends it back at once).
-2. :meth:`accept`: replay the page's deflections (:func:`~torchcoadapt.serve.trial.simulate`),
-   assemble the trial, ``learn_trial``; after every ``N`` trials call
+2. :meth:`accept`: keep the trial, replayed from the page's deflections
+   (:func:`~torchcoadapt.serve.trial.replay`); after every ``N`` trials assemble them
+   (:func:`~torchcoadapt.serve.trial.batch_rollout`) and call
    :func:`~torchcoadapt.learning.step.learning_step`, the one update of the package, with
-   ``adapt=False`` for a batch holding error-clamp trials (as ``play``).
+   ``adapt=False`` for a batch holding error-clamp trials (as ``play``). A person learns on
+   their own: the learner's human is the base :class:`~torchcoadapt.model.humans.Human`, whose
+   ``learn_trial`` (the person's clock) does nothing, so a trial costs no tensor work until its
+   update.
 
 Everything is a pure function of the config, the participant's number and the trials so far.
 :meth:`state` is the learner after an update (torch.save bytes: the policy, the optimiser, the
@@ -28,15 +32,14 @@ from typing import Any
 import torch
 
 from torchcoadapt.config.schedule import schedule_of, task_record
-from torchcoadapt.engines.result import Rollout, concat
 from torchcoadapt.learning.factory import make_human, make_learners
-from torchcoadapt.learning.step import learn_trial, learning_step, needs_step_sums
+from torchcoadapt.learning.step import learning_step, needs_step_sums
 from torchcoadapt.model.human_models import NoisyHuman
 from torchcoadapt.model.humans import Human
 from torchcoadapt.model.noise import trial_seeds
 from torchcoadapt.model.policy import machine_angle_deg
 from torchcoadapt.serve.config import StudyConfig
-from torchcoadapt.serve.trial import Issued, Simulated, simulate, to_rollout
+from torchcoadapt.serve.trial import Issued, Simulated, batch_rollout, replay
 
 
 def study_trials(cfg: StudyConfig) -> int:
@@ -65,7 +68,8 @@ class ParticipantLearner:
         self.schedule = schedule_of(cfg)
         self.gamma = cfg.estimator.gamma
         self.step_sums = needs_step_sums(cfg.estimator)
-        self.batch: list[Rollout] = []
+        self.batch: list[tuple[Issued, Simulated]] = []
+        self._machine: tuple[Any, ...] | None = None  # M, sigma, theta_deg: the same until an update
         self.clamped = False
         self.next = 0  # the trial to be played next
         self.updates = 0
@@ -77,7 +81,14 @@ class ParticipantLearner:
 
     @property
     def theta_deg(self) -> float:
+        if self._machine is not None:  # kept from the last issue (the machine moves only in an update)
+            return float(self._machine[2])
         return float(machine_angle_deg(self.learners.policy)[0])
+
+    @property
+    def completes_update(self) -> bool:
+        """The trial to be played next completes an update (its :meth:`accept` calls the step)."""
+        return len(self.batch) + 1 == self.cfg.train.trials_per_update
 
     @property
     def done(self) -> bool:
@@ -95,8 +106,11 @@ class ParticipantLearner:
             h = trial_seeds(gen, (1, 1), task.twist.device)
             human_seeds = (int(h[0, 0, 0]), int(h[1, 0, 0]))
         seeds = trial_seeds(gen, (1, 1), task.twist.device)
-        params = {n: p.detach() for n, p in policy.named_parameters()}
-        M = tuple(float(m.reshape(-1)[0]) for m in policy.matrix_entries(params))  # type: ignore[operator]
+        if self._machine is None:
+            params = {n: p.detach() for n, p in policy.named_parameters()}
+            M = tuple(float(m.reshape(-1)[0]) for m in policy.matrix_entries(params))  # type: ignore[operator]
+            self._machine = (M, tuple(float(s) for s in policy.sigma), self.theta_deg)  # type: ignore[union-attr]
+        M, sigma, theta_deg = self._machine
         p, e = task.params, cfg.env
         return Issued(
             index=k,
@@ -105,10 +119,10 @@ class ParticipantLearner:
             seeds=(int(seeds[0, 0, 0]), int(seeds[1, 0, 0])),
             M=M,  # type: ignore[arg-type]
             D=tuple(task.twist.reshape(-1).tolist()),  # type: ignore[arg-type]
-            sigma=tuple(float(s) for s in policy.sigma),  # type: ignore[arg-type]
+            sigma=sigma,
             clamp=bool(p.clamp),
             block=self.schedule.block_at(k).index,
-            theta_deg=self.theta_deg,
+            theta_deg=theta_deg,
             human_seeds=human_seeds,
             env={
                 "screen": e.screen,
@@ -132,18 +146,15 @@ class ParticipantLearner:
     def replay(self, raws: list[tuple[float, float]]) -> Simulated:
         """The current trial replayed from the page's deflections (ValueError: not a whole trial)."""
         assert self.issued is not None
-        return simulate(self.issued, raws, self.gamma)
+        return replay(self.issued, raws, self.gamma)
 
     def accept(self, sim: Simulated) -> tuple[dict[str, Any] | None, bytes | None]:
         """Learn from the current trial (replayed as ``sim``) and issue the next; when it completed
         an update, return its record (play's ``update`` line) and the learner's :meth:`state`."""
         issued = self.issued
         assert issued is not None and not self.done
-        L = self.learners
         self.clamped |= issued.clamp
-        trial = to_rollout(L.policy, sim, issued, self.gamma, self.step_sums)
-        learn_trial(L, trial)  # the person's clock: a model human would learn here (a person: no-op)
-        self.batch.append(trial)
+        self.batch.append((issued, sim))
         self.next += 1
         record = state = None
         if len(self.batch) == self.cfg.train.trials_per_update:
@@ -154,8 +165,10 @@ class ParticipantLearner:
         return record, state
 
     def _update(self) -> dict[str, Any] | None:
-        batch = concat(self.batch)
-        self.batch = []
+        batch = batch_rollout(
+            self.learners.policy, self.batch, self.gamma, self.step_sums, self.cfg.env.max_steps
+        )
+        self.batch, self._machine = [], None
         before = self.theta_deg
         adapt, self.clamped = self.cfg.play.adapt and not self.clamped, False
         upd = learning_step(self.learners, trials=batch, adapt=adapt)
@@ -205,7 +218,7 @@ class ParticipantLearner:
         L.optimizer.load_state_dict(s["optimizer"])
         L.generator.set_state(s["generator"])
         self.next, self.updates, self.clamped = int(s["next"]), int(s["updates"]), bool(s["clamped"])
-        self.batch = []
+        self.batch, self._machine = [], None
         self.issued = None if self.done else self.issue()
 
 

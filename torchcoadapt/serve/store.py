@@ -21,6 +21,7 @@ transaction, committed before the page hears back (:meth:`Store.commit_trial`). 
 from __future__ import annotations
 
 import contextlib
+import functools
 import hashlib
 import json
 import queue
@@ -42,6 +43,7 @@ from sqlalchemy import (
     String,
     Table,
     Text,
+    bindparam,
     create_engine,
     event,
     func,
@@ -100,6 +102,16 @@ updates = Table(
     Column("record", Text, nullable=False),
     Column("state", LargeBinary, nullable=False),
 )
+
+
+@functools.cache
+def _move(keys: tuple[str, ...]) -> Any:
+    """``UPDATE participants SET key = :v_key, ... WHERE id = :pid`` (one statement, many rows)."""
+    return (
+        update(participants)
+        .where(participants.c.id == bindparam("pid"))
+        .values({k: bindparam(f"v_{k}") for k in keys})
+    )
 
 
 def token_hash(token: str) -> str:
@@ -271,18 +283,28 @@ class Store:
         update_row: dict[str, Any] | None,
     ) -> bool:
         """Insert the trial (and its update with the learner's state) and move the participant on,
-        in one transaction; False (nothing written) when the trial was committed before.
+        in one transaction; False (nothing written) when the trial was committed before. Returns
+        once the transaction is durable (:meth:`commit`, waited for)."""
+        return self.commit(row, participant, update_row).result()
 
-        Returns once the transaction is durable. Trials that arrive together are committed together
-        (a group commit: one transaction, one sync of the log for all of them, each in a savepoint
-        of its own), so the sync's cost is shared when many participants play at once."""
+    def commit(
+        self,
+        row: dict[str, Any],
+        participant: dict[str, Any],
+        update_row: dict[str, Any] | None,
+    ) -> Future[bool]:
+        """:meth:`commit_trial` without the wait: the future is done once the transaction is durable.
+
+        Trials that arrive together are committed together (a group commit, by one thread: one
+        transaction, one sync of the log for all of them), so the sync's cost is shared when many
+        participants play at once, and the event loop waits for none of it."""
         done: Future[bool] = Future()
         with self._queue_lock:
             if self._committer is None or not self._committer.is_alive():
                 self._committer = threading.Thread(target=self._commit_loop, name="commit", daemon=True)
                 self._committer.start()
             self._queue.put((row, participant, update_row, done))
-        return done.result()
+        return done
 
     def _commit_loop(self) -> None:
         while True:
@@ -290,7 +312,7 @@ class Store:
             if first is None:
                 return
             batch = [first]
-            while len(batch) < 64:
+            while len(batch) < 256:
                 try:
                     item = self._queue.get_nowait()
                 except queue.Empty:
@@ -309,6 +331,29 @@ class Store:
                 done.set_result(ok)
 
     def _commit_batch(self, batch: list[Any]) -> list[bool]:
+        """One transaction for the batch: its trials, updates and participants each in one
+        statement executed for all the rows. Should a trial be there already (sent again and
+        committed by another server on the same database), the transaction is rolled back and the
+        batch committed row by row (:meth:`_commit_rows`), each trial in a savepoint of its own."""
+        try:
+            with self._writing, self.engine.begin() as conn:
+                conn.execute(insert(trials), [row for row, *_ in batch])
+                ups = [u for _, _, u, _ in batch if u is not None]
+                if ups:
+                    conn.execute(insert(updates), ups)
+                by_keys: dict[tuple[str, ...], list[dict[str, Any]]] = {}
+                for row, participant, _, _ in batch:
+                    values = {f"v_{k}": v for k, v in participant.items()}
+                    by_keys.setdefault(tuple(sorted(participant)), []).append(
+                        {"pid": row["participant"], **values}
+                    )
+                for keys, rows in by_keys.items():
+                    conn.execute(_move(keys), rows)
+            return [True] * len(batch)
+        except IntegrityError:
+            return self._commit_rows(batch)
+
+    def _commit_rows(self, batch: list[Any]) -> list[bool]:
         results = []
         with self._writing, self.engine.begin() as conn:
             for row, participant, update_row, _ in batch:

@@ -28,6 +28,7 @@ import math
 from dataclasses import dataclass, field
 from typing import Any
 
+import numpy as np
 import torch
 
 from torchcoadapt.engines.result import Rollout, assemble
@@ -176,9 +177,9 @@ class Stepper:
             shown = a
         nx = min(max(px + shown[0] * e["dt"], self.lo), self.hi)
         ny = min(max(py + shown[1] * e["dt"], self.lo), self.hi)
-        d_prev = math.sqrt((tx - px) ** 2 + (ty - py) ** 2)
-        d_now = math.sqrt((tx - nx) ** 2 + (ty - ny) ** 2)
-        travel = math.sqrt((nx - px) ** 2 + (ny - py) ** 2)
+        d_prev = math.sqrt((tx - px) * (tx - px) + (ty - py) * (ty - py))
+        d_now = math.sqrt((tx - nx) * (tx - nx) + (ty - ny) * (ty - ny))
+        travel = math.sqrt((nx - px) * (nx - px) + (ny - py) * (ny - py))
         r = max(-1.0, min(1.0, (d_prev - d_now) / travel)) if travel > 0 else 0.0
         if self.t == 0:
             sim.first_shown = shown
@@ -217,42 +218,158 @@ def simulate(issued: Issued, raws: list[tuple[float, float]], gamma: float) -> S
     return stepper.sim
 
 
-def to_rollout(
-    policy: torch.nn.Module, sim: Simulated, issued: Issued, gamma: float, step_sums: bool
+def replay(issued: Issued, raws: list[tuple[float, float]], gamma: float) -> Simulated:
+    """:func:`simulate`'s trial, bit for bit, computed on float64 arrays: the server's replay.
+
+    Every step's command, seen state, action, reward and discount is one vectorised expression of
+    the same IEEE operations in the same order as :class:`Stepper`'s (numpy's elementwise
+    ``+ - * / sqrt`` round as Python's; the noise's ``log``, ``cos`` and ``sin`` and the command's
+    ``hypot`` are Python's ``math`` on each element; the positions, the return and the path length
+    are sequential sums, ``np.cumsum``). Where the positions are not a plain sum of the steps (an
+    error-clamp trial, whose direction depends on the position; a step that the screen's edge
+    stops) it is :func:`simulate` itself. Raises ValueError where the deflections do not make a
+    whole trial, as :func:`simulate` does."""
+    T = len(raws)
+    if issued.clamp or issued.empty or T == 0:
+        return simulate(issued, raws, gamma)
+    e, c = issued.env, issued.control
+    v_max = float(e["v_max"])
+    raw = np.array(raws, dtype=np.float64).reshape(T, 2)
+    if c.get("direct"):
+        u = raw * v_max
+    else:
+        n = np.array([math.hypot(x, y) for x, y in raws], dtype=np.float64)
+        moving = (n > c["deadzone"]) & (n != 0)
+        speed = np.full(T, v_max) if c["full_speed"] else v_max * np.minimum(n, 1.0)
+        u = np.where(moving[:, None], speed[:, None] * raw / np.where(moving, n, 1.0)[:, None], 0.0)
+    d11, d12, d21, d22 = issued.D
+    x = np.stack([u[:, 0] * d11 + u[:, 1] * d12, u[:, 0] * d21 + u[:, 1] * d22], 1)
+    u1, u2 = uniform_pairs(issued.seeds[0], issued.seeds[1], T)
+    radius = np.sqrt(-2.0 * np.array([math.log(v) for v in u1.tolist()]))
+    angle = (TWO_PI * u2).tolist()
+    ex = radius * np.array([math.cos(v) for v in angle])
+    ey = radius * np.array([math.sin(v) for v in angle])
+    m11, m12, m21, m22 = issued.M
+    s1, s2 = issued.sigma
+    a = np.stack([m11 * x[:, 0] + m12 * x[:, 1] + s1 * ex, m21 * x[:, 0] + m22 * x[:, 1] + s2 * ey], 1)
+    dt = e["dt"]
+    pos = np.empty((T + 1, 2))
+    pos[0] = issued.start
+    pos[1:] = a * dt
+    np.cumsum(pos, axis=0, out=pos)  # p_t = p_{t-1} + a_t dt, in order
+    lo, hi = e["object_radius"], e["screen"] - e["object_radius"]
+    if pos[1:].min() < lo or pos[1:].max() > hi:  # the edge stops a step: the stepped replay
+        return simulate(issued, raws, gamma)
+    tx, ty = issued.target
+    to_x, to_y = tx - pos[:, 0], ty - pos[:, 1]
+    dist = np.sqrt(to_x * to_x + to_y * to_y)  # (T + 1,)
+    mx, my = pos[1:, 0] - pos[:-1, 0], pos[1:, 1] - pos[:-1, 1]
+    travel = np.sqrt(mx * mx + my * my)
+    ratio = np.divide(dist[:-1] - dist[1:], travel, out=np.zeros(T), where=travel > 0)
+    reward = np.where(travel > 0, np.maximum(-1.0, np.minimum(1.0, ratio)), 0.0)
+    ended = (dist[1:] <= e["target_radius"]) | (np.arange(1, T + 1) >= e["max_steps"])
+    if ended[:-1].any():
+        raise ValueError("the trial has ended")
+    if not ended[-1]:
+        return simulate(issued, raws, gamma)  # its message
+    commanded = (x[:, 0] != 0.0) | (x[:, 1] != 0.0)
+    factor = np.ones(T)
+    factor[1:] = np.where(commanded[:-1], gamma, 1.0)
+    discount = np.where(commanded, np.cumprod(factor), 0.0)  # gamma^(commanded steps before)
+    ret = np.cumsum(np.concatenate([[0.0], discount * reward]))[-1]
+    path_length = np.cumsum(np.concatenate([[0.0], travel]))[-1]
+    return Simulated(
+        raw=[(float(p), float(q)) for p, q in raws],
+        u=_pairs(u),
+        x=_pairs(x),
+        a=_pairs(a),
+        pos=_pairs(pos),
+        reward=reward.tolist(),
+        discount=discount.tolist(),
+        ret=float(ret),
+        path_length=float(path_length),
+        first_shown=(float(a[0, 0]), float(a[0, 1])),
+        done=True,
+        reached=bool(dist[-1] <= e["target_radius"]),
+    )
+
+
+def uniform_pairs(s_a: int, s_b: int, T: int) -> tuple[np.ndarray, np.ndarray]:
+    """:func:`uniform_pair` of steps ``0 .. T - 1`` (two (T,) float64 arrays), in uint64 arithmetic."""
+    c = _counters(T)  # (2, T): hash32(2 t + 1), hash32(2 t + 2)
+    b = _hash32(np.uint64(s_b) ^ _hash32(np.uint64(s_a) ^ c))
+    return ((b[0] >> 9) * 2 + 1).astype(np.float64) * 2.0**-24, (b[1] >> 8).astype(np.float64) * 2.0**-24
+
+
+_COUNTERS = np.zeros((2, 0), dtype=np.uint64)
+
+
+def _counters(T: int) -> np.ndarray:
+    """The counters' hashes of steps ``0 .. T - 1`` (the same for every trial), kept."""
+    global _COUNTERS
+    if _COUNTERS.shape[1] < T:
+        t = np.arange(max(T, 256), dtype=np.uint64)
+        _COUNTERS = _hash32(np.stack([2 * t + 1, 2 * t + 2]))
+    return _COUNTERS[:, :T]
+
+
+def _hash32(x: np.ndarray) -> np.ndarray:
+    x = x ^ (x >> 16)
+    x = (x * MUL1) & MASK32
+    x ^= x >> 15
+    x = (x * MUL2) & MASK32
+    return x ^ (x >> 15)
+
+
+def _pairs(values: np.ndarray) -> list[tuple[float, float]]:
+    return [(p, q) for p, q in values.tolist()]
+
+
+def batch_rollout(
+    policy: torch.nn.Module,
+    trials: list[tuple[Issued, Simulated]],
+    gamma: float,
+    step_sums: bool,
+    max_steps: int,
 ) -> Rollout:
-    """The :class:`Rollout` (P = N = 1) of a replayed trial, as ``play`` assembles its trials."""
+    """The :class:`Rollout` (P = 1, N = ``len(trials)``) of an update's replayed trials, as ``play``
+    assembles its trials, in one go: every step's score by one call of
+    :func:`~torchcoadapt.model.scores.per_trial_scores` (the policy's parameters are the same for
+    all the trials of an update), the per-trial sums over the steps padded to the longest trial
+    (zeros after a trial's end, as :meth:`StepSums.of` wants them)."""
     dtype = policy.sigma.dtype  # type: ignore[union-attr]
     device = policy.sigma.device  # type: ignore[union-attr]
-    T = sim.steps
+    N = len(trials)
+    steps = [sim.steps for _, sim in trials]
+    S, T = sum(steps), max(steps, default=0)
     D = sum(p[0].numel() for p in policy.parameters())
 
     def t(v: Any) -> torch.Tensor:
         return torch.tensor(v, dtype=dtype, device=device)
 
-    start, target = t(issued.start).reshape(1, 1, 2), t(issued.target).reshape(1, 1, 2)
-    if T > 0:
-        x, a = t(sim.x).reshape(1, T, 2), t(sim.a).reshape(1, T, 2)
-        score = per_trial_scores(policy, x, a).reshape(1, 1, T, D)  # each step's grad log pi
-        rewards = t(sim.reward).reshape(1, 1, T)
-        discounts = t(sim.discount).reshape(1, 1, T)
-    else:
-        score = torch.zeros(1, 1, 0, D, dtype=dtype, device=device)
-        rewards = torch.zeros(1, 1, 0, dtype=dtype, device=device)
-        discounts = torch.zeros(1, 1, 0, dtype=dtype, device=device)
-    end = t(sim.pos[-1]).reshape(1, 1, 2)
+    live = torch.arange(T, device=device)[None, :] < torch.tensor(steps, device=device)[:, None]  # (N, T)
+    score = torch.zeros(1, N, T, D, dtype=dtype, device=device)
+    rewards = torch.zeros(1, N, T, dtype=dtype, device=device)
+    discounts = torch.zeros(1, N, T, dtype=dtype, device=device)
+    if S > 0:
+        x = t([v for _, sim in trials for v in sim.x]).reshape(1, S, 2)
+        a = t([v for _, sim in trials for v in sim.a]).reshape(1, S, 2)
+        score[0][live] = per_trial_scores(policy, x, a)[0]  # (S, D): each step's grad log pi
+        rewards[0][live] = t([v for _, sim in trials for v in sim.reward])
+        discounts[0][live] = t([v for _, sim in trials for v in sim.discount])
+    target = t([i.target for i, _ in trials]).reshape(1, N, 2)
+    end = t([sim.pos[-1] for _, sim in trials]).reshape(1, N, 2)
     return assemble(
         psi=score.sum(2),
-        ret=t(sim.ret).reshape(1, 1),
+        ret=t([sim.ret for _, sim in trials]).reshape(1, N),
         reward_sum=rewards.sum(2),
-        steps=torch.tensor([[T]], dtype=torch.int64, device=device),
-        start=start,
+        steps=torch.tensor([steps], dtype=torch.int64, device=device),
+        start=t([i.start for i, _ in trials]).reshape(1, N, 2),
         target=target,
         end_distance=torch.linalg.vector_norm(target - end, dim=-1),
-        first_action=t(sim.first_shown).reshape(1, 1, 2),
-        path_length=t(sim.path_length).reshape(1, 1),
-        target_radius=issued.env["target_radius"],
+        first_action=t([sim.first_shown for _, sim in trials]).reshape(1, N, 2),
+        path_length=t([sim.path_length for _, sim in trials]).reshape(1, N),
+        target_radius=trials[0][0].env["target_radius"],
         engine="person",
-        step_sums=StepSums.of(score, rewards, gamma, T=issued.env["max_steps"], discount=discounts)
-        if step_sums
-        else None,
+        step_sums=StepSums.of(score, rewards, gamma, T=max_steps, discount=discounts) if step_sums else None,
     )
