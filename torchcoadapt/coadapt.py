@@ -27,6 +27,7 @@ import logging
 import math
 import sys
 import time
+from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
@@ -46,7 +47,12 @@ from torchcoadapt.records.entry import run_app
 from torchcoadapt.records.rundir import RunDirError, claim_run
 from torchcoadapt.run.logs import write_json_atomic
 from torchcoadapt.studies.coadapt_figures import make_figures
-from torchcoadapt.studies.theory import boundary_machine_lr, loop_gain_of, person_boundary_machine_lr
+from torchcoadapt.studies.theory import (
+    boundary_machine_lr,
+    loop_gain_of,
+    person_block,
+    person_boundary_machine_lr,
+)
 
 log = logging.getLogger("torchcoadapt.coadapt")
 
@@ -187,6 +193,142 @@ def run_map(cfg: CoadaptConfig, *, progress: bool = False) -> dict[str, Any]:
         "seed": cfg.seed,
         **({"chunk": {"index": m.chunk, "of": m.chunks, "rows": rows}} if m.chunks > 1 else {}),
     }
+
+
+def _mean_recursion(cfg: CoadaptConfig, rate: float, lr: float, G: float) -> tuple[Tensor, float]:
+    """The noiseless linearised loop's residual after each update, ``(U,)`` degrees, from 0, and its
+    update map's spectral radius: the map's single-rate human at ``rate``, the machine at ``lr``
+    (:mod:`torchcoadapt.studies.theory`)."""
+    A, d, N, r = (
+        float(getattr(cfg.human, "a_slow", 1.0)),
+        cfg.optim.decay,
+        cfg.train.trials_per_update,
+        cfg.env.bias_deg,
+    )
+    states = [("human", A, rate), ("machine", 1 - d, (1 - d) * lr * G)]
+    if cfg.train.timeline == Timeline.person:
+        M, v = person_block(states, N)
+    else:  # z' = (diag(D) - v 1^T) z + v r
+        v = torch.tensor([rate, (1 - d) * lr * G], dtype=torch.float64)
+        M = torch.diag(torch.tensor([A, 1 - d], dtype=torch.float64)) - v[:, None]
+    z, out = torch.zeros(2, dtype=torch.float64), []
+    for _ in range(cfg.train.updates):
+        z = M @ z + v * r
+        out.append(r - float(z.sum()))
+    return torch.tensor(out, dtype=torch.float64), float(torch.linalg.eigvals(M).abs().max())
+
+
+def boundary_runs(cfg: CoadaptConfig, factors: Sequence[float], *, z: float = 3.0) -> dict[str, Any]:
+    """The derived stability boundary against runs: for each human rate of ``map.human_rate`` and each
+    factor ``f``, ``map.learners`` pairs with the machine at ``f`` times the boundary's lr (the G of
+    the run's own N, :func:`~torchcoadapt.studies.theory.loop_gain_of`), run as the map runs them.
+
+    Per cell, over the last third of the updates (the tail), with ``z`` standard errors (their SD
+    over the pairs / sqrt(pairs)):
+
+    - **diverges**: the pairs' root-mean-square residual in the tail exceeds the twist by more than
+      ``z`` SE (the loop ends further from its fixed point than it started; a pair flagged past
+      ``map.divergence_deg`` is frozen there and counts with that mark);
+    - **converges**: no pair was flagged, and both the tail's mean residual and its alternating part
+      (the mean of ``(-1)^u e_u``, the mode that flips sign every update, which is the one that loses
+      stability) lie within ``z`` SE of the noiseless linearised loop's (:func:`_mean_recursion`),
+      which has decayed toward its fixed point;
+    - otherwise **neither**.
+    """
+    m, U, r = cfg.map, cfg.train.updates, cfg.env.bias_deg
+    G, G_se = loop_gain_of(cfg, trials=m.gain_trials, seed=cfg.seed)
+    rates = torch.tensor(m.human_rate, dtype=torch.float64)
+    bounds = _boundaries(cfg, G)["boundary_machine_lr"]
+    L, nf, nr = m.learners, len(factors), len(m.human_rate)
+    lr = torch.tensor(
+        [[f * (b or math.nan) for b in bounds] for f in factors], dtype=torch.float64
+    )  # (nf, nr)
+    if not torch.isfinite(lr).all():
+        raise ConfigError(f"map.human_rate={list(m.human_rate)}: a rate has no stable machine lr to scale")
+    device, dtype = cfg.torch_device, cfg.torch_dtype
+    per = lr[:, :, None].expand(nf, nr, L).reshape(-1).to(device, dtype)  # (P,)
+    rate = rates[None, :, None].expand(nf, nr, L).reshape(-1).to(device, dtype)  # (P,)
+    learners = make_learners(cfg, per.shape[0], cfg.seed, machine_lr=per, b_slow=rate)
+    h_hist, m_hist, diverged_at = _train_pairs(cfg, learners, progress=False)
+    e = (r - h_hist - m_hist).double().cpu().reshape(U, nf, nr, L)  # (U, nf, nr, L) residual, degrees
+    flagged = (diverged_at >= 0).cpu().reshape(nf, nr, L)
+    tail = slice(U - max(2, U // 3), U)
+    sign = torch.tensor([(-1.0) ** u for u in range(U)], dtype=torch.float64)[tail, None]  # (T, 1)
+    cells = []
+    for i, f in enumerate(factors):
+        for j, b in enumerate(m.human_rate):
+            et = e[tail, i, j]  # (T, L)
+            rms = (
+                et.abs().clamp_max(m.divergence_deg).pow(2).mean(0).sqrt()
+            )  # (L,) a flagged pair at the mark
+            mean, alt = et.mean(0), (sign * et).mean(0)  # (L,) each
+            lin, rho = _mean_recursion(cfg, b, float(lr[i, j]), G)
+            lin = lin[tail]  # (T,)
+            lin_mean, lin_alt = float(lin.mean()), float((sign[:, 0] * lin).mean())
+
+            def se(x: Tensor) -> float:
+                return float(x.std()) / math.sqrt(L)
+
+            diverges = float(rms.mean()) - z * se(rms) > r
+            converges = (
+                not bool(flagged[i, j].any())
+                and abs(float(mean.mean()) - lin_mean) <= z * se(mean)
+                and abs(float(alt.mean()) - lin_alt) <= z * se(alt)
+            )
+            cells.append(
+                {
+                    "human_rate": b,
+                    "factor": f,
+                    "machine_lr": float(lr[i, j]),
+                    "predicted": "stable" if f < 1 else "unstable",
+                    "radius": rho,
+                    "verdict": "diverges" if diverges else "converges" if converges else "neither",
+                    "flagged": int(flagged[i, j].sum()),
+                    "tail_rms_deg": float(rms.mean()),
+                    "tail_rms_se": se(rms),
+                    "tail_mean_deg": float(mean.mean()),
+                    "tail_mean_se": se(mean),
+                    "tail_alternating_deg": float(alt.mean()),
+                    "tail_alternating_se": se(alt),
+                    "linear_mean_deg": lin_mean,
+                    "linear_alternating_deg": lin_alt,
+                }
+            )
+    return {
+        "timeline": cfg.train.timeline.value,
+        "trials_per_update": cfg.train.trials_per_update,
+        "loop_gain_G": G,
+        "loop_gain_G_se": G_se,
+        "boundary_machine_lr": bounds,
+        "pairs_per_cell": L,
+        "updates": U,
+        "z": z,
+        "cells": cells,
+    }
+
+
+def boundary_table(result: dict[str, Any]) -> str:
+    """:func:`boundary_runs`' cells as a Markdown table (the linear loop's alternating part where
+    it decays; where it grows, the runs are judged by their RMS)."""
+
+    def row(c: dict[str, Any]) -> str:
+        linear = f"{c['linear_alternating_deg']:.2f}" if c["radius"] < 1 else "grows"
+        return (
+            f"| {c['human_rate']:g} | {c['factor']:g} | {c['machine_lr']:.4f} | {c['radius']:.3f} "
+            f"| {c['flagged']} of {result['pairs_per_cell']} "
+            f"| {c['tail_rms_deg']:.1f} ± {c['tail_rms_se']:.1f} "
+            f"| {c['tail_alternating_deg']:.2f} ± {c['tail_alternating_se']:.2f} ({linear}) "
+            f"| {c['verdict']} |"
+        )
+
+    head = (
+        f"N = {result['trials_per_update']}, G = {result['loop_gain_G']:.3f}, {result['timeline']} clock, "
+        f"{result['updates']} updates, z = {result['z']:g}\n\n"
+        "| B | x boundary | machine lr | radius | flagged | tail RMS (deg) "
+        "| tail alternating (linear) | run |\n"
+        "| ---: | ---: | ---: | ---: | ---: | ---: | ---: | --- |\n"
+    )
+    return head + "\n".join(row(c) for c in result["cells"])
 
 
 def diverged_line(summary: dict[str, Any]) -> str | None:
