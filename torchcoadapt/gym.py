@@ -62,6 +62,9 @@ from torchcoadapt.model.humans import Observation, Outcome
 from torchcoadapt.model.task import TaskState, signed_angle
 
 ENV_ID = "torchcoadapt/Reach-v0"
+MAX_REDRAWS = 10_000
+"""Draws of a trial's start and target before a screen is given up as one that cannot make a trial
+(with 1 % of the draws outside the target, the chance of reaching it is below 1e-43)."""
 
 
 def compose(overrides: Sequence[str] = ()) -> Config:
@@ -126,9 +129,12 @@ class TrialBatch:
         self.generator.manual_seed(seed)
 
     def _draw(self, K: int) -> TaskState:
-        """``K`` new trials; those that start inside their target are redrawn."""
+        """``K`` new trials; those that start inside their target are redrawn (at most
+        :data:`MAX_REDRAWS` times: the config's screen lets at least 1 % of the starts lie outside)."""
         s = self.task.reset(1, K, self.generator)
-        while bool(s.done.any()):
+        for _ in range(MAX_REDRAWS):
+            if not bool(s.done.any()):
+                break
             again = self.task.reset(1, K, self.generator)
             keep = ~s.done[..., None]  # (1, K, 1)
             s = TaskState(
@@ -136,6 +142,11 @@ class TrialBatch:
                 target=torch.where(keep, s.target, again.target),
                 done=s.done & again.done,
                 steps=s.steps,
+            )
+        if bool(s.done.any()):
+            raise ConfigError(
+                f"env.screen={self.cfg.env.screen:g}: {MAX_REDRAWS} draws left a start inside its target "
+                "(env.target_radius, env.object_radius): make the screen larger or the target smaller"
             )
         return s
 

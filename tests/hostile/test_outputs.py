@@ -304,3 +304,23 @@ def test_gym_num_envs_that_cannot_fit_in_memory_are_refused(gym_cfg: Any, capped
     for bad in (0, -1, 2.5, True):
         with pytest.raises(ValueError, match="num_envs must be an integer >= 1"):
             ReachVectorEnv(bad, cfg=gym_cfg)  # type: ignore[arg-type]
+
+
+def test_a_gym_screen_whose_starts_all_lie_inside_the_target_ends_in_one_error(
+    gym_cfg: Any, capped: Any, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """gym's ``_draw`` looped forever on such a screen; the schema refuses one, and the env bounds its
+    redraws too (here every draw of the task is made to start inside its target)."""
+    from torchcoadapt import gym as tca_gym
+
+    env = tca_gym.ReachEnv(cfg=gym_cfg)
+    reset = env.batch.task.reset
+
+    def inside(P: int, N: int, generator: Any) -> Any:
+        s = reset(P, N, generator)
+        return type(s)(pos=s.target.clone(), target=s.target, done=s.done | True, steps=s.steps)
+
+    monkeypatch.setattr(env.batch.task, "reset", inside)
+    monkeypatch.setattr(tca_gym, "MAX_REDRAWS", 50)
+    with capped(30), pytest.raises(ConfigError, match="50 draws left a start inside its target"):
+        env.reset(seed=0)
