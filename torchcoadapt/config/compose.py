@@ -117,9 +117,15 @@ def _allowed_type(cause: BaseException | None) -> str:
         return _TYPES.get(m.group(1), m.group(1))
     if "is not a valid bool" in text:
         return "true or false"
-    if m := re.search(r"expected one of \[([^\]]*)\]", text):
-        return f"one of {m.group(1)}"
+    if choices := _choices(cause):
+        return f"one of {', '.join(choices)}"
     return text.splitlines()[0] if text else "a value of the schema's type"
+
+
+def _choices(cause: BaseException | None) -> list[str]:
+    """The allowed values of an enum key, from OmegaConf's refusal of another (none: not an enum's)."""
+    m = re.search(r"expected one of \[([^\]]*)\]", str(cause or ""))
+    return [c.strip() for c in m.group(1).split(",") if c.strip()] if m else []
 
 
 def explain(err: BaseException, config_name: str, overrides: Sequence[Override]) -> str:
@@ -142,7 +148,8 @@ def explain(err: BaseException, config_name: str, overrides: Sequence[Override])
         return f"+{key} is not allowed: {key} is already a key, so set it without the +: {key}={value}"
     if m := re.search(r"Error merging override (\S+)", text):
         key, _, value = m.group(1).lstrip("~+").partition("=")
-        return f"{key}={value!r} is not allowed: {key} must be {_allowed_type(err.__cause__)}"
+        close = did_you_mean(value, _choices(err.__cause__))  # an enum's closest value, for a typo
+        return f"{key}={value!r} is not allowed: {key} must be {_allowed_type(err.__cause__)}{close}"
     first = " ".join(text.split()).split(" Config search path")[0]
     return first.split(" See https://")[0]
 
@@ -381,6 +388,8 @@ class ArgumentParser(argparse.ArgumentParser):
                 else did_you_mean(u.split("=")[0], self._own_keys())
                 for u in unknown
             )
+        if m := re.search(r"invalid choice: '([^']*)' \(choose from ([^)]*)\)", message):  # a choices= typo
+            message += did_you_mean(m.group(1), re.findall(r"'([^']*)'", m.group(2)))
         fail(f"{message} (see {self.prog} --help)")
 
 

@@ -50,7 +50,7 @@ from typing import Any
 
 import torch
 
-from torchcoadapt.config.schema import Config, ConfigError, check_distortion
+from torchcoadapt.config.schema import Config, ConfigError, check_distortion, require_one_of
 from torchcoadapt.model.distortion import DISTORTION_KEYS
 from torchcoadapt.model.task import TaskParams
 
@@ -226,14 +226,8 @@ def _drift(raw: Any, where: str) -> Drift:
             f"unknown key {where}.{unknown[0]}; allowed keys of a drift: {', '.join(DRIFT_FIELDS)}"
         )
     kind, key = raw.get("kind"), raw.get("key", "bias_deg")
-    if kind not in DRIFT_KINDS:
-        raise ConfigError(
-            f"{where}.kind={kind!r} is not allowed: {where}.kind must be one of {', '.join(DRIFT_KINDS)}"
-        )
-    if key not in DRIFT_KEYS:
-        raise ConfigError(
-            f"{where}.key={key!r} is not allowed: {where}.key must be one of {', '.join(DRIFT_KEYS)}"
-        )
+    require_one_of(f"{where}.kind", kind, DRIFT_KINDS)
+    require_one_of(f"{where}.key", key, DRIFT_KEYS)
     values = {
         f: _number(raw[f], f"{where}.{f}", "a finite number")
         for f in ("to", "amplitude", "period", "sd")

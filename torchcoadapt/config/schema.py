@@ -72,6 +72,15 @@ def _require(ok: bool, key: str, allowed: str, value: Any) -> None:
         raise ConfigError(f"{key}={value!r} is not allowed: {key} must be {allowed}")
 
 
+def require_one_of(key: str, value: Any, options: Iterable[str]) -> None:
+    """Refuse a ``value`` of the choice ``key`` that is not one of ``options``: one line naming them
+    all and the closest (:func:`did_you_mean`)."""
+    options = list(options)
+    if value not in options:
+        close = did_you_mean(value, options) if isinstance(value, str) else ""
+        raise ConfigError(f"{key}={value!r} is not allowed: {key} must be one of {', '.join(options)}{close}")
+
+
 MAX_MAGNITUDE = 1e6
 """Largest screen size, speed, time step or sigma accepted: beyond it float32 sums can overflow."""
 MIN_SIGMA = 1e-6
@@ -180,9 +189,7 @@ def check_trials_can_be_made(p: TaskParams) -> None:
 def check_distortion(p: TaskParams, prefix: str) -> None:
     """Refuse a distortion that is not one of :data:`~torchcoadapt.model.distortion.DISTORTIONS`
     or whose parameters are out of range (``prefix``: where the keys were given, e.g. ``env.``)."""
-    _require(
-        p.distortion in DISTORTIONS, f"{prefix}distortion", f"one of {', '.join(DISTORTIONS)}", p.distortion
-    )
+    require_one_of(f"{prefix}distortion", p.distortion, DISTORTIONS)
     _require(_in(-180, p.bias_deg, 180), f"{prefix}bias_deg", "in [-180, 180]", p.bias_deg)
     _require(_in(-360, p.mirror_deg, 360), f"{prefix}mirror_deg", "in [-360, 360]", p.mirror_deg)
     _require(_in(-100, p.shear, 100), f"{prefix}shear", "in [-100, 100]", p.shear)
@@ -372,6 +379,17 @@ class PolicyConfig:
             "null (the identity) or four numbers [m11, m12, m21, m22] in [-1e3, 1e3], not all 0",
             None if self.m0 is None else list(self.m0),
         )  # fmt: skip
+        # a key that only the linear policy reads is refused, not ignored
+        if self.name == PolicyName.rotation:
+            for key, given, instead in (
+                ("m0", self.m0 is not None, "the rotation policy starts at policy.theta0_deg"),
+                ("gain", self.gain != Gain.fixed, "a rotation keeps the joystick's speed"),
+            ):
+                if given:
+                    raise ConfigError(
+                        f"policy.{key}={_show(getattr(self, key))} is not allowed with policy=rotation: only "
+                        f"the linear policy (policy=linear) reads policy.{key}; {instead}"
+                    )
 
 
 @dataclass
@@ -469,6 +487,10 @@ class TrainConfig:
     pair's trials one after another, the human learning after every trial and the machine after
     every N, as in play (engine=native: one C call per update for the ideal, noisy, adaptive and
     pg humans; other engines and humans: one rollout call per trial)."""
+    record_trials: int = 0
+    """Record the trials of the first K learners, step by step, in the session format that play
+    writes and fit reads (<run dir>/trials/learner_<p>/session.jsonl); 0: none. A recorded run
+    goes to the generic engine (torchcoadapt/run/trials.py)."""
 
     def __post_init__(self) -> None:
         _require(self.updates >= 1, "train.updates", "an integer >= 1", self.updates)
@@ -479,6 +501,12 @@ class TrainConfig:
         _require(self.check_every >= 1, "train.check_every", "an integer >= 1", self.check_every)
         _require(
             self.checkpoint_every >= 0, "train.checkpoint_every", "an integer >= 0", self.checkpoint_every
+        )
+        _require(
+            0 <= self.record_trials <= self.population,
+            "train.record_trials",
+            f"an integer from 0 (none) to train.population ({self.population})",
+            self.record_trials,
         )
 
 
@@ -528,7 +556,7 @@ class Config:
         )
         name = getattr(self.human, "name", None)
         humans = [n for group, n, _ in SCHEMAS if group == "human"]
-        _require(name in humans, "human.name", f"one of {', '.join(humans)}", name)
+        require_one_of("human.name", name, humans)
         if self.estimator.baseline == "optimal":
             _require(
                 self.train.trials_per_update >= 2,
@@ -752,7 +780,10 @@ def check_device(device: str) -> None:
     try:
         dev = torch.device(device)
     except (RuntimeError, ValueError):
-        raise ConfigError(f"device={device!r} is not allowed: device must be one of {allowed}") from None
+        close = did_you_mean(device, ["cpu", "auto", "cuda"])
+        raise ConfigError(
+            f"device={device!r} is not allowed: device must be one of {allowed}{close}"
+        ) from None
     ok = dev.type == "cuda" and torch.cuda.is_available() and (dev.index or 0) < torch.cuda.device_count()
     _require(ok, "device", f"one of {allowed}", device)
 
