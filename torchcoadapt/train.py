@@ -56,6 +56,7 @@ from torchcoadapt.run.logs import (
 from torchcoadapt.run.metrics import schedule_scalars, update_scalars
 from torchcoadapt.run.summary import build_summary, final_metrics, same_run
 from torchcoadapt.run.threads import one_torch_thread
+from torchcoadapt.run.trials import TrialRecorder, recorder_for
 from torchcoadapt.run.writer import RunWriter
 
 log = logging.getLogger("torchcoadapt.train")
@@ -111,7 +112,15 @@ def _train(
     run_cfg = cfg if cfg.train.updates == U else replace(cfg, train=replace(cfg.train, updates=U))
     with RunLife(run_dir, run_cfg, learners, writer, ready=ready) as life:
         engines = life.state.engines  # the engine that ran -> updates it ran (checkpointed)
-        last = _loop(cfg, schedule, learners, life, engines, U)
+        recorder = recorder_for(run_dir, cfg, learners, schedule, resumed=life.start > 0)  # record_trials
+        try:
+            last = _loop(cfg, schedule, learners, life, engines, U, recorder)
+        except BaseException:
+            if recorder is not None:
+                recorder.close("error")
+            raise
+        if recorder is not None:
+            recorder.close("closed" if life.stop.requested else "completed")
         life.stop.restore()
         life.save_last()
         summary = build_summary(cfg, learners, life.state, schedule, engines, life.stop.name)
@@ -129,7 +138,13 @@ def _train(
 
 
 def _loop(
-    cfg: Config, schedule: Schedule, learners: Learners, life: RunLife, engines: dict[str, int], U: int
+    cfg: Config,
+    schedule: Schedule,
+    learners: Learners,
+    life: RunLife,
+    engines: dict[str, int],
+    U: int,
+    recorder: TrialRecorder | None = None,
 ) -> dict[str, float]:
     """The updates from the run's state to ``U`` (or to a signal); the last update's scalars.
 
@@ -147,7 +162,7 @@ def _loop(
     learners.prepare()  # the engine is loaded (built once) before the clock starts
     t0 = time.perf_counter()
     for update in bar:
-        values = state.last = _update(cfg, schedule, learners, life, engines, update, U)
+        values = state.last = _update(cfg, schedule, learners, life, engines, update, U, recorder)
         bar.set_postfix(theta_deg=f"{values['machine/theta_deg']:.2f}")
         state.update = update + 1
         if (life.ckpt.due(state.update) and state.update < U) or life.stop.requested:
@@ -169,6 +184,7 @@ def _update(
     engines: dict[str, int],
     update: int,
     U: int,
+    recorder: TrialRecorder | None = None,
 ) -> dict[str, float]:
     """One update: N trials (or chunks of N until g converged) -> estimate -> machine step ->
     human learns (the machine does not learn from error-clamp trials); its scalars, logged."""
@@ -183,6 +199,8 @@ def _update(
         learners, record=record, adapt=not params.clamp, stop=lambda: stop.requested, tasks=tasks
     )
     assert upd is not None  # simulated trials always complete the update
+    if recorder is not None:
+        recorder.update(upd, update)
     batch, est = upd.batch, upd.est  # est: (P, D)
     engines[upd.engine] = engines.get(upd.engine, 0) + 1
     state.trials += int(upd.trials.sum())  # summed over learners
