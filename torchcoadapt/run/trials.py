@@ -18,8 +18,8 @@ outcome is the task's own :meth:`~torchcoadapt.model.task.ReachTask.step` of the
 subclasses are not the exact classes the fast engines write out, so the engine chooser sends every
 rollout to the generic engine and says so once in the run's log (``... RecordingAdaptiveHuman with
 RecordingRotationPolicy runs on the generic engine``). The generic engine simulates the same trials
-as the others for a seed (tests/test_native.py), so recording changes the run's speed, not its
-numbers.
+as the others for a seed (to the engines' stated tolerance, tests/test_native.py), so recording
+changes the run's speed, not its results.
 
 The trials of one update are written when the update ends (each trial's lines in one synced write,
 as ``play`` does); a run that is stopped keeps the trials of its finished updates. A resumed run
