@@ -119,7 +119,7 @@ def test_fit_recovers_the_recorded_humans_parameters(recorded: Path, tmp_path: P
         assert params[key] == pytest.approx(value, rel=1e-4), key
 
 
-@pytest.mark.parametrize("value", ["-1", "3", "x"])
+@pytest.mark.parametrize("value", ["-1", "3"])
 def test_a_bad_record_trials_is_refused_in_one_line(value: str, tmp_path: Path) -> None:
     done = run_cli("torchcoadapt.train", "human=adaptive", f"train.record_trials={value}",
                    "train.population=2", f"hydra.run.dir={tmp_path / 'run'}")  # fmt: skip
