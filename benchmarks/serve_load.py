@@ -116,7 +116,7 @@ async def drive(base: str, participants: int, seconds: float, burst: int, server
     steady: dict[str, list[float]] = {"ack": [], "update": [], "refused": []}
     rng = random.Random(0)
     end = time.monotonic() + seconds
-    cpu0, wall0 = cpu_seconds(server_pid), time.monotonic()
+    cpu0, wall0, own0 = cpu_seconds(server_pid), time.monotonic(), time.process_time()
 
     async def pace(p: Participant) -> None:
         await asyncio.sleep(rng.uniform(0, 2))
@@ -125,7 +125,7 @@ async def drive(base: str, participants: int, seconds: float, burst: int, server
             await asyncio.sleep(rng.uniform(1, 2))
 
     await asyncio.gather(*(pace(p) for p in people))
-    cpu1, wall1 = cpu_seconds(server_pid), time.monotonic()
+    cpu1, wall1, own1 = cpu_seconds(server_pid), time.monotonic(), time.process_time()
     steady_trials = len(steady["ack"]) + len(steady["update"])
 
     bursty: dict[str, list[float]] = {"ack": [], "update": [], "refused": []}
@@ -149,6 +149,7 @@ async def drive(base: str, participants: int, seconds: float, burst: int, server
     return {
         "people": people, "steady": steady, "bursty": bursty, "steady_trials": steady_trials,
         "cpu_s": cpu1 - cpu0, "wall_s": wall1 - wall0, "sent": sent, "ok": ok, "burst_s": burst_s,
+        "client_cpu_s": own1 - own0,
     }  # fmt: skip
 
 
@@ -207,7 +208,9 @@ def main() -> None:
     print(f"  update (N = {N}): p50 {pct(s['update'], 0.5):.1f} ms, p99 {pct(s['update'], 0.99):.1f} ms")
     print(
         f"  server CPU: {cores:.2f} cores in all, {1000 * cores / args.participants:.2f} ms of CPU "
-        f"per second per participant ({100 * cores / args.participants:.2f} % of a core)"
+        f"per second per participant ({100 * cores / args.participants:.2f} % of a core), "
+        f"{1000 * r['cpu_s'] / max(r['steady_trials'], 1):.2f} ms per trial (HTTP included); "
+        f"the clients: {r['client_cpu_s'] / r['wall_s']:.2f} cores"
     )
     print(
         f"burst: {args.participants} participants x {args.burst} trials back to back: {r['sent']} sent, "

@@ -35,6 +35,7 @@ from importlib import resources
 from pathlib import Path
 from typing import Any
 
+import numpy as np
 import torch
 from starlette.applications import Starlette
 from starlette.exceptions import HTTPException
@@ -112,7 +113,10 @@ def _int(v: Any, key: str, lo: int, hi: int) -> int:
 def _num(v: Any, key: str, lo: float, hi: float) -> float:
     if isinstance(v, bool) or not isinstance(v, int | float):
         raise ApiError(422, f"{key} must be a number")
-    v = float(v)
+    try:
+        v = float(v)
+    except OverflowError:  # an integer beyond float64
+        v = math.inf
     if not math.isfinite(v) or not lo <= v <= hi:
         raise ApiError(422, f"{key} must be a finite number in [{lo:g}, {hi:g}]")
     return v
@@ -124,6 +128,44 @@ def _list(v: Any, key: str, most: int) -> list[Any]:
     if len(v) > most:
         raise ApiError(422, f"{key} has {len(v)} entries, at most {most} allowed")
     return v
+
+
+_NUMBER = (int, float)
+
+
+def _nums(values: list[Any], key: str, lo: float, hi: float) -> list[float]:
+    """Every entry of ``values`` by :func:`_num` (the refusal names the first bad one); a list of
+    plain numbers all in range is checked at once on an array."""
+    if all(type(v) in _NUMBER for v in values):  # (not bool: its type is not int)
+        try:
+            arr = np.array(values, dtype=np.float64)
+        except OverflowError:  # an integer beyond float64: refused below
+            arr = None
+        if arr is not None and (
+            arr.size == 0 or (np.isfinite(arr).all() and arr.min() >= lo and arr.max() <= hi)
+        ):
+            return arr.tolist()
+    return [_num(v, f"{key}[{j}]", lo, hi) for j, v in enumerate(values)]
+
+
+def _pairs_fast(raws: list[Any], max_command: float) -> list[tuple[float, float]] | None:
+    """``raw`` checked at once where it is a list of pairs of plain numbers, all in range; None
+    where any is not (the pairs are then checked one by one, the refusal naming the first)."""
+    if not all(
+        type(p) is list and len(p) == 2 and type(p[0]) in _NUMBER and type(p[1]) in _NUMBER for p in raws
+    ):
+        return None
+    try:
+        arr = np.array(raws, dtype=np.float64).reshape(len(raws), 2)
+    except OverflowError:
+        return None
+    if arr.size and not (
+        np.isfinite(arr).all()
+        and np.abs(arr).max() <= max_command
+        and np.hypot(arr[:, 0], arr[:, 1]).max() <= max_command * (1 + 1e-9)
+    ):
+        return None
+    return [(x, y) for x, y in arr.tolist()]
 
 
 def parse_trial(body: Any, max_steps: int, max_command: float) -> TrialIn:
@@ -140,8 +182,8 @@ def parse_trial(body: Any, max_steps: int, max_command: float) -> TrialIn:
         raise ApiError(422, f"missing field {missing[0]!r}")
     trial = _int(body["trial"], "trial", 0, 10**6)
     raws = _list(body["raw"], "raw", max_steps)
-    raw: list[tuple[float, float]] = []
-    for j, pair in enumerate(raws):
+    raw = _pairs_fast(raws, max_command)
+    for j, pair in enumerate(raws if raw is None else ()):
         if not isinstance(pair, list) or len(pair) != 2:
             raise ApiError(422, f"raw[{j}] must be a pair of numbers")
         x, y = (
@@ -150,18 +192,14 @@ def parse_trial(body: Any, max_steps: int, max_command: float) -> TrialIn:
         )
         if math.hypot(x, y) > max_command * (1 + 1e-9):
             raise ApiError(422, f"raw[{j}] is longer than {max_command:g}")
-        raw.append((x, y))
-    t_ms = [
-        _num(v, f"t_ms[{j}]", 0.0, MAX_TIME_MS) for j, v in enumerate(_list(body["t_ms"], "t_ms", max_steps))
-    ]
+    if raw is None:  # no refusal above: every pair is valid
+        raw = [(float(x), float(y)) for x, y in raws]
+    t_ms = _nums(_list(body["t_ms"], "t_ms", max_steps), "t_ms", 0.0, MAX_TIME_MS)
     if len(t_ms) != len(raw):
         raise ApiError(422, f"t_ms has {len(t_ms)} entries for {len(raw)} steps")
     if any(b < a for a, b in itertools.pairwise(t_ms)):
         raise ApiError(422, "t_ms must not decrease")
-    frames = [
-        _num(v, f"frames[{j}]", 0.0, MAX_TIME_MS)
-        for j, v in enumerate(_list(body["frames"], "frames", MAX_FRAMES))
-    ]
+    frames = _nums(_list(body["frames"], "frames", MAX_FRAMES), "frames", 0.0, MAX_TIME_MS)
     return TrialIn(
         trial=trial,
         raw=raw,
