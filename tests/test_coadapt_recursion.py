@@ -25,9 +25,8 @@ After ``abc_both``'s B (one update at a residual near -60 deg, far outside the l
 machines spread by 20 to 70 deg (one pair slips a full turn), so the band is loose from there on.
 
 What it cannot tell at P = 64: the runs' machine runs 1 to 2 SE ahead of the recursion through
-``both_adaptive``'s first updates and ``abc_both``'s A; a least-squares fit of G to the machine's
-mean gives about 2.1 and 1.5 there (against G at N of 1.76 and 1.20), 1.7 in ``washout_both``. So
-the one-estimate G of 16384 trials (2.06) is not excluded by these runs; that the person's clock
+``both_adaptive``'s first updates and ``abc_both``'s A, and the recursion with the one-estimate G of
+16384 trials (2.06) stays inside the band as well, so these runs do not exclude it; that the person's clock
 changes the machine's effective gain (its exploration moves the human, whose later trials then
 enter the same-batch baseline) is a conjecture that no test here checks.
 """
