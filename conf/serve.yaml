@@ -7,15 +7,26 @@ defaults:
   - env: paper
   - human: ideal
   - policy: rotation
-  - estimator: reinforce
+  - estimator: gpomdp
   - optim: sgd
   - _self_
   - debug: null  # debug=smoke: 3 updates of 4 trials per participant
   - override hydra/help: serve
 
+# The learning defaults are play's (conf/play.yaml: the estimator, its gamma, N, the learning rate),
+# chosen on simulated participants with a person's timing (docs/play.md, "Play's defaults"); a
+# study's participant is such a person. Hydra cannot compose play.yaml into this file (its schema
+# and hydra/help are play's), so they are written again here, and tests/serve/test_cli.py checks
+# that they equal play's composed values.
+estimator:
+  gamma: 0.3
+
+optim:
+  lr: 0.12
+
 train:
-  trials_per_update: 10
-  updates: 15  # serve.trials=null: 15 x 10 = 150 trials per participant
+  trials_per_update: 20
+  updates: 20  # serve.trials=null: 20 x 20 = 400 trials per participant, play.trials
   timeline: person  # a person learns after every trial; the machine after every trials_per_update
 
 play:

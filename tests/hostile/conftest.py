@@ -388,10 +388,14 @@ WRITING_APPS = {
         "fit", "torchcoadapt.fit.app", lambda t, o: [f"session={_session_for(t)}", f"out={o}"], ["starts=0"]
     ),
 }
-PENDING = {  # apps whose entry point does not claim its directory yet: the change each needs
-    "serve": "serve claims its folder (ClaimRunDir, lock(app='serve')); a study serves until a signal: "
-    "its contract case needs a command that ends (debug=smoke with a time limit)",
-}
+WRITING_APPS["serve"] = WritingApp(  # a study that stops by itself (serve.max_seconds)
+    "serve",
+    "torchcoadapt.serve.__main__",
+    lambda t, o: ["debug=smoke", "serve.port=0", "serve.max_seconds=2", f"hydra.run.dir={o}"],
+    ["serve.port=-3"],
+)
+
+PENDING: dict[str, str] = {}  # apps whose entry point does not claim its directory yet: the change each needs
 
 
 @pytest.fixture(

@@ -57,3 +57,39 @@ def test_debug_smoke_serves_a_page(start_server, tmp_path) -> None:
         assert c.get("/static/noise.js").status_code == 200
     code, out = server.stop(signal.SIGTERM)
     assert code == 0 and "stopped" in out
+
+
+def test_a_study_learns_with_plays_defaults() -> None:
+    """conf/serve.yaml writes play's learning defaults again (Hydra cannot compose play.yaml into it):
+    the estimator, the optimiser, N and the person's clock as ``python -m torchcoadapt.play``
+    composes them, and as many trials as a session of play."""
+    from hydra import compose, initialize_config_dir
+    from omegaconf import OmegaConf
+
+    from torchcoadapt import conf_dir
+    from torchcoadapt.serve.config import register_serve
+    from torchcoadapt.serve.learner import study_trials
+
+    from .conftest import study_cfg
+
+    register_serve()
+    with initialize_config_dir(config_dir=str(conf_dir()), version_base="1.3"):
+        play = compose(config_name="play")
+        serve = compose(config_name="serve")
+
+    def value(cfg, key):
+        v = OmegaConf.select(cfg, key)
+        return OmegaConf.to_container(v) if OmegaConf.is_config(v) else v
+
+    for key in ("estimator", "optim", "train.trials_per_update", "train.timeline"):
+        assert value(serve, key) == value(play, key), key
+    assert play.estimator.name == "gpomdp" and play.optim.lr == 0.12  # what docs/play.md chose
+    assert study_trials(study_cfg()) == play.play.trials
+
+
+def test_serve_max_seconds_ends_the_study_as_sigterm_does(tmp_path) -> None:
+    result = _run("debug=smoke", "serve.port=0", "serve.max_seconds=1.5", f"hydra.run.dir={tmp_path / 's'}")
+    assert result.returncode == 0, result.stderr
+    assert "participant URL: http://127.0.0.1:" in result.stdout
+    assert "stopped: every acknowledged trial is in the database" in result.stdout
+    assert (tmp_path / "s" / "study.sqlite").is_file() and "Traceback" not in result.stderr

@@ -43,7 +43,8 @@ def hydra_main(cfg: DictConfig) -> None:
 
 
 def run(cfg: object, run_dir: Path) -> None:
-    """Serve the study in ``run_dir`` until SIGINT or SIGTERM (in-flight requests finish first)."""
+    """Serve the study in ``run_dir`` until SIGINT or SIGTERM, or ``serve.max_seconds`` (in-flight
+    requests finish first)."""
     import torch
     import uvicorn
 
@@ -68,6 +69,8 @@ def run(cfg: object, run_dir: Path) -> None:
 
     async def serve() -> None:
         task = asyncio.create_task(server.serve())
+        if s.max_seconds is not None:  # serve.max_seconds: stop as SIGTERM stops
+            asyncio.get_running_loop().call_later(s.max_seconds, setattr, server, "should_exit", True)
         while not server.started and not task.done():
             await asyncio.sleep(0.02)
         if server.started:

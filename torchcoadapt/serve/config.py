@@ -72,6 +72,9 @@ class ServeConfig:
     """A second tab takes the study over (the first one says so); false: the second is refused."""
     secure_cookie: bool = False
     """Mark the cookie Secure (behind a TLS reverse proxy)."""
+    max_seconds: float | None = None
+    """Stop serving this many seconds after the start, as on SIGTERM (what is in flight finishes,
+    exit 0); null: until a signal. ``debug=smoke serve.max_seconds=5``: a study that ends."""
     workers: int = 8
     """Threads that run trials' replays and learning steps off the event loop and wait for their
     commits (trials that wait together are committed together)."""
@@ -91,6 +94,12 @@ class ServeConfig:
         _require(0 <= self.preview_s <= 10, "serve.preview_s", "in [0, 10]", self.preview_s)
         _require(self.break_every >= 0, "serve.break_every", "an integer >= 0", self.break_every)
         _require(1 <= self.workers <= 64, "serve.workers", "in [1, 64]", self.workers)
+        _require(
+            self.max_seconds is None or 0 < self.max_seconds < float("inf"),
+            "serve.max_seconds",
+            "null (until a signal) or a number of seconds > 0",
+            self.max_seconds,
+        )
         _require(
             self.operator_token == "" or len(self.operator_token) >= 16,
             "serve.operator_token",
