@@ -39,7 +39,7 @@ import json
 import math
 import os
 import warnings
-from collections.abc import Iterator
+from collections.abc import Iterator, Sequence
 from dataclasses import dataclass, field
 from enum import Enum
 from pathlib import Path
@@ -186,6 +186,72 @@ class Trial:
     """The trial's task: distortion, its keys and clamp (None in sessions recorded before them)."""
 
 
+class Updates(Sequence[dict[str, Any]]):
+    """A session's update lines, kept as columns (a few dozen bytes a line, not a parsed record
+    each): ``updates[j]`` is the j-th line's record, made when it is asked for, with the fields of
+    the format (``update``, ``after_trial``, ``applied``, ``grad``, ``theta_deg``, and ``baseline``
+    and ``theta_deg_before`` where the line has them); other keys are not kept. Read-only."""
+
+    def __init__(self) -> None:
+        self._ints = array.array("q")  # update, after_trial of each line
+        self._applied = bytearray()
+        self._has = bytearray()  # bit 0: a baseline, bit 1: a theta_deg_before
+        self._theta = array.array("d")  # theta_deg, theta_deg_before (0 where absent) of each line
+        self._numbers = array.array("d")  # each line's grad, then its baseline
+        self._ends = array.array("q", [0])  # where each line's grad, then its baseline, ends
+
+    def _add(self, record: dict[str, Any]) -> None:
+        """Keep an update line (its fields checked by the reader)."""
+        baseline, before = record.get("baseline"), record.get("theta_deg_before")
+        self._ints.extend((record["update"], record["after_trial"]))
+        self._applied.append(record["applied"])
+        self._has.append((baseline is not None) | (before is not None) << 1)
+        self._theta.extend((float(record["theta_deg"]), 0.0 if before is None else float(before)))
+        self._numbers.extend(float(g) for g in record["grad"])
+        self._ends.append(len(self._numbers))
+        self._numbers.extend(float(b) for b in baseline or ())
+        self._ends.append(len(self._numbers))
+
+    def __len__(self) -> int:
+        return len(self._applied)
+
+    def _record(self, j: int) -> dict[str, Any]:
+        start, mid, end = self._ends[2 * j], self._ends[2 * j + 1], self._ends[2 * j + 2]
+        record: dict[str, Any] = {
+            "type": "update",
+            "update": self._ints[2 * j],
+            "after_trial": self._ints[2 * j + 1],
+            "applied": bool(self._applied[j]),
+            "grad": self._numbers[start:mid].tolist(),
+        }
+        if self._has[j] & 1:
+            record["baseline"] = self._numbers[mid:end].tolist()
+        if self._has[j] & 2:
+            record["theta_deg_before"] = self._theta[2 * j + 1]
+        record["theta_deg"] = self._theta[2 * j]
+        return record
+
+    def __getitem__(self, j: int | slice) -> Any:  # a record, or a list of them for a slice
+        if isinstance(j, slice):
+            return [self._record(i) for i in range(*j.indices(len(self)))]
+        if not -len(self) <= j < len(self):
+            raise IndexError("update index out of range")
+        return self._record(j % len(self))
+
+    def __iter__(self) -> Iterator[dict[str, Any]]:
+        return (self._record(j) for j in range(len(self)))
+
+    def __eq__(self, other: object) -> bool:
+        if not isinstance(other, Sequence) or len(other) != len(self):
+            return False
+        return all(a == b for a, b in zip(self, other, strict=True))
+
+    __hash__ = None  # type: ignore[assignment]
+
+    def __repr__(self) -> str:
+        return f"Updates({len(self)} lines)"
+
+
 @dataclass
 class Session:
     """A session read back: its header, completed trials and updates."""
@@ -193,7 +259,7 @@ class Session:
     path: Path
     header: dict[str, Any]
     trials: list[Trial]
-    updates: list[dict[str, Any]]
+    updates: Updates
     end: dict[str, Any] | None  # None: the session did not end normally (crash, kill)
     warnings: list[str] = field(default_factory=list)
 
@@ -230,6 +296,7 @@ _TRIAL_KEYS = {
     "target": list,
 }
 _UPDATE_KEYS = {"update": int, "after_trial": int, "applied": bool, "grad": list, "theta_deg": float}
+_UPDATE_OPTIONAL = {"baseline": list, "theta_deg_before": float}
 _END_KEYS = {"reason": str, "trials": int}
 _ENV_KEYS = ("bias_deg", "screen", "target_radius", "object_radius", "v_max", "dt", "max_steps")
 
@@ -515,7 +582,7 @@ def _lines(f: BinaryIO) -> Iterator[tuple[bytes, bool]]:
 
 def read_session(path: Path | str) -> Session:
     """Read and check a ``session.jsonl``, streaming it line by line (memory grows with the
-    trials kept, not with the file's text).
+    numbers of the trials and updates kept, held as columns, not with the file's text).
 
     Skipped with a :class:`SessionWarning`: a truncated last line (no newline, not JSON: the
     writer was killed mid-write), the steps of an unfinished trial, and a malformed trial (a
@@ -546,7 +613,7 @@ def read_session(path: Path | str) -> Session:
         _LAST = (key, session)
     for note in session.warnings:
         warnings.warn(note, SessionWarning, stacklevel=2)
-    return dataclasses.replace(session, trials=list(session.trials), updates=list(session.updates))
+    return dataclasses.replace(session, trials=list(session.trials))  # its Updates are read-only
 
 
 _LAST: tuple[tuple[Any, ...], Session] | None = None
@@ -556,7 +623,7 @@ _LAST: tuple[tuple[Any, ...], Session] | None = None
 def _read_session(path: Path) -> Session:
     notes: list[str] = []
     trials: list[Trial] = []
-    updates: list[dict[str, Any]] = []
+    updates = Updates()
     end: dict[str, Any] | None = None
     pending = _Steps()
     header: dict[str, Any] | None = None
@@ -631,7 +698,9 @@ def _read_session(path: Path) -> Session:
                     trials.append(_trial(record, steps, where, v_max, radius))
                 elif kind == "update":
                     _check_keys(record, _UPDATE_KEYS, where)
-                    updates.append(record)
+                    given = {k: record[k] for k in _UPDATE_OPTIONAL if k in record}
+                    _check_keys({"type": kind, **given}, {k: _UPDATE_OPTIONAL[k] for k in given}, where)
+                    updates._add(record)
                 elif kind == "end":
                     _check_keys(record, _END_KEYS, where)
                     end = record
