@@ -111,8 +111,9 @@ class Killed(BaseException):
 
 
 @pytest.mark.parametrize("kind", list(RUNS))
+@pytest.mark.parametrize("before", ["hparams", "summary"])
 def test_a_run_killed_after_its_last_checkpoint_gets_its_summary_and_hparams_at_its_resume(
-    make_cfg, tmp_path: Path, monkeypatch: pytest.MonkeyPatch, kind: str
+    make_cfg, tmp_path: Path, monkeypatch: pytest.MonkeyPatch, kind: str, before: str
 ) -> None:
     run_dir = tmp_path / "run"
     args = (*FAST, *RUNS[kind])
@@ -120,21 +121,26 @@ def test_a_run_killed_after_its_last_checkpoint_gets_its_summary_and_hparams_at_
     build = train_module.build_summary
 
     def keep(*a: Any, **kw: Any) -> dict[str, Any]:
-        built.update(build(*a, **kw))
-        return build(*a, **kw)
+        summary = build(*a, **kw)
+        built.update(summary)
+        return summary
 
-    def die(*a: Any, **kw: Any) -> None:  # the kill, after the last checkpoint, before the HParams entry
+    def die(*a: Any, **kw: Any) -> None:  # the kill, after the last checkpoint
         raise Killed
 
     monkeypatch.setattr(train_module, "build_summary", keep)
-    monkeypatch.setattr(RunLogger, "hparams", die)
+    if before == "hparams":  # before the HParams entry is handed over
+        monkeypatch.setattr(RunLogger, "hparams", die)
+    else:  # the entry on disk, before the summary
+        monkeypatch.setattr(train_module, "write_json_atomic", die)
     with pytest.raises(Killed):
         train(make_cfg(*args), run_dir)
     monkeypatch.undo()
     U = built["updates"]
-    # what a kill there leaves: the last checkpoint and the events before it; no entry, no summary
+    # what a kill there leaves: the last checkpoint and the events before it; no summary
     assert checkpoint_update(run_dir) == U and not (run_dir / "summary.json").exists()
-    assert hparams_entries(run_dir) == [] and metric_steps(run_dir) == []
+    entry = [U] if before == "summary" else []
+    assert hparams_entries(run_dir) == entry and metric_steps(run_dir) == entry
     assert steps(run_dir, "machine/theta_deg") == list(range(U))
 
     resumed = train(make_cfg(*args, f"resume={run_dir}"), run_dir)
