@@ -56,9 +56,8 @@ def main() -> None:
     data = replay(protocol, truth, torch.Generator().manual_seed(0))
     person = Participant(path=Path("bench"), y=data.y[0], e=data.e[0], protocol=protocol, config={})
     print(f"500-trial A-B-clamp session of the two-rate human; torch {torch.__version__}, 1 thread")
-    where = (
-        "C kernel" if ckalman.available() else f"torch loop ({ckalman._FAILED or 'TORCHCOADAPT_FIT_TORCH'})"
-    )
+    why = ckalman.unavailable_reason()
+    where = "C kernel" if why is None else f"torch loop ({why})"
     print(f"  Kalman filter: {where}; load average {os.getloadavg()[0]:.2f} on {os.cpu_count()} cores")
     for state_noise in (False, True):
         m = model("two_rate", state_noise)

@@ -17,8 +17,8 @@ def filter_in(request: pytest.FixtureRequest, monkeypatch: pytest.MonkeyPatch) -
     """Every test runs through the C filter (where a compiler is here) and the torch one."""
     if request.param == "torch":
         monkeypatch.setenv("TORCHCOADAPT_FIT_TORCH", "1")
-    elif ckalman.load() is None:
-        pytest.skip(f"no C filter here: {ckalman._FAILED}")
+    elif (why := ckalman.unavailable_reason()) is not None:
+        pytest.skip(f"no C filter here: {why}")
     return str(request.param)
 
 

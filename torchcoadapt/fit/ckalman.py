@@ -107,6 +107,13 @@ def load() -> ctypes.CDLL | None:
     return None
 
 
+def unavailable_reason() -> str | None:
+    """Why the C filter is not used here (None: it is)."""
+    if os.environ.get("TORCHCOADAPT_FIT_TORCH"):
+        return "TORCHCOADAPT_FIT_TORCH is set"
+    return None if load() is not None else _FAILED
+
+
 def available() -> bool:
     """Whether the C filter builds and loads here (and ``TORCHCOADAPT_FIT_TORCH`` is not set)."""
     return not os.environ.get("TORCHCOADAPT_FIT_TORCH") and load() is not None
