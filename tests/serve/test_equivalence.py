@@ -41,7 +41,7 @@ def _trained(cfg, seed: int) -> tuple[list[float], list[float]]:
 
 @pytest.mark.parametrize(
     "human",
-    ["human=ideal", "human=adaptive", "human=noisy", "human=pg"],
+    ["human=ideal", "human=adaptive", "human=noisy", "human=pg", "human=person"],
 )
 def test_simulated_participants_reach_trainings_theta(make_study, human) -> None:
     over = (human, "play.input=auto", f"train.trials_per_update={N}", f"serve.trials={N * U}", "seed=3")
@@ -66,6 +66,10 @@ def test_simulated_participants_reach_trainings_theta(make_study, human) -> None
         assert abs(want_theta[-1] - cfg.policy.theta0_deg) > 1e-3  # the machine did move
     if human == "human=adaptive":
         assert abs(humans[-1]) > 0.5  # the model learnt trial by trial
+    if human == "human=person":  # a person's timing: a reaction with no command, some hesitations
+        rows = [t for i in range(2) for t in study.store.trials_of(f"p{i}") if t.steps > 5]
+        assert rows and all(r.raw[:5] == [[0.0, 0.0]] * 5 for r in rows)
+        assert 1 <= sum(r.issued["human_pause_at"] >= 0 for r in rows) < len(rows)
 
 
 def test_the_native_kernels_training_agrees_too(make_study) -> None:
@@ -96,7 +100,14 @@ def test_train_itself_on_the_person_timeline(make_study, tmp_path) -> None:
 
     from .conftest import ROOT  # noqa: F401
 
-    same = ("human=adaptive", f"train.trials_per_update={N}", "seed=7")
+    same = (
+        "human=adaptive",
+        f"train.trials_per_update={N}",
+        "seed=7",
+        "estimator=gpomdp",
+        "estimator.gamma=0.3",
+        "optim.lr=0.12",
+    )  # serve's learning defaults, given to train
     study = make_study(*same, "play.input=auto", f"serve.trials={N * U}")
     client = client_of(study)
     join(client, "t")

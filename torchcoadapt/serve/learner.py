@@ -8,6 +8,9 @@ does, per trial ``k``, what ``play`` does:
    person's clock in its order (the start and target, a simulated human's noise seeds where the
    configured human draws them, the policy's noise seeds). A trial that starts inside its target
    is issued too, as training simulates it (it has no step: the page sends it back at once).
+   The configured human's own draws (its noise seeds, the step its hesitation starts at) are made
+   here by that model's ``begin``, as training's person's clock makes them, and issued to the
+   simulated clients, whose models play with them (:mod:`torchcoadapt.serve.sim`).
 2. :meth:`accept`: keep the trial, replayed from the page's deflections
    (:func:`~torchcoadapt.serve.trial.replay`); after every ``N`` trials assemble them
    (:func:`~torchcoadapt.serve.trial.batch_rollout`) and call
@@ -53,9 +56,11 @@ def study_trials(cfg: StudyConfig) -> int:
 
 
 def human_draws_noise(cfg: StudyConfig) -> bool:
-    """Whether the configured human model draws noise seeds per trial (issued to simulated clients)."""
+    """Whether the configured human model draws from the run's generator when a trial begins: its
+    noise seeds (a noisy model), its hesitation (a person's timing with ``human.pause_prob``).
+    The server makes those draws in their place, and issues them to simulated clients."""
     human = make_human(cfg.human, 1, cfg.env.v_max)
-    return isinstance(human, NoisyHuman) and human.draws_noise
+    return (isinstance(human, NoisyHuman) and human.draws_noise) or human.pause_steps > 0
 
 
 class ParticipantLearner:
@@ -63,6 +68,8 @@ class ParticipantLearner:
 
     def __init__(self, cfg: StudyConfig, number: int, trials: int, human_noise: bool) -> None:
         self.cfg, self.number, self.trials, self.human_noise = cfg, number, trials, human_noise
+        # the configured human model, only to make its begin()'s draws (it never steers or learns)
+        self.drawer = make_human(cfg.human, 1, cfg.env.v_max) if human_noise else None
         person = Human(1, cfg.env.v_max)  # a person's learning is theirs, not a model's
         self.learners = make_learners(cfg, population=1, seed=cfg.seed + number, human=person)
         self.schedule = schedule_of(cfg)
@@ -101,10 +108,14 @@ class ParticipantLearner:
         if self.schedule.given:
             task.configure(self.schedule.params_at(k))
         state = task.reset(1, 1, gen)
-        human_seeds = None
-        if self.human_noise:  # the draw a noisy model makes in begin(): the simulated client's
-            h = trial_seeds(gen, (1, 1), task.twist.device)
-            human_seeds = (int(h[0, 0, 0]), int(h[1, 0, 0]))
+        human_seeds = pause_at = None
+        if self.drawer is not None:  # the model's begin(): its noise seeds, then its hesitation
+            self.drawer.begin(1, gen)
+            h = getattr(self.drawer, "_seeds", None)
+            if h is not None:
+                human_seeds = (int(h[0, 0, 0]), int(h[1, 0, 0]))
+            if self.drawer._pause_at is not None:
+                pause_at = int(self.drawer._pause_at[0, 0])
         seeds = trial_seeds(gen, (1, 1), task.twist.device)
         if self._machine is None:
             params = {n: p.detach() for n, p in policy.named_parameters()}
@@ -124,6 +135,7 @@ class ParticipantLearner:
             block=self.schedule.block_at(k).index,
             theta_deg=theta_deg,
             human_seeds=human_seeds,
+            human_pause_at=pause_at,
             env={
                 "screen": e.screen,
                 "object_radius": e.object_radius,

@@ -43,6 +43,7 @@ def issued_from(public: dict[str, Any], page: dict[str, Any]) -> Issued:
         block=public["block"],
         theta_deg=public["theta_deg"],
         human_seeds=None if hs is None else (hs[0], hs[1]),
+        human_pause_at=public.get("human_pause_at"),
         env=env,
         control=page["control"],
     )
@@ -61,14 +62,19 @@ class SimParticipant:
         self.t0 = 1.7e12
 
     def begin(self, issued: Issued) -> None:
-        """The model's per-trial draw, from the seeds the server issued for it."""
+        """The model's per-trial draws (:meth:`Human.begin`: its noise seeds, then its hesitation),
+        taken from what the server issued, which made them from the run's generator."""
         h: Any = self.human
+        if issued.human_seeds is None and issued.human_pause_at is None:
+            h.begin(1, torch.Generator())  # it draws nothing
+            return
         if issued.human_seeds is not None:  # NoisyHuman.begin with the server's draw
             seeds = torch.tensor(issued.human_seeds, dtype=torch.int64).reshape(2, 1, 1)
             h._seeds, h._t = seeds, 0
             h._plan = h.plan(1, seeds)
-        else:
-            h.begin(1, torch.Generator())
+        h._step = 0  # Human.begin: the person's clock starts with the trial
+        at = issued.human_pause_at
+        h._pause_at = None if at is None else torch.tensor([[at]], dtype=torch.int64)
 
     def play(self, issued: Issued) -> dict[str, Any]:
         """The body of ``POST /api/trial`` for ``issued``, played by the model."""

@@ -89,6 +89,7 @@ class Issued:
     block: int
     theta_deg: float
     human_seeds: tuple[int, int] | None = None  # a simulated participant's own noise (a noisy model)
+    human_pause_at: int | None = None  # the step a simulated person's hesitation starts at (-1: none)
     env: dict[str, Any] = field(default_factory=dict)  # screen, radii, v_max, dt, max_steps
     control: dict[str, Any] = field(default_factory=dict)  # deadzone, full_speed, step_hz, direct
 
@@ -113,6 +114,7 @@ class Issued:
             "theta_deg": self.theta_deg,
             "empty": self.empty,
             **({"human_seeds": list(self.human_seeds)} if self.human_seeds is not None else {}),
+            **({"human_pause_at": self.human_pause_at} if self.human_pause_at is not None else {}),
         }
 
 
