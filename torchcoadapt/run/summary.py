@@ -103,8 +103,9 @@ def final_metrics(summary: dict[str, Any], last: dict[str, float]) -> dict[str, 
 PROCESS_KEYS = ("wall_s",)
 """The keys of ``summary.json`` that describe the process that wrote it, not the run: the
 seconds from the program's start to the summary."""
-MAX_SUMMARY_BYTES = 1 << 30
-"""The largest ``summary.json`` read back (a larger one is written again, from the checkpoint)."""
+MAX_SUMMARY_BYTES = 1 << 28
+"""The largest ``summary.json`` read back at a resume (a larger one is written again, from the
+checkpoint, with the HParams entry, which then replaces the one before it)."""
 
 
 def recorded_summary(run_dir: Path, update: int) -> dict[str, Any] | None:
@@ -117,7 +118,7 @@ def recorded_summary(run_dir: Path, update: int) -> dict[str, Any] | None:
         if path.stat().st_size > MAX_SUMMARY_BYTES:
             return None
         data = json.loads(path.read_bytes())
-    except (OSError, ValueError):
+    except (OSError, ValueError, RecursionError):
         return None
     if not isinstance(data, dict) or data.get("interrupted") is not False:
         return None
