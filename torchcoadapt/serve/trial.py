@@ -281,7 +281,7 @@ def replay(issued: Issued, raws: list[tuple[float, float]], gamma: float) -> Sim
     ret = np.cumsum(np.concatenate([[0.0], discount * reward]))[-1]
     path_length = np.cumsum(np.concatenate([[0.0], travel]))[-1]
     return Simulated(
-        raw=[(float(p), float(q)) for p, q in raws],
+        raw=_pairs(raw),
         u=_pairs(u),
         x=_pairs(x),
         a=_pairs(a),
@@ -324,7 +324,7 @@ def _hash32(x: np.ndarray) -> np.ndarray:
 
 
 def _pairs(values: np.ndarray) -> list[tuple[float, float]]:
-    return [(p, q) for p, q in values.tolist()]
+    return list(map(tuple, values.tolist()))  # type: ignore[arg-type]
 
 
 def batch_rollout(
