@@ -292,3 +292,33 @@ def test_the_loop_gain_at_N_is_the_mean_of_the_per_update_estimates() -> None:
     want = -float((g[0] - g[1]).mean()) / (2 * math.radians(2.0))
     assert abs(G - want) <= 1e-9 * abs(want)
     assert se > 0
+
+
+def test_the_loop_gain_of_another_estimator_is_its_own_steps_slope() -> None:
+    """estimator=gpomdp: G is minus the mean slope of G(PO)MDP's per-update direction, from the
+    step sums of the same trials (and not Table 1's)."""
+    from torchcoadapt.engines.chooser import rollout
+    from torchcoadapt.model.estimators import gpomdp, reinforce
+    from torchcoadapt.model.humans import IdealHuman
+    from torchcoadapt.model.policy import RotationPolicy
+    from torchcoadapt.model.task import ReachTask, TaskParams
+
+    G, _ = loop_gain(trials=200, N=20, seed=4, estimator="gpomdp")
+    g, r = [], []
+    for sign in (1, -1):
+        policy = RotationPolicy(-10.0 + 2.0 * sign, (0.1, 0.1), population=10)
+        batch = rollout(
+            ReachTask(TaskParams()),
+            IdealHuman(10),
+            policy,
+            20,
+            0.5,
+            torch.Generator().manual_seed(4),
+            step_sums=True,
+        )
+        g.append(gpomdp(batch.step_sums, "optimal").direction[:, 0])
+        r.append(reinforce(batch.psi, batch.ret, "optimal").grad[:, 0])
+    want = -float((g[0] - g[1]).mean()) / (2 * math.radians(2.0))
+    table1 = -float((r[0] - r[1]).mean()) / (2 * math.radians(2.0))
+    assert abs(G - want) <= 1e-9 * abs(want)
+    assert abs(G - table1) > 1e-6  # another estimator, another G
