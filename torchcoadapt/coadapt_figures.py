@@ -26,7 +26,7 @@ from torchcoadapt.config.schema import register, to_config
 from torchcoadapt.records.entry import run_app
 from torchcoadapt.studies.coadapt_figures import EXPERIMENTS, make_figures
 from torchcoadapt.studies.runs import Gathered, Run, latest_full
-from torchcoadapt.studies.theory import fixed_point, loop_states
+from torchcoadapt.studies.theory import fixed_point, loop_gain_of, loop_states
 
 
 def _compose(overrides: list[str]) -> Any:
@@ -38,15 +38,18 @@ def _compose(overrides: list[str]) -> Any:
         return compose(config_name="config", overrides=keep)
 
 
-def _row(run: Run, G: float) -> str:
-    """One experiment's row: its tail beside the noiseless linearised loop's fixed point."""
+def _row(run: Run, G: float | None) -> str:
+    """One experiment's row: its tail beside the noiseless linearised loop's fixed point, with the
+    loop gain ``G`` given, else the one the run's estimator and baseline have at its own N
+    (:func:`~torchcoadapt.studies.theory.loop_gain_of`)."""
     s = run.summary()
     t = s["tail"]
     fp = ""
     if run.overrides or (run.path / ".hydra" / "overrides.yaml").is_file():
         cfg = to_config(_compose(list(run.overrides)))
-        f = fixed_point(loop_states(cfg, G), cfg.env.bias_deg)
-        fp = f"{f['human']:.2f} / {f['machine']:.2f} / {f['residual']:.2f}"
+        g = loop_gain_of(cfg)[0] if G is None else G
+        f = fixed_point(loop_states(cfg, g), cfg.env.bias_deg)
+        fp = f"{f['human']:.2f} / {f['machine']:.2f} / {f['residual']:.2f} (G = {g:.2f})"
     smoke = " (smoke)" if run.smoke else ""
     return (
         f"| {run.experiment}{smoke} | {s['updates']} | {t['human/compensation_deg']:.2f} | "
@@ -54,13 +57,15 @@ def _row(run: Run, G: float) -> str:
     )
 
 
-def report(runs: dict[str, Run], G: float = 2.0) -> str:
+def report(runs: dict[str, Run], G: float | None = None) -> str:
     """A markdown table: each experiment's tail (last 10 % of updates, mean over learners) beside
-    the noiseless linearised loop's fixed point (:func:`torchcoadapt.studies.theory.fixed_point`)."""
+    the noiseless linearised loop's fixed point (:func:`torchcoadapt.studies.theory.fixed_point`),
+    with ``G``, or by default the loop gain each run has at its own N."""
     register()
+    which = "G at each run's N" if G is None else f"G = {G:.2f}"
     lines = [
         "| experiment | updates | human (deg) | machine (deg) | residual (deg) "
-        f"| fixed point h / m / e (G = {G:.2f}) |",
+        f"| fixed point h / m / e ({which}) |",
         "| --- | --- | --- | --- | --- | --- |",
     ]
     lines += [_row(runs[name], G) for name in EXPERIMENTS if name in runs]
@@ -125,8 +130,7 @@ def _draw(args: argparse.Namespace, timeline: str, runs: Gathered, maps: Gathere
     for path in make_figures(paths, args.out, map_files, timeline=timeline):
         print(f"wrote {path}")
     if runs.runs:
-        G = next((run.summary("map.json")["loop_gain_G"] for run in maps.runs.values()), 2.0)
-        print(report(runs.runs, G))
+        print(report(runs.runs))  # each fixed point with the G of its run's own N
 
 
 def main(argv: Sequence[str] | None = None) -> int:
