@@ -14,7 +14,12 @@ The participants' hands are a pure-Python ideal aim (straight at the target; no 
 the clients cost the machine little) stepped by the server's own :class:`Stepper`. Prints the
 p50 and p99 of a trial's acknowledgement (request to answer, at the client) and of an update
 (the trial that completes one of N = 20), the server's CPU per participant (its CPU seconds over
-the steady phase's wall seconds, per participant), and the database's size per 1000 trials.
+the steady phase's wall seconds, per participant) and per trial, the clients' own CPU, the
+database's size per 1000 trials, the server's own timings (a valid trial's replay, learning and
+commit: in the steady phase, and with the burst), and the machine's load average before and
+after (the wall-clock latencies depend on what else runs). Every row of docs/serve.md's Load
+table is one run of this script. ``--seconds`` of 40 or more: a participant's 20th trial (its
+first update) comes after some 30 s.
 """
 
 from __future__ import annotations
@@ -108,7 +113,9 @@ class Participant:
         return False
 
 
-async def drive(base: str, participants: int, seconds: float, burst: int, server_pid: int) -> dict:
+async def drive(
+    base: str, participants: int, seconds: float, burst: int, server_pid: int, token: str
+) -> dict:
     people = [Participant(base, f"p{i:04d}") for i in range(participants)]
     for i in range(0, participants, 20):  # join in groups: the server takes 20 new participants a second
         await asyncio.gather(*(p.join() for p in people[i : i + 20]))
@@ -127,6 +134,8 @@ async def drive(base: str, participants: int, seconds: float, burst: int, server
     await asyncio.gather(*(pace(p) for p in people))
     cpu1, wall1, own1 = cpu_seconds(server_pid), time.monotonic(), time.process_time()
     steady_trials = len(steady["ack"]) + len(steady["update"])
+    async with httpx.AsyncClient(base_url=base, timeout=60) as op:  # the steady phase's, before the burst
+        inside = (await op.get("/api/operator/timings", headers={"Authorization": f"Bearer {token}"})).json()
 
     bursty: dict[str, list[float]] = {"ack": [], "update": [], "refused": []}
     sent = ok = 0
@@ -149,7 +158,7 @@ async def drive(base: str, participants: int, seconds: float, burst: int, server
     return {
         "people": people, "steady": steady, "bursty": bursty, "steady_trials": steady_trials,
         "cpu_s": cpu1 - cpu0, "wall_s": wall1 - wall0, "sent": sent, "ok": ok, "burst_s": burst_s,
-        "client_cpu_s": own1 - own0,
+        "client_cpu_s": own1 - own0, "inside_steady": inside,
     }  # fmt: skip
 
 
@@ -180,7 +189,7 @@ def main() -> None:
         sys.exit("the server did not start")
     token = line.strip().split("token=", 1)[1]
     try:
-        r = asyncio.run(drive(base, args.participants, args.seconds, args.burst, server.pid))
+        r = asyncio.run(drive(base, args.participants, args.seconds, args.burst, server.pid, token))
         inside = httpx.get(
             f"{base}/api/operator/timings", headers={"Authorization": f"Bearer {token}"}
         ).json()
@@ -226,11 +235,12 @@ def main() -> None:
         f"{size / max(total, 1) * 1000 / 1e6:.2f} MB per 1000 trials"
     )
     print(f"(over {len(s['ack'])} acknowledgements; mean {statistics.mean(s['ack']):.1f} ms)")
-    print(
-        "inside the server (a valid trial's replay, learning and commit; steady and burst together): "
-        f"trial p50 {inside['ack_ms']['p50']:.1f} ms, p99 {inside['ack_ms']['p99']:.1f} ms; "
-        f"update p50 {inside['update_ms']['p50']:.1f} ms, p99 {inside['update_ms']['p99']:.1f} ms"
-    )
+    for phase, t in (("steady", r["inside_steady"]), ("steady and burst together", inside)):
+        print(
+            f"inside the server (a valid trial's replay, learning and commit; {phase}): "
+            f"trial p50 {t['ack_ms']['p50']:.1f} ms, p99 {t['ack_ms']['p99']:.1f} ms; "
+            f"update p50 {t['update_ms']['p50']:.1f} ms, p99 {t['update_ms']['p99']:.1f} ms"
+        )
 
 
 if __name__ == "__main__":
