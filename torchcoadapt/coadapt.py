@@ -218,6 +218,54 @@ def _mean_recursion(cfg: CoadaptConfig, rate: float, lr: float, G: float) -> tup
     return torch.tensor(out, dtype=torch.float64), float(torch.linalg.eigvals(M).abs().max())
 
 
+def _boundary_cell(
+    cfg: CoadaptConfig,
+    et: Tensor,
+    flagged: Tensor,
+    rate: float,
+    factor: float,
+    lr: float,
+    G: float,
+    tail: slice,
+    z: float,
+) -> dict[str, Any]:
+    """:func:`boundary_runs`' verdict on one cell from its tail's residuals ``et`` (T, L) and its
+    flagged pairs ``flagged`` (L,)."""
+    L, r = et.shape[1], cfg.env.bias_deg
+    sign = torch.tensor([(-1.0) ** u for u in range(cfg.train.updates)], dtype=torch.float64)[tail]  # (T,)
+    rms = et.abs().clamp_max(cfg.map.divergence_deg).pow(2).mean(0).sqrt()  # (L,) a flagged pair at the mark
+    mean, alt = et.mean(0), (sign[:, None] * et).mean(0)  # (L,) each
+    lin, rho = _mean_recursion(cfg, rate, lr, G)
+    lin_mean, lin_alt = float(lin[tail].mean()), float((sign * lin[tail]).mean())
+
+    def se(x: Tensor) -> float:
+        return float(x.std()) / math.sqrt(L)
+
+    diverges = float(rms.mean()) - z * se(rms) > r
+    converges = (
+        not bool(flagged.any())
+        and abs(float(mean.mean()) - lin_mean) <= z * se(mean)
+        and abs(float(alt.mean()) - lin_alt) <= z * se(alt)
+    )
+    return {
+        "human_rate": rate,
+        "factor": factor,
+        "machine_lr": lr,
+        "predicted": "stable" if factor < 1 else "unstable",
+        "radius": rho,
+        "verdict": "diverges" if diverges else "converges" if converges else "neither",
+        "flagged": int(flagged.sum()),
+        "tail_rms_deg": float(rms.mean()),
+        "tail_rms_se": se(rms),
+        "tail_mean_deg": float(mean.mean()),
+        "tail_mean_se": se(mean),
+        "tail_alternating_deg": float(alt.mean()),
+        "tail_alternating_se": se(alt),
+        "linear_mean_deg": lin_mean,
+        "linear_alternating_deg": lin_alt,
+    }
+
+
 def boundary_runs(cfg: CoadaptConfig, factors: Sequence[float], *, z: float = 3.0) -> dict[str, Any]:
     """The derived stability boundary against runs: for each human rate of ``map.human_rate`` and each
     factor ``f``, ``map.learners`` pairs with the machine at ``f`` times the boundary's lr (the G of
@@ -253,47 +301,11 @@ def boundary_runs(cfg: CoadaptConfig, factors: Sequence[float], *, z: float = 3.
     e = (r - h_hist - m_hist).double().cpu().reshape(U, nf, nr, L)  # (U, nf, nr, L) residual, degrees
     flagged = (diverged_at >= 0).cpu().reshape(nf, nr, L)
     tail = slice(U - max(2, U // 3), U)
-    sign = torch.tensor([(-1.0) ** u for u in range(U)], dtype=torch.float64)[tail, None]  # (T, 1)
-    cells = []
-    for i, f in enumerate(factors):
-        for j, b in enumerate(m.human_rate):
-            et = e[tail, i, j]  # (T, L)
-            rms = (
-                et.abs().clamp_max(m.divergence_deg).pow(2).mean(0).sqrt()
-            )  # (L,) a flagged pair at the mark
-            mean, alt = et.mean(0), (sign * et).mean(0)  # (L,) each
-            lin, rho = _mean_recursion(cfg, b, float(lr[i, j]), G)
-            lin = lin[tail]  # (T,)
-            lin_mean, lin_alt = float(lin.mean()), float((sign[:, 0] * lin).mean())
-
-            def se(x: Tensor) -> float:
-                return float(x.std()) / math.sqrt(L)
-
-            diverges = float(rms.mean()) - z * se(rms) > r
-            converges = (
-                not bool(flagged[i, j].any())
-                and abs(float(mean.mean()) - lin_mean) <= z * se(mean)
-                and abs(float(alt.mean()) - lin_alt) <= z * se(alt)
-            )
-            cells.append(
-                {
-                    "human_rate": b,
-                    "factor": f,
-                    "machine_lr": float(lr[i, j]),
-                    "predicted": "stable" if f < 1 else "unstable",
-                    "radius": rho,
-                    "verdict": "diverges" if diverges else "converges" if converges else "neither",
-                    "flagged": int(flagged[i, j].sum()),
-                    "tail_rms_deg": float(rms.mean()),
-                    "tail_rms_se": se(rms),
-                    "tail_mean_deg": float(mean.mean()),
-                    "tail_mean_se": se(mean),
-                    "tail_alternating_deg": float(alt.mean()),
-                    "tail_alternating_se": se(alt),
-                    "linear_mean_deg": lin_mean,
-                    "linear_alternating_deg": lin_alt,
-                }
-            )
+    cells = [
+        _boundary_cell(cfg, e[tail, i, j], flagged[i, j], b, f, float(lr[i, j]), G, tail, z)
+        for i, f in enumerate(factors)
+        for j, b in enumerate(m.human_rate)
+    ]
     return {
         "timeline": cfg.train.timeline.value,
         "trials_per_update": cfg.train.trials_per_update,
