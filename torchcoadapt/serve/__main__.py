@@ -51,9 +51,11 @@ def run(cfg: object, run_dir: Path) -> None:
     from torchcoadapt.serve.app import Study, build_app
 
     torch.set_num_threads(1)  # each learner's tensors are tiny: one thread, no pool to wake
-    # The event loop waits for the interpreter's lock while a worker replays a trial: hand it
-    # over every 1 ms instead of every 5 ms (an acknowledgement's latency, under load).
-    sys.setswitchinterval(0.001)
+    # A learning step (on a worker thread) and the commits (the committer thread) give up the
+    # interpreter's lock in every tensor operation and database call, and then wait for the event
+    # loop to hand it back: every 0.2 ms instead of every 5 ms (an update's latency under load:
+    # benchmarks/serve_load.py, docs/serve.md "Load").
+    sys.setswitchinterval(0.0002)
     try:
         study = Study(cfg, run_dir)  # type: ignore[arg-type]
     except Exception as err:  # a database that cannot be opened: one line, not a traceback
