@@ -15,7 +15,16 @@ import random
 import pytest
 
 from torchcoadapt.model.policy import RotationPolicy
-from torchcoadapt.serve.trial import Issued, batch_rollout, replay, simulate, uniform_pair, uniform_pairs
+from torchcoadapt.serve.trial import (
+    Issued,
+    batch_rollout,
+    gaussian_pair,
+    gaussian_pairs,
+    replay,
+    simulate,
+    uniform_pair,
+    uniform_pairs,
+)
 
 
 def _issued(rng: random.Random, *, clamp: bool, direct: bool, full_speed: bool, edge: bool) -> Issued:
@@ -102,9 +111,13 @@ def test_the_replay_refuses_what_the_stepped_one_refuses() -> None:
         replay(issued, raws[:-1], 0.5)  # short of the end
 
 
-def test_the_noises_uniforms_vectorised_are_the_generators() -> None:
+def test_the_noise_vectorised_is_the_generators_bit_for_bit() -> None:
     for s_a, s_b in [(0, 0), (1, 2**32 - 1), (123456789, 987654321), (2**32 - 1, 2**31)]:
         u1, u2 = uniform_pairs(s_a, s_b, 300)
+        g1, g2 = gaussian_pairs(s_a, s_b, 300)
+        assert list(zip(g1.tolist(), g2.tolist(), strict=True)) == [
+            gaussian_pair(s_a, s_b, t) for t in range(300)
+        ]
         assert list(zip(u1.tolist(), u2.tolist(), strict=True)) == [
             uniform_pair(s_a, s_b, t) for t in range(300)
         ]

@@ -234,23 +234,12 @@ def replay(issued: Issued, raws: list[tuple[float, float]], gamma: float) -> Sim
     T = len(raws)
     if issued.clamp or issued.empty or T == 0:
         return simulate(issued, raws, gamma)
-    e, c = issued.env, issued.control
-    v_max = float(e["v_max"])
+    e = issued.env
     raw = np.array(raws, dtype=np.float64).reshape(T, 2)
-    if c.get("direct"):
-        u = raw * v_max
-    else:
-        n = np.array([math.hypot(x, y) for x, y in raws], dtype=np.float64)
-        moving = (n > c["deadzone"]) & (n != 0)
-        speed = np.full(T, v_max) if c["full_speed"] else v_max * np.minimum(n, 1.0)
-        u = np.where(moving[:, None], speed[:, None] * raw / np.where(moving, n, 1.0)[:, None], 0.0)
+    u = _commands(issued, raws, raw)
     d11, d12, d21, d22 = issued.D
     x = np.stack([u[:, 0] * d11 + u[:, 1] * d12, u[:, 0] * d21 + u[:, 1] * d22], 1)
-    u1, u2 = uniform_pairs(issued.seeds[0], issued.seeds[1], T)
-    radius = np.sqrt(-2.0 * np.array([math.log(v) for v in u1.tolist()]))
-    angle = (TWO_PI * u2).tolist()
-    ex = radius * np.array([math.cos(v) for v in angle])
-    ey = radius * np.array([math.sin(v) for v in angle])
+    ex, ey = gaussian_pairs(issued.seeds[0], issued.seeds[1], T)
     m11, m12, m21, m22 = issued.M
     s1, s2 = issued.sigma
     a = np.stack([m11 * x[:, 0] + m12 * x[:, 1] + s1 * ex, m21 * x[:, 0] + m22 * x[:, 1] + s2 * ey], 1)
@@ -294,6 +283,26 @@ def replay(issued: Issued, raws: list[tuple[float, float]], gamma: float) -> Sim
         done=True,
         reached=bool(dist[-1] <= e["target_radius"]),
     )
+
+
+def _commands(issued: Issued, raws: list[tuple[float, float]], raw: np.ndarray) -> np.ndarray:
+    """Every step's command (T, 2), as :func:`command` (or the model's own, ``direct``) makes it."""
+    c, v_max = issued.control, float(issued.env["v_max"])
+    if c.get("direct"):
+        return raw * v_max
+    n = np.array([math.hypot(x, y) for x, y in raws], dtype=np.float64)
+    moving = (n > c["deadzone"]) & (n != 0)
+    speed = np.full(len(raws), v_max) if c["full_speed"] else v_max * np.minimum(n, 1.0)
+    return np.where(moving[:, None], speed[:, None] * raw / np.where(moving, n, 1.0)[:, None], 0.0)
+
+
+def gaussian_pairs(s_a: int, s_b: int, T: int) -> tuple[np.ndarray, np.ndarray]:
+    """:func:`gaussian_pair` of steps ``0 .. T - 1`` (two (T,) arrays): the same operations, the
+    ``log``, ``cos`` and ``sin`` Python's ``math`` on each element."""
+    u1, u2 = uniform_pairs(s_a, s_b, T)
+    radius = np.sqrt(-2.0 * np.array([math.log(v) for v in u1.tolist()]))
+    angle = (TWO_PI * u2).tolist()
+    return radius * np.array([math.cos(v) for v in angle]), radius * np.array([math.sin(v) for v in angle])
 
 
 def uniform_pairs(s_a: int, s_b: int, T: int) -> tuple[np.ndarray, np.ndarray]:
