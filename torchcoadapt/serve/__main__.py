@@ -45,6 +45,8 @@ def hydra_main(cfg: DictConfig) -> None:
 def run(cfg: object, run_dir: Path) -> None:
     """Serve the study in ``run_dir`` until SIGINT or SIGTERM, or ``serve.max_seconds`` (in-flight
     requests finish first)."""
+    import gc
+
     import torch
     import uvicorn
 
@@ -60,6 +62,13 @@ def run(cfg: object, run_dir: Path) -> None:
         study = Study(cfg, run_dir)  # type: ignore[arg-type]
     except Exception as err:  # a database that cannot be opened: one line, not a traceback
         fail(f"cannot open the study's database ({type(err).__name__}: {str(err).splitlines()[0][:200]})")
+    # The imports and the study's own objects are frozen out of the cycle collector, and a young
+    # collection comes every 50 000 allocations instead of 700: collections of torch's and the
+    # database's many long-lived objects were the server's longest pauses (p99 acknowledgement
+    # 130-270 ms without, 31-39 ms with, back to back: benchmarks/serve_load.py, docs/serve.md).
+    gc.collect()
+    gc.freeze()
+    gc.set_threshold(50_000, 50, 1000)
     s = cfg.serve  # type: ignore[attr-defined]
     _Server = _server_class()
     app = build_app(study)
