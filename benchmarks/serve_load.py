@@ -18,8 +18,9 @@ the steady phase's wall seconds, per participant) and per trial, the clients' ow
 database's size per 1000 trials, the server's own timings (a valid trial's replay, learning and
 commit: in the steady phase, and with the burst), and the machine's load average before and
 after (the wall-clock latencies depend on what else runs). Every row of docs/serve.md's Load
-table is one run of this script. ``--seconds`` of 40 or more: a participant's 20th trial (its
-first update) comes after some 30 s.
+table is one run of this script; ``--repeat K`` runs it K times (a fresh server and study
+each) and prints each run's p99s, their median and the latencies pooled over the runs.
+``--seconds`` of 40 or more: a participant's 20th trial (its first update) comes after some 30 s.
 """
 
 from __future__ import annotations
@@ -167,14 +168,45 @@ def main() -> None:
     ap.add_argument("--participants", type=int, default=200)
     ap.add_argument("--seconds", type=float, default=60.0)
     ap.add_argument("--burst", type=int, default=5, help="trials each participant sends back to back")
+    ap.add_argument(
+        "--learn-on", choices=("loop", "thread"), default="loop", help="serve.learn_on: where updates run"
+    )
+    ap.add_argument("--repeat", type=int, default=1, help="runs, each with a fresh server and study")
     args = ap.parse_args()
+    acks: list[float] = []
+    updates: list[float] = []
+    runs: list[tuple[float, float]] = []
+    for k in range(args.repeat):
+        if args.repeat > 1:
+            print(f"run {k + 1} of {args.repeat}:", flush=True)
+        ack, update = run_once(args)
+        acks, updates = acks + ack, updates + update
+        runs.append((pct(ack, 0.99), pct(update, 0.99)))
+    if args.repeat > 1:
+        a99, u99 = [a for a, _ in runs], [u for _, u in runs]
+        print(
+            f"over {args.repeat} runs: p99 acknowledgement per run {', '.join(f'{a:.0f}' for a in a99)} ms "
+            f"(median {statistics.median(a99):.1f}); p99 update per run "
+            f"{', '.join(f'{u:.0f}' for u in u99)} ms (median {statistics.median(u99):.1f})"
+        )
+        print(
+            f"  pooled: acknowledgement p50 {pct(acks, 0.5):.1f} / p99 {pct(acks, 0.99):.1f} ms "
+            f"over {len(acks)}; update p50 {pct(updates, 0.5):.1f} / p99 {pct(updates, 0.99):.1f} ms "
+            f"over {len(updates)}"
+        )
+
+
+def run_once(args: argparse.Namespace) -> tuple[list[float], list[float]]:
+    """One run: a server, the participants' steady phase and burst; its figures printed; the steady
+    phase's acknowledgement and update latencies (ms)."""
     folder = Path(tempfile.mkdtemp(prefix="serve-load-")) / "study"
     load0 = os.getloadavg()[0]
     cmd = [
         sys.executable, "-m", "torchcoadapt.serve", f"hydra.run.dir={folder}", "serve.port=0",
         "play.input=auto", f"train.trials_per_update={N}", "serve.trials=100000",
         f"serve.max_participants={args.participants + 10}", "serve.rate_per_s=50", "serve.rate_burst=100",
-        "log.progress=false", "hydra/job_logging=disabled", "hydra/hydra_logging=disabled",
+        f"serve.learn_on={args.learn_on}", "log.progress=false",
+        "hydra/job_logging=disabled", "hydra/hydra_logging=disabled",
     ]  # fmt: skip
     server = subprocess.Popen(cmd, cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
     base = None
@@ -206,7 +238,8 @@ def main() -> None:
     cores = r["cpu_s"] / r["wall_s"]
     print(
         f"machine: {os.cpu_count()} CPU cores, load average {load0:.1f} before and {os.getloadavg()[0]:.1f} "
-        f"after (other work on the machine included); server: one process, SQLite WAL (sync FULL), N = {N}"
+        f"after (other work on the machine included); server: one process, SQLite WAL (sync FULL), N = {N}, "
+        f"learning steps on the {'event loop' if args.learn_on == 'loop' else 'worker threads'}"
     )
     print(
         f"steady: {args.participants} participants, a trial every 1-2 s each, {r['wall_s']:.0f} s: "
@@ -241,6 +274,7 @@ def main() -> None:
             f"trial p50 {t['ack_ms']['p50']:.1f} ms, p99 {t['ack_ms']['p99']:.1f} ms; "
             f"update p50 {t['update_ms']['p50']:.1f} ms, p99 {t['update_ms']['p99']:.1f} ms"
         )
+    return s["ack"], s["update"]
 
 
 if __name__ == "__main__":

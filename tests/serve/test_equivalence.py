@@ -129,3 +129,18 @@ def test_train_itself_on_the_person_timeline(make_study, tmp_path) -> None:
     met = [study.cfg.policy.theta0_deg, *thetas[:-1]]
     assert met == pytest.approx(trained["curves"]["theta_deg_mean"], abs=1e-9)
     assert thetas[-1] == pytest.approx(trained["theta_deg_after"], abs=1e-9)
+
+
+def test_the_learning_step_on_a_worker_thread_is_the_same(make_study, tmp_path) -> None:
+    """``serve.learn_on=thread`` runs the same step elsewhere: the same θ, bit for bit."""
+    over = ("human=adaptive", "play.input=auto", f"train.trials_per_update={N}", f"serve.trials={N * U}")
+    thetas = {}
+    for where in ("loop", "thread"):
+        study = make_study(*over, f"serve.learn_on={where}", folder=tmp_path / where)
+        assert study.cfg.serve.learn_on == where
+        client = client_of(study)
+        join(client, "a")
+        play_all(client, SimParticipant(study.cfg))
+        thetas[where] = study.learner("a").theta_deg
+    assert thetas["loop"] == thetas["thread"]
+    assert abs(thetas["loop"] - study.cfg.policy.theta0_deg) > 1e-3  # the machine did move

@@ -316,9 +316,9 @@ class Study:
         """Replay, learn and commit one trial; the page's acknowledgement (the caller holds the
         participant's lock).
 
-        On the event loop: the replay (a fraction of a millisecond) and, for a trial that does not
-        complete an update, the learner's bookkeeping. A trial that completes an update has its
-        learning step (and the learner's state) on a worker thread. The commit is the committer
+        On the event loop: the replay (a fraction of a millisecond), the learner's bookkeeping and,
+        for a trial that completes an update, its learning step and the learner's state (some 5 ms;
+        on a worker thread with ``serve.learn_on=thread``). The commit is the committer
         thread's (:meth:`Store.commit`, a group commit); the answer waits for it."""
         started = time.perf_counter()
         learner = await self.learner_of(pid)
@@ -335,7 +335,7 @@ class Study:
         except ValueError as err:
             raise ApiError(422, str(err)) from None
         try:
-            if learner.completes_update:
+            if learner.completes_update and self.cfg.serve.learn_on == "thread":
                 record, state = await self.work(learner.accept, sim)
             else:
                 record, state = learner.accept(sim)

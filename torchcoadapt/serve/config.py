@@ -76,8 +76,14 @@ class ServeConfig:
     """Stop serving this many seconds after the start, as on SIGTERM (what is in flight finishes,
     exit 0); null: until a signal. ``debug=smoke serve.max_seconds=5``: a study that ends."""
     workers: int = 8
-    """Threads that run trials' replays and learning steps off the event loop and wait for their
-    commits (trials that wait together are committed together)."""
+    """Threads that rebuild a participant's learner from the database (and, with
+    ``learn_on=thread``, run the learning steps)."""
+    learn_on: str = "loop"
+    """Where an update's learning step runs: ``loop``, on the event loop (some 5 ms of an update of
+    20 trials), or ``thread``, on a worker thread. torch hands back the interpreter's lock in every
+    operation, so a worker thread's few hundred small operations each wait for the event loop to
+    give it back: under 200 participants that made the updates slower and every participant's
+    acknowledgement too (benchmarks/serve_load.py --learn-on; docs/serve.md, "Load")."""
 
     def __post_init__(self) -> None:
         _require(bool(SAFE.match(self.study)), "serve.study", "1-64 of A-Z a-z 0-9 _ -", self.study)
@@ -94,6 +100,7 @@ class ServeConfig:
         _require(0 <= self.preview_s <= 10, "serve.preview_s", "in [0, 10]", self.preview_s)
         _require(self.break_every >= 0, "serve.break_every", "an integer >= 0", self.break_every)
         _require(1 <= self.workers <= 64, "serve.workers", "in [1, 64]", self.workers)
+        _require(self.learn_on in ("loop", "thread"), "serve.learn_on", "loop or thread", self.learn_on)
         _require(
             self.max_seconds is None or 0 < self.max_seconds < float("inf"),
             "serve.max_seconds",
