@@ -42,6 +42,7 @@ def test_auto_refuses_a_config_mismatch_as_resume_dir_does(make_cfg, tmp_path: P
     assert after == before
 
 
+@pytest.mark.slow  # over 5 s: CI runs it with pytest -m slow
 def test_each_job_of_a_multirun_resumes_its_own_directory(tmp_path: Path) -> None:
     sweep = tmp_path / "sweep"
     args = ("-m", *FAST, "train.updates=3", "resume=auto", "seed=0,1", f"hydra.sweep.dir={sweep}")

@@ -82,7 +82,7 @@ def test_coadapt_twice_smoke_before_full_and_coadapt_figures_takes_the_latest_fu
     [
         ("torchcoadapt.figures", "fig=6", "debug=smoke"),
         ("torchcoadapt.estimator_study", "part=fixed", "repeats=16", "debug=smoke"),
-        ("torchcoadapt.peers", "debug=smoke"),
+        pytest.param(("torchcoadapt.peers", "debug=smoke"), marks=pytest.mark.slow),  # over 5 s
         ("torchcoadapt.gym", "--episodes", "1"),
     ],
     ids=lambda c: c[0].split(".")[1],

@@ -38,6 +38,7 @@ def test_constraints_hold_for_any_coordinates(name: str, state_noise: bool) -> N
         assert float(back[key][0]) == pytest.approx(q[key], rel=1e-9)
 
 
+@pytest.mark.slow  # over 5 s: CI runs it with pytest -m slow
 def test_batched_hessians_equal_each_participants_own() -> None:
     data = _people({**TWO_RATE, "state_deg": 0.0}, 3)
     m = model("two_rate", state_noise=True)

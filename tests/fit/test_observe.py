@@ -35,6 +35,7 @@ def headless(monkeypatch: pytest.MonkeyPatch) -> None:
     assert os.environ["SDL_VIDEODRIVER"] == "dummy"
 
 
+@pytest.mark.slow  # over 5 s: CI runs it with pytest -m slow
 @pytest.mark.usefixtures("headless")
 def test_hand_direction_is_the_models_aim_on_a_play_session(tmp_path: Path) -> None:
     pytest.importorskip("pygame")

@@ -12,6 +12,7 @@ import signal
 import threading
 
 import httpx
+import pytest
 
 from torchcoadapt.serve.sim import SimParticipant, issued_from
 from torchcoadapt.serve.store import Store, sqlite_url
@@ -57,6 +58,7 @@ def _updates(folder, pid: str) -> list[dict]:
         store.close()
 
 
+@pytest.mark.slow  # over 5 s: CI runs it with pytest -m slow
 def test_sigkill_loses_no_acknowledged_trial_and_the_learner_continues_bit_for_bit(
     start_server, make_study, tmp_path
 ) -> None:
