@@ -16,6 +16,7 @@ from torchcoadapt.config.schema import (
     _check_known_keys,
     _require,
     register,
+    require_one_of,
 )
 
 SAFE = re.compile(r"^[A-Za-z0-9_-]{1,64}$")
@@ -100,7 +101,7 @@ class ServeConfig:
         _require(0 <= self.preview_s <= 10, "serve.preview_s", "in [0, 10]", self.preview_s)
         _require(self.break_every >= 0, "serve.break_every", "an integer >= 0", self.break_every)
         _require(1 <= self.workers <= 64, "serve.workers", "in [1, 64]", self.workers)
-        _require(self.learn_on in ("loop", "thread"), "serve.learn_on", "loop or thread", self.learn_on)
+        require_one_of("serve.learn_on", self.learn_on, ("loop", "thread"))
         _require(
             self.max_seconds is None or 0 < self.max_seconds < float("inf"),
             "serve.max_seconds",
