@@ -1,6 +1,6 @@
 """How fast ``python -m torchcoadapt.fit`` is: ``python benchmarks/fit_speed.py [--quick]``.
 
-Targets (issue 27, a 2-core machine): a 500-trial session fitted with the two-rate model from
+Targets (on a 2-core machine): a 500-trial session fitted with the two-rate model from
 16 starts in <= 2 s, and a 200-draw parametric bootstrap in <= 20 s. Printed: each stage's
 wall-clock seconds (best of ``--repeat`` runs) for the two-rate model with execution noise only
 (``state_noise=false``, the default) and with Albert & Shadmehr's state noise too
