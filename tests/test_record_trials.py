@@ -54,7 +54,11 @@ def test_only_the_first_k_learners_are_recorded(recorded: Path) -> None:
     assert session_path(recorded, 0).is_file()
     assert not session_path(recorded, 1).exists()
     lines = [json.loads(line) for line in session_path(recorded, 0).read_text().splitlines()]
-    assert lines[-1] == {"type": "end", "reason": "completed", "trials": 100}
+    trials = [line for line in lines if line.get("type") == "trial"]
+    # 100 trials were simulated; one that starts inside its target has no step and is not written
+    assert lines[-1] == {"type": "end", "reason": "completed", "trials": len(trials)}
+    assert 95 <= len(trials) <= 100 and trials[-1]["trial"] <= 99
+    assert all(line["steps"] >= 1 for line in trials)  # nothing the reader would skip
 
 
 def test_the_recorded_hand_directions_are_the_two_rate_models_aim(recorded: Path) -> None:

@@ -168,6 +168,8 @@ class TrialRecorder:
         self, writer: SessionWriter, seg: _Segment, p: int, j: int, theta_deg: float, block: int
     ) -> None:
         env = seg.params
+        if not bool(seg.steps[0]["live"][p, j]):  # it started inside its target: no step, nothing
+            return  # learnt; the session's reader would skip it, so it is not written (its index is)
         gamma, ret, t, reached = self.cfg.estimator.gamma, 0.0, 0, False
         start = seg.steps[0]["pos"][p, j]
         target = seg.steps[0]["target"][p, j]
