@@ -27,7 +27,11 @@ N, TRIALS = 5, 15
 OVERRIDES = (
     f"train.trials_per_update={N}", f"serve.trials={TRIALS}", "play.step_hz=5", "env.screen=24",
     "play.inter_trial_s=0.05", "env.bias_deg=30", "optim.lr=0.03", "serve.preview_s=1.0", "seed=1",
+    "estimator=reinforce", "estimator.gamma=0.5",
 )  # fmt: skip
+"""The θ check below (3 updates of 5 trials at a 30 deg twist) is for REINFORCE with gamma 0.5 at
+lr 0.03, as it was calibrated; the study's defaults (play's G(PO)MDP, gamma 0.3, lr 0.12) are
+chosen for 400 trials, and with 15 their first steps are too noisy for a one-sided check."""
 
 STATE = """() => ({running: tca.running, trial: tca.trial, done: !!tca.done,
   pos: tca.stepper && tca.stepper.pos, target: tca.stepper && tca.stepper.i.target,
