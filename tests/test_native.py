@@ -122,6 +122,7 @@ def test_without_a_working_compiler_native_runs_eager_with_one_warning(
     assert list(tmp_path.iterdir()) == []  # nothing half-built left behind
 
 
+@pytest.mark.slow  # over 5 s: CI runs it with pytest -m slow
 def test_a_corrupt_cached_kernel_is_rebuilt(tmp_path) -> None:
     """In a fresh process (one that has not loaded the kernel yet), as a later run would meet it."""
     env = {**os.environ, "TORCHCOADAPT_CACHE": str(tmp_path)}

@@ -29,6 +29,7 @@ def bench():
     return module
 
 
+@pytest.mark.slow  # over 5 s: CI runs it with pytest -m slow
 def test_one_participant_of_the_population_is_a_session_of_play(bench, tmp_path, monkeypatch) -> None:
     """Same seed, same config: the machine's end angle of a session of play itself and of a
     one-participant population agree to 1e-9 deg (play scores each step by autograd as the

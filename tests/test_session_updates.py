@@ -71,6 +71,7 @@ def test_an_update_line_with_a_bad_optional_field_is_refused_naming_it(
         read_session(path)
 
 
+@pytest.mark.slow  # over 5 s: CI runs it with pytest -m slow
 def test_update_lines_cost_a_fraction_of_the_files_size(tmp_path: Path) -> None:
     """A 122 MB session of update lines cost 1.06 GB when each line was kept as its parsed record
     (6.7 times the file's size in resident memory, measured on 126 MB); kept as columns, under

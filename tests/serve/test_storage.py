@@ -157,6 +157,7 @@ def test_sqlite_is_in_wal_mode(make_study, tmp_path) -> None:
     assert (tmp_path / "w" / "study.sqlite").exists()
 
 
+@pytest.mark.slow  # over 5 s: CI runs it with pytest -m slow
 def test_export_writes_plays_session_format(make_study, database, tmp_path) -> None:
     study = make_study(*STUDY, "log.tensorboard=true", database=database, folder=tmp_path / "s")
     client = client_of(study)
