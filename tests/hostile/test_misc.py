@@ -27,15 +27,15 @@ def test_a_kernel_cache_others_can_write_is_not_used(tmp_path: Path, monkeypatch
     assert native.kernel_dir() == cache
     os.chmod(cache, 0o777)  # a shared, world-writable cache
     private = native.kernel_dir()
-    assert private != cache and native._trusted(private) and (os.stat(private).st_mode & 0o077) == 0
+    assert private != cache and native.trusted(private) and (os.stat(private).st_mode & 0o077) == 0
     so = tmp_path / "k.so"
     so.write_bytes(b"")
     os.chmod(so, 0o664)
-    assert not native._trusted(so)
+    assert not native.trusted(so)
     os.chmod(so, 0o755)
-    assert native._trusted(so)
+    assert native.trusted(so)
     (tmp_path / "link.so").symlink_to(so)
-    assert not native._trusted(tmp_path / "link.so")
+    assert not native.trusted(tmp_path / "link.so")
 
 
 def test_replay_position_is_in_the_state_dict(session: Path) -> None:

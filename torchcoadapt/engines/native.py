@@ -109,7 +109,7 @@ def cache_dir() -> Path:
     return Path(os.environ.get("XDG_CACHE_HOME") or Path.home() / ".cache") / "torchcoadapt"
 
 
-def _trusted(path: Path) -> bool:
+def trusted(path: Path) -> bool:
     """Whether ``path`` is this user's own and no one else can write it: owned by the user, not a
     symlink, not group- or world-writable. A kernel is only loaded from such a file in such a
     directory, since loading a shared library runs its code."""
@@ -138,7 +138,7 @@ def kernel_dir() -> Path:
     base = cache_dir()
     with contextlib.suppress(OSError):  # an uncreatable cache is not trusted below
         base.mkdir(parents=True, exist_ok=True, mode=0o700)
-    if _trusted(base):
+    if trusted(base):
         return base
     log.warning(
         "the kernel cache %s is not this user's own or is writable by others; building the "
@@ -148,21 +148,27 @@ def kernel_dir() -> Path:
     return _private_dir()
 
 
-def _compilers() -> list[str]:
+def compilers() -> list[str]:
+    """The C compilers to try: ``$CC``, else cc, gcc and clang where found."""
     names = [os.environ["CC"]] if os.environ.get("CC") else ["cc", "gcc", "clang"]
     return [path for name in names if (path := shutil.which(name))]
 
 
-def _build(compiler: str, flags: tuple[str, ...], target: Path) -> str | None:
-    """Compile the kernel into ``target`` (atomically); None on success, else the compiler's complaint."""
+def compile_library(compiler: str, cmd: list[str], target: Path) -> str | None:
+    """Run ``compiler`` with ``cmd`` (its arguments, writing ``-o`` to a temporary file named by
+    ``{out}``) and move the library into ``target`` atomically, readable and not group-writable;
+    None on success, else the compiler's last line. The native engine's kernel and the fit's
+    filter are built by it."""
     target.parent.mkdir(parents=True, exist_ok=True)
     fd, tmp = tempfile.mkstemp(suffix=".so", dir=target.parent)
     os.close(fd)
-    links = [f for f in flags if f.startswith("-l")]
-    cmd = [compiler, *COMMON_FLAGS, *(f for f in flags if not f.startswith("-l"))]
-    cmd += [str(SOURCE_DIR / "rollout.c"), "-o", tmp, *links]
     try:
-        done = subprocess.run(cmd, capture_output=True, text=True, timeout=120)
+        done = subprocess.run(
+            [compiler, *(tmp if a == "{out}" else a for a in cmd)],
+            capture_output=True,
+            text=True,
+            timeout=120,
+        )
         if done.returncode != 0:
             said = (done.stderr or done.stdout).strip().splitlines()
             return said[-1] if said else f"exit status {done.returncode}"
@@ -174,6 +180,13 @@ def _build(compiler: str, flags: tuple[str, ...], target: Path) -> str | None:
     finally:
         if os.path.exists(tmp):
             os.unlink(tmp)
+
+
+def _build(compiler: str, flags: tuple[str, ...], target: Path) -> str | None:
+    """Compile the kernel into ``target`` (atomically); None on success, else the compiler's complaint."""
+    links = [f for f in flags if f.startswith("-l")]
+    cmd = [*COMMON_FLAGS, *(f for f in flags if not f.startswith("-l"))]
+    return compile_library(compiler, [*cmd, str(SOURCE_DIR / "rollout.c"), "-o", "{out}", *links], target)
 
 
 def _open(path: Path) -> ctypes.CDLL:
@@ -220,13 +233,13 @@ def load() -> ctypes.CDLL:
     source = b"".join((SOURCE_DIR / name).read_bytes() for name in SOURCES)
     complaints: list[str] = []
     announced = False
-    compilers = _compilers()
-    directory = kernel_dir() if compilers else cache_dir()
-    for compiler in compilers:
+    found = compilers()
+    directory = kernel_dir() if found else cache_dir()
+    for compiler in found:
         for flags in FLAG_SETS:
             ident = repr((compiler, COMMON_FLAGS, flags, _cpu_signature())).encode()
             target = directory / f"rollout-{hashlib.sha256(source + ident).hexdigest()[:16]}.so"
-            if target.exists() and not _trusted(target):  # someone else's file: never loaded
+            if target.exists() and not trusted(target):  # someone else's file: never loaded
                 log.warning("%s is not this user's own or is writable by others; rebuilding", target)
                 target = _private_dir() / target.name
             for attempt in range(2):  # a cached file that does not load is rebuilt once
@@ -244,7 +257,7 @@ def load() -> ctypes.CDLL:
                     complaints.append(f"{target}: {err}")
                     if attempt == 0:
                         target.unlink(missing_ok=True)
-    _LOAD_FAILED = "no C compiler found (set CC)" if not compilers else "; ".join(complaints[-3:])
+    _LOAD_FAILED = "no C compiler found (set CC)" if not found else "; ".join(complaints[-3:])
     raise NativeUnavailableError(_LOAD_FAILED)
 
 

@@ -21,16 +21,13 @@ from __future__ import annotations
 import ctypes
 import hashlib
 import os
-import shutil
-import stat
-import subprocess
 import tempfile
 from pathlib import Path
 
 import torch
 from torch import Tensor
 
-from torchcoadapt.engines.native import kernel_dir
+from torchcoadapt.engines.native import compile_library, compilers, kernel_dir, trusted
 
 SOURCE = Path(__file__).with_name("native_src") / "kalman.c"
 FLAGS = ("-O2", "-shared", "-fPIC", "-fno-math-errno", "-ffp-contract=off")
@@ -41,35 +38,9 @@ _LIB: ctypes.CDLL | None = None
 _FAILED: str | None = None
 
 
-def _owned(path: Path) -> bool:
-    try:
-        st = os.lstat(path)
-    except OSError:
-        return False
-    mine = not hasattr(os, "getuid") or st.st_uid == os.getuid()
-    return mine and not stat.S_ISLNK(st.st_mode) and not st.st_mode & (stat.S_IWGRP | stat.S_IWOTH)
-
-
 def _build(compiler: str, target: Path) -> str | None:
     """Compile into ``target`` atomically; None on success, else the compiler's last line."""
-    target.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(suffix=".so", dir=target.parent)
-    os.close(fd)
-    try:
-        done = subprocess.run(
-            [compiler, *FLAGS, str(SOURCE), "-o", tmp, "-lm"], capture_output=True, text=True, timeout=120
-        )
-        if done.returncode != 0:
-            said = (done.stderr or done.stdout).strip().splitlines()
-            return said[-1] if said else f"exit status {done.returncode}"
-        os.chmod(tmp, 0o755)
-        os.replace(tmp, target)
-        return None
-    except (OSError, subprocess.SubprocessError) as err:
-        return f"{type(err).__name__}: {err}"
-    finally:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
+    return compile_library(compiler, [*FLAGS, str(SOURCE), "-o", "{out}", "-lm"], target)
 
 
 def _open(path: Path) -> ctypes.CDLL:
@@ -87,12 +58,11 @@ def load() -> ctypes.CDLL | None:
     global _LIB, _FAILED
     if _LIB is not None or _FAILED is not None:
         return _LIB
-    names = [os.environ["CC"]] if os.environ.get("CC") else ["cc", "gcc", "clang"]
     complaints = []
-    for compiler in [p for n in names if (p := shutil.which(n))]:
+    for compiler in compilers():
         ident = hashlib.sha256(SOURCE.read_bytes() + repr((compiler, FLAGS)).encode()).hexdigest()[:16]
         target = kernel_dir() / f"fit-kalman-{ident}.so"
-        if target.exists() and not _owned(target):  # someone else's file: never loaded
+        if target.exists() and not trusted(target):  # someone else's file: never loaded
             target = Path(tempfile.mkdtemp(prefix="torchcoadapt-fit-")) / target.name
         if not target.exists() and (why := _build(compiler, target)) is not None:
             complaints.append(f"{Path(compiler).name}: {why}")
