@@ -48,6 +48,7 @@ from torchcoadapt.serve.store import Store, sqlite_url  # noqa: E402
 from torchcoadapt.serve.trial import Stepper  # noqa: E402
 
 N = 20
+WHERE = {"process": "the learner process", "loop": "the event loop", "thread": "worker threads"}
 
 
 def cpu_seconds(pid: int) -> float:
@@ -169,7 +170,10 @@ def main() -> None:
     ap.add_argument("--seconds", type=float, default=60.0)
     ap.add_argument("--burst", type=int, default=5, help="trials each participant sends back to back")
     ap.add_argument(
-        "--learn-on", choices=("loop", "thread"), default="loop", help="serve.learn_on: where updates run"
+        "--learn-on",
+        choices=("process", "loop", "thread"),
+        default="process",
+        help="serve.learn_on: where updates run",
     )
     ap.add_argument("--repeat", type=int, default=1, help="runs, each with a fresh server and study")
     args = ap.parse_args()
@@ -239,7 +243,7 @@ def run_once(args: argparse.Namespace) -> tuple[list[float], list[float]]:
     print(
         f"machine: {os.cpu_count()} CPU cores, load average {load0:.1f} before and {os.getloadavg()[0]:.1f} "
         f"after (other work on the machine included); server: one process, SQLite WAL (sync FULL), N = {N}, "
-        f"learning steps on the {'event loop' if args.learn_on == 'loop' else 'worker threads'}"
+        f"learning steps on {WHERE[args.learn_on]}"
     )
     print(
         f"steady: {args.participants} participants, a trial every 1-2 s each, {r['wall_s']:.0f} s: "

@@ -134,6 +134,39 @@ class Server:
         return self.proc.returncode, "".join(self.lines) + (out or "")
 
 
+def descendants(pid: int) -> set[int]:
+    """The processes below ``pid`` (children, theirs, ...): the learner process and its fork server."""
+    parents: dict[int, int] = {}
+    for stat in Path("/proc").glob("[0-9]*/stat"):
+        try:
+            fields = stat.read_text().rsplit(")", 1)[1].split()
+        except OSError:
+            continue
+        parents[int(stat.parent.name)] = int(fields[1])
+    found, frontier = set(), {pid}
+    while frontier:
+        frontier = {child for child, parent in parents.items() if parent in frontier} - found
+        found |= frontier
+    return found
+
+
+def wait_gone(pids: set[int], seconds: float = 15.0) -> set[int]:
+    """Wait until none of ``pids`` runs (zombies count as gone); those still there."""
+    deadline = time.monotonic() + seconds
+    while True:
+        alive = set()
+        for pid in pids:
+            try:
+                state = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[0]
+            except OSError:
+                continue
+            if state != "Z":
+                alive.add(pid)
+        if not alive or time.monotonic() > deadline:
+            return alive
+        time.sleep(0.05)
+
+
 @pytest.fixture
 def start_server() -> Iterator[Callable[..., Server]]:
     servers: list[Server] = []

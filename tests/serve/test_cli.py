@@ -29,7 +29,7 @@ def _run(*args: str) -> subprocess.CompletedProcess:
         (("serve.port=-3",), "serve.port=-3 is not allowed"),
         (("serve.study=../x",), "serve.study"),
         (("play.input=keyboard",), "play.input"),
-        (("serve.learn_on=threads",), "one of loop, thread (did you mean thread?)"),
+        (("serve.learn_on=threads",), "one of process, loop, thread (did you mean thread?)"),
         (("export", "dri=x"), "unknown key dri (did you mean dir?)"),
         (("export",), "export needs dir="),
         (("export", "dir=/nonexistent/study"), "holds no study"),

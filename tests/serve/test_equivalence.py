@@ -14,6 +14,8 @@ in the last bits, hence the tolerance 1e-9 deg, as play's own test against train
 
 from __future__ import annotations
 
+import os
+
 import pytest
 
 from torchcoadapt.config.schema import to_config
@@ -131,16 +133,25 @@ def test_train_itself_on_the_person_timeline(make_study, tmp_path) -> None:
     assert thetas[-1] == pytest.approx(trained["theta_deg_after"], abs=1e-9)
 
 
-def test_the_learning_step_on_a_worker_thread_is_the_same(make_study, tmp_path) -> None:
-    """``serve.learn_on=thread`` runs the same step elsewhere: the same θ, bit for bit."""
-    over = ("human=adaptive", "play.input=auto", f"train.trials_per_update={N}", f"serve.trials={N * U}")
-    thetas = {}
-    for where in ("loop", "thread"):
+@pytest.mark.parametrize("human", ["adaptive", "person"])
+def test_the_learning_step_elsewhere_is_the_same(make_study, tmp_path, human) -> None:
+    """``serve.learn_on=process`` (the learner process) and ``thread`` run the same step as the
+    event loop: the same θ, the same stored learner states byte for byte, and the process's
+    updates did run in another process."""
+    over = (f"human={human}", "play.input=auto", f"train.trials_per_update={N}", f"serve.trials={N * U}")
+    thetas, states = {}, {}
+    for where in ("loop", "thread", "process"):
         study = make_study(*over, f"serve.learn_on={where}", folder=tmp_path / where)
         assert study.cfg.serve.learn_on == where
         client = client_of(study)
         join(client, "a")
         play_all(client, SimParticipant(study.cfg))
         thetas[where] = study.learner("a").theta_deg
-    assert thetas["loop"] == thetas["thread"]
+        states[where] = study.store.last_update("a").state
+        if where == "process":
+            assert study.process is not None and study.process.pid not in (None, os.getpid())
+        else:
+            assert study.process is None
+    assert thetas["loop"] == thetas["thread"] == thetas["process"]
+    assert states["loop"] == states["thread"] == states["process"]
     assert abs(thetas["loop"] - study.cfg.policy.theta0_deg) > 1e-3  # the machine did move

@@ -17,7 +17,7 @@ import pytest
 from torchcoadapt.serve.sim import SimParticipant, issued_from
 from torchcoadapt.serve.store import Store, sqlite_url
 
-from .conftest import client_of, join, play_all
+from .conftest import client_of, descendants, join, play_all, wait_gone
 
 N, TRIALS = 5, 30
 STUDY = (
@@ -84,9 +84,12 @@ def test_sigkill_loses_no_acknowledged_trial_and_the_learner_continues_bit_for_b
 
     sent = threading.Thread(target=send)
     sent.start()
+    below = descendants(server.proc.pid)  # the learner process (two updates ran) and its fork server
+    assert len(below) >= 2, below
     server.proc.send_signal(signal.SIGKILL)
     server.proc.wait(timeout=30)
     sent.join(timeout=30)
+    assert not wait_gone(below)  # a SIGKILLed server leaves no process behind
 
     again = start_server(folder, *STUDY)
     p.rebase(again.url)
@@ -139,10 +142,13 @@ def test_sigterm_finishes_what_is_in_flight_and_exits(start_server, make_study, 
     threads = [threading.Thread(target=send, args=(p, b)) for p, b in zip(people, bodies, strict=True)]
     for t in threads:
         t.start()
+    below = descendants(server.proc.pid)
+    assert below, "no learner process"
     code, out = server.stop(signal.SIGTERM)
     for t in threads:
         t.join(timeout=30)
     assert code == 0, out
+    assert not wait_gone(below)
     assert "stopped: every acknowledged trial is in the database" in out
     assert "Traceback" not in out
     store = Store(sqlite_url(folder / "study.sqlite"))

@@ -5,8 +5,9 @@ Participant
     sets the participant's secret token, an HttpOnly SameSite=Strict cookie, and serves the page.
     ``GET /api/state`` (the page's tab in ``X-Tab``) says where the participant is: the trial to
     play (:class:`~torchcoadapt.serve.trial.Issued`), or the completion. ``POST /api/trial``
-    submits one trial: validated (:func:`parse_trial`), replayed and learnt from off the event
-    loop, committed, then acknowledged with the next trial. A trial sent again is acknowledged
+    submits one trial: validated (:func:`parse_trial`), replayed, learnt from (an update's step
+    in the learner process, :mod:`torchcoadapt.serve.worker`), committed, then acknowledged with
+    the next trial. A trial sent again is acknowledged
     and ignored.
 Operator
     ``GET /operator?token=...`` (the token printed at start): read-only; ``/api/operator/*``
@@ -53,6 +54,7 @@ from torchcoadapt.serve.export import write_session
 from torchcoadapt.serve.learner import ParticipantLearner, human_draws_noise, study_trials
 from torchcoadapt.serve.store import Store, sqlite_url, token_hash
 from torchcoadapt.serve.trial import Issued, Simulated
+from torchcoadapt.serve.worker import LearnerGoneError, LearnerProcess
 
 log = logging.getLogger("torchcoadapt.serve")
 
@@ -250,6 +252,9 @@ class Study:
         self.buckets: dict[str, Bucket] = {}
         self.events: dict[str, EventFile] = {}
         self.pool = ThreadPoolExecutor(max_workers=cfg.serve.workers, thread_name_prefix="learner")
+        self.process = (
+            LearnerProcess(cfg, self.trials, self.human_noise) if cfg.serve.learn_on == "process" else None
+        )
         self.guard = threading.Lock()  # the learners' cache, between worker threads
         self.new_ids = Bucket(20.0, 100)  # participants made per second, all clients together
         self.timings: dict[str, deque[float]] = {  # the latest trials' (the operator's timings)
@@ -262,6 +267,8 @@ class Study:
         self.tabs: dict[str, str] = {}  # participant -> the tab that has the study
 
     def close(self) -> None:
+        if self.process is not None:
+            self.process.close()
         self.pool.shutdown(wait=True)
         for ev in self.events.values():
             ev.close()
@@ -335,7 +342,9 @@ class Study:
         except ValueError as err:
             raise ApiError(422, str(err)) from None
         try:
-            if learner.completes_update and self.cfg.serve.learn_on == "thread":
+            if learner.completes_update and self.process is not None and learner.delegable:
+                record, state = await self._in_process(learner, sim)
+            elif learner.completes_update and self.cfg.serve.learn_on == "thread":
                 record, state = await self.work(learner.accept, sim)
             else:
                 record, state = learner.accept(sim)
@@ -349,6 +358,16 @@ class Study:
         took = (time.perf_counter() - started) * 1000
         self.timings["update_ms" if record is not None else "ack_ms"].append(took)
         return self.progress(learner, ack=issued.index, updated=record is not None)
+
+    async def _in_process(self, learner: ParticipantLearner, sim: Simulated) -> tuple[dict[str, Any], bytes]:
+        """The update ``sim`` completes, run by the learner process; the learner adopts its state."""
+        learner.keep(sim)
+        try:
+            record, state = await self.process.update(learner.job())  # type: ignore[union-attr]
+        except LearnerGoneError:
+            raise ApiError(503, "the server is busy: send the trial again") from None
+        learner.adopt(state)
+        return record, state
 
     def rows(
         self,

@@ -79,12 +79,15 @@ class ServeConfig:
     workers: int = 8
     """Threads that rebuild a participant's learner from the database (and, with
     ``learn_on=thread``, run the learning steps)."""
-    learn_on: str = "loop"
-    """Where an update's learning step runs: ``loop``, on the event loop (some 5 ms of an update of
-    20 trials), or ``thread``, on a worker thread. torch hands back the interpreter's lock in every
-    operation, so a worker thread's few hundred small operations each wait for the event loop to
-    give it back: under 200 participants that made the updates slower and every participant's
-    acknowledgement too (benchmarks/serve_load.py --learn-on; docs/serve.md, "Load")."""
+    learn_on: str = "process"
+    """Where an update's learning step runs: ``process``, in the study's learner process
+    (:mod:`torchcoadapt.serve.worker`: off the event loop and its interpreter, on another core;
+    with ``estimator.until_converged``, whose chunks live in the learner between updates, on the
+    loop), ``loop``, on the event loop (some 5 ms of an update of 20 trials), or ``thread``, on a
+    worker thread. torch hands back the interpreter's lock in every operation, so a worker
+    thread's few hundred small operations each wait for the event loop to give it back: under 200
+    participants that made the updates slower and every participant's acknowledgement too
+    (benchmarks/serve_load.py --learn-on; docs/serve.md, "Load")."""
 
     def __post_init__(self) -> None:
         _require(bool(SAFE.match(self.study)), "serve.study", "1-64 of A-Z a-z 0-9 _ -", self.study)
@@ -101,7 +104,7 @@ class ServeConfig:
         _require(0 <= self.preview_s <= 10, "serve.preview_s", "in [0, 10]", self.preview_s)
         _require(self.break_every >= 0, "serve.break_every", "an integer >= 0", self.break_every)
         _require(1 <= self.workers <= 64, "serve.workers", "in [1, 64]", self.workers)
-        require_one_of("serve.learn_on", self.learn_on, ("loop", "thread"))
+        require_one_of("serve.learn_on", self.learn_on, ("process", "loop", "thread"))
         _require(
             self.max_seconds is None or 0 < self.max_seconds < float("inf"),
             "serve.max_seconds",

@@ -30,6 +30,7 @@ from __future__ import annotations
 
 import io
 import math
+from dataclasses import dataclass
 from typing import Any
 
 import torch
@@ -63,6 +64,20 @@ def human_draws_noise(cfg: StudyConfig) -> bool:
     return (isinstance(human, NoisyHuman) and human.draws_noise) or human.pause_steps > 0
 
 
+@dataclass(frozen=True)
+class UpdateJob:
+    """A participant's due update, for another copy of its learner (:meth:`ParticipantLearner.run`):
+    its state after its last update (None: as created), the batch's trials, the trial count and
+    whether one was clamped, and the generator's state after issuing them."""
+
+    number: int
+    base: bytes | None
+    batch: list[tuple[Issued, Simulated]]
+    next: int
+    clamped: bool
+    generator: torch.Tensor
+
+
 class ParticipantLearner:
     """The machine of participant ``number`` (module docstring)."""
 
@@ -81,6 +96,7 @@ class ParticipantLearner:
         self.next = 0  # the trial to be played next
         self.updates = 0
         self.issued: Issued | None = None
+        self.base: bytes | None = None  # the state after the last update (None: none yet)
         if trials > 0:
             self.issued = self.issue()
 
@@ -163,18 +179,61 @@ class ParticipantLearner:
     def accept(self, sim: Simulated) -> tuple[dict[str, Any] | None, bytes | None]:
         """Learn from the current trial (replayed as ``sim``) and issue the next; when it completed
         an update, return its record (play's ``update`` line) and the learner's :meth:`state`."""
+        record = state = None
+        if self.keep(sim):
+            record = self._update()
+            if record is not None:
+                state = self.base = self.state()
+        self.issued = None if self.done else self.issue()
+        return record, state
+
+    def keep(self, sim: Simulated) -> bool:
+        """Keep the current trial (replayed as ``sim``) in the update's batch; whether the batch is
+        whole (the update is due: :meth:`accept` steps here, :meth:`job` hands it elsewhere)."""
         issued = self.issued
         assert issued is not None and not self.done
         self.clamped |= issued.clamp
         self.batch.append((issued, sim))
         self.next += 1
-        record = state = None
-        if len(self.batch) == self.cfg.train.trials_per_update:
-            record = self._update()
-            if record is not None:
-                state = self.state()
-        self.issued = None if self.done else self.issue()
-        return record, state
+        return len(self.batch) == self.cfg.train.trials_per_update
+
+    # -- an update run elsewhere (serve.learn_on=process: torchcoadapt.serve.worker)
+
+    @property
+    def delegable(self) -> bool:
+        """Whether an update can be run by another copy of this learner from :meth:`job`: not
+        with ``estimator.until_converged``, whose chunks so far live in the learner between calls."""
+        return not self.cfg.estimator.until_converged
+
+    def job(self) -> UpdateJob:
+        """What a copy of this learner needs to run the due update (after :meth:`keep` said so)."""
+        if len(self.batch) != self.cfg.train.trials_per_update:
+            raise RuntimeError("a learner's job is its whole batch")
+        gen = self.learners.generator.get_state()
+        return UpdateJob(self.number, self.base, list(self.batch), self.next, self.clamped, gen)
+
+    def run(self, job: UpdateJob) -> tuple[dict[str, Any], bytes]:
+        """Run ``job``'s update here: this learner becomes the one that made the job (its state
+        after its last update, the batch, the generator), then :meth:`accept`'s step; the
+        record and the state after it (what the job's learner :meth:`adopt` s)."""
+        if job.number != self.number:
+            raise RuntimeError(f"participant {job.number}'s job given to the learner of {self.number}")
+        if job.base is not None:
+            self.restore(job.base)
+        elif self.base is not None or self.updates:
+            raise RuntimeError("a first update runs on a learner as created")
+        self.batch, self._machine = list(job.batch), None
+        self.next, self.clamped = job.next, job.clamped
+        self.learners.generator.set_state(job.generator)
+        record = self._update()
+        if record is None:
+            raise RuntimeError("an update of estimator.until_converged runs in its own learner")
+        self.base = self.state()
+        return record, self.base
+
+    def adopt(self, state: bytes) -> None:
+        """Take the state an update run elsewhere gave (:meth:`run`), and issue the next trial."""
+        self.restore(state)
 
     def _update(self) -> dict[str, Any] | None:
         batch = batch_rollout(
@@ -230,7 +289,7 @@ class ParticipantLearner:
         L.optimizer.load_state_dict(s["optimizer"])
         L.generator.set_state(s["generator"])
         self.next, self.updates, self.clamped = int(s["next"]), int(s["updates"]), bool(s["clamped"])
-        self.batch, self._machine = [], None
+        self.batch, self._machine, self.base = [], None, data
         self.issued = None if self.done else self.issue()
 
 

@@ -1,0 +1,142 @@
+"""The learner process (``serve.learn_on=process``, :mod:`torchcoadapt.serve.worker`): its
+updates equal the loop's, a failing job is one line, a killed process costs one resend."""
+
+from __future__ import annotations
+
+import asyncio
+import os
+import signal
+import time
+from dataclasses import replace
+
+import pytest
+
+from torchcoadapt.serve.learner import ParticipantLearner, human_draws_noise
+from torchcoadapt.serve.sim import SimParticipant, issued_from
+from torchcoadapt.serve.worker import LearnerGoneError, LearnerProcess
+
+from .conftest import client_of, join, play_all, study_cfg
+
+N, UPDATES = 5, 3
+STUDY = ("play.input=auto", "human=adaptive", f"train.trials_per_update={N}", f"serve.trials={N * UPDATES}")
+
+
+def test_the_process_runs_the_update_the_learner_would_run() -> None:
+    """A participant's trials fed to two learners: one steps itself (``accept``, the loop's
+    way), the other hands its updates to the process (``keep``, ``job``, ``adopt``, the study's
+    way): the same records, state bytes and next trials. A corrupt job's failure is one line,
+    and the process goes on."""
+    cfg = study_cfg(*STUDY)
+    trials, noise = N * UPDATES, human_draws_noise(cfg)
+    here, there = (ParticipantLearner(cfg, 3, trials, noise) for _ in range(2))
+    sim = SimParticipant(cfg)
+    process = LearnerProcess(cfg, trials, noise)
+    try:
+        for _ in range(N * UPDATES):
+            assert here.issued == there.issued
+            raws = [tuple(r) for r in sim.play(here.issued)["raw"]]
+            expected = here.accept(here.replay(raws))  # type: ignore[arg-type]
+            if not there.completes_update:
+                assert there.accept(there.replay(raws)) == expected == (None, None)  # type: ignore[arg-type]
+                continue
+            assert there.keep(there.replay(raws))  # type: ignore[arg-type]
+            job = there.job()
+            got = asyncio.run(process.update(job))
+            there.adopt(got[1])
+            assert got == expected and expected[0] is not None
+        assert here.updates == there.updates == UPDATES and here.done and there.done
+        with pytest.raises(RuntimeError, match=r"^the update failed in the learner process: \w+") as err:
+            asyncio.run(process.update(replace(job, base=b"not a state")))
+        assert "\n" not in str(err.value)
+        assert asyncio.run(process.update(job)) == got  # the same process, still serving
+    finally:
+        process.close()
+    assert process.pid is None
+
+
+class _Dies:
+    """A job whose unpickling ends the process that receives it (a learner killed mid-job)."""
+
+    def __reduce__(self):
+        return os._exit, (9,)
+
+
+def test_a_process_that_dies_with_a_job_is_replaced() -> None:
+    cfg = study_cfg(*STUDY)
+    process = LearnerProcess(cfg, N * UPDATES, human_draws_noise(cfg))
+    try:
+        process.start()
+        with pytest.raises(LearnerGoneError, match=r"^the learner process ended during an update$"):
+            asyncio.run(process.update(_Dies()))  # type: ignore[arg-type]
+        assert process.pid is None
+        learner = ParticipantLearner(cfg, 0, N * UPDATES, human_draws_noise(cfg))
+        sim = SimParticipant(cfg)
+        while not learner.completes_update:
+            learner.accept(learner.replay([tuple(r) for r in sim.play(learner.issued)["raw"]]))  # type: ignore[arg-type]
+        assert learner.keep(learner.replay([tuple(r) for r in sim.play(learner.issued)["raw"]]))  # type: ignore[arg-type]
+        record, _ = asyncio.run(process.update(learner.job()))  # a new process takes the next job
+        assert record["update"] == 0 and process.pid is not None
+    finally:
+        process.close()
+
+
+def test_a_killed_learner_process_loses_nothing(make_study, tmp_path, monkeypatch) -> None:
+    """The learner process SIGKILLed between updates: the next update starts a new one; one that
+    dies with an update in hand makes that trial a 503 (one line) that the page sends again.
+    The study ends as an uninterrupted one, update for update."""
+    study = make_study(*STUDY, folder=tmp_path / "killed")
+    client = client_of(study)
+    join(client, "a")
+    sim = SimParticipant(study.cfg)
+    st = client.get("/api/state", headers={"X-Tab": sim.tab}).json()
+    page, nxt, pids = st["page"], st["next"], []
+    gone = study.process.update
+
+    async def dies(job):
+        monkeypatch.setattr(study.process, "update", gone)  # once
+        raise LearnerGoneError("the learner process ended during an update")
+
+    while nxt is not None:
+        body = sim.play(issued_from(nxt, page))
+        if nxt["index"] == 2 * N - 1:  # the second update's trial: the process has run one update
+            pids.append(study.process.pid)
+            os.kill(pids[0], signal.SIGKILL)
+            _wait_gone(pids[0])
+        if nxt["index"] == 3 * N - 1:
+            monkeypatch.setattr(study.process, "update", dies)
+            r = client.post("/api/trial", json=body, headers={"X-Tab": sim.tab})
+            assert r.status_code == 503, r.text
+            assert r.json() == {"error": "the server is busy: send the trial again", "status": 503}
+        r = client.post("/api/trial", json=body, headers={"X-Tab": sim.tab})
+        assert r.status_code == 200, r.text
+        nxt = r.json()["next"]
+    assert study.process.pid not in (None, pids[0])
+    killed = study.store.updates_of("a")
+
+    calm = make_study(*STUDY, "serve.learn_on=loop", folder=tmp_path / "calm")
+    client = client_of(calm)
+    join(client, "a")
+    play_all(client, SimParticipant(calm.cfg))
+    assert len(killed) == UPDATES
+    assert killed == calm.store.updates_of("a")
+
+
+def test_until_converged_runs_on_the_loop(make_study) -> None:
+    """estimator.until_converged keeps its chunks in the learner between updates: not a job."""
+    study = make_study(*STUDY, "estimator.until_converged=true")
+    client = client_of(study)
+    join(client, "a")
+    play_all(client, SimParticipant(study.cfg))
+    assert not study.learner("a").delegable
+    assert study.process is not None and study.process.pid is None  # never started
+
+
+def _wait_gone(pid: int, seconds: float = 10.0) -> None:
+    deadline = time.monotonic() + seconds
+    while time.monotonic() < deadline:
+        try:
+            os.kill(pid, 0)
+        except ProcessLookupError:
+            return
+        time.sleep(0.02)
+    raise AssertionError(f"process {pid} still there after {seconds} s")
