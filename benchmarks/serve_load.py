@@ -13,8 +13,9 @@ each) from this process:
 The participants' hands are a pure-Python ideal aim (straight at the target; no torch here, so
 the clients cost the machine little) stepped by the server's own :class:`Stepper`. Prints the
 p50 and p99 of a trial's acknowledgement (request to answer, at the client) and of an update
-(the trial that completes one of N = 20), the server's CPU per participant (its CPU seconds over
-the steady phase's wall seconds, per participant) and per trial, the clients' own CPU, the
+(the trial that completes one of N = 20), the server's CPU per participant (its CPU seconds,
+its learner process's included, over the steady phase's wall seconds, per participant) and per
+trial, the clients' own CPU, the
 database's size per 1000 trials, the server's own timings (a valid trial's replay, learning and
 commit: in the steady phase, and with the burst), and the machine's load average before and
 after (the wall-clock latencies depend on what else runs). Every row of docs/serve.md's Load
@@ -52,8 +53,20 @@ WHERE = {"process": "the learner process", "loop": "the event loop", "thread": "
 
 
 def cpu_seconds(pid: int) -> float:
-    fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
-    return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+    """The CPU seconds of ``pid`` and of the processes below it (the server's learner process)."""
+    total, parents = 0, {}
+    for stat in Path("/proc").glob("[0-9]*/stat"):
+        try:
+            fields = stat.read_text().rsplit(")", 1)[1].split()
+        except OSError:
+            continue
+        parents[int(stat.parent.name)] = (int(fields[1]), int(fields[11]) + int(fields[12]))
+    tree, frontier = {pid}, {pid}
+    while frontier:
+        frontier = {p for p, (parent, _) in parents.items() if parent in frontier} - tree
+        tree |= frontier
+    total = sum(parents[p][1] for p in tree if p in parents)
+    return total / os.sysconf("SC_CLK_TCK")
 
 
 def pct(xs: list[float], q: float) -> float:

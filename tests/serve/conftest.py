@@ -135,7 +135,7 @@ class Server:
 
 
 def descendants(pid: int) -> set[int]:
-    """The processes below ``pid`` (children, theirs, ...): the learner process and its fork server."""
+    """The processes below ``pid`` (children, theirs, ...): a server's learner process."""
     parents: dict[int, int] = {}
     for stat in Path("/proc").glob("[0-9]*/stat"):
         try:

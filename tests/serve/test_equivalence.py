@@ -149,7 +149,8 @@ def test_the_learning_step_elsewhere_is_the_same(make_study, tmp_path, human) ->
         thetas[where] = study.learner("a").theta_deg
         states[where] = study.store.last_update("a").state
         if where == "process":
-            assert study.process is not None and study.process.pid not in (None, os.getpid())
+            assert study.process is not None and study.process.jobs == U
+            assert study.process.pid not in (None, os.getpid())
         else:
             assert study.process is None
     assert thetas["loop"] == thetas["thread"] == thetas["process"]

@@ -6,16 +6,16 @@ from __future__ import annotations
 import asyncio
 import os
 import signal
-import time
 from dataclasses import replace
 
 import pytest
 
+from torchcoadapt.serve import worker
 from torchcoadapt.serve.learner import ParticipantLearner, human_draws_noise
 from torchcoadapt.serve.sim import SimParticipant, issued_from
-from torchcoadapt.serve.worker import LearnerGoneError, LearnerProcess
+from torchcoadapt.serve.worker import LearnerGoneError, LearnerProcess, shutdown
 
-from .conftest import client_of, join, play_all, study_cfg
+from .conftest import client_of, join, play_all, study_cfg, wait_gone
 
 N, UPDATES = 5, 3
 STUDY = ("play.input=auto", "human=adaptive", f"train.trials_per_update={N}", f"serve.trials={N * UPDATES}")
@@ -41,16 +41,19 @@ def test_the_process_runs_the_update_the_learner_would_run() -> None:
                 continue
             assert there.keep(there.replay(raws))  # type: ignore[arg-type]
             job = there.job()
-            got = asyncio.run(process.update(job))
-            there.adopt(got[1])
+            record, state, snapshot = asyncio.run(process.update(job))
+            there.adopt(state, snapshot)
+            got = record, state
             assert got == expected and expected[0] is not None
         assert here.updates == there.updates == UPDATES and here.done and there.done
         with pytest.raises(RuntimeError, match=r"^the update failed in the learner process: \w+") as err:
             asyncio.run(process.update(replace(job, base=b"not a state")))
         assert "\n" not in str(err.value)
-        assert asyncio.run(process.update(job)) == got  # the same process, still serving
+        assert asyncio.run(process.update(job))[:2] == got  # the same process, still serving
     finally:
         process.close()
+    assert process.jobs == UPDATES + 2
+    shutdown()
     assert process.pid is None
 
 
@@ -74,7 +77,7 @@ def test_a_process_that_dies_with_a_job_is_replaced() -> None:
         while not learner.completes_update:
             learner.accept(learner.replay([tuple(r) for r in sim.play(learner.issued)["raw"]]))  # type: ignore[arg-type]
         assert learner.keep(learner.replay([tuple(r) for r in sim.play(learner.issued)["raw"]]))  # type: ignore[arg-type]
-        record, _ = asyncio.run(process.update(learner.job()))  # a new process takes the next job
+        record, _, _ = asyncio.run(process.update(learner.job()))  # a new process takes the next job
         assert record["update"] == 0 and process.pid is not None
     finally:
         process.close()
@@ -101,14 +104,14 @@ def test_a_killed_learner_process_loses_nothing(make_study, tmp_path, monkeypatc
         if nxt["index"] == 2 * N - 1:  # the second update's trial: the process has run one update
             pids.append(study.process.pid)
             os.kill(pids[0], signal.SIGKILL)
-            _wait_gone(pids[0])
+            assert not wait_gone({pids[0]})
         if nxt["index"] == 3 * N - 1:
             monkeypatch.setattr(study.process, "update", dies)
             r = client.post("/api/trial", json=body, headers={"X-Tab": sim.tab})
             assert r.status_code == 503, r.text
             assert r.json() == {"error": "the server is busy: send the trial again", "status": 503}
         r = client.post("/api/trial", json=body, headers={"X-Tab": sim.tab})
-        assert r.status_code == 200, r.text
+        assert r.status_code == 200, (nxt["index"], r.text)
         nxt = r.json()["next"]
     assert study.process.pid not in (None, pids[0])
     killed = study.store.updates_of("a")
@@ -128,15 +131,38 @@ def test_until_converged_runs_on_the_loop(make_study) -> None:
     join(client, "a")
     play_all(client, SimParticipant(study.cfg))
     assert not study.learner("a").delegable
-    assert study.process is not None and study.process.pid is None  # never started
+    assert study.process is not None and study.process.jobs == 0
 
 
-def _wait_gone(pid: int, seconds: float = 10.0) -> None:
-    deadline = time.monotonic() + seconds
-    while time.monotonic() < deadline:
-        try:
-            os.kill(pid, 0)
-        except ProcessLookupError:
-            return
-        time.sleep(0.02)
-    raise AssertionError(f"process {pid} still there after {seconds} s")
+def test_a_process_that_cannot_start_leaves_the_updates_to_the_loop(
+    make_study, tmp_path, monkeypatch, caplog
+) -> None:
+    """An interpreter that exits at once: one warning, that update's trial a 503, and the study's
+    updates on the event loop from then on (the same as a loop study's)."""
+    monkeypatch.setattr(worker, "_CHANNEL", worker._Channel())
+    monkeypatch.setattr(worker.sys, "executable", "/bin/false")
+    study = make_study(*STUDY, folder=tmp_path / "broken")
+    client = client_of(study)
+    join(client, "a")
+    sim = SimParticipant(study.cfg)
+    st = client.get("/api/state", headers={"X-Tab": sim.tab}).json()
+    page, nxt, refused = st["page"], st["next"], 0
+    with caplog.at_level("WARNING", logger="torchcoadapt.serve.worker"):
+        while nxt is not None:
+            body = sim.play(issued_from(nxt, page))
+            r = client.post("/api/trial", json=body, headers={"X-Tab": sim.tab})
+            if r.status_code == 503:
+                refused += 1
+                r = client.post("/api/trial", json=body, headers={"X-Tab": sim.tab})
+            assert r.status_code == 200, r.text
+            nxt = r.json()["next"]
+    assert refused == 1 and not study.process.usable and study.process.jobs == 1
+    said = [r.getMessage() for r in caplog.records if r.name == "torchcoadapt.serve.worker"]
+    assert said == [
+        "the learner process could not start (it ended as it started): updates run on the event loop"
+    ]
+    calm = make_study(*STUDY, "serve.learn_on=loop", folder=tmp_path / "calm")
+    client = client_of(calm)
+    join(client, "a")
+    play_all(client, SimParticipant(calm.cfg))
+    assert study.store.updates_of("a") == calm.store.updates_of("a")

@@ -51,6 +51,7 @@ def run(cfg: object, run_dir: Path) -> None:
     import uvicorn
 
     from torchcoadapt.serve.app import Study, build_app
+    from torchcoadapt.serve.worker import shutdown
 
     torch.set_num_threads(1)  # each learner's tensors are tiny: one thread, no pool to wake
     # A learning step (on a worker thread) and the commits (the committer thread) give up the
@@ -99,6 +100,7 @@ def run(cfg: object, run_dir: Path) -> None:
         asyncio.run(serve())
     finally:
         study.close()
+        shutdown()  # the learner process
     if not server.started:
         fail(f"cannot listen on {s.host}:{s.port} (in use, or not an address of this machine)")
     print("stopped: every acknowledged trial is in the database", flush=True)

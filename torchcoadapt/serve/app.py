@@ -342,7 +342,7 @@ class Study:
         except ValueError as err:
             raise ApiError(422, str(err)) from None
         try:
-            if learner.completes_update and self.process is not None and learner.delegable:
+            if learner.completes_update and self.process is not None and self.process.delegates(learner):
                 record, state = await self._in_process(learner, sim)
             elif learner.completes_update and self.cfg.serve.learn_on == "thread":
                 record, state = await self.work(learner.accept, sim)
@@ -363,10 +363,10 @@ class Study:
         """The update ``sim`` completes, run by the learner process; the learner adopts its state."""
         learner.keep(sim)
         try:
-            record, state = await self.process.update(learner.job())  # type: ignore[union-attr]
+            record, state, snapshot = await self.process.update(learner.job())  # type: ignore[union-attr]
         except LearnerGoneError:
             raise ApiError(503, "the server is busy: send the trial again") from None
-        learner.adopt(state)
+        learner.adopt(state, snapshot)
         return record, state
 
     def rows(

@@ -212,10 +212,11 @@ class ParticipantLearner:
         gen = self.learners.generator.get_state()
         return UpdateJob(self.number, self.base, list(self.batch), self.next, self.clamped, gen)
 
-    def run(self, job: UpdateJob) -> tuple[dict[str, Any], bytes]:
+    def run(self, job: UpdateJob) -> tuple[dict[str, Any], bytes, dict[str, Any]]:
         """Run ``job``'s update here: this learner becomes the one that made the job (its state
         after its last update, the batch, the generator), then :meth:`accept`'s step; the
-        record and the state after it (what the job's learner :meth:`adopt` s)."""
+        record, the state after it and that state as tensors (what the job's learner
+        :meth:`adopt` s)."""
         if job.number != self.number:
             raise RuntimeError(f"participant {job.number}'s job given to the learner of {self.number}")
         if job.base is not None:
@@ -228,12 +229,15 @@ class ParticipantLearner:
         record = self._update()
         if record is None:
             raise RuntimeError("an update of estimator.until_converged runs in its own learner")
-        self.base = self.state()
-        return record, self.base
+        snapshot = self.snapshot()
+        out = io.BytesIO()
+        torch.save(snapshot, out)
+        self.base = out.getvalue()
+        return record, self.base, snapshot
 
-    def adopt(self, state: bytes) -> None:
+    def adopt(self, state: bytes, snapshot: dict[str, Any]) -> None:
         """Take the state an update run elsewhere gave (:meth:`run`), and issue the next trial."""
-        self.restore(state)
+        self.restore(state, snapshot)
 
     def _update(self) -> dict[str, Any] | None:
         batch = batch_rollout(
@@ -260,29 +264,32 @@ class ParticipantLearner:
 
     # -- state
 
-    def state(self) -> bytes:
-        """The learner now (right after an update: no trial of the next batch played yet)."""
+    def snapshot(self) -> dict[str, Any]:
+        """The learner now, as tensors (right after an update: no trial of the next batch played
+        yet); :meth:`state` saves it."""
         L = self.learners
         if self.batch or L._first is not None:
             raise RuntimeError("a learner's state is taken right after an update")
+        return {
+            "policy": L.policy.state_dict(),
+            "human": L.human.state_dict(),
+            "optimizer": L.optimizer.state_dict(),
+            "generator": L.generator.get_state(),
+            "next": self.next,
+            "updates": self.updates,
+            "clamped": self.clamped,
+        }
+
+    def state(self) -> bytes:
+        """The learner now (:meth:`snapshot`, torch.save bytes: what the database keeps)."""
         out = io.BytesIO()
-        torch.save(
-            {
-                "policy": L.policy.state_dict(),
-                "human": L.human.state_dict(),
-                "optimizer": L.optimizer.state_dict(),
-                "generator": L.generator.get_state(),
-                "next": self.next,
-                "updates": self.updates,
-                "clamped": self.clamped,
-            },
-            out,
-        )
+        torch.save(self.snapshot(), out)
         return out.getvalue()
 
-    def restore(self, data: bytes) -> None:
-        """Load a :meth:`state` and issue the trial after it."""
-        s = torch.load(io.BytesIO(data), weights_only=True)
+    def restore(self, data: bytes, snapshot: dict[str, Any] | None = None) -> None:
+        """Load a :meth:`state` (``snapshot``: the same state, already as tensors) and issue the
+        trial after it."""
+        s = snapshot if snapshot is not None else torch.load(io.BytesIO(data), weights_only=True)
         L = self.learners
         L.policy.load_state_dict(s["policy"])
         L.human.load_state_dict(s["human"])

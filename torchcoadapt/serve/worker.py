@@ -2,155 +2,331 @@
 
 The event loop keeps each participant's :class:`~torchcoadapt.serve.learner.ParticipantLearner`
 (it issues their trials and replays them); when a trial completes an update, the loop hands the
-update's :class:`~torchcoadapt.serve.learner.UpdateJob` to one process of its own, whose copy of
+update's :class:`~torchcoadapt.serve.learner.UpdateJob` to the learner process, whose copy of
 that participant's learner runs the step (:meth:`ParticipantLearner.run`: ``learning_step``, the
 package's one update) and gives back the record and the learner's state, which the loop's learner
-adopts before it issues the next trial. The step then runs on the other core, with an interpreter
+adopts before it issues the next trial. The step then runs on another core, with an interpreter
 of its own: it neither stalls the event loop nor waits on its lock (a worker thread's tensor
 operations do, one by one: docs/serve.md, "Load").
 
-The process is started from a fork server that has imported the learner's modules (a start costs
-milliseconds, not torch's import), ignores SIGINT (Ctrl-C reaches the server, which then closes
-it) and ends when its pipe closes: at :meth:`LearnerProcess.close`, or when the server dies (a
-SIGKILL leaves no process behind). Jobs run one at a time, in the order given. A job that fails
-in the process is a :class:`RuntimeError` with its one line; a process that died (killed) is
-:class:`LearnerGoneError`, and the next job starts a new one.
+One process serves every study of the Python process that started it (``python -m
+torchcoadapt.serve.worker <fd>``, a fresh interpreter: nothing of the caller's ``__main__`` is run
+again), a copy of a learner per (study, participant). It runs in a session of its own (a Ctrl-C
+in the terminal is the server's, which then closes it), and ends when its pipe closes: at
+:func:`shutdown`, or when the server dies (a SIGKILL leaves no process behind). Jobs run one at a
+time, in the order given; one thread sends them (pickled there, off the event loop), another
+reads the replies. A job that fails in the process is a :class:`RuntimeError` with its one line.
+A job whose process died is given to a new one, once; if that one dies too it is
+:class:`LearnerGoneError` (the server answers 503, and the page sends the trial again). A process
+that cannot start at all (its imports fail) makes :attr:`LearnerProcess.usable` false, with one
+warning: the study's updates then run on the loop.
 """
 
 from __future__ import annotations
 
 import asyncio
 import contextlib
-import multiprocessing
-import multiprocessing.connection
+import itertools
+import logging
+import os
+import pickle
 import signal
+import socket
+import subprocess
+import sys
 import threading
-from concurrent.futures import ThreadPoolExecutor
+from collections import deque
+from concurrent.futures import Future, ThreadPoolExecutor
+from multiprocessing.connection import Connection
 from typing import Any
 
 from torchcoadapt.serve.config import StudyConfig
 from torchcoadapt.serve.learner import ParticipantLearner, UpdateJob
 
-_CONTEXT: Any = None
-_CONTEXT_LOCK = threading.Lock()
+log = logging.getLogger(__name__)
+
+START_S = 120.0
+"""The longest a new process may take to say it is ready (torch's import on a slow machine)."""
+
+
+def _send(conn: Connection, message: Any) -> None:
+    # plain pickles: a Connection's own pickler would share torch tensors' memory between processes
+    conn.send_bytes(pickle.dumps(message, protocol=pickle.HIGHEST_PROTOCOL))
+
+
+def _recv(conn: Connection) -> Any:
+    return pickle.loads(conn.recv_bytes())
 
 
 class LearnerGoneError(RuntimeError):
     """The learner process died with a job in hand (its next job starts a new one)."""
 
 
-def _context() -> Any:
-    """The fork server's context, its preload the learner's modules (torch imported once)."""
-    global _CONTEXT
-    with _CONTEXT_LOCK:
-        if _CONTEXT is None:
-            ctx = multiprocessing.get_context("forkserver")
-            ctx.set_forkserver_preload(["torchcoadapt.serve.learner"])
-            _CONTEXT = ctx
-        return _CONTEXT
+class _Channel:
+    """The learner process of this Python process: one thread starts it and sends it the jobs
+    (pickled there, off the event loop), another reads its replies, so that a job's pickling and
+    sending overlap the process's work on the one before."""
+
+    def __init__(self) -> None:
+        self.io = ThreadPoolExecutor(max_workers=1, thread_name_prefix="learner-io")
+        self.proc: subprocess.Popen[bytes] | None = None
+        self.conn: Connection | None = None
+        self.reader: threading.Thread | None = None
+        self.pending: deque[Future[Any]] = deque()  # sent to the running process, in order
+        self.lock = threading.Lock()
+        self.known: set[int] = set()  # the studies the running process has been told of
+        self.broken: str | None = None  # why a process could not start (then none is tried again)
+
+    def submit(self, key: int, args: tuple[Any, ...], job: UpdateJob) -> Future[Any]:
+        done: Future[Any] = Future()
+        self.io.submit(self._send_job, key, args, job, done)
+        return done
+
+    # -- on the I/O thread
+
+    def ensure(self) -> None:
+        if (
+            self.proc is not None
+            and self.proc.poll() is None
+            and self.reader is not None
+            and self.reader.is_alive()
+        ):
+            return
+        self.stop()
+        if self.broken is not None:
+            raise LearnerGoneError(self.broken)
+        ours, theirs = socket.socketpair()
+        try:
+            proc = subprocess.Popen(
+                [sys.executable, "-m", "torchcoadapt.serve.worker", str(theirs.fileno())],
+                pass_fds=(theirs.fileno(),), start_new_session=True,
+                stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
+            )  # fmt: skip
+        finally:
+            theirs.close()  # the process holds its end: a closed pipe is the server gone
+        conn = Connection(ours.detach())
+        why = None
+        if not conn.poll(START_S):
+            why = f"it did not say it was ready in {START_S:.0f} s"
+        else:
+            try:
+                kind, value = _recv(conn)
+                why = None if kind == "ready" else str(value)
+            except (EOFError, OSError):
+                why = "it ended as it started"
+        if why is not None:
+            conn.close()
+            proc.kill()
+            proc.wait()
+            self.broken = f"the learner process could not start ({why})"
+            log.warning("%s: updates run on the event loop", self.broken)
+            raise LearnerGoneError(self.broken)
+        self.proc, self.conn, self.pending = proc, conn, deque()
+        self.reader = threading.Thread(
+            target=self._read, args=(conn, self.pending), name="learner-replies", daemon=True
+        )
+        self.reader.start()
+
+    def _send_job(self, key: int, args: tuple[Any, ...], job: UpdateJob, done: Future[Any]) -> None:
+        try:
+            self.ensure()
+        except LearnerGoneError as err:
+            done.set_exception(err)
+            return
+        assert self.conn is not None
+        with self.lock:
+            self.pending.append(done)
+        try:
+            if key not in self.known:
+                _send(self.conn, ("study", key, args))
+                self.known.add(key)
+            _send(self.conn, ("job", key, job))
+        except OSError:  # the process is gone: its reader fails what it had
+            pass
+
+    def _read(self, conn: Connection, pending: deque[Future[Any]]) -> None:
+        """The replies of one process, each to the job it answers (the oldest one waiting)."""
+        while True:
+            try:
+                status, value = _recv(conn)
+            except (EOFError, OSError):
+                break
+            with self.lock:
+                done = pending.popleft()
+            if status == "ok":
+                done.set_result(value)
+            else:
+                done.set_exception(RuntimeError(f"the update failed in the learner process: {value}"))
+        with self.lock:
+            lost = list(pending)
+            pending.clear()
+        for done in lost:
+            done.set_exception(LearnerGoneError("the learner process ended during an update"))
+
+    def forget(self, key: int) -> None:
+        if key in self.known and self.conn is not None:
+            self.known.discard(key)
+            with contextlib.suppress(OSError):
+                _send(self.conn, ("forget", key, None))
+
+    def stop(self) -> None:
+        """End the process after the jobs sent to it (they are answered first)."""
+        conn, proc, reader = self.conn, self.proc, self.reader
+        self.conn, self.proc, self.reader = None, None, None
+        self.known.clear()
+        if conn is not None:
+            with contextlib.suppress(OSError):
+                _send(conn, ("stop", None, None))
+        if proc is not None:
+            try:
+                proc.wait(timeout=30)
+            except subprocess.TimeoutExpired:
+                proc.kill()
+                proc.wait()
+        if reader is not None:
+            reader.join(timeout=30)  # it reads the replies, then the closed pipe
+        if conn is not None:
+            conn.close()
 
 
-def _serve(conn: multiprocessing.connection.Connection, cfg: StudyConfig, trials: int, noise: bool) -> None:
-    """The process: run each job received on ``conn`` and send back ``("ok", (record, state))`` or
-    ``("error", line)``; end on ``None`` or a closed pipe."""
-    signal.signal(signal.SIGINT, signal.SIG_IGN)  # Ctrl-C is the server's to handle
-    import torch
+_CHANNEL: _Channel | None = None
+_CHANNEL_LOCK = threading.Lock()
+_KEYS = itertools.count()
 
-    torch.set_num_threads(1)
-    copies: dict[int, ParticipantLearner] = {}  # a learner per participant, restored for each job
-    while True:
-        try:
-            job = conn.recv()
-        except (EOFError, OSError):  # the server closed the pipe, or died
-            return
-        if job is None:
-            return
-        try:
-            copy = copies.get(job.number)
-            if copy is None or job.base is None:
-                copy = copies[job.number] = ParticipantLearner(cfg, job.number, trials, noise)
-            reply: tuple[str, Any] = ("ok", copy.run(job))
-        except Exception as err:  # the job's failure, said in one line; the process goes on
-            copies.pop(job.number, None)
-            reply = ("error", f"{type(err).__name__}: {str(err).splitlines()[0] if str(err) else ''}")
-        try:
-            conn.send(reply)
-        except (BrokenPipeError, OSError):
-            return
+
+def _channel() -> _Channel:
+    global _CHANNEL
+    with _CHANNEL_LOCK:
+        if _CHANNEL is None:
+            _CHANNEL = _Channel()
+        return _CHANNEL
+
+
+def shutdown() -> None:
+    """End the learner process of this Python process (after the jobs given so far)."""
+    with _CHANNEL_LOCK:
+        channel = _CHANNEL
+    if channel is not None:
+        channel.io.submit(channel.stop).result()
 
 
 class LearnerProcess:
-    """The study's learner process (module docstring), started at the first job or :meth:`start`."""
+    """A study's hand to the learner process (module docstring)."""
 
     def __init__(self, cfg: StudyConfig, trials: int, human_noise: bool) -> None:
         self._args = (cfg, trials, human_noise)
-        self._process: Any = None
-        self._conn: multiprocessing.connection.Connection | None = None
-        # One thread carries the jobs to the process and waits for the replies: the pipe's
-        # pickling and waiting happen off the event loop, one job at a time.
-        self._io = ThreadPoolExecutor(max_workers=1, thread_name_prefix="learner-io")
+        self._key = next(_KEYS)
         self._closed = False
+        self.jobs = 0  # the updates handed to the process
+
+    @property
+    def usable(self) -> bool:
+        """Whether updates go to the process (false once one could not start: they run on the loop)."""
+        return _channel().broken is None
+
+    def delegates(self, learner: ParticipantLearner) -> bool:
+        """Whether ``learner``'s due update goes to the process."""
+        return learner.delegable and self.usable
 
     @property
     def pid(self) -> int | None:
         """The running process's ID (None: none started, or it ended)."""
-        p = self._process
-        return p.pid if p is not None and p.is_alive() else None
+        proc = _channel().proc
+        return proc.pid if proc is not None and proc.poll() is None else None
 
     def start(self) -> None:
         """Start the process in the background (else at the first job): a server starts it as it
-        starts, so that its first update does not wait for the fork server's imports."""
-        self._io.submit(self._ensure)
+        starts, so that its first update does not wait for torch's import."""
+        channel = _channel()
+        channel.io.submit(_try, channel.ensure)
 
-    async def update(self, job: UpdateJob) -> tuple[dict[str, Any], bytes]:
-        """Run ``job`` in the process: its update's record and the learner's state after it."""
+    async def update(self, job: UpdateJob) -> tuple[dict[str, Any], bytes, dict[str, Any]]:
+        """Run ``job`` in the process: its update's record, the learner's state after it and that
+        state as tensors (:meth:`ParticipantLearner.run`)."""
         if self._closed:
-            raise LearnerGoneError("the learner process is closed")
-        return await asyncio.wrap_future(self._io.submit(self._roundtrip, job))  # type: ignore[no-any-return]
+            raise LearnerGoneError("the study is closed")
+        self.jobs += 1
+        try:
+            return await asyncio.wrap_future(_channel().submit(self._key, self._args, job))  # type: ignore[no-any-return]
+        except LearnerGoneError:
+            if not self.usable:
+                raise
+        # The process died (killed, or before it read the job): a job has no effect but its
+        # answer, so a new process runs it once more.
+        return await asyncio.wrap_future(_channel().submit(self._key, self._args, job))  # type: ignore[no-any-return]
 
     def close(self) -> None:
-        """End the process (after the jobs given so far) and its thread."""
-        if self._closed:
-            return
-        self._closed = True
-        self._io.submit(self._stop)
-        self._io.shutdown(wait=True)
+        """Drop the study's copies in the process (the jobs given so far run first)."""
+        if not self._closed:
+            self._closed = True
+            channel = _channel()
+            channel.io.submit(channel.forget, self._key).result()
 
-    # -- on the I/O thread
 
-    def _ensure(self) -> None:
-        if self._process is not None and self._process.is_alive():
-            return
-        self._stop()
-        ctx = _context()
-        ours, theirs = ctx.Pipe(duplex=True)
-        process = ctx.Process(target=_serve, args=(theirs, *self._args), name="learner", daemon=True)
-        process.start()
-        theirs.close()  # the process holds its end: a closed pipe is the server gone
-        self._process, self._conn = process, ours
+def _try(fn: Any) -> None:
+    with contextlib.suppress(LearnerGoneError):
+        fn()
 
-    def _roundtrip(self, job: UpdateJob) -> tuple[dict[str, Any], bytes]:
-        self._ensure()
-        assert self._conn is not None
+
+# -- the process
+
+
+def _serve(conn: Connection) -> int:
+    """Run each job received and send back ``("ok", (record, state, snapshot))`` or ``("error", line)``;
+    end on ``stop`` or a closed pipe."""
+    studies: dict[int, tuple[Any, ...]] = {}
+    copies: dict[tuple[int, int], ParticipantLearner] = {}  # (study, participant) -> its copy
+    while True:
         try:
-            self._conn.send(job)
-            status, value = self._conn.recv()
-        except (EOFError, OSError):
-            self._stop()
-            raise LearnerGoneError("the learner process ended during an update") from None
-        if status != "ok":
-            raise RuntimeError(f"the update failed in the learner process: {value}")
-        return value  # type: ignore[no-any-return]
+            kind, key, value = _recv(conn)
+        except (EOFError, OSError):  # the server closed the pipe, or died
+            return 0
+        if kind == "stop":
+            return 0
+        if kind == "study":
+            studies[key] = value
+            continue
+        if kind == "forget":
+            studies.pop(key, None)
+            for k in [k for k in copies if k[0] == key]:
+                del copies[k]
+            continue
+        job: UpdateJob = value
+        try:
+            copy = copies.get((key, job.number))
+            if copy is None or job.base is None:
+                copy = copies[key, job.number] = ParticipantLearner(*_learner_args(studies[key], job))
+            reply: tuple[str, Any] = ("ok", copy.run(job))
+        except Exception as err:  # the job's failure, said in one line; the process goes on
+            copies.pop((key, job.number), None)
+            line = str(err).splitlines()[0] if str(err) else ""
+            reply = ("error", f"{type(err).__name__}: {line}")
+        try:
+            _send(conn, reply)
+        except OSError:
+            return 0
 
-    def _stop(self) -> None:
-        conn, process = self._conn, self._process
-        self._conn = self._process = None
-        if conn is not None:
-            with contextlib.suppress(OSError):
-                conn.send(None)
-            conn.close()
-        if process is not None:
-            process.join(timeout=10)
-            if process.is_alive():
-                process.kill()
-                process.join(timeout=5)
+
+def _learner_args(study: tuple[Any, ...], job: UpdateJob) -> tuple[Any, ...]:
+    cfg, trials, human_noise = study
+    return cfg, job.number, trials, human_noise
+
+
+def main(argv: list[str]) -> int:
+    """``python -m torchcoadapt.serve.worker <fd>``: the process, on the socket ``fd``."""
+    signal.signal(signal.SIGINT, signal.SIG_IGN)  # Ctrl-C is the server's to handle
+    conn = Connection(int(argv[1]))
+    try:
+        import torch
+
+        torch.set_num_threads(1)  # each learner's tensors are tiny: one thread, no pool to wake
+    except Exception as err:
+        with contextlib.suppress(OSError):
+            _send(conn, ("failed", f"{type(err).__name__}: {err}"))
+        return 1
+    _send(conn, ("ready", os.getpid()))
+    return _serve(conn)
+
+
+if __name__ == "__main__":
+    sys.exit(main(sys.argv))
