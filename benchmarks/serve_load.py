@@ -49,7 +49,7 @@ from torchcoadapt.serve.store import Store, sqlite_url  # noqa: E402
 from torchcoadapt.serve.trial import Stepper  # noqa: E402
 
 N = 20
-WHERE = {"process": "the learner process", "loop": "the event loop", "thread": "worker threads"}
+WHERE = {"process": "learner processes", "loop": "the event loop", "thread": "worker threads"}
 
 
 def cpu_seconds(pid: int) -> float:
@@ -188,6 +188,9 @@ def main() -> None:
         default="process",
         help="serve.learn_on: where updates run",
     )
+    ap.add_argument(
+        "--learner-processes", type=int, default=2, help="serve.learner_processes (with --learn-on process)"
+    )
     ap.add_argument("--repeat", type=int, default=1, help="runs, each with a fresh server and study")
     args = ap.parse_args()
     acks: list[float] = []
@@ -222,7 +225,8 @@ def run_once(args: argparse.Namespace) -> tuple[list[float], list[float]]:
         sys.executable, "-m", "torchcoadapt.serve", f"hydra.run.dir={folder}", "serve.port=0",
         "play.input=auto", f"train.trials_per_update={N}", "serve.trials=100000",
         f"serve.max_participants={args.participants + 10}", "serve.rate_per_s=50", "serve.rate_burst=100",
-        f"serve.learn_on={args.learn_on}", "log.progress=false",
+        f"serve.learn_on={args.learn_on}", f"serve.learner_processes={args.learner_processes}",
+        "log.progress=false",
         "hydra/job_logging=disabled", "hydra/hydra_logging=disabled",
     ]  # fmt: skip
     server = subprocess.Popen(cmd, cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
@@ -257,6 +261,7 @@ def run_once(args: argparse.Namespace) -> tuple[list[float], list[float]]:
         f"machine: {os.cpu_count()} CPU cores, load average {load0:.1f} before and {os.getloadavg()[0]:.1f} "
         f"after (other work on the machine included); server: one process, SQLite WAL (sync FULL), N = {N}, "
         f"learning steps on {WHERE[args.learn_on]}"
+        + (f" ({args.learner_processes})" if args.learn_on == "process" else "")
     )
     print(
         f"steady: {args.participants} participants, a trial every 1-2 s each, {r['wall_s']:.0f} s: "

@@ -150,7 +150,7 @@ def test_the_learning_step_elsewhere_is_the_same(make_study, tmp_path, human) ->
         states[where] = study.store.last_update("a").state
         if where == "process":
             assert study.process is not None and study.process.jobs == U
-            assert study.process.pid not in (None, os.getpid())
+            assert study.process.pid_of(0) not in (None, os.getpid())  # participant a is number 0
         else:
             assert study.process is None
     assert thetas["loop"] == thetas["thread"] == thetas["process"]

@@ -54,11 +54,13 @@ def test_the_process_runs_the_update_the_learner_would_run() -> None:
         process.close()
     assert process.jobs == UPDATES + 2
     shutdown()
-    assert process.pid is None
+    assert process.pids == [None]
 
 
 class _Dies:
     """A job whose unpickling ends the process that receives it (a learner killed mid-job)."""
+
+    number = 0
 
     def __reduce__(self):
         return os._exit, (9,)
@@ -71,14 +73,14 @@ def test_a_process_that_dies_with_a_job_is_replaced() -> None:
         process.start()
         with pytest.raises(LearnerGoneError, match=r"^the learner process ended during an update$"):
             asyncio.run(process.update(_Dies()))  # type: ignore[arg-type]
-        assert process.pid is None
+        assert process.pids == [None]
         learner = ParticipantLearner(cfg, 0, N * UPDATES, human_draws_noise(cfg))
         sim = SimParticipant(cfg)
         while not learner.completes_update:
             learner.accept(learner.replay([tuple(r) for r in sim.play(learner.issued)["raw"]]))  # type: ignore[arg-type]
         assert learner.keep(learner.replay([tuple(r) for r in sim.play(learner.issued)["raw"]]))  # type: ignore[arg-type]
         record, _, _ = asyncio.run(process.update(learner.job()))  # a new process takes the next job
-        assert record["update"] == 0 and process.pid is not None
+        assert record["update"] == 0 and process.pid_of(0) is not None
     finally:
         process.close()
 
@@ -102,7 +104,7 @@ def test_a_killed_learner_process_loses_nothing(make_study, tmp_path, monkeypatc
     while nxt is not None:
         body = sim.play(issued_from(nxt, page))
         if nxt["index"] == 2 * N - 1:  # the second update's trial: the process has run one update
-            pids.append(study.process.pid)
+            pids.append(study.process.pid_of(0))
             os.kill(pids[0], signal.SIGKILL)
             assert not wait_gone({pids[0]})
         if nxt["index"] == 3 * N - 1:
@@ -113,7 +115,7 @@ def test_a_killed_learner_process_loses_nothing(make_study, tmp_path, monkeypatc
         r = client.post("/api/trial", json=body, headers={"X-Tab": sim.tab})
         assert r.status_code == 200, (nxt["index"], r.text)
         nxt = r.json()["next"]
-    assert study.process.pid not in (None, pids[0])
+    assert study.process.pid_of(0) not in (None, pids[0])
     killed = study.store.updates_of("a")
 
     calm = make_study(*STUDY, "serve.learn_on=loop", folder=tmp_path / "calm")
@@ -139,7 +141,7 @@ def test_a_process_that_cannot_start_leaves_the_updates_to_the_loop(
 ) -> None:
     """An interpreter that exits at once: one warning, that update's trial a 503, and the study's
     updates on the event loop from then on (the same as a loop study's)."""
-    monkeypatch.setattr(worker, "_CHANNEL", worker._Channel())
+    monkeypatch.setattr(worker, "_CHANNELS", [])
     monkeypatch.setattr(worker.sys, "executable", "/bin/false")
     study = make_study(*STUDY, folder=tmp_path / "broken")
     client = client_of(study)
@@ -166,3 +168,23 @@ def test_a_process_that_cannot_start_leaves_the_updates_to_the_loop(
     join(client, "a")
     play_all(client, SimParticipant(calm.cfg))
     assert study.store.updates_of("a") == calm.store.updates_of("a")
+
+
+def test_participants_share_the_learner_processes(make_study, tmp_path) -> None:
+    """serve.learner_processes=2: participant numbers 0 and 1 update in two processes, each as
+    the loop would."""
+    updates = {}
+    for where in ("process", "loop"):
+        study = make_study(
+            *STUDY, f"serve.learn_on={where}", "serve.learner_processes=2", folder=tmp_path / where
+        )
+        client = client_of(study)
+        for pid in ("a", "b"):
+            join(client, pid)
+            play_all(client, SimParticipant(study.cfg))
+        updates[where] = [study.store.updates_of(pid) for pid in ("a", "b")]
+        if where == "process":
+            assert study.process.jobs == 2 * UPDATES
+            assert None not in study.process.pids and study.process.pid_of(0) != study.process.pid_of(1)
+    assert updates["process"] == updates["loop"]
+    assert all(len(u) == UPDATES for u in updates["loop"])

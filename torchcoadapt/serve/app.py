@@ -253,7 +253,9 @@ class Study:
         self.events: dict[str, EventFile] = {}
         self.pool = ThreadPoolExecutor(max_workers=cfg.serve.workers, thread_name_prefix="learner")
         self.process = (
-            LearnerProcess(cfg, self.trials, self.human_noise) if cfg.serve.learn_on == "process" else None
+            LearnerProcess(cfg, self.trials, self.human_noise, cfg.serve.learner_processes)
+            if cfg.serve.learn_on == "process"
+            else None
         )
         self.guard = threading.Lock()  # the learners' cache, between worker threads
         self.new_ids = Bucket(20.0, 100)  # participants made per second, all clients together

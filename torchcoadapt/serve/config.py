@@ -89,6 +89,10 @@ class ServeConfig:
     participants that made the updates slower and every participant's acknowledgement too
     (benchmarks/serve_load.py --learn-on; docs/serve.md, "Load")."""
 
+    learner_processes: int = 2
+    """With ``learn_on=process``: the learner processes (a participant's updates always in the same
+    one), so that updates that come together run side by side."""
+
     def __post_init__(self) -> None:
         _require(bool(SAFE.match(self.study)), "serve.study", "1-64 of A-Z a-z 0-9 _ -", self.study)
         _require(
@@ -105,6 +109,9 @@ class ServeConfig:
         _require(self.break_every >= 0, "serve.break_every", "an integer >= 0", self.break_every)
         _require(1 <= self.workers <= 64, "serve.workers", "in [1, 64]", self.workers)
         require_one_of("serve.learn_on", self.learn_on, ("process", "loop", "thread"))
+        _require(
+            1 <= self.learner_processes <= 16, "serve.learner_processes", "in [1, 16]", self.learner_processes
+        )
         _require(
             self.max_seconds is None or 0 < self.max_seconds < float("inf"),
             "serve.max_seconds",

@@ -9,7 +9,8 @@ adopts before it issues the next trial. The step then runs on another core, with
 of its own: it neither stalls the event loop nor waits on its lock (a worker thread's tensor
 operations do, one by one: docs/serve.md, "Load").
 
-One process serves every study of the Python process that started it (``python -m
+``serve.learner_processes`` of them (a participant's updates always in the same one) serve every
+study of the Python process that started them (``python -m
 torchcoadapt.serve.worker <fd>``, a fresh interpreter: nothing of the caller's ``__main__`` is run
 again), a copy of a learner per (study, participant). It runs in a session of its own (a Ctrl-C
 in the terminal is the server's, which then closes it), and ends when its pipe closes: at
@@ -189,78 +190,90 @@ class _Channel:
             conn.close()
 
 
-_CHANNEL: _Channel | None = None
-_CHANNEL_LOCK = threading.Lock()
+_CHANNELS: list[_Channel] = []
+_CHANNELS_LOCK = threading.Lock()
 _KEYS = itertools.count()
 
 
-def _channel() -> _Channel:
-    global _CHANNEL
-    with _CHANNEL_LOCK:
-        if _CHANNEL is None:
-            _CHANNEL = _Channel()
-        return _CHANNEL
+def _channel(i: int) -> _Channel:
+    """Learner process ``i`` of this Python process (made on first use)."""
+    with _CHANNELS_LOCK:
+        while len(_CHANNELS) <= i:
+            _CHANNELS.append(_Channel())
+        return _CHANNELS[i]
 
 
 def shutdown() -> None:
-    """End the learner process of this Python process (after the jobs given so far)."""
-    with _CHANNEL_LOCK:
-        channel = _CHANNEL
-    if channel is not None:
-        channel.io.submit(channel.stop).result()
+    """End the learner processes of this Python process (after the jobs given so far)."""
+    with _CHANNELS_LOCK:
+        channels = list(_CHANNELS)
+    for done in [c.io.submit(c.stop) for c in channels]:
+        done.result()
 
 
 class LearnerProcess:
-    """A study's hand to the learner process (module docstring)."""
+    """A study's hand to its learner processes (module docstring): ``processes`` of them, a
+    participant's updates always in the same one (participant number modulo ``processes``)."""
 
-    def __init__(self, cfg: StudyConfig, trials: int, human_noise: bool) -> None:
+    def __init__(self, cfg: StudyConfig, trials: int, human_noise: bool, processes: int = 1) -> None:
         self._args = (cfg, trials, human_noise)
         self._key = next(_KEYS)
         self._closed = False
-        self.jobs = 0  # the updates handed to the process
+        self.processes = processes
+        self.jobs = 0  # the updates handed to the processes
+
+    def _of(self, number: int) -> _Channel:
+        return _channel(number % self.processes)
 
     @property
     def usable(self) -> bool:
-        """Whether updates go to the process (false once one could not start: they run on the loop)."""
-        return _channel().broken is None
+        """Whether updates go to the processes (false once one could not start: they run on the loop)."""
+        return all(_channel(i).broken is None for i in range(self.processes))
 
     def delegates(self, learner: ParticipantLearner) -> bool:
-        """Whether ``learner``'s due update goes to the process."""
+        """Whether ``learner``'s due update goes to a process."""
         return learner.delegable and self.usable
 
     @property
-    def pid(self) -> int | None:
-        """The running process's ID (None: none started, or it ended)."""
-        proc = _channel().proc
-        return proc.pid if proc is not None and proc.poll() is None else None
+    def pids(self) -> list[int | None]:
+        """Each process's ID (None: not started, or it ended)."""
+        procs = [_channel(i).proc for i in range(self.processes)]
+        return [p.pid if p is not None and p.poll() is None else None for p in procs]
+
+    def pid_of(self, number: int) -> int | None:
+        """The ID of the process that runs participant ``number``'s updates (None: none now)."""
+        return self.pids[number % self.processes]
 
     def start(self) -> None:
-        """Start the process in the background (else at the first job): a server starts it as it
-        starts, so that its first update does not wait for torch's import."""
-        channel = _channel()
-        channel.io.submit(_try, channel.ensure)
+        """Start the processes in the background (else at their first job): a server starts them
+        as it starts, so that its first updates do not wait for torch's import."""
+        for i in range(self.processes):
+            channel = _channel(i)
+            channel.io.submit(_try, channel.ensure)
 
     async def update(self, job: UpdateJob) -> tuple[dict[str, Any], bytes, dict[str, Any]]:
-        """Run ``job`` in the process: its update's record, the learner's state after it and that
+        """Run ``job`` in its process: its update's record, the learner's state after it and that
         state as tensors (:meth:`ParticipantLearner.run`)."""
         if self._closed:
             raise LearnerGoneError("the study is closed")
         self.jobs += 1
+        channel = self._of(job.number)
         try:
-            return await asyncio.wrap_future(_channel().submit(self._key, self._args, job))  # type: ignore[no-any-return]
+            return await asyncio.wrap_future(channel.submit(self._key, self._args, job))  # type: ignore[no-any-return]
         except LearnerGoneError:
             if not self.usable:
                 raise
         # The process died (killed, or before it read the job): a job has no effect but its
         # answer, so a new process runs it once more.
-        return await asyncio.wrap_future(_channel().submit(self._key, self._args, job))  # type: ignore[no-any-return]
+        return await asyncio.wrap_future(channel.submit(self._key, self._args, job))  # type: ignore[no-any-return]
 
     def close(self) -> None:
-        """Drop the study's copies in the process (the jobs given so far run first)."""
+        """Drop the study's copies in the processes (the jobs given so far run first)."""
         if not self._closed:
             self._closed = True
-            channel = _channel()
-            channel.io.submit(channel.forget, self._key).result()
+            for i in range(self.processes):
+                channel = _channel(i)
+                channel.io.submit(channel.forget, self._key).result()
 
 
 def _try(fn: Any) -> None:
