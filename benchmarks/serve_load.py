@@ -1,8 +1,9 @@
 """The study server under load: ``python benchmarks/serve_load.py [--participants 200] [--seconds 60]``.
 
 Starts ``python -m torchcoadapt.serve`` (SQLite, one worker, loopback, TensorBoard events on) in a
-temporary folder and drives it with simulated participants as HTTP clients (httpx, one cookie jar
-each) from this process:
+temporary folder and drives it with simulated participants as HTTP clients from this process
+(each joins with httpx, its own cookie jar, then posts its trials on one keep-alive connection of
+its own, a minimal HTTP/1.1 client, :class:`Connection`):
 
 1. **steady**: every participant plays at a person's pace, one trial every 1-2 s (uniform), for
    ``--seconds``; ``N = 20`` trials to an update;
@@ -28,6 +29,8 @@ from __future__ import annotations
 
 import argparse
 import asyncio
+import contextlib
+import json
 import math
 import os
 import random
@@ -69,25 +72,79 @@ def cpu_seconds(pid: int) -> float:
     return total / os.sysconf("SC_CLK_TCK")
 
 
+def ms(x: float | None) -> str:
+    return "none" if x is None else f"{x:.1f} ms"
+
+
 def pct(xs: list[float], q: float) -> float:
     xs = sorted(xs)
     return xs[min(len(xs) - 1, int(q * len(xs)))] if xs else math.nan
+
+
+class Connection:
+    """One keep-alive HTTP/1.1 connection that POSTs JSON and reads the answer: the clients'
+    own cost per request is a small part of what is measured (httpx's is some 1 ms of CPU, and
+    200 clients share one process and its event loop with the server's machine)."""
+
+    def __init__(self, base: str, headers: dict[str, str]) -> None:
+        host, port = base.removeprefix("http://").rsplit(":", 1)
+        self.host, self.port = host, int(port)
+        self.head = "".join(f"{k}: {v}\r\n" for k, v in {"Host": f"{host}:{port}", **headers}.items())
+        self.reader: asyncio.StreamReader | None = None
+        self.writer: asyncio.StreamWriter | None = None
+
+    async def post(self, path: str, body: dict) -> tuple[int, dict]:
+        if self.writer is None:
+            self.reader, self.writer = await asyncio.open_connection(self.host, self.port)
+        data = json.dumps(body).encode()
+        self.writer.write(
+            f"POST {path} HTTP/1.1\r\n{self.head}Content-Type: application/json\r\n"
+            f"Content-Length: {len(data)}\r\n\r\n".encode()
+            + data
+        )
+        try:
+            assert self.reader is not None
+            status = int((await self.reader.readuntil(b"\r\n")).split()[1])
+            length, close = 0, False
+            while (line := await self.reader.readuntil(b"\r\n")) != b"\r\n":
+                name, _, value = line.decode("latin-1").partition(":")
+                if name.lower() == "content-length":
+                    length = int(value)
+                elif name.lower() == "connection" and "close" in value.lower():
+                    close = True
+            answer = json.loads(await self.reader.readexactly(length)) if length else {}
+        except (OSError, asyncio.IncompleteReadError, ValueError):
+            await self.close()
+            raise
+        if close:
+            await self.close()
+        return status, answer
+
+    async def close(self) -> None:
+        if self.writer is not None:
+            self.writer.close()
+            with contextlib.suppress(OSError):
+                await self.writer.wait_closed()
+        self.reader = self.writer = None
 
 
 class Participant:
     def __init__(self, base: str, pid: str) -> None:
         limits = httpx.Limits(max_connections=1, max_keepalive_connections=1)
         self.http = httpx.AsyncClient(base_url=base, timeout=60, limits=limits)
-        self.pid, self.tab = pid, f"tab{pid}"
+        self.base, self.pid, self.tab = base, pid, f"tab{pid}"
         self.state: dict = {}
         self.t0 = 1.7e12
         self.acked: set[int] = set()
+        self.conn: Connection | None = None
 
     async def join(self) -> None:
         r = await self.http.get(f"/?participant={self.pid}")
         assert r.status_code == 200, r.text
         r = await self.http.get("/api/state", headers={"X-Tab": self.tab})
         self.state = r.json()
+        cookie = "; ".join(f"{k}={v}" for k, v in self.http.cookies.items())
+        self.conn = Connection(self.base, {"Cookie": cookie, "X-Tab": self.tab})
 
     def body(self) -> dict:
         nxt = self.state["next"]
@@ -106,25 +163,25 @@ class Participant:
         return b
 
     async def send(self, body: dict, lat: dict[str, list[float]], retries: int = 50) -> bool:
+        assert self.conn is not None
         for attempt in range(retries):
             started = time.perf_counter()
             try:
-                r = await self.http.post("/api/trial", json=body, headers={"X-Tab": self.tab})
-            except httpx.HTTPError:
+                status, answer = await self.conn.post("/api/trial", body)
+            except (OSError, asyncio.IncompleteReadError, ValueError):
                 await asyncio.sleep(0.2 * (attempt + 1))
                 continue
             took = (time.perf_counter() - started) * 1000
-            if r.status_code == 200:
-                answer = r.json()
+            if status == 200:
                 lat["update" if answer.get("updated") else "ack"].append(took)
                 self.acked.add(body["trial"])
                 self.state = {**self.state, **answer}
                 return True
-            if r.status_code in (429, 500, 502, 503):
-                lat["refused"].append(r.status_code)
+            if status in (429, 500, 502, 503):
+                lat["refused"].append(status)
                 await asyncio.sleep(0.2 * (attempt + 1))
                 continue
-            raise RuntimeError(f"{self.pid}: {r.status_code} {r.text}")
+            raise RuntimeError(f"{self.pid}: {status} {answer}")
         return False
 
 
@@ -170,6 +227,8 @@ async def drive(
     burst_s = time.monotonic() - t_burst
     for p in people:
         await p.http.aclose()
+        if p.conn is not None:
+            await p.conn.close()
     return {
         "people": people, "steady": steady, "bursty": bursty, "steady_trials": steady_trials,
         "cpu_s": cpu1 - cpu0, "wall_s": wall1 - wall0, "sent": sent, "ok": ok, "burst_s": burst_s,
@@ -293,8 +352,8 @@ def run_once(args: argparse.Namespace) -> tuple[list[float], list[float]]:
     for phase, t in (("steady", r["inside_steady"]), ("steady and burst together", inside)):
         print(
             f"inside the server (a valid trial's replay, learning and commit; {phase}): "
-            f"trial p50 {t['ack_ms']['p50']:.1f} ms, p99 {t['ack_ms']['p99']:.1f} ms; "
-            f"update p50 {t['update_ms']['p50']:.1f} ms, p99 {t['update_ms']['p99']:.1f} ms"
+            f"trial p50 {ms(t['ack_ms']['p50'])}, p99 {ms(t['ack_ms']['p99'])}; "
+            f"update p50 {ms(t['update_ms']['p50'])}, p99 {ms(t['update_ms']['p99'])}"
         )
     return s["ack"], s["update"]
 

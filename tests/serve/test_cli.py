@@ -30,6 +30,7 @@ def _run(*args: str) -> subprocess.CompletedProcess:
         (("serve.study=../x",), "serve.study"),
         (("play.input=keyboard",), "play.input"),
         (("serve.learn_on=threads",), "one of process, loop, thread (did you mean thread?)"),
+        (("serve.learner_processes=0",), "serve.learner_processes=0 is not allowed"),
         (("export", "dri=x"), "unknown key dri (did you mean dir?)"),
         (("export",), "export needs dir="),
         (("export", "dir=/nonexistent/study"), "holds no study"),

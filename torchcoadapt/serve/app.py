@@ -325,10 +325,12 @@ class Study:
         """Replay, learn and commit one trial; the page's acknowledgement (the caller holds the
         participant's lock).
 
-        On the event loop: the replay (a fraction of a millisecond), the learner's bookkeeping and,
-        for a trial that completes an update, its learning step and the learner's state (some 5 ms;
-        on a worker thread with ``serve.learn_on=thread``). The commit is the committer
-        thread's (:meth:`Store.commit`, a group commit); the answer waits for it."""
+        On the event loop: the replay (a fraction of a millisecond) and the learner's bookkeeping.
+        A trial that completes an update hands the update to the learner process
+        (``serve.learn_on=process``, :mod:`torchcoadapt.serve.worker`) and waits for it without
+        holding the loop; with ``loop`` its learning step runs here (some 5 ms), with ``thread`` on
+        a worker thread. The commit is the committer thread's (:meth:`Store.commit`, a group
+        commit); the answer waits for it."""
         started = time.perf_counter()
         learner = await self.learner_of(pid)
         if data.trial < learner.next:  # sent again (a reload, a lost acknowledgement): the first copy stays
