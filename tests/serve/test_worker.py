@@ -188,3 +188,15 @@ def test_participants_share_the_learner_processes(make_study, tmp_path) -> None:
             assert None not in study.process.pids and study.process.pid_of(0) != study.process.pid_of(1)
     assert updates["process"] == updates["loop"]
     assert all(len(u) == UPDATES for u in updates["loop"])
+
+
+def test_the_process_run_by_hand_says_what_it_is() -> None:
+    """``python -m torchcoadapt.serve.worker`` without the server's socket: one line, exit 2."""
+    import subprocess
+    import sys
+
+    done = subprocess.run(
+        [sys.executable, "-m", "torchcoadapt.serve.worker", "77"], capture_output=True, text=True, timeout=120
+    )
+    assert done.returncode == 2
+    assert done.stderr == "error: descriptor 77 is not a socket of the study server\n"

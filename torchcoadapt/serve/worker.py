@@ -33,6 +33,7 @@ import os
 import pickle
 import signal
 import socket
+import stat
 import subprocess
 import sys
 import threading
@@ -327,18 +328,34 @@ def _learner_args(study: tuple[Any, ...], job: UpdateJob) -> tuple[Any, ...]:
 
 def main(argv: list[str]) -> int:
     """``python -m torchcoadapt.serve.worker <fd>``: the process, on the socket ``fd``."""
+    if len(argv) != 2 or not argv[1].isdigit():
+        print(
+            "error: python -m torchcoadapt.serve.worker is started by the study server "
+            "(serve.learn_on=process) with its socket's descriptor; run python -m torchcoadapt.serve",
+            file=sys.stderr,
+        )
+        return 2
+    try:
+        is_socket = stat.S_ISSOCK(os.fstat(int(argv[1])).st_mode)
+    except OSError:
+        is_socket = False
+    if not is_socket:
+        print(f"error: descriptor {argv[1]} is not a socket of the study server", file=sys.stderr)
+        return 2
     signal.signal(signal.SIGINT, signal.SIG_IGN)  # Ctrl-C is the server's to handle
     conn = Connection(int(argv[1]))
     try:
         import torch
 
         torch.set_num_threads(1)  # each learner's tensors are tiny: one thread, no pool to wake
+        ready: tuple[str, Any] = ("ready", os.getpid())
     except Exception as err:
-        with contextlib.suppress(OSError):
-            _send(conn, ("failed", f"{type(err).__name__}: {err}"))
+        ready = ("failed", f"{type(err).__name__}: {err}")
+    try:
+        _send(conn, ready)
+    except OSError:  # the server is gone already
         return 1
-    _send(conn, ("ready", os.getpid()))
-    return _serve(conn)
+    return _serve(conn) if ready[0] == "ready" else 1
 
 
 if __name__ == "__main__":
