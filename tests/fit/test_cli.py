@@ -62,7 +62,9 @@ def test_a_second_fit_replaces_its_own_files_only(tmp_path: Path, capsys: pytest
     first = (out / "fit.json").read_text()
     assert main(args) == 0
     assert json.loads(first)["models"] == json.loads((out / "fit.json").read_text())["models"]
-    capsys.readouterr()
+    said = capsys.readouterr().out
+    assert "recommendation: not asked (recommend=false)" in said  # not "no rate on the grid met ..."
+    assert "no rate on the grid" not in said and "optim.lr=" not in said
 
 
 def test_help(capsys: pytest.CaptureFixture[str]) -> None:

@@ -43,7 +43,7 @@ PG_URL_ENV = "TCA_TEST_POSTGRES_URL"
 
 register_serve()
 
-BASE = ("log.tensorboard=false", "log.progress=false")
+BASE = ("log.tensorboard=false", "log.progress=false", "serve.learner_processes=1")
 
 
 def study_cfg(*overrides: str) -> StudyConfig:

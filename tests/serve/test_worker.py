@@ -139,9 +139,10 @@ def test_until_converged_runs_on_the_loop(make_study) -> None:
 def test_a_process_that_cannot_start_leaves_the_updates_to_the_loop(
     make_study, tmp_path, monkeypatch, caplog
 ) -> None:
-    """An interpreter that exits at once: one warning, that update's trial a 503, and the study's
-    updates on the event loop from then on (the same as a loop study's)."""
+    """An interpreter that exits at once: one warning, and the study's updates on the event loop
+    (the same as a loop study's)."""
     monkeypatch.setattr(worker, "_CHANNELS", [])
+    monkeypatch.setattr(worker, "_SAID", [])
     monkeypatch.setattr(worker.sys, "executable", "/bin/false")
     study = make_study(*STUDY, folder=tmp_path / "broken")
     client = client_of(study)
@@ -158,7 +159,8 @@ def test_a_process_that_cannot_start_leaves_the_updates_to_the_loop(
                 r = client.post("/api/trial", json=body, headers={"X-Tab": sim.tab})
             assert r.status_code == 200, r.text
             nxt = r.json()["next"]
-    assert refused == 1 and not study.process.usable and study.process.jobs == 1
+    # it was started (in the background) at the first trial, so no update was ever handed to it
+    assert refused == 0 and not study.process.usable and study.process.jobs == 0
     said = [r.getMessage() for r in caplog.records if r.name == "torchcoadapt.serve.worker"]
     assert said == [
         "the learner process could not start (it ended as it started): updates run on the event loop"

@@ -153,7 +153,9 @@ def summary(result: dict[str, Any]) -> str:
             lo, hi = boot["ci95"][key]
             lines.append(f"{'':<22}{key:<14}[{lo:.4g}, {hi:.4g}]  bias {boot['bias'][key]:+.3g}")
     rec = result.get("recommendation")
-    if rec:
+    if rec and "level_deg" not in rec:  # recommend=false: nothing was simulated
+        lines += ["", f"recommendation: {rec['by']}"]
+    elif rec:
         lines.append("")
         lr = rec["optim_lr"]
         lines.append(

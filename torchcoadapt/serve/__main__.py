@@ -63,8 +63,6 @@ def run(cfg: object, run_dir: Path) -> None:
         study = Study(cfg, run_dir)  # type: ignore[arg-type]
     except Exception as err:  # a database that cannot be opened: one line, not a traceback
         fail(f"cannot open the study's database ({type(err).__name__}: {str(err).splitlines()[0][:200]})")
-    if study.process is not None:  # serve.learn_on=process: the learner process starts meanwhile
-        study.process.start()
     # The imports and the study's own objects are frozen out of the cycle collector, and a young
     # collection comes every 50 000 allocations instead of 700: collections of torch's and the
     # database's many long-lived objects were the server's longest pauses (p99 acknowledgement

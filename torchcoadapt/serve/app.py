@@ -332,6 +332,8 @@ class Study:
         a worker thread. The commit is the committer thread's (:meth:`Store.commit`, a group
         commit); the answer waits for it."""
         started = time.perf_counter()
+        if self.process is not None and not self.process.started:  # in the background, by the N-th trial
+            self.process.start()
         learner = await self.learner_of(pid)
         if data.trial < learner.next:  # sent again (a reload, a lost acknowledgement): the first copy stays
             return self.progress(learner, ack=data.trial, duplicate=True)

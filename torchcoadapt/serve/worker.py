@@ -47,6 +47,8 @@ from torchcoadapt.serve.learner import ParticipantLearner, UpdateJob
 
 log = logging.getLogger(__name__)
 
+_SAID: list[str] = []  # the warning that a process could not start, once said
+
 START_S = 120.0
 """The longest a new process may take to say it is ready (torch's import on a slow machine)."""
 
@@ -75,6 +77,7 @@ class _Channel:
         self.conn: Connection | None = None
         self.reader: threading.Thread | None = None
         self.pending: deque[Future[Any]] = deque()  # sent to the running process, in order
+        self.reading = False  # whether the running process's reader still reads (under the lock)
         self.lock = threading.Lock()
         self.known: set[int] = set()  # the studies the running process has been told of
         self.broken: str | None = None  # why a process could not start (then none is tried again)
@@ -87,12 +90,9 @@ class _Channel:
     # -- on the I/O thread
 
     def ensure(self) -> None:
-        if (
-            self.proc is not None
-            and self.proc.poll() is None
-            and self.reader is not None
-            and self.reader.is_alive()
-        ):
+        with self.lock:
+            reading = self.reading
+        if self.proc is not None and self.proc.poll() is None and reading:
             return
         self.stop()
         if self.broken is not None:
@@ -121,23 +121,29 @@ class _Channel:
             proc.kill()
             proc.wait()
             self.broken = f"the learner process could not start ({why})"
-            log.warning("%s: updates run on the event loop", self.broken)
+            if not _SAID:  # once, however many processes could not start
+                _SAID.append(self.broken)
+                log.warning("%s: updates run on the event loop", self.broken)
             raise LearnerGoneError(self.broken)
-        self.proc, self.conn, self.pending = proc, conn, deque()
+        with self.lock:
+            self.proc, self.conn, self.pending, self.reading = proc, conn, deque(), True
         self.reader = threading.Thread(
             target=self._read, args=(conn, self.pending), name="learner-replies", daemon=True
         )
         self.reader.start()
 
     def _send_job(self, key: int, args: tuple[Any, ...], job: UpdateJob, done: Future[Any]) -> None:
-        try:
-            self.ensure()
-        except LearnerGoneError as err:
-            done.set_exception(err)
-            return
+        while True:
+            try:
+                self.ensure()
+            except LearnerGoneError as err:
+                done.set_exception(err)
+                return
+            with self.lock:  # a process whose reader has stopped takes no job: its answer would never come
+                if self.reading:
+                    self.pending.append(done)
+                    break
         assert self.conn is not None
-        with self.lock:
-            self.pending.append(done)
         try:
             if key not in self.known:
                 _send(self.conn, ("study", key, args))
@@ -162,6 +168,8 @@ class _Channel:
         with self.lock:
             lost = list(pending)
             pending.clear()
+            if pending is self.pending:
+                self.reading = False
         for done in lost:
             done.set_exception(LearnerGoneError("the learner process ended during an update"))
 
@@ -221,6 +229,7 @@ class LearnerProcess:
         self._key = next(_KEYS)
         self._closed = False
         self.processes = processes
+        self.started = False
         self.jobs = 0  # the updates handed to the processes
 
     def _of(self, number: int) -> _Channel:
@@ -246,8 +255,10 @@ class LearnerProcess:
         return self.pids[number % self.processes]
 
     def start(self) -> None:
-        """Start the processes in the background (else at their first job): a server starts them
-        as it starts, so that its first updates do not wait for torch's import."""
+        """Start the processes in the background (else at their first job): a study starts them at
+        its first trial, so that its first update does not wait for torch's import (and a server
+        that nobody joins starts none)."""
+        self.started = True
         for i in range(self.processes):
             channel = _channel(i)
             channel.io.submit(_try, channel.ensure)
