@@ -4,6 +4,7 @@ updates equal the loop's, a failing job is one line, a killed process costs one 
 from __future__ import annotations
 
 import asyncio
+import contextlib
 import os
 import signal
 from dataclasses import replace
@@ -202,3 +203,30 @@ def test_the_process_run_by_hand_says_what_it_is() -> None:
     )
     assert done.returncode == 2
     assert done.stderr == "error: descriptor 77 is not a socket of the study server\n"
+
+
+def test_a_cancelled_update_leaves_the_process_serving() -> None:
+    """An update whose request gave up (its task cancelled) before the answer came: the answer is
+    dropped, and the next job is answered (the replies' reader goes on)."""
+    cfg = study_cfg(*STUDY)
+    learner = ParticipantLearner(cfg, 0, N * UPDATES, human_draws_noise(cfg))
+    sim = SimParticipant(cfg)
+    while not learner.completes_update:
+        learner.accept(learner.replay([tuple(r) for r in sim.play(learner.issued)["raw"]]))  # type: ignore[arg-type]
+    assert learner.keep(learner.replay([tuple(r) for r in sim.play(learner.issued)["raw"]]))  # type: ignore[arg-type]
+    job = learner.job()
+    process = LearnerProcess(cfg, N * UPDATES, human_draws_noise(cfg))
+
+    async def go():
+        first = asyncio.ensure_future(process.update(job))
+        await asyncio.sleep(0)
+        first.cancel()
+        with contextlib.suppress(asyncio.CancelledError):
+            await first
+        return await asyncio.wait_for(process.update(job), 60)
+
+    try:
+        record, _, _ = asyncio.run(go())
+        assert record["update"] == 0
+    finally:
+        process.close()

@@ -38,7 +38,7 @@ import subprocess
 import sys
 import threading
 from collections import deque
-from concurrent.futures import Future, ThreadPoolExecutor
+from concurrent.futures import Future, InvalidStateError, ThreadPoolExecutor
 from multiprocessing.connection import Connection
 from typing import Any
 
@@ -60,6 +60,15 @@ def _send(conn: Connection, message: Any) -> None:
 
 def _recv(conn: Connection) -> Any:
     return pickle.loads(conn.recv_bytes())
+
+
+def _settle(done: Future[Any], value: Any = None, error: BaseException | None = None) -> None:
+    """Give ``done`` its answer, unless its waiter gave up on it (a request cancelled)."""
+    with contextlib.suppress(InvalidStateError):
+        if error is not None:
+            done.set_exception(error)
+        else:
+            done.set_result(value)
 
 
 class LearnerGoneError(RuntimeError):
@@ -133,16 +142,19 @@ class _Channel:
         self.reader.start()
 
     def _send_job(self, key: int, args: tuple[Any, ...], job: UpdateJob, done: Future[Any]) -> None:
-        while True:
+        for _ in range(3):  # a process that ends as soon as it is ready, three times, is gone
             try:
                 self.ensure()
             except LearnerGoneError as err:
-                done.set_exception(err)
+                _settle(done, error=err)
                 return
             with self.lock:  # a process whose reader has stopped takes no job: its answer would never come
                 if self.reading:
                     self.pending.append(done)
                     break
+        else:
+            _settle(done, error=LearnerGoneError("the learner process ended during an update"))
+            return
         assert self.conn is not None
         try:
             if key not in self.known:
@@ -162,16 +174,16 @@ class _Channel:
             with self.lock:
                 done = pending.popleft()
             if status == "ok":
-                done.set_result(value)
+                _settle(done, value)
             else:
-                done.set_exception(RuntimeError(f"the update failed in the learner process: {value}"))
+                _settle(done, error=RuntimeError(f"the update failed in the learner process: {value}"))
         with self.lock:
             lost = list(pending)
             pending.clear()
             if pending is self.pending:
                 self.reading = False
         for done in lost:
-            done.set_exception(LearnerGoneError("the learner process ended during an update"))
+            _settle(done, error=LearnerGoneError("the learner process ended during an update"))
 
     def forget(self, key: int) -> None:
         if key in self.known and self.conn is not None:
