@@ -73,15 +73,16 @@ def test_a_process_that_dies_with_a_job_is_replaced() -> None:
     try:
         process.start()
         with pytest.raises(LearnerGoneError, match=r"^the learner process ended during an update$"):
-            asyncio.run(process.update(_Dies()))  # type: ignore[arg-type]
-        assert process.pids == [None]
+            asyncio.run(process.update(_Dies()))  # type: ignore[arg-type]  # twice: the job is run again once
+        dead = worker._channel(0).proc
+        assert dead is not None and dead.wait(timeout=30) == 9  # the second process, ended by the job
         learner = ParticipantLearner(cfg, 0, N * UPDATES, human_draws_noise(cfg))
         sim = SimParticipant(cfg)
         while not learner.completes_update:
             learner.accept(learner.replay([tuple(r) for r in sim.play(learner.issued)["raw"]]))  # type: ignore[arg-type]
         assert learner.keep(learner.replay([tuple(r) for r in sim.play(learner.issued)["raw"]]))  # type: ignore[arg-type]
         record, _, _ = asyncio.run(process.update(learner.job()))  # a new process takes the next job
-        assert record["update"] == 0 and process.pid_of(0) is not None
+        assert record["update"] == 0 and process.pid_of(0) not in (None, dead.pid)
     finally:
         process.close()
 
