@@ -57,7 +57,7 @@ WHERE = {"process": "learner processes", "loop": "the event loop", "thread": "wo
 
 def cpu_seconds(pid: int) -> float:
     """The CPU seconds of ``pid`` and of the processes below it (the server's learner process)."""
-    total, parents = 0, {}
+    parents: dict[int, tuple[int, int]] = {}
     for stat in Path("/proc").glob("[0-9]*/stat"):
         try:
             fields = stat.read_text().rsplit(")", 1)[1].split()

@@ -24,7 +24,7 @@ STUDY = ("play.input=auto", "human=adaptive", f"train.trials_per_update={N}", f"
 
 def test_the_process_runs_the_update_the_learner_would_run() -> None:
     """A participant's trials fed to two learners: one steps itself (``accept``, the loop's
-    way), the other hands its updates to the process (``keep``, ``job``, ``adopt``, the study's
+    way), the other hands its updates to the process (``keep``, ``job``, ``restore``, the study's
     way): the same records, state bytes and next trials. A corrupt job's failure is one line,
     and the process goes on."""
     cfg = study_cfg(*STUDY)
@@ -43,7 +43,7 @@ def test_the_process_runs_the_update_the_learner_would_run() -> None:
             assert there.keep(there.replay(raws))  # type: ignore[arg-type]
             job = there.job()
             record, state, snapshot = asyncio.run(process.update(job))
-            there.adopt(state, snapshot)
+            there.restore(state, snapshot)
             got = record, state
             assert got == expected and expected[0] is not None
         assert here.updates == there.updates == UPDATES and here.done and there.done

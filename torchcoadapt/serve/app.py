@@ -366,13 +366,13 @@ class Study:
         return self.progress(learner, ack=issued.index, updated=record is not None)
 
     async def _in_process(self, learner: ParticipantLearner, sim: Simulated) -> tuple[dict[str, Any], bytes]:
-        """The update ``sim`` completes, run by the learner process; the learner adopts its state."""
+        """The update ``sim`` completes, run by a learner process; the learner takes its state."""
         learner.keep(sim)
         try:
             record, state, snapshot = await self.process.update(learner.job())  # type: ignore[union-attr]
         except LearnerGoneError:
             raise ApiError(503, "the server is busy: send the trial again") from None
-        learner.adopt(state, snapshot)
+        learner.restore(state, snapshot)
         return record, state
 
     def rows(

@@ -215,8 +215,8 @@ class ParticipantLearner:
     def run(self, job: UpdateJob) -> tuple[dict[str, Any], bytes, dict[str, Any]]:
         """Run ``job``'s update here: this learner becomes the one that made the job (its state
         after its last update, the batch, the generator), then :meth:`accept`'s step; the
-        record, the state after it and that state as tensors (what the job's learner
-        :meth:`adopt` s)."""
+        record, the state after it and that state as tensors (what the job's learner takes with
+        :meth:`restore`)."""
         if job.number != self.number:
             raise RuntimeError(f"participant {job.number}'s job given to the learner of {self.number}")
         if job.base is not None:
@@ -230,14 +230,8 @@ class ParticipantLearner:
         if record is None:
             raise RuntimeError("an update of estimator.until_converged runs in its own learner")
         snapshot = self.snapshot()
-        out = io.BytesIO()
-        torch.save(snapshot, out)
-        self.base = out.getvalue()
+        self.base = _saved(snapshot)
         return record, self.base, snapshot
-
-    def adopt(self, state: bytes, snapshot: dict[str, Any]) -> None:
-        """Take the state an update run elsewhere gave (:meth:`run`), and issue the next trial."""
-        self.restore(state, snapshot)
 
     def _update(self) -> dict[str, Any] | None:
         batch = batch_rollout(
@@ -282,9 +276,7 @@ class ParticipantLearner:
 
     def state(self) -> bytes:
         """The learner now (:meth:`snapshot`, torch.save bytes: what the database keeps)."""
-        out = io.BytesIO()
-        torch.save(self.snapshot(), out)
-        return out.getvalue()
+        return _saved(self.snapshot())
 
     def restore(self, data: bytes, snapshot: dict[str, Any] | None = None) -> None:
         """Load a :meth:`state` (``snapshot``: the same state, already as tensors) and issue the
@@ -298,6 +290,12 @@ class ParticipantLearner:
         self.next, self.updates, self.clamped = int(s["next"]), int(s["updates"]), bool(s["clamped"])
         self.batch, self._machine, self.base = [], None, data
         self.issued = None if self.done else self.issue()
+
+
+def _saved(snapshot: dict[str, Any]) -> bytes:
+    out = io.BytesIO()
+    torch.save(snapshot, out)
+    return out.getvalue()
 
 
 def finite(values: Any) -> bool:

@@ -5,7 +5,7 @@ The event loop keeps each participant's :class:`~torchcoadapt.serve.learner.Part
 update's :class:`~torchcoadapt.serve.learner.UpdateJob` to the learner process, whose copy of
 that participant's learner runs the step (:meth:`ParticipantLearner.run`: ``learning_step``, the
 package's one update) and gives back the record and the learner's state, which the loop's learner
-adopts before it issues the next trial. The step then runs on another core, with an interpreter
+takes (``restore``) before it issues the next trial. The step then runs on another core, with an interpreter
 of its own: it neither stalls the event loop nor waits on its lock (a worker thread's tensor
 operations do, one by one: docs/serve.md, "Load").
 
